@@ -2,10 +2,10 @@
 
 Builds a synthetic farm output root (manifests of ``--frames`` frames in videos of
 ``--frames-per-video``, frames and masks hard-linked from one rendered sample frame,
-and each video's ``labels.json`` as the worker writes it, :mod:`farm.labels`) and a
+and each video's ``labels.npz`` as the worker writes it, :mod:`farm.labels`) and a
 synthetic HybrIK 3DPW JSON with one annotation per frame, then times:
 
-1. the first export the old way (occlusion labels from every mask, labels.json
+1. the first export the old way (occlusion labels from every mask, labels.npz
    ignored) and the first export with the precomputed labels (annotations kept from
    the JSON, frames hard-linked, per-split JSON written), into separate folders;
 2. a re-export with nothing changed;
@@ -14,7 +14,7 @@ synthetic HybrIK 3DPW JSON with one annotation per frame, then times:
 
 It also times the computed annotations (smplx bodies, joint labels and the rasterized
 silhouette coverage) per frame on the generated sample, from the masks and from the
-video's labels.json, the part that is paid once per video and cached afterwards.
+video's labels.npz, the part that is paid once per video and cached afterwards.
 Prints a table.
 
     .venv/bin/python bench/bench_export.py [--frames 100000] [--frames-per-video 100]
@@ -48,7 +48,7 @@ from farm.export import (
 )
 from farm.export.annotations import project
 from farm.export.occlusion import blanket_pixels, joint_pixels, visibility_at
-from farm.export.sources import compute_video_labels
+from farm.export.video_labels import compute_video_labels
 from farm.export.videos import entry_from_manifest
 from farm.labels import SubjectLabels, VideoLabels, write_labels
 from farm.output_layout import MANIFEST, ManifestFrame, VideoManifest
@@ -112,12 +112,14 @@ def _manifest(
 
 
 def _labels(seq: str, frames: list[int], user: UserJoints, blanket: np.ndarray) -> VideoLabels:
-    """The labels.json the worker would write for the user JSON's joints on ``blanket``."""
+    """The labels.npz the worker would write for the user JSON's joints on ``blanket``."""
     size = (blanket.shape[1], blanket.shape[0])
     flat = blanket.ravel()
-    cols: dict[str, list] = {k: [] for k in ("sp", "so", "hp", "ho")}
+    cols: dict[str, list] = {k: [] for k in ("sp", "so", "hp", "ho", "j", "h")}
     for f in frames:
         j, h, focal, princpt = user[(seq, f)]
+        cols["j"].append(j)
+        cols["h"].append(h)
         for name, pts in (("s", j), ("h", h)):
             uvd = project(pts, focal, princpt)
             pix = joint_pixels(uvd[:, :2], uvd[:, 2], blanket.shape, size)
@@ -125,14 +127,19 @@ def _labels(seq: str, frames: list[int], user: UserJoints, blanket: np.ndarray) 
             cols[name + "o"].append(visibility_at(pix, flat).occluded)
     n = len(frames)
     return VideoLabels(
-        frames=tuple(frames), image_size=size, mask_shape=blanket.shape,  # type: ignore[arg-type]
+        frames=tuple(frames), source_frames=tuple(frames), image_size=size,
+        mask_shape=blanket.shape,  # type: ignore[arg-type]
         focal=tuple(focal), princpt=tuple(princpt), inputs="bench",  # type: ignore[arg-type]
         subjects=(
             SubjectLabels(
-                person=0, labelled=np.ones(n, bool), smpl_pixel=np.array(cols["sp"]),
-                smpl_occluded=np.array(cols["so"]), h36m_pixel=np.array(cols["hp"]),
-                h36m_occluded=np.array(cols["ho"]), coverage=[0.0] * n,
-                silhouette_area=[None] * n,
+                person=0, gender="male", betas=np.zeros(10), valid=np.ones(n, bool),
+                labelled=np.ones(n, bool), pose_cam=np.zeros((n, 72)),
+                trans_cam=np.zeros((n, 3)), joints_cam=np.array(cols["j"]),
+                h36m_cam=np.array(cols["h"]), joint_2d=np.zeros((n, 18, 3)),
+                bbox=np.tile([10.0, 20.0, 80.0, 200.0], (n, 1)),
+                smpl_pixel=np.array(cols["sp"]), smpl_occluded=np.array(cols["so"]),
+                h36m_pixel=np.array(cols["hp"]), h36m_occluded=np.array(cols["ho"]),
+                coverage=np.zeros(n), silhouette_area=np.full(n, -1),
             ),
         ),
     )  # fmt: skip
@@ -201,8 +208,8 @@ def _user_json(
 
 
 def _computed_per_frame(sample, work: Path) -> tuple[float, float, float, int]:
-    """Seconds per frame on the sample (both subjects): the worker writing labels.json,
-    the computed annotations from the masks and from the video's labels.json."""
+    """Seconds per frame on the sample (both subjects): the worker writing labels.npz,
+    the computed annotations from the masks and from the video's labels.npz."""
     farm = work / "sample_farm"
     seq, split = "courtyard_pair_00", "test"
     n = sample.n_frames
@@ -231,7 +238,7 @@ def _computed_per_frame(sample, work: Path) -> tuple[float, float, float, int]:
         for p in (work / "sample_export_False" / "json").glob("*.json")
     )
     if not same:
-        raise SystemExit("computed export from labels.json differs from the one from the masks")
+        raise SystemExit("computed export from labels.npz differs from the one from the masks")
     return times[0], times[1], times[2], n
 
 
@@ -282,7 +289,7 @@ def main() -> None:
 
         old = HybrikJsonSource([user], Dataset(), use_label_files=False)
         timed("first export, labels from the masks (old)", work / "export_old", old)
-        timed("first export, labels from labels.json")
+        timed("first export, labels from labels.npz")
         if (work / "export_old" / "json").is_dir():
             for p in (work / "export_old" / "json").glob("*.json"):
                 if (out / "json" / p.name).read_bytes() != p.read_bytes():
@@ -330,11 +337,11 @@ def main() -> None:
             "first export of 100,000 frames",
         ):
             t2.add_column(col, justify="right")
-        for what, pf in (("masks (old)", per_frame), ("labels.json", per_frame_labels)):
+        for what, pf in (("masks (old)", per_frame), ("labels.npz", per_frame_labels)):
             t2.add_row(what, str(n), f"{pf * 1000:.1f}", f"{pf * 100_000 / 60:.1f} min")
         console.print(t2)
         console.print(
-            f"worker, labels.json at promotion (smplx + masks + coverage, both subjects): "
+            f"worker, labels.npz at promotion (smplx + masks + coverage, both subjects): "
             f"{worker_labels * 1000:.1f} ms per frame"
         )
         size = sum(p.stat().st_size for p in (out / "json").glob("*.json"))

@@ -1,28 +1,37 @@
-"""A video's per-frame occlusion labels, computed once when the video is made.
+"""A video's per-frame ground truth, computed once when the video is made.
 
-The export's per-joint occlusion labels and silhouette coverage
-(:mod:`farm.export.occlusion`) need every frame's blanket mask, and the coverage a
-rasterized body mesh: decoding one PNG per frame dominated a first export. The
-worker has the video in hand right after compositing, so it computes the labels of
-*every* subject of the sequence for every frame there and writes them next to the
-frames as ``labels.json``; the manifest checksums it like any other file, so it is
-promoted (and mirrored from an object store) with the video. The export then only
-assembles, and falls back to the masks where the file is absent (a video promoted
-by an older version) or does not apply.
+The export needs, for every subject in every frame of a video: the camera-frame body
+(SMPL pose and translation in the camera frame, the 24 SMPL joints and the 17 H36M
+joints in camera coordinates, the bounding box of the projected mesh) and the
+occlusion labels (each joint's blanket-mask pixel and bit, the fraction of the
+silhouette the blanket covers). Computing them at export time means running smplx
+and decoding one mask PNG per frame: at 100,000 frames, minutes. The worker has the
+bodies and the masks in hand right after compositing, so it computes all of it there
+and writes it next to the frames as ``labels.npz``; the manifest checksums the file
+like any other, so it is promoted (and mirrored from an object store) with the video.
+The export then only formats, and falls back to smplx and the masks where the file
+is absent (a video promoted by an older version) or does not apply.
 
-Why the export can trust it exactly: a joint's labels depend only on the mask pixel
-it falls on, so the file stores each joint's flat pixel index (``row * width + col``,
--1 outside the image) with its bit, and the export uses the bits only where its own
-joints fall on the same pixels (true in computed mode; in HybrIK-JSON mode, where the
-joints come from the user's file, wherever they agree). The coverage depends on the
-mesh and the camera: it is used only when the sequence and model files hash to the
-file's ``inputs`` digest and the intrinsics are equal.
+Why the export can trust it exactly:
 
-JSON, like every file the farm reads from data (no pickle).
+- the geometry and the coverage depend on the sequence file, the SMPL models and the
+  H36M regressor: they are used only when those files hash to the file's ``inputs``
+  digest (and the camera intrinsics are equal); the geometry is stored in float64,
+  exactly as the export computes it, so the JSON is byte-identical either way;
+- a joint's labels depend only on the mask pixel it falls on, so the file stores each
+  joint's flat pixel index (``row * width + col``, -1 outside the image) with its
+  bit, and the export uses the bits wherever its own joints fall on the same pixels
+  (in HybrIK-JSON mode the joints come from the user's file).
+
+The file is a plain ``.npz`` (numeric arrays plus one JSON header), read with
+``allow_pickle=False``: like every file the farm reads from data, it cannot carry
+code.
 """
 
 from __future__ import annotations
 
+import io
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,31 +40,100 @@ import orjson
 
 from farm.errors import DataError
 
-LABELS_FILE = "labels.json"
+LABELS_FILE = "labels.npz"
 LABELS_FORMAT = "blanketgen-labels"
+LABELS_VERSION = 2
 N_SMPL = 24
 N_H36M = 17
+N_OPENPOSE = 18
 
 
 @dataclass(frozen=True)
 class SubjectLabels:
-    """One subject's labels over a video's frames (rows: the video's frames)."""
+    """One subject's ground truth over a video's frames (rows: the video's frames)."""
 
     person: int
-    labelled: np.ndarray  # (F,) bool: labels computed for this frame
+    gender: str
+    betas: np.ndarray  # (10,)
+    valid: np.ndarray  # (F,) bool: 3DPW's campose_valid
+    labelled: np.ndarray  # (F,) bool: geometry finite, labels computed for this frame
+    pose_cam: np.ndarray  # (F, 72) global orientation rotated into the camera frame
+    trans_cam: np.ndarray  # (F, 3)
+    joints_cam: np.ndarray  # (F, 24, 3) metres, camera frame
+    h36m_cam: np.ndarray  # (F, 17, 3)
+    joint_2d: np.ndarray  # (F, 18, 3) OpenPose x, y, confidence
+    bbox: np.ndarray  # (F, 4) x, y, w, h of the projected mesh; NaN: not in the image
     smpl_pixel: np.ndarray  # (F, 24) int64 flat mask pixel, -1 outside the image
     smpl_occluded: np.ndarray  # (F, 24) bool
     h36m_pixel: np.ndarray  # (F, 17) int64
     h36m_occluded: np.ndarray  # (F, 17) bool
-    coverage: list[float | None]  # (F,) fraction of the silhouette under the blanket
-    silhouette_area: list[int | None]  # (F,) pixels, None: not rasterized (coverage 0)
+    coverage: np.ndarray  # (F,) fraction of the silhouette under the blanket; NaN: none
+    silhouette_area: np.ndarray  # (F,) int64 pixels; -1: not rasterized (coverage 0)
+
+    def coverage_at(self, row: int) -> float | None:
+        c = float(self.coverage[row])
+        return None if np.isnan(c) else c
+
+    def area_at(self, row: int) -> int | None:
+        a = int(self.silhouette_area[row])
+        return None if a < 0 else a
+
+
+#: The per-frame fields of a subject, in column order, with their shape after the
+#: frame axis and dtype. The file holds them all in one float64 matrix of shape
+#: (subjects, frames, columns): every array costs a zip member and a header to read,
+#: and a video is read in well under a millisecond this way. Pixel indices, areas and
+#: bits are exact in float64; NaN marks "none" for the bounding box and coverage.
+COLUMNS: tuple[tuple[str, tuple[int, ...], type], ...] = (
+    ("valid", (), np.bool_),
+    ("labelled", (), np.bool_),
+    ("pose_cam", (72,), np.float64),
+    ("trans_cam", (3,), np.float64),
+    ("joints_cam", (N_SMPL, 3), np.float64),
+    ("h36m_cam", (N_H36M, 3), np.float64),
+    ("joint_2d", (N_OPENPOSE, 3), np.float64),
+    ("bbox", (4,), np.float64),
+    ("smpl_pixel", (N_SMPL,), np.int64),
+    ("smpl_occluded", (N_SMPL,), np.bool_),
+    ("h36m_pixel", (N_H36M,), np.int64),
+    ("h36m_occluded", (N_H36M,), np.bool_),
+    ("coverage", (), np.float64),
+    ("silhouette_area", (), np.int64),
+)
+
+
+def _width(tail: tuple[int, ...]) -> int:
+    return int(np.prod(tail, dtype=np.int64)) if tail else 1
+
+
+N_COLUMNS = sum(_width(tail) for _, tail, _ in COLUMNS)
+_LAYOUT = [[name, _width(tail)] for name, tail, _ in COLUMNS]
+
+
+def _pack(s: SubjectLabels, n: int) -> np.ndarray:
+    return np.concatenate(
+        [np.asarray(getattr(s, name)).reshape(n, _width(tail)) for name, tail, _ in COLUMNS],
+        axis=1,
+        dtype=np.float64,
+    )
+
+
+def _unpack(matrix: np.ndarray, n: int) -> dict[str, np.ndarray]:
+    out, col = {}, 0
+    for name, tail, dtype in COLUMNS:
+        w = _width(tail)
+        block = matrix[:, col : col + w].reshape((n, *tail))
+        out[name] = block if dtype is np.float64 else block.astype(dtype)
+        col += w
+    return out
 
 
 @dataclass(frozen=True)
 class VideoLabels:
-    """``labels.json``: the camera the labels were computed with and every subject's."""
+    """``labels.npz``: the camera the labels were computed with and every subject's."""
 
     frames: tuple[int, ...]
+    source_frames: tuple[int, ...]  # 3DPW image number of each frame (img_frame_ids)
     image_size: tuple[int, int]  # (width, height) of the frames
     mask_shape: tuple[int, int]  # (height, width) of the masks
     focal: tuple[float, float]
@@ -69,114 +147,122 @@ class VideoLabels:
                 return s
         return None
 
-    def to_json(self) -> bytes:
-        return orjson.dumps(
-            {
-                "format": LABELS_FORMAT,
-                "version": 1,
-                "frames": [int(f) for f in self.frames],
-                "image_size": [int(v) for v in self.image_size],
-                "mask_shape": [int(v) for v in self.mask_shape],
-                "focal": [float(v) for v in self.focal],
-                "princpt": [float(v) for v in self.princpt],
-                "inputs": self.inputs,
-                "subjects": [
-                    {
-                        "person": s.person,
-                        "labelled": s.labelled.astype(int).tolist(),
-                        "smpl_pixel": s.smpl_pixel.tolist(),
-                        "smpl_occluded": s.smpl_occluded.astype(int).tolist(),
-                        "h36m_pixel": s.h36m_pixel.tolist(),
-                        "h36m_occluded": s.h36m_occluded.astype(int).tolist(),
-                        "coverage": [None if c is None else float(c) for c in s.coverage],
-                        "silhouette_area": [
-                            None if a is None else int(a) for a in s.silhouette_area
-                        ],
-                    }
-                    for s in self.subjects
-                ],
-            }
+    def to_bytes(self) -> bytes:
+        n = len(self.frames)
+        header = {
+            "format": LABELS_FORMAT,
+            "version": LABELS_VERSION,
+            "frames": [int(f) for f in self.frames],
+            "source_frames": [int(f) for f in self.source_frames],
+            "image_size": [int(v) for v in self.image_size],
+            "mask_shape": [int(v) for v in self.mask_shape],
+            "focal": [float(v) for v in self.focal],
+            "princpt": [float(v) for v in self.princpt],
+            "inputs": self.inputs,
+            "columns": _LAYOUT,
+            "subjects": [
+                {
+                    "person": int(s.person),
+                    "gender": s.gender,
+                    "betas": [float(b) for b in np.asarray(s.betas)[:10]],
+                }
+                for s in self.subjects
+            ],
+        }
+        matrix = (
+            np.stack([_pack(s, n) for s in self.subjects])
+            if self.subjects
+            else np.zeros((0, n, N_COLUMNS))
         )
+        buf = io.BytesIO()
+        np.savez(  # uncompressed: read back in well under a millisecond
+            buf, header=np.frombuffer(orjson.dumps(header), dtype=np.uint8), subjects=matrix
+        )
+        return buf.getvalue()
 
 
 def write_labels(folder: Path, labels: VideoLabels) -> Path:
     path = Path(folder) / LABELS_FILE
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(labels.to_json())
+    tmp.write_bytes(labels.to_bytes())
     tmp.replace(path)
     return path
 
 
-def _array(path: Path, key: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+def _array(path: Path, npz: np.lib.npyio.NpzFile, key: str, kind: str) -> np.ndarray:
+    """Array ``key`` of kind ``kind`` (numpy dtype kind); a DataError names it."""
+    if key not in npz.files:
+        raise DataError(path, key, "present")
     try:
-        a = np.asarray(value, dtype=np.int64)
-    except (TypeError, ValueError):
-        raise DataError(path, key, f"integers of shape {shape}") from None
-    if a.shape != shape:
-        raise DataError(path, key, f"shape {shape}", f"shape {a.shape}")
+        a = npz[key]
+    except ValueError as exc:  # an object array (pickle) is refused by allow_pickle=False
+        raise DataError(path, key, "a numeric array", str(exc)) from None
+    if a.dtype.kind != kind:
+        raise DataError(path, key, f"a {'float' if kind == 'f' else 'byte'} array", str(a.dtype))
     return a
 
 
 def read_labels(folder: Path) -> VideoLabels | None:
-    """The video's ``labels.json``, None when it has none (an older video)."""
+    """The video's ``labels.npz``, None when it has none (an older video)."""
     path = Path(folder) / LABELS_FILE
     try:
-        doc = orjson.loads(path.read_bytes())
+        npz = np.load(path, allow_pickle=False)
     except FileNotFoundError:
         return None
-    except orjson.JSONDecodeError as exc:
-        raise DataError(path, None, "a video's label file (JSON)", str(exc)) from None
-    if not isinstance(doc, dict) or doc.get("format") != LABELS_FORMAT:
-        raise DataError(path, "format", repr(LABELS_FORMAT))
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
+        raise DataError(path, None, "a video's label file (.npz)", str(exc)) from None
+    with npz:
+        try:
+            header = orjson.loads(_array(path, npz, "header", "u").tobytes())
+        except orjson.JSONDecodeError as exc:
+            raise DataError(path, "header", "a JSON header", str(exc)) from None
+        matrix = _array(path, npz, "subjects", "f")
+    if not isinstance(header, dict) or header.get("format") != LABELS_FORMAT:
+        raise DataError(path, "header.format", repr(LABELS_FORMAT))
+    if header.get("version") != LABELS_VERSION:
+        raise DataError(path, "header.version", str(LABELS_VERSION), repr(header.get("version")))
+    if header.get("columns") != _LAYOUT:
+        raise DataError(
+            path, "header.columns", f"the columns {_LAYOUT}", repr(header.get("columns"))
+        )
     try:
-        frames = tuple(int(f) for f in doc["frames"])
-        image_size = tuple(int(v) for v in doc["image_size"])
-        mask_shape = tuple(int(v) for v in doc["mask_shape"])
-        focal = tuple(float(v) for v in doc["focal"])
-        princpt = tuple(float(v) for v in doc["princpt"])
-        inputs = str(doc["inputs"])
-        raw_subjects = list(doc["subjects"])
+        frames = tuple(int(f) for f in header["frames"])
+        source_frames = tuple(int(f) for f in header["source_frames"])
+        image_size = tuple(int(v) for v in header["image_size"])
+        mask_shape = tuple(int(v) for v in header["mask_shape"])
+        focal = tuple(float(v) for v in header["focal"])
+        princpt = tuple(float(v) for v in header["princpt"])
+        inputs = str(header["inputs"])
+        people = [
+            (int(s["person"]), str(s["gender"]), np.asarray(s["betas"], dtype=np.float64))
+            for s in header["subjects"]
+        ]
     except KeyError as exc:
-        raise DataError(path, str(exc.args[0]), "present") from None
+        raise DataError(path, f"header.{exc.args[0]}", "present") from None
     except (TypeError, ValueError) as exc:
-        raise DataError(path, None, "numbers in frames, image_size, mask_shape, focal, princpt",
-                        str(exc)) from None  # fmt: skip
+        what = "numbers in frames, image_size, mask_shape, focal, princpt, subjects[].betas"
+        raise DataError(path, "header", what, str(exc)) from None
     for key, v in (("image_size", image_size), ("mask_shape", mask_shape), ("focal", focal),
                    ("princpt", princpt)):  # fmt: skip
         if len(v) != 2:
-            raise DataError(path, key, "two numbers", f"{len(v)}")
+            raise DataError(path, f"header.{key}", "two numbers", f"{len(v)}")
     n = len(frames)
+    if len(source_frames) != n:
+        raise DataError(path, "header.source_frames", f"{n} entries, one per frame")
+    shape = (len(people), n, N_COLUMNS)
+    if matrix.shape != shape:
+        raise DataError(
+            path, "subjects", f"shape {shape} (subjects, frames, columns)", f"{matrix.shape}"
+        )
     subjects = []
-    for i, s in enumerate(raw_subjects):
-        where = f"subjects[{i}]"
-        if not isinstance(s, dict):
-            raise DataError(path, where, "an object")
-        try:
-            coverage = [None if c is None else float(c) for c in s["coverage"]]
-            area = [None if a is None else int(a) for a in s["silhouette_area"]]
-            sub = SubjectLabels(
-                person=int(s["person"]),
-                labelled=_array(path, f"{where}.labelled", s["labelled"], (n,)).astype(bool),
-                smpl_pixel=_array(path, f"{where}.smpl_pixel", s["smpl_pixel"], (n, N_SMPL)),
-                smpl_occluded=_array(
-                    path, f"{where}.smpl_occluded", s["smpl_occluded"], (n, N_SMPL)
-                ).astype(bool),
-                h36m_pixel=_array(path, f"{where}.h36m_pixel", s["h36m_pixel"], (n, N_H36M)),
-                h36m_occluded=_array(
-                    path, f"{where}.h36m_occluded", s["h36m_occluded"], (n, N_H36M)
-                ).astype(bool),
-                coverage=coverage,
-                silhouette_area=area,
-            )
-        except KeyError as exc:
-            raise DataError(path, f"{where}.{exc.args[0]}", "present") from None
-        except (TypeError, ValueError) as exc:
-            raise DataError(path, where, "numbers", str(exc)) from None
-        if len(coverage) != n or len(area) != n:
-            raise DataError(path, f"{where}.coverage", f"{n} entries, one per frame")
-        subjects.append(sub)
+    for k, (person, gender, betas) in enumerate(people):
+        if betas.shape != (10,):
+            raise DataError(path, f"header.subjects[{k}].betas", "10 numbers", str(betas.shape))
+        fields = _unpack(matrix[k], n)
+        subjects.append(SubjectLabels(person=person, gender=gender, betas=betas, **fields))
     return VideoLabels(
         frames=frames,
+        source_frames=source_frames,
         image_size=image_size,  # type: ignore[arg-type]
         mask_shape=mask_shape,  # type: ignore[arg-type]
         focal=focal,  # type: ignore[arg-type]

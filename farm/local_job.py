@@ -266,7 +266,7 @@ def execute_job(
 
 
 def write_frame_labels(spec: JobSpec, staging: Path, frames: list[ManifestFrame]) -> bool:
-    """Write the video's ``labels.json`` (:mod:`farm.labels`) so the export need not
+    """Write the video's ``labels.npz`` (:mod:`farm.labels`) so the export need not
     decode its masks; written before the manifest, so it is checksummed and promoted
     with the video. Best effort: the labels are an export speed-up, not part of the
     render, so a video whose sequence files cannot be labelled here (e.g. no H36M
@@ -274,7 +274,8 @@ def write_frame_labels(spec: JobSpec, staging: Path, frames: list[ManifestFrame]
     its labels from the masks. Returns whether the file was written."""
     # Imported here: the export pulls in torch and smplx, which every `farm` command
     # would otherwise load through the CLI's import of this module.
-    from farm.export.sources import Dataset, compute_video_labels
+    from farm.export.dataset import Dataset
+    from farm.export.video_labels import compute_video_labels
     from farm.export.videos import VideoEntry
     from farm.labels import write_labels
 

@@ -4,7 +4,7 @@ Layout (paper, section Format; design.md)::
 
     <out>/<split>/<sequence>/<video>/image_XXXXX.jpg   source frame numbers
     <out>/<split>/<sequence>/<video>/masks/image_XXXXX.png   blanket alpha per frame
-    <out>/<split>/<sequence>/<video>/labels.json       per-frame occlusion labels (farm.labels)
+    <out>/<split>/<sequence>/<video>/labels.npz        per-frame ground truth (farm.labels)
     <out>/<split>/<sequence>/<video>/meta.json         spec, result, settings, versions, checksums
     <out>/<split>/<sequence>/<video>/preview.jpg       contact sheet for review
 

@@ -537,7 +537,7 @@ def test_labels_file_is_promoted_and_checksummed_for_every_subject(farm_run) -> 
 
 
 def test_export_from_label_files_equals_the_mask_computation(farm_run, exported, tmp_path) -> None:
-    """Both modes: the JSON made from labels.json is byte-identical to the old path's."""
+    """Both modes: the JSON made from labels.npz is byte-identical to the old path's."""
     out, _ = exported
     old = tmp_path / "from_masks"
     _export(farm_run, old, source=ComputedSource(Dataset(), use_label_files=False))
@@ -556,8 +556,8 @@ def test_export_from_label_files_equals_the_mask_computation(farm_run, exported,
 def test_export_with_label_files_decodes_no_mask_and_falls_back_without(
     farm_run, exported, tmp_path
 ) -> None:
-    """Blank every mask: the labels still come from labels.json, so the export is
-    unchanged; remove labels.json (an older video) and they come from the blank masks."""
+    """Blank every mask: the labels still come from labels.npz, so the export is
+    unchanged; remove labels.npz (an older video) and they come from the blank masks."""
     out, _ = exported
     farm = tmp_path / "farm"
     shutil.copytree(farm_run.root, farm, symlinks=True, ignore=shutil.ignore_patterns(".farm"))
@@ -580,8 +580,26 @@ def test_export_with_label_files_decodes_no_mask_and_falls_back_without(
 def test_bad_labels_file_names_the_field(farm_run, tmp_path) -> None:
     folder = tmp_path / "v"
     shutil.copytree(next(iter(farm_run.videos.values())), folder)
-    doc = json.loads((folder / LABELS_FILE).read_text())
-    doc["subjects"][0]["smpl_pixel"] = doc["subjects"][0]["smpl_pixel"][:-1]
-    (folder / LABELS_FILE).write_text(json.dumps(doc))
-    with pytest.raises(DataError, match=r"labels\.json.*subjects\[0\]\.smpl_pixel"):
+    with np.load(folder / LABELS_FILE, allow_pickle=False) as npz:
+        good = {k: npz[k] for k in npz.files}
+    assert read_labels(folder) is not None
+
+    def broken(**arrays) -> None:
+        np.savez(folder / LABELS_FILE, **{**good, **arrays})
+
+    broken(subjects=good["subjects"][:, :-1])
+    with pytest.raises(
+        DataError, match=r"labels\.npz.*'subjects'.*shape \(2, 3, 342\).*got \(2, 2, 342\)"
+    ):
+        read_labels(folder)
+    broken(subjects=np.array([{"code": "no"}], dtype=object))
+    with pytest.raises(DataError, match=r"'subjects'.*numeric"):
+        read_labels(folder)  # an object array would need pickle: refused
+    header = json.loads(good["header"].tobytes())
+    header["columns"] = header["columns"][1:]
+    broken(header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8))
+    with pytest.raises(DataError, match=r"header\.columns"):
+        read_labels(folder)
+    (folder / LABELS_FILE).write_bytes(b"not a zip")
+    with pytest.raises(DataError, match=r"labels\.npz.*\.npz"):
         read_labels(folder)

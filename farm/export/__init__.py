@@ -9,6 +9,8 @@ user's HybrIK JSON (:class:`HybrikJsonSource`); exclusions from the ledger
 
 from pathlib import Path
 
+from farm.export.computed_source import ComputedSource
+from farm.export.dataset import Dataset
 from farm.export.exclusions import (
     ExclusionSource,
     JsonExclusions,
@@ -17,7 +19,7 @@ from farm.export.exclusions import (
     Verdict,
     write_exclusions,
 )
-from farm.export.sources import ComputedSource, Dataset, HybrikJsonSource
+from farm.export.hybrik_source import HybrikJsonSource
 from farm.export.writer import ExportOptions, ExportReport, export
 
 __all__ = [

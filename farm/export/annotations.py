@@ -103,12 +103,18 @@ def to_camera(points_world: np.ndarray, cam_R: np.ndarray, cam_t: np.ndarray) ->
 
 
 def project(points_cam: np.ndarray, focal: np.ndarray, princpt: np.ndarray) -> np.ndarray:
-    """Pinhole projection as HybrIK's ``cam2pixel``: (..., 3) -> (..., 3) u, v, depth."""
+    """Pinhole projection as HybrIK's ``cam2pixel``: (..., 3) -> (..., 3) u, v, depth.
+
+    ``focal`` and ``princpt`` are (2,) or broadcast against the points' leading axes
+    (e.g. (A, 1, 2) for A bodies of J joints, each with its own camera).
+    """
     p = np.asarray(points_cam, dtype=np.float64)
+    focal = np.asarray(focal, dtype=np.float64)
+    princpt = np.asarray(princpt, dtype=np.float64)
     z = p[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        u = p[..., 0] / z * focal[0] + princpt[0]
-        v = p[..., 1] / z * focal[1] + princpt[1]
+        u = p[..., 0] / z * focal[..., 0] + princpt[..., 0]
+        v = p[..., 1] / z * focal[..., 1] + princpt[..., 1]
     return np.stack([u, v, z], axis=-1)
 
 
@@ -130,8 +136,15 @@ def bbox_xywh(uv: np.ndarray, width: int, height: int) -> list[float] | None:
     return [float(x0), float(y0), float(x1 - x0), float(y1 - y0)]
 
 
-def _r(a: np.ndarray) -> list:
+def rounded(a: np.ndarray | list) -> list:
+    """Nested lists of floats rounded to :data:`DECIMALS` (one call per whole array is
+    far cheaper than one per annotation)."""
     return np.round(np.asarray(a, dtype=np.float64), DECIMALS).tolist()
+
+
+def cam_param(focal: np.ndarray | list, princpt: np.ndarray | list) -> dict:
+    """An image's ``cam_param`` as HybrIK reads it, rounded."""
+    return {"focal": rounded(focal), "princpt": rounded(princpt)}
 
 
 def image_record(
@@ -144,18 +157,18 @@ def image_record(
     source_file_name: str,
     width: int,
     height: int,
-    focal: np.ndarray,
-    princpt: np.ndarray,
+    camera: dict,
     extra: dict | None = None,
 ) -> dict:
-    """One ``images[]`` entry pointing at an augmented frame."""
+    """One ``images[]`` entry pointing at an augmented frame; ``camera`` from
+    :func:`cam_param` (one per video, not per frame)."""
     rec = {
         "id": int(img_id),
         "file_name": f"{video}/{source_file_name}",
         "sequence": sequence,
         "width": int(width),
         "height": int(height),
-        "cam_param": {"focal": _r(focal), "princpt": _r(princpt)},
+        "cam_param": camera,
         "split": split,
         "video": video,
         "frame_idx": int(frame),
@@ -195,41 +208,40 @@ def annotation_record(
     occluded: bool,
     video: str,
     bbox: list[float],
-    shape: np.ndarray,
-    pose_cam: np.ndarray,
-    trans_cam: np.ndarray,
+    shape: list,
+    pose_cam: list,
+    trans_cam: list,
     gender: str,
-    joints_cam: np.ndarray,
-    joints_img: np.ndarray,
-    h36m_cam: np.ndarray,
-    joint_2d: np.ndarray | None,
-    labels: OcclusionLabels,
+    joints_cam: list,
+    joints_img: list,
+    h36m_cam: list,
+    joint_2d: list | None,
+    labels: dict,
 ) -> dict:
-    """One ``annotations[]`` entry computed from the sequence files (module doc)."""
+    """One ``annotations[]`` entry computed from the sequence files (module doc).
+
+    The arrays come already :func:`rounded` (nested lists), ``labels`` as
+    :meth:`OcclusionLabels.fields`.
+    """
     rec = {
         "id": int(ann_id),
         "image_id": int(img_id),
         "category_id": 1,
         "iscrowd": 0,
         "person_id": int(person_id),
-        "bbox": _r(bbox),
+        "bbox": bbox,
         "area": round(float(bbox[2] * bbox[3]), 3),
-        "smpl_param": {
-            "shape": _r(np.asarray(shape)[:10]),
-            "pose": _r(pose_cam),
-            "trans": _r(trans_cam),
-            "gender": gender,
-        },
-        "smpl_joint_cam": _r(joints_cam),
-        "smpl_joint_img": _r(joints_img),
-        "h36m_joints": _r(h36m_cam),
-        "fitted_3d_pose": _r(joints_cam),
+        "smpl_param": {"shape": shape, "pose": pose_cam, "trans": trans_cam, "gender": gender},
+        "smpl_joint_cam": joints_cam,
+        "smpl_joint_img": joints_img,
+        "h36m_joints": h36m_cam,
+        "fitted_3d_pose": joints_cam,
         "occluded": bool(occluded),
         "blanket_video": video,
     }
     if joint_2d is not None:
-        rec["joint_2d"] = _r(joint_2d)
-    rec.update(labels.fields())
+        rec["joint_2d"] = joint_2d
+    rec.update(labels)
     return rec
 
 

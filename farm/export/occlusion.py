@@ -24,9 +24,12 @@ coordinates are then mapped with the pixel-centre convention of
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
+
+from farm.errors import DataError
 
 #: Alpha above which a pixel counts as blanket.
 ALPHA_THRESHOLD = 0.5
@@ -48,6 +51,16 @@ def alpha_to_float(mask: np.ndarray) -> np.ndarray:
 def blanket_pixels(alpha: np.ndarray, threshold: float = ALPHA_THRESHOLD) -> np.ndarray:
     """Boolean mask of pixels where the blanket is visible."""
     return alpha_to_float(alpha) > threshold
+
+
+def read_mask(path: Path) -> np.ndarray:
+    """A video's blanket alpha for one frame as a boolean 'blanket visible' mask."""
+    im = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if im is None:
+        raise DataError(
+            path, None, "the blanket alpha mask PNG of a frame", "missing or unreadable"
+        )
+    return blanket_pixels(im)
 
 
 def to_mask_pixels(

@@ -10,7 +10,7 @@ sha256, so a re-export of a large root reads a few kilobytes per video.
 from __future__ import annotations
 
 import hashlib
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 from farm.contract import SPLITS, StopReason
@@ -49,7 +49,8 @@ class VideoEntry:
         return Path(self.folder)
 
     def to_json(self) -> dict:
-        d = asdict(self)
+        # Not dataclasses.asdict: it deep-copies every tuple, a second per 1,000 videos.
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
         d["frames"] = list(self.frames)
         d["images"] = list(self.images)
         d["masks"] = list(self.masks)

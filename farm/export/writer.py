@@ -28,16 +28,19 @@ export stay valid for the videos that did not change.
 from __future__ import annotations
 
 import contextlib
+import gc
 import hashlib
 import json
 import os
 import re
 import shutil
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import msgspec
 import orjson
 
 from farm.contract import SPLITS
@@ -118,12 +121,14 @@ def _atomic_write(path: Path, data: bytes) -> None:
     tmp.replace(path)
 
 
-def _place(src: Path, dst: Path, link: str) -> str:
+def _place(src: str, dst: str, link: str) -> str:
     """Hard link ``src`` at ``dst`` (copy across filesystems or when asked)."""
     if link == "hardlink":
         try:
             os.link(src, dst)
             return "link"
+        except FileNotFoundError:
+            raise
         except OSError:
             pass
     shutil.copy2(src, dst)
@@ -180,13 +185,28 @@ def _records_path(out: Path, key: str) -> Path:
     return out / RECORDS_DIR / split / f"{video}.json"
 
 
+_ENCODER = msgspec.json.Encoder()
+
+
 def _write_records(path: Path, rec: VideoRecords) -> None:
-    """Two lines, each a JSON array: images, then annotations (spliced into splits)."""
-    _atomic_write(path, orjson.dumps(rec.images) + b"\n" + orjson.dumps(rec.annotations) + b"\n")
+    """A header line with the byte lengths of two JSON arrays, images then annotations,
+    spliced into the splits' files without decoding (the user's raw values may hold
+    any bytes, so no separator is safe)."""
+    images = _ENCODER.encode(rec.images)
+    annotations = _ENCODER.encode(rec.annotations)
+    header = b"%d %d\n" % (len(images), len(annotations))
+    _atomic_write(path, header + images + annotations)
 
 
 def _read_fragments(path: Path) -> tuple[bytes, bytes]:
-    images, annotations = path.read_bytes().rstrip(b"\n").split(b"\n")
+    """The two arrays' contents (without brackets) of a records file."""
+    data = path.read_bytes()
+    end = data.index(b"\n")
+    n_images, n_annotations = (int(v) for v in data[:end].split())
+    images = data[end + 1 : end + 1 + n_images]
+    annotations = data[end + 1 + n_images : end + 1 + n_images + n_annotations]
+    if len(annotations) != n_annotations:
+        raise DataError(path, None, "an export records file", "truncated")
     return images[1:-1], annotations[1:-1]
 
 
@@ -214,33 +234,32 @@ def _write_split(out: Path, split: str, keys: list[str]) -> Path:
     return path
 
 
-def _check_video_files(entry: VideoEntry) -> str | None:
-    """Why a video's frames or masks are not all there (None: complete). The masks are
-    read for the occlusion labels even when they are not exported."""
-    manifest = entry.path / "meta.json"
-    for rel in (*entry.images, *entry.masks):
-        _safe_rel(manifest, rel)
-        if not (entry.path / rel).is_file():
-            return f"{rel} missing"
-    return None
-
-
-def _link_video(out: Path, entry: VideoEntry, options: ExportOptions) -> Path:
-    """Place a video's frames (and masks) at their final place, replacing an old copy."""
+def _stage_video(out: Path, entry: VideoEntry, options: ExportOptions) -> tuple[Path, str | None]:
+    """Place a video's frames (and masks) in a temporary folder next to their final
+    place: (folder, None), or (folder, why) when a file is missing. Hard links where
+    possible. The masks are checked even when they are not exported: the occlusion
+    labels may need them."""
     final = video_dir(out, entry.split, entry.sequence, entry.video)
     tmp = final.with_name(f".{final.name}.export-tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    rels = list(entry.images) + (list(entry.masks) if options.masks else [])
-    for rel in rels:
-        dst = tmp / rel
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        _place(entry.path / rel, dst, options.link)
-    if final.exists():
-        shutil.rmtree(final)
-    tmp.rename(final)
-    return final
+    manifest = entry.path / "meta.json"
+    src_root, dst_root = entry.folder, str(tmp)
+    rels = [_safe_rel(manifest, rel) for rel in (*entry.images, *entry.masks)]
+    os.makedirs(dst_root)
+    for parent in sorted({os.path.dirname(rel) for rel in rels} - {""}):
+        os.makedirs(os.path.join(dst_root, parent), exist_ok=True)
+    placed = list(entry.images) + (list(entry.masks) if options.masks else [])
+    for rel in placed:  # the names are checked: plain concatenation is a safe join
+        try:
+            _place(f"{src_root}/{rel}", f"{dst_root}/{rel}", options.link)
+        except FileNotFoundError:
+            return tmp, f"{rel} missing"
+    if not options.masks:
+        for rel in entry.masks:
+            if not os.path.isfile(f"{src_root}/{rel}"):
+                return tmp, f"{rel} missing"
+    return tmp, None
 
 
 def _remove_video(out: Path, key: str, info: dict) -> None:
@@ -281,6 +300,21 @@ def _check_roots(farm_out: Path, out: Path) -> None:
         raise SettingsError(f"--out {out} lies inside the farm's split folders")
 
 
+@contextlib.contextmanager
+def _gc_paused() -> Iterator[None]:
+    """Pause the cyclic garbage collector. An export holds millions of small acyclic
+    objects (the user's annotations, the records): every full collection walks them
+    all, which made a 100,000-frame export a third slower; reference counting still
+    frees everything."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
 def export(
     farm_out: Path | str,
     out: Path,
@@ -297,6 +331,26 @@ def export(
     ``out/.export/source`` (only the ones whose manifest changed), endpoint and
     credentials from ``storage_settings`` (default: the ``FARM_*`` environment).
     """
+    with _gc_paused():
+        return _export(
+            farm_out,
+            out,
+            source,
+            exclusions=exclusions,
+            options=options,
+            storage_settings=storage_settings,
+        )
+
+
+def _export(
+    farm_out: Path | str,
+    out: Path,
+    source: AnnotationSource,
+    *,
+    exclusions: ExclusionSource | None = None,
+    options: ExportOptions | None = None,
+    storage_settings: FarmSettings | None = None,
+) -> ExportReport:
     started = time.perf_counter()
     options = options or ExportOptions()
     exclusions = exclusions or NoExclusions()
@@ -382,20 +436,24 @@ def export(
             keep[key] = old
             report.unchanged += 1
         else:
-            missing = _check_video_files(e)
-            if missing is not None:
+            staged, missing = _stage_video(out, e, options)
+            records = None
+            if missing is None:
+                try:
+                    records = source.records(e, index.slot(key))
+                except DataError as exc:
+                    missing = str(exc)
+            if records is None:
+                shutil.rmtree(staged, ignore_errors=True)
                 stats.splits[e.split].skipped["incomplete"].add(len(e.frames))
                 report.skipped.append(Skipped(key, e.split, len(e.frames), "incomplete", missing))
                 continue
-            try:
-                records = source.records(e, index.slot(key))
-            except DataError as exc:
-                stats.splits[e.split].skipped["incomplete"].add(len(e.frames))
-                report.skipped.append(Skipped(key, e.split, len(e.frames), "incomplete", str(exc)))
-                continue
             if old is not None:
                 _remove_video(out, key, old)
-            _link_video(out, e, options)
+            final = out / rel_dir
+            if final.exists():
+                shutil.rmtree(final)
+            staged.rename(final)
             _write_records(_records_path(out, key), records)
             keep[key] = {
                 "digest": digest,
