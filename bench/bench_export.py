@@ -23,7 +23,9 @@ Prints a table.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
+import pickle
 import shutil
 import tempfile
 import time
@@ -161,6 +163,51 @@ def _video(
     _manifest(folder, split, seq, start, frames)
 
 
+def _computed_farm(
+    work: Path, videos: list[tuple[str, str, int]], fpv: int, jpgs: list[Path], pngs: list[Path]
+) -> Path:
+    """A farm for the computed annotations: every sequence a copy of the sample's
+    two-person sequence file (so each is hashed on its own, like 3DPW's files), every
+    video with the labels.npz the worker writes (computed once per frame range with
+    smplx and the masks, then given each sequence's input digest)."""
+    sample = write_sample(
+        work / "sample_long", n_frames=VIDEOS_PER_SEQUENCE * fpv, width=180, height=320
+    )
+    # The bench's own file, written by farm.sample a moment ago: trusted, so plain pickle.
+    source_pkl = sample.dataset_root / "sequenceFiles" / "test" / "courtyard_pair_00.pkl"
+    with source_pkl.open("rb") as fh:
+        sequence_doc = pickle.load(fh, encoding="latin1")  # noqa: S301
+    farm = work / "farm_computed"
+    dataset = Dataset()
+    labels_by_k: dict[int, VideoLabels] = {}
+    for i, (split, seq, k) in enumerate(videos):
+        pkl = sample.dataset_root / "sequenceFiles" / split / f"{seq}.pkl"
+        if not pkl.exists():  # the same sequence under another name (its file says it)
+            pkl.parent.mkdir(parents=True, exist_ok=True)
+            with pkl.open("wb") as fh:
+                pickle.dump({**sequence_doc, "sequence": seq}, fh, protocol=2)
+            images = sample.dataset_root / "imageFiles" / seq
+            images.mkdir(parents=True)
+            os.link(jpgs[0], images / "image_00000.jpg")  # its size is read from the first
+        start = k * fpv
+        folder = farm / split / seq / f"{seq}_s0_f{start:05d}"
+        (folder / "masks").mkdir(parents=True)
+        frames = list(range(start, start + fpv))
+        for f in frames:
+            os.link(jpgs[i % 64], folder / f"image_{f:05d}.jpg")
+            os.link(pngs[i % 64], folder / "masks" / f"image_{f:05d}.png")
+        _manifest(
+            folder, split, seq, start, frames,
+            dataset_root=sample.dataset_root, smpl_dir=sample.smpl_dir,
+        )  # fmt: skip
+        entry = entry_from_manifest(folder / MANIFEST, "")
+        if k not in labels_by_k:
+            labels_by_k[k] = compute_video_labels(dataset, entry)
+        labels = dataclasses.replace(labels_by_k[k], inputs=dataset.geometry_digest(entry))
+        write_labels(folder, labels)
+    return farm
+
+
 def _sequences(n_videos: int) -> list[tuple[str, str, int]]:
     """(split, sequence, k) of each video."""
     return [
@@ -252,7 +299,7 @@ def main() -> None:
     n_videos = max(1, args.frames // fpv)
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_export_"))
     work.mkdir(parents=True, exist_ok=True)
-    console = Console()
+    console = Console(width=150)
     try:
         console.print(f"setting up {n_videos} videos x {fpv} frames under {work} ...")
         sample = write_sample(work / "sample", n_frames=16, width=180, height=320)
@@ -305,11 +352,27 @@ def main() -> None:
         for i, (split, seq, k) in enumerate(videos[n_videos:]):
             _video(farm, split, seq, k, fpv, jpgs[i % 64], pngs[i % 64], joints, blanket)
         timed(f"after {extra} more videos", exclusions=JsonExclusions(excl))
+        size = sum(p.stat().st_size for p in (out / "json").glob("*.json"))
+        n_files = len(list((out / "json").glob("*.json")))
+        shutil.rmtree(farm)
+        shutil.rmtree(out)
+        console.print("setting up the farm for the computed annotations ...")
+        computed_farm = _computed_farm(work, videos[:n_videos], fpv, jpgs, pngs)
+        computed = ComputedSource(Dataset())
+        for label in ("computed, first export, from labels.npz", "computed, again"):
+            t = time.perf_counter()
+            rep = export(computed_farm, work / "export_computed", computed)
+            rows.append((label, rep, time.perf_counter() - t))
+        if computed.computed:
+            raise SystemExit(f"{computed.computed} videos ran smplx: labels.npz not used")
         worker_labels, per_frame, per_frame_labels, n = _computed_per_frame(
             write_sample(work / "sample40", n_frames=40, width=180, height=320), work
         )
 
-        table = Table(title=f"farm export, {n_videos} videos x {fpv} frames (2 CPU cores)")
+        table = Table(
+            title=f"farm export, {n_videos} videos x {fpv} frames (2 CPU cores); "
+            "annotations kept from a HybrIK JSON, then computed"
+        )
         for col in (
             "phase",
             "written",
@@ -344,9 +407,7 @@ def main() -> None:
             f"worker, labels.npz at promotion (smplx + masks + coverage, both subjects): "
             f"{worker_labels * 1000:.1f} ms per frame"
         )
-        size = sum(p.stat().st_size for p in (out / "json").glob("*.json"))
-        n_files = len(list((out / "json").glob("*.json")))
-        console.print(f"annotation JSON: {size / 1e6:.0f} MB in {n_files} files")
+        console.print(f"annotation JSON (HybrIK JSON mode): {size / 1e6:.0f} MB in {n_files} files")
     finally:
         if args.work is None:
             shutil.rmtree(work, ignore_errors=True)
