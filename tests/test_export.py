@@ -448,6 +448,63 @@ def test_user_json_errors_name_the_field(farm_run, tmp_path) -> None:
     assert err.value.file == str(user) and err.value.key == "images[0].sequence"
 
 
+def test_user_json_values_pass_through_and_layout_does_not_matter(
+    farm_run, exported, tmp_path
+) -> None:
+    """The user's values are written as the file spells them (unparsed), compacted: an
+    indented file and a compact one give the same bytes; unknown fields survive."""
+    user = tmp_path / "3DPW_test_new.json"
+    _user_json(_load(exported[0]), user)
+    doc = json.loads(user.read_text())
+    for a in doc["annotations"]:
+        a["extra_field"] = {"note": "kept as is", "score": 0.5}
+    outs = {}
+    for name, text in (("indented", json.dumps(doc, indent=2)),
+                       ("compact", json.dumps(doc, separators=(",", ":")))):  # fmt: skip
+        path = tmp_path / f"{name}.json"
+        path.write_text(text)
+        outs[name] = tmp_path / f"out_{name}"
+        _export(farm_run, outs[name], source=HybrikJsonSource([path], Dataset()))
+    assert _split_bytes(outs["indented"]) == _split_bytes(outs["compact"])
+    raw = annotation_file(outs["indented"], "test").read_bytes()
+    assert b"\n" not in raw and b'"extra_field":{"note":"kept as is","score":0.5}' in raw
+
+
+def test_user_json_structure_errors_name_the_place(tmp_path) -> None:
+    cases = {
+        "no_images.json": ({"annotations": []}, "images"),
+        "ann_not_object.json": (
+            {"images": [], "annotations": [{"image_id": 1}, 5]},
+            "annotations[1]",
+        ),
+        "bad_image_id.json": (
+            {
+                "images": [
+                    {
+                        "id": 1,
+                        "file_name": "a.jpg",
+                        "sequence": "s",
+                        "width": 2,
+                        "height": 2,
+                        "cam_param": {},
+                    }
+                ],
+                "annotations": [{"image_id": 2}],
+            },
+            "annotations[0].image_id",
+        ),  # fmt: skip
+    }
+    for name, (doc, key) in cases.items():
+        path = tmp_path / name
+        path.write_text(json.dumps(doc))
+        with pytest.raises(DataError) as err:
+            HybrikJsonSource([path], Dataset())._load()
+        assert err.value.file == str(path) and err.value.key == key, (name, str(err.value))
+    (tmp_path / "broken.json").write_text('{"images": [')
+    with pytest.raises(DataError, match="valid JSON"):
+        HybrikJsonSource([tmp_path / "broken.json"], Dataset())._load()
+
+
 # --- evaluation on the export ---------------------------------------------------------
 
 

@@ -8,7 +8,7 @@ Layout of an export (``--out DIR``)::
     DIR/json/3DPW_<split>_new.json                   COCO-style annotations per split
     DIR/stats.json                                   the paper's counts, per split
     DIR/export_index.json                            what was exported, by digest
-    DIR/.export/records/<split>/<video>.json         each video's records, cached
+    DIR/.export/records/<split>/<video>.records      each video's records, cached
 
 For HybrIK set the 3DPW root to ``DIR``: its loader reads ``DIR/json/<ann_file>`` and
 opens ``DIR/imageFiles/<image.sequence>/<image.file_name>``, where ``file_name`` is
@@ -182,7 +182,7 @@ class _Index:
 
 def _records_path(out: Path, key: str) -> Path:
     split, video = key.split("/", 1)
-    return out / RECORDS_DIR / split / f"{video}.json"
+    return out / RECORDS_DIR / split / f"{video}.records"
 
 
 _ENCODER = msgspec.json.Encoder()
