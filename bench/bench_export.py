@@ -363,8 +363,8 @@ def main() -> None:
             t = time.perf_counter()
             rep = export(computed_farm, work / "export_computed", computed)
             rows.append((label, rep, time.perf_counter() - t))
-        if computed.computed:
-            raise SystemExit(f"{computed.computed} videos ran smplx: labels.npz not used")
+            if rep.label_sources["videos computed"]:
+                raise SystemExit(f"smplx ran at export time: {dict(rep.label_sources)}")
         worker_labels, per_frame, per_frame_labels, n = _computed_per_frame(
             write_sample(work / "sample40", n_frames=40, width=180, height=320), work
         )

@@ -610,6 +610,31 @@ def test_export_from_label_files_equals_the_mask_computation(farm_run, exported,
     assert derived[True] == derived[False] and derived[True]
 
 
+def test_parallel_export_equals_serial_and_hands_smplx_back(farm_run, exported, tmp_path) -> None:
+    """Worker processes build the same bytes; a video without labels.npz needs smplx,
+    which a forked worker may not run: it is built in the parent."""
+    out, _ = exported
+    farm = tmp_path / "farm"
+    shutil.copytree(farm_run.root, farm, symlinks=True, ignore=shutil.ignore_patterns(".farm"))
+    gone = next(iter(farm.glob(f"test/*/*/{LABELS_FILE}")))
+    gone.unlink()
+    copy = FarmRun(farm, farm_run.sample, farm_run.run, farm_run.jobs, {})
+    report = _export(copy, tmp_path / "parallel", options=ExportOptions(jobs=2))
+    assert _split_bytes(tmp_path / "parallel") == _split_bytes(out)
+    assert report.label_sources == {"videos from labels.npz": 2, "videos computed": 1}
+    assert report.handed_back == [f"test/{gone.parent.name}"]
+    assert len(report.written) == 3 and not report.skipped
+    user = tmp_path / "3DPW_test_new.json"
+    _user_json(_load(out), user)
+    derived = {}
+    for jobs in (1, 2):
+        dest = tmp_path / f"derived_{jobs}"
+        source = HybrikJsonSource([user], Dataset())
+        _export(copy, dest, source=source, options=ExportOptions(jobs=jobs))
+        derived[jobs] = _split_bytes(dest)
+    assert derived[1] == derived[2]
+
+
 def test_export_with_label_files_decodes_no_mask_and_falls_back_without(
     farm_run, exported, tmp_path
 ) -> None:

@@ -124,6 +124,10 @@ def export_command(
     masks: Annotated[
         bool, typer.Option("--masks/--no-masks", help="Export the blanket masks.")
     ] = True,
+    jobs: Annotated[
+        int | None,
+        typer.Option("--jobs", min=1, help="Processes building videos (default: one per core)."),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the statistics as JSON.")] = False,
 ) -> None:
     """Write the augmented dataset as a drop-in replacement for 3DPW in HybrIK."""
@@ -143,7 +147,11 @@ def export_command(
                 HybrikJsonSource(hybrik_json, dataset) if hybrik_json else ComputedSource(dataset)
             )
             options = ExportOptions(
-                min_frames=min_frames, run=name, link="copy" if copy else "hardlink", masks=masks
+                min_frames=min_frames,
+                run=name,
+                link="copy" if copy else "hardlink",
+                masks=masks,
+                jobs=jobs,
             )
             report = export(root, out, source, exclusions=excl, options=options)  # type: ignore[arg-type]
     except (FarmError, OSError) as exc:

@@ -20,7 +20,8 @@ from farm.export.exclusions import (
     write_exclusions,
 )
 from farm.export.hybrik_source import HybrikJsonSource
-from farm.export.writer import ExportOptions, ExportReport, export
+from farm.export.options import ExportOptions
+from farm.export.writer import ExportReport, export
 
 __all__ = [
     "ComputedSource",

@@ -108,9 +108,9 @@ class ComputedSource:
         self.dataset = dataset
         #: False: ignore the videos' ``labels.npz`` and compute everything (smplx, masks).
         self.use_label_files = use_label_files
-        #: Videos whose ground truth came from their labels.npz / was computed now.
-        self.from_file = 0
-        self.computed = 0
+
+    def prepare(self) -> None:
+        """Nothing to load up front: each video reads its own files."""
 
     def digest(self, entry: VideoEntry) -> str:
         return short_digest("computed", str(RECORDS_VERSION), self.dataset.input_key(entry))
@@ -118,6 +118,6 @@ class ComputedSource:
     def records(self, entry: VideoEntry, slot: int) -> VideoRecords:
         ref = reference_labels(self.dataset, entry, use_file=self.use_label_files, strict=True)
         assert ref.labels is not None
-        self.from_file += int(ref.from_file)
-        self.computed += int(not ref.from_file)
-        return format_records(entry, ref.labels, slot)
+        records = format_records(entry, ref.labels, slot)
+        records.label_sources["videos from labels.npz" if ref.from_file else "videos computed"] += 1
+        return records

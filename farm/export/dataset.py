@@ -28,6 +28,19 @@ from farm.output_layout import sha256_file
 
 H36M_REGRESSOR = "J_regressor_h36m.npy"
 GENDERS = ("male", "female", "neutral")
+_bodies_allowed = True
+
+
+class BodiesNotHere(Exception):  # noqa: N818 - a signal, not a failure
+    """This process may not evaluate SMPL bodies: an export worker process, forked, in
+    which torch's thread pools are not safe (:mod:`farm.export.builder`). The video
+    is built again in the main process."""
+
+
+def forbid_bodies() -> None:
+    """Make :func:`subject_frames` raise :class:`BodiesNotHere` in this process."""
+    global _bodies_allowed
+    _bodies_allowed = False
 
 
 def stat_key(path: Path) -> str:
@@ -81,6 +94,8 @@ class Dataset:
         return seq
 
     def model(self, entry: VideoEntry, gender: str) -> BodyModel:
+        if not _bodies_allowed:
+            raise BodiesNotHere(entry.key)
         smpl_dir = self.roots(entry)[1]
         key = (smpl_dir, gender)
         if key not in self._models:
@@ -181,6 +196,8 @@ def subject_frames(
     dataset: Dataset, entry: VideoEntry, seq: Sequence, idx: np.ndarray
 ) -> list[SubjectFrames]:
     """Every subject of the sequence over the video's frames, in the camera frame."""
+    if not _bodies_allowed:
+        raise BodiesNotHere(entry.key)
     out = []
     R = seq.cam_R[idx]
     t = seq.cam_t[idx]

@@ -176,9 +176,10 @@ class HybrikJsonSource:
         self.description = "kept from " + ", ".join(str(f) for f in self.files)
         self._index: dict[tuple[str, str], _SourceImage] | None = None
         self._key = "|".join(stat_key(f) for f in self.files)
-        #: Annotations labelled from the video's ground truth / from its masks.
-        self.from_reference = 0
-        self.from_mask = 0
+
+    def prepare(self) -> None:
+        """Parse the user's files (once, before the export's workers fork)."""
+        self._load()
 
     def _load(self) -> dict[tuple[str, str], _SourceImage]:
         if self._index is not None:
@@ -265,6 +266,10 @@ class HybrikJsonSource:
         if not anns:
             return out
         ref = reference_labels(self.dataset, entry, use_file=self.use_label_files)
+        if ref.labels is None:
+            out.label_sources["videos without ground truth here"] += 1
+        else:
+            out.label_sources["videos from labels.npz" if ref.from_file else "videos computed"] += 1
         rows = np.array([a[0] for a in anns])
         persons = np.array([self._person(ann, src.file, ref, row) for row, _, src, ann in anns])
         cams = [_camera(src.image, src.file, cameras) for _, _, src, _ in anns]
@@ -279,8 +284,8 @@ class HybrikJsonSource:
             np.array([c[2] for c in cams], dtype=np.float64),
             sizes,
         )
-        self.from_reference += labeler.from_reference
-        self.from_mask += labeler.from_mask
+        out.label_sources["annotations labelled from labels.npz"] += labeler.from_reference
+        out.label_sources["annotations labelled from the masks"] += labeler.from_mask
         for (_, img_id, _, ann), person, lab in zip(anns, persons.tolist(), labels, strict=True):
             out.annotations.append(
                 ann_mod.derived_annotation(

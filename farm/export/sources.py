@@ -15,6 +15,7 @@ builds them. Both give the same occlusion labels and coverage for the same joint
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -31,10 +32,16 @@ class VideoRecords:
     images: list[dict] = field(default_factory=list)
     annotations: list[dict] = field(default_factory=list)
     frames_without_annotation: int = 0
+    #: Where the labels came from, counted (summed into the export's report): for the
+    #: bench and the tests, and for an operator wondering why an export ran smplx.
+    label_sources: Counter = field(default_factory=Counter)
 
 
 class AnnotationSource(Protocol):
     description: str
+
+    def prepare(self) -> None:
+        """Load what every video needs (once, before the export's workers fork)."""
 
     def digest(self, entry: VideoEntry) -> str: ...
 

@@ -138,5 +138,8 @@ def print_export_report(report, console: Console) -> None:  # noqa: ANN001 - Exp
         f" {len(report.removed)} removed; annotations rewritten for"
         f" {', '.join(report.splits_written) or 'no split'} in {report.seconds:.2f} s"
     )
+    if report.label_sources:
+        counts = ", ".join(f"{n} {what}" for what, n in sorted(report.label_sources.items()) if n)
+        console.print(f"ground truth and labels: {counts}")
     if report.frames_without_annotation:
         console.print(f"{report.frames_without_annotation} frames have no annotation")

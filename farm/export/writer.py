@@ -32,22 +32,25 @@ import gc
 import hashlib
 import json
 import os
-import re
 import shutil
 import time
+from collections import Counter
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-import msgspec
 import orjson
 
 from farm.contract import SPLITS
 from farm.errors import DataError, SettingsError
 from farm.evaluate.ground_truth import annotation_file
+from farm.export.builder import Build, build_all
 from farm.export.exclusions import ExclusionSource, NoExclusions, Verdict
-from farm.export.sources import AnnotationSource, VideoRecords
+from farm.export.options import ExportOptions
+from farm.export.records_cache import atomic_write, read_fragments, records_path
+from farm.export.sources import AnnotationSource
 from farm.export.stats import DatasetStats
 from farm.export.videos import VideoEntry, discover
 from farm.output_layout import video_dir
@@ -56,27 +59,14 @@ from farm.storage import OutputRoot
 
 INDEX_FILE = "export_index.json"
 STATS_FILE = "stats.json"
-RECORDS_DIR = Path(".export") / "records"
 #: Where the videos of an object-store output root are mirrored for the export.
 SOURCE_MIRROR = Path(".export") / "source"
 IMAGE_ROOT = "imageFiles"
 INDEX_FORMAT = "blanketgen-export-index"
-_SAFE_REL = re.compile(r"^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*$")
 _CATEGORIES = b'[{"id":1,"name":"person","supercategory":"person"}]'
 _INFO = b'{"description":"BlanketGen-3DPW: 3DPW with simulated blanket occlusions","version":"1.0"}'
 
 SkipCategory = Literal["excluded", "failed", "too_short", "incomplete", "unreadable"]
-
-
-@dataclass(frozen=True)
-class ExportOptions:
-    min_frames: int = 1
-    run: str | None = None
-    link: Literal["hardlink", "copy"] = "hardlink"
-    masks: bool = True
-
-    def key(self) -> str:
-        return f"masks={self.masks}"
 
 
 @dataclass(frozen=True)
@@ -101,38 +91,15 @@ class ExportReport:
     removed: list[str] = field(default_factory=list)
     splits_written: list[str] = field(default_factory=list)
     frames_without_annotation: int = 0
+    #: Where the written videos' labels came from (labels.npz, computed, masks), counted.
+    label_sources: Counter = field(default_factory=Counter)
+    #: Videos a worker process handed back to the main one because they needed smplx.
+    handed_back: list[str] = field(default_factory=list)
     seconds: float = 0.0
 
     @property
     def exported_videos(self) -> int:
         return self.stats.total().exported.videos
-
-
-def _safe_rel(path: Path, rel: str) -> str:
-    if not _SAFE_REL.match(rel) or ".." in rel.split("/"):
-        raise DataError(path, "frames", "relative file names inside the video folder", repr(rel))
-    return rel
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
-
-
-def _place(src: str, dst: str, link: str) -> str:
-    """Hard link ``src`` at ``dst`` (copy across filesystems or when asked)."""
-    if link == "hardlink":
-        try:
-            os.link(src, dst)
-            return "link"
-        except FileNotFoundError:
-            raise
-        except OSError:
-            pass
-    shutil.copy2(src, dst)
-    return "copy"
 
 
 class _Index:
@@ -177,37 +144,7 @@ class _Index:
             "splits": self.splits,
             "manifests": [e.to_json() for e in entries],
         }
-        _atomic_write(self.path, orjson.dumps(doc))
-
-
-def _records_path(out: Path, key: str) -> Path:
-    split, video = key.split("/", 1)
-    return out / RECORDS_DIR / split / f"{video}.records"
-
-
-_ENCODER = msgspec.json.Encoder()
-
-
-def _write_records(path: Path, rec: VideoRecords) -> None:
-    """A header line with the byte lengths of two JSON arrays, images then annotations,
-    spliced into the splits' files without decoding (the user's raw values may hold
-    any bytes, so no separator is safe)."""
-    images = _ENCODER.encode(rec.images)
-    annotations = _ENCODER.encode(rec.annotations)
-    header = b"%d %d\n" % (len(images), len(annotations))
-    _atomic_write(path, header + images + annotations)
-
-
-def _read_fragments(path: Path) -> tuple[bytes, bytes]:
-    """The two arrays' contents (without brackets) of a records file."""
-    data = path.read_bytes()
-    end = data.index(b"\n")
-    n_images, n_annotations = (int(v) for v in data[:end].split())
-    images = data[end + 1 : end + 1 + n_images]
-    annotations = data[end + 1 + n_images : end + 1 + n_images + n_annotations]
-    if len(annotations) != n_annotations:
-        raise DataError(path, None, "an export records file", "truncated")
-    return images[1:-1], annotations[1:-1]
+        atomic_write(self.path, orjson.dumps(doc))
 
 
 def _write_split(out: Path, split: str, keys: list[str]) -> Path:
@@ -220,7 +157,7 @@ def _write_split(out: Path, split: str, keys: list[str]) -> Path:
         fh.write(b'{"info":' + _INFO + b',"categories":' + _CATEGORIES + b',"images":[')
         first = True
         for key in keys:
-            im, an = _read_fragments(_records_path(out, key))
+            im, an = read_fragments(records_path(out, key))
             if im:
                 fh.write(im if first else b"," + im)
                 first = False
@@ -234,39 +171,11 @@ def _write_split(out: Path, split: str, keys: list[str]) -> Path:
     return path
 
 
-def _stage_video(out: Path, entry: VideoEntry, options: ExportOptions) -> tuple[Path, str | None]:
-    """Place a video's frames (and masks) in a temporary folder next to their final
-    place: (folder, None), or (folder, why) when a file is missing. Hard links where
-    possible. The masks are checked even when they are not exported: the occlusion
-    labels may need them."""
-    final = video_dir(out, entry.split, entry.sequence, entry.video)
-    tmp = final.with_name(f".{final.name}.export-tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    manifest = entry.path / "meta.json"
-    src_root, dst_root = entry.folder, str(tmp)
-    rels = [_safe_rel(manifest, rel) for rel in (*entry.images, *entry.masks)]
-    os.makedirs(dst_root)
-    for parent in sorted({os.path.dirname(rel) for rel in rels} - {""}):
-        os.makedirs(os.path.join(dst_root, parent), exist_ok=True)
-    placed = list(entry.images) + (list(entry.masks) if options.masks else [])
-    for rel in placed:  # the names are checked: plain concatenation is a safe join
-        try:
-            _place(f"{src_root}/{rel}", f"{dst_root}/{rel}", options.link)
-        except FileNotFoundError:
-            return tmp, f"{rel} missing"
-    if not options.masks:
-        for rel in entry.masks:
-            if not os.path.isfile(f"{src_root}/{rel}"):
-                return tmp, f"{rel} missing"
-    return tmp, None
-
-
 def _remove_video(out: Path, key: str, info: dict) -> None:
     folder = out / info["dir"]
     if folder.is_dir():
         shutil.rmtree(folder)
-    _records_path(out, key).unlink(missing_ok=True)
+    records_path(out, key).unlink(missing_ok=True)
     with contextlib.suppress(OSError):
         folder.parent.rmdir()  # the sequence folder, once empty
 
@@ -415,6 +324,7 @@ def _export(
             report.skipped.append(Skipped(key, split, 0, "failed", verdict.reason, verdict.note))
 
     keep: dict[str, dict] = {}
+    builds: list[Build] = []
     for e in exportable:
         key = e.key
         try:
@@ -431,44 +341,32 @@ def _export(
             old is not None
             and old.get("digest") == digest
             and (out / rel_dir).is_dir()
-            and _records_path(out, key).is_file()
+            and records_path(out, key).is_file()
         ):
             keep[key] = old
             report.unchanged += 1
         else:
-            staged, missing = _stage_video(out, e, options)
-            records = None
-            if missing is None:
-                try:
-                    records = source.records(e, index.slot(key))
-                except DataError as exc:
-                    missing = str(exc)
-            if records is None:
-                shutil.rmtree(staged, ignore_errors=True)
-                stats.splits[e.split].skipped["incomplete"].add(len(e.frames))
-                report.skipped.append(Skipped(key, e.split, len(e.frames), "incomplete", missing))
-                continue
-            if old is not None:
-                _remove_video(out, key, old)
-            final = out / rel_dir
-            if final.exists():
-                shutil.rmtree(final)
-            staged.rename(final)
-            _write_records(_records_path(out, key), records)
-            keep[key] = {
-                "digest": digest,
-                "split": e.split,
-                "sequence": e.sequence,
-                "video": e.video,
-                "dir": rel_dir,
-                "frames": len(e.frames),
-                "images": len(records.images),
-                "annotations": len(records.annotations),
-                "occluded": sum(1 for a in records.annotations if a.get("occluded")),
-                "frames_without_annotation": records.frames_without_annotation,
-            }
-            report.written.append(key)
-        info = keep[key]
+            old_dir = old["dir"] if old is not None else None
+            builds.append(Build(e, index.slot(key), digest, rel_dir, old_dir))
+
+    by_key = {e.key: e for e in exportable}
+    for done in build_all(out, source, options, builds):
+        e = by_key[done.key]
+        report.label_sources.update(done.label_sources)
+        if done.handed_back:
+            report.handed_back.append(done.key)
+        if done.info is None:
+            stats.splits[e.split].skipped["incomplete"].add(len(e.frames))
+            reason = done.skipped or "not built"
+            report.skipped.append(Skipped(done.key, e.split, len(e.frames), "incomplete", reason))
+            continue
+        keep[done.key] = done.info
+        report.written.append(done.key)
+
+    for e in exportable:
+        info = keep.get(e.key)
+        if info is None:
+            continue
         st = stats.splits[e.split]
         st.exported.add(info["frames"])
         st.annotations += info["annotations"]
@@ -481,6 +379,7 @@ def _export(
             report.removed.append(key)
     index.videos = keep
 
+    to_write: dict[str, list[str]] = {}
     for split in SPLITS:
         keys = sorted(k for k, v in keep.items() if v["split"] == split)
         digest = hashlib.sha256(
@@ -495,9 +394,13 @@ def _export(
             index.splits.pop(split, None)
             continue
         if index.splits.get(split, {}).get("digest") != digest or not path.is_file():
-            _write_split(out, split, keys)
+            to_write[split] = keys
             report.splits_written.append(split)
         index.splits[split] = {"digest": digest, "file": path.relative_to(out).as_posix()}
+    # One thread per split: the work is reading and writing files, which frees the GIL.
+    with ThreadPoolExecutor(max_workers=max(1, len(to_write))) as pool:
+        for done in [pool.submit(_write_split, out, s, k) for s, k in to_write.items()]:
+            done.result()
 
     seq_split: dict[str, str] = {}
     for v in keep.values():
@@ -511,7 +414,7 @@ def _export(
             )
     _sync_image_links(out, seq_split)
     report.seconds = time.perf_counter() - started
-    _atomic_write(
+    atomic_write(
         out / STATS_FILE,
         orjson.dumps(
             {

@@ -1,0 +1,209 @@
+"""Build the videos an export has to (re)write, in parallel worker processes.
+
+Building one video means: hard-link its frames (and masks) into a temporary folder
+next to their final place, make its COCO records (:mod:`farm.export.sources`), then
+swap the folder into place and cache the records (:mod:`farm.export.records_cache`).
+Videos are independent, so a first export of a large farm spreads them over one
+process per CPU core: a 100,000-frame export formats and encodes hundreds of
+megabytes of JSON, which one Python process does at one core's pace.
+
+The workers are forked, so they share the parent's parsed annotation source (a
+user's HybrIK JSON is read once) without pickling it. They never evaluate SMPL
+bodies: torch's thread pools do not survive a fork. A video that would need smplx
+(its ``labels.npz`` is absent or was made from other inputs) is handed back and
+built in the parent once the pool is done (:func:`farm.export.dataset.forbid_bodies`).
+Results travel between these processes of one machine over multiprocessing's pipes;
+nothing is read from the network.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import re
+import shutil
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from farm.errors import DataError
+from farm.export import dataset as dataset_mod
+from farm.export.options import ExportOptions
+from farm.export.records_cache import records_path, write_records
+from farm.export.sources import AnnotationSource
+from farm.export.videos import VideoEntry
+from farm.output_layout import MANIFEST
+
+_SAFE_REL = re.compile(r"^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*$")
+#: Below this many videos per worker the pool costs more than it saves.
+_MIN_VIDEOS_PER_WORKER = 4
+
+
+@dataclass(frozen=True)
+class Build:
+    """One video to (re)build."""
+
+    entry: VideoEntry
+    slot: int
+    digest: str
+    rel_dir: str  # its folder under the export root
+    old_dir: str | None  # the folder of its previous export, replaced when this one is done
+
+
+@dataclass
+class Built:
+    """What became of one :class:`Build`: its index entry, or why it was skipped."""
+
+    key: str
+    info: dict | None = None
+    skipped: str | None = None
+    needs_bodies: bool = False
+    #: A worker process handed it back (it needed smplx) and the parent built it.
+    handed_back: bool = False
+    label_sources: Counter = field(default_factory=Counter)
+
+
+def safe_rel(manifest: Path, rel: str) -> str:
+    """A file name from a manifest, refused unless it stays inside the video folder."""
+    if not _SAFE_REL.match(rel) or ".." in rel.split("/"):
+        expected = "relative file names inside the video folder"
+        raise DataError(manifest, "frames", expected, repr(rel))
+    return rel
+
+
+def place(src: str, dst: str, link: str) -> str:
+    """Hard link ``src`` at ``dst`` (copy across filesystems or when asked)."""
+    if link == "hardlink":
+        try:
+            os.link(src, dst)
+            return "link"
+        except FileNotFoundError:
+            raise
+        except OSError:
+            pass
+    shutil.copy2(src, dst)
+    return "copy"
+
+
+def stage_video(out: Path, build: Build, options: ExportOptions) -> tuple[Path, str | None]:
+    """Place a video's frames (and masks) in a temporary folder next to their final
+    place: (folder, None), or (folder, why) when a file is missing. The masks are
+    checked even when they are not exported: the occlusion labels may need them."""
+    entry = build.entry
+    final = out / build.rel_dir
+    tmp = final.with_name(f".{final.name}.export-tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    manifest = entry.path / MANIFEST
+    rels = [safe_rel(manifest, rel) for rel in (*entry.images, *entry.masks)]
+    src_root, dst_root = entry.folder, str(tmp)
+    os.makedirs(dst_root)
+    for parent in sorted({os.path.dirname(rel) for rel in rels} - {""}):
+        os.makedirs(f"{dst_root}/{parent}", exist_ok=True)
+    placed = list(entry.images) + (list(entry.masks) if options.masks else [])
+    for rel in placed:  # the names are checked: plain concatenation is a safe join
+        try:
+            place(f"{src_root}/{rel}", f"{dst_root}/{rel}", options.link)
+        except FileNotFoundError:
+            return tmp, f"{rel} missing"
+    if not options.masks:
+        for rel in entry.masks:
+            if not os.path.isfile(f"{src_root}/{rel}"):
+                return tmp, f"{rel} missing"
+    return tmp, None
+
+
+def build_video(out: Path, source: AnnotationSource, options: ExportOptions, build: Build) -> Built:
+    """Build one video (module doc); a DataError skips it with its message."""
+    entry = build.entry
+    done = Built(entry.key)
+    staged: Path | None = None
+    try:
+        staged, missing = stage_video(out, build, options)
+        if missing is not None:
+            done.skipped = missing
+            return done
+        records = source.records(entry, build.slot)
+    except DataError as exc:
+        done.skipped = str(exc)
+        return done
+    except dataset_mod.BodiesNotHere:
+        done.needs_bodies = True
+        return done
+    finally:
+        if staged is not None and (done.skipped or done.needs_bodies):
+            shutil.rmtree(staged, ignore_errors=True)
+    if build.old_dir is not None and (out / build.old_dir).is_dir():
+        shutil.rmtree(out / build.old_dir)
+    final = out / build.rel_dir
+    if final.exists():
+        shutil.rmtree(final)
+    staged.rename(final)
+    write_records(records_path(out, entry.key), records)
+    done.label_sources.update(records.label_sources)
+    done.info = {
+        "digest": build.digest,
+        "split": entry.split,
+        "sequence": entry.sequence,
+        "video": entry.video,
+        "dir": build.rel_dir,
+        "frames": len(entry.frames),
+        "images": len(records.images),
+        "annotations": len(records.annotations),
+        "occluded": sum(1 for a in records.annotations if a.get("occluded")),
+        "frames_without_annotation": records.frames_without_annotation,
+    }
+    return done
+
+
+#: The work of a pool, set in the parent just before it forks (inherited, not sent).
+_POOL_WORK: tuple[Path, AnnotationSource, ExportOptions, list[Build]] | None = None
+
+
+def _worker_init() -> None:
+    dataset_mod.forbid_bodies()
+
+
+def _build_nth(i: int) -> Built:
+    assert _POOL_WORK is not None
+    out, source, options, builds = _POOL_WORK
+    return build_video(out, source, options, builds[i])
+
+
+def worker_count(options: ExportOptions, n_builds: int) -> int:
+    """``options.jobs`` (at most one per video), else one per CPU core, fewer when the
+    videos are too few to pay for the processes."""
+    if options.jobs is not None:
+        return max(1, min(options.jobs, n_builds))
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, n_builds // _MIN_VIDEOS_PER_WORKER))
+
+
+def build_all(
+    out: Path, source: AnnotationSource, options: ExportOptions, builds: list[Build]
+) -> list[Built]:
+    """Build every video of ``builds``; results in the order of ``builds``."""
+    global _POOL_WORK
+    jobs = worker_count(options, len(builds))
+    if jobs <= 1 or "fork" not in multiprocessing.get_all_start_methods():
+        return [build_video(out, source, options, b) for b in builds]
+    prepare = getattr(source, "prepare", None)
+    if prepare is not None:
+        prepare()  # parse the user's JSON once, before the fork
+    _POOL_WORK = (out, source, options, builds)
+    try:
+        ctx = multiprocessing.get_context("fork")
+        chunk = max(1, min(8, len(builds) // (jobs * 8)))
+        with ctx.Pool(jobs, initializer=_worker_init) as pool:
+            results = pool.map(_build_nth, range(len(builds)), chunksize=chunk)
+    finally:
+        _POOL_WORK = None
+    # Videos that need smplx: here, in the parent, one after the other.
+    for i, r in enumerate(results):
+        if r.needs_bodies:
+            results[i] = build_video(out, source, options, builds[i])
+            results[i].handed_back = True
+    return results
