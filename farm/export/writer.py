@@ -23,6 +23,12 @@ export (excluded, failed, gone), and rewrites a split's JSON only when its set o
 video digests changed, by splicing the cached per-video records (no re-encoding).
 Ids are stable (:mod:`farm.export.annotations`), so predictions made on an earlier
 export stay valid for the videos that did not change.
+
+Fast at first export too: the videos to build go to worker processes
+(:mod:`farm.export.builder`), their ground truth comes from the ``labels.npz`` the
+worker wrote when it made them (no smplx, no mask decoding), and a user's HybrIK JSON
+is copied value by value without being parsed (:mod:`farm.export.hybrik_source`).
+``bench/bench_export.py`` times it at 100,000 frames.
 """
 
 from __future__ import annotations
