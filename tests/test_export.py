@@ -335,6 +335,18 @@ def test_excluded_videos_leave_export_and_counts_then_come_back(farm_run, tmp_pa
     assert {a["id"] for a in _load(out)["annotations"]} == set(before)
 
 
+def test_damaged_records_cache_rebuilds_that_video(farm_run, tmp_path) -> None:
+    out = tmp_path / "export"
+    _export(farm_run, out)
+    before = _split_bytes(out)
+    cache = sorted((out / ".export" / "records").rglob("*.records"))
+    cache[0].write_bytes(cache[0].read_bytes()[:-100])  # cut short
+    cache[1].unlink()
+    report = _export(farm_run, out)
+    assert len(report.written) == 2 and report.unchanged == len(cache) - 2
+    assert _split_bytes(out) == before
+
+
 def test_changed_manifest_rebuilds_only_that_video(farm_run, tmp_path) -> None:
     farm = tmp_path / "farm"
     shutil.copytree(farm_run.root, farm, symlinks=True, ignore=shutil.ignore_patterns(".farm"))

@@ -239,7 +239,7 @@ class HybrikJsonSource:
 
     def records(self, entry: VideoEntry, slot: int) -> VideoRecords:
         index = self._load()
-        out = VideoRecords()
+        out = VideoRecords(raw_values=True)
         cameras: dict[tuple, tuple[dict, list[float], list[float]]] = {}
         anns: list[tuple[int, int, _SourceImage, RawAnnotation]] = []  # row, image id, ...
         for row, frame in enumerate(entry.frames):

@@ -35,6 +35,8 @@ class VideoRecords:
     #: Where the labels came from, counted (summed into the export's report): for the
     #: bench and the tests, and for an operator wondering why an export ran smplx.
     label_sources: Counter = field(default_factory=Counter)
+    #: The records hold ``msgspec.Raw`` values (a user's JSON, passed through).
+    raw_values: bool = False
 
 
 class AnnotationSource(Protocol):

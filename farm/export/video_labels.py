@@ -32,6 +32,9 @@ from farm.export.occlusion import (
 from farm.export.videos import VideoEntry
 from farm.labels import N_H36M, N_SMPL, SubjectLabels, VideoLabels, read_labels
 
+#: Intrinsics (pixels) closer than this to the ground truth's count as the same camera.
+CAMERA_ATOL_PX = 1e-3
+
 
 def compute_video_labels(dataset: Dataset, entry: VideoEntry) -> VideoLabels:
     """Every subject's geometry and labels in every frame of a video, from its masks
@@ -188,10 +191,13 @@ class JointLabeler:
         ref = self.ref.labels
         if ref is not None and self.ref.geometry_current:
             sub = ref.subject(person)
+            # A user's file may round the intrinsics. A thousandth of a pixel changes
+            # the rasterized silhouette by a boundary pixel at most, and rarely: treat it
+            # as the same camera rather than run smplx again for every frame.
             same_camera = (
                 tuple(size) == ref.image_size
-                and (float(focal[0]), float(focal[1])) == ref.focal
-                and (float(princpt[0]), float(princpt[1])) == ref.princpt
+                and np.allclose(focal, ref.focal, rtol=0, atol=CAMERA_ATOL_PX)
+                and np.allclose(princpt, ref.princpt, rtol=0, atol=CAMERA_ATOL_PX)
             )
             if sub is not None and sub.labelled[row] and same_camera:
                 return sub.coverage_at(row), sub.area_at(row)

@@ -55,7 +55,7 @@ from farm.evaluate.ground_truth import annotation_file
 from farm.export.builder import Build, build_all
 from farm.export.exclusions import ExclusionSource, NoExclusions, Verdict
 from farm.export.options import ExportOptions
-from farm.export.records_cache import atomic_write, read_fragments, records_path
+from farm.export.records_cache import atomic_write, copy_range, fragment_ranges, records_path
 from farm.export.sources import AnnotationSource
 from farm.export.stats import DatasetStats
 from farm.export.videos import VideoEntry, discover
@@ -154,27 +154,39 @@ class _Index:
 
 
 def _write_split(out: Path, split: str, keys: list[str]) -> Path:
-    """Splice the cached per-video records into one COCO file, streamed to disk."""
+    """Splice the cached per-video records into one COCO file: every video's images,
+    then every video's annotations, copied from the records files in the kernel."""
     path = annotation_file(out, split)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
-    anns: list[bytes] = []
-    with tmp.open("wb") as fh:
-        fh.write(b'{"info":' + _INFO + b',"categories":' + _CATEGORIES + b',"images":[')
-        first = True
-        for key in keys:
-            im, an = read_fragments(records_path(out, key))
-            if im:
-                fh.write(im if first else b"," + im)
+    ranges = [(records_path(out, key), *fragment_ranges(records_path(out, key))) for key in keys]
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    try:
+        os.write(fd, b'{"info":' + _INFO + b',"categories":' + _CATEGORIES + b',"images":[')
+        for part in (1, 2):
+            first = True
+            for rec in ranges:
+                if rec[part][1] == 0:
+                    continue  # an empty array
+                if not first:
+                    os.write(fd, b",")
+                copy_range(rec[0], fd, rec[part])
                 first = False
-            if an:
-                anns.append(an)
-        fh.write(b'],"annotations":[')
-        fh.write(b",".join(anns))
-        fh.write(b"]}")
+            os.write(fd, b'],"annotations":[' if part == 1 else b"]}")
+    finally:
+        os.close(fd)
     tmp.replace(path)
     Path(str(path) + ".pt").unlink(missing_ok=True)  # HybrIK's parsed cache is now stale
     return path
+
+
+def _records_intact(out: Path, key: str) -> bool:
+    """The video's cached records are there and whole (else the video is rebuilt)."""
+    try:
+        fragment_ranges(records_path(out, key))
+    except (DataError, OSError):
+        return False
+    return True
 
 
 def _remove_video(out: Path, key: str, info: dict) -> None:
@@ -347,7 +359,7 @@ def _export(
             old is not None
             and old.get("digest") == digest
             and (out / rel_dir).is_dir()
-            and records_path(out, key).is_file()
+            and _records_intact(out, key)
         ):
             keep[key] = old
             report.unchanged += 1
