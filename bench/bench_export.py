@@ -391,21 +391,21 @@ def main() -> None:
             )  # fmt: skip
         console.print(table)
         t2 = Table(
-            title="computed annotations (smplx + labels + silhouette coverage), cached per video"
+            title=f"smplx + masks + silhouette coverage per frame, timed on a {n}-frame video "
+            "of the two-person sample"
         )
-        for col in (
-            "labels from",
-            "frames timed",
-            "ms per frame",
-            "first export of 100,000 frames",
+        for col in ("where", "ms per frame", "100,000 frames at that rate"):
+            t2.add_column(col, justify="right" if col != "where" else "left")
+        for what, pf in (
+            ("worker, writing labels.npz at promotion (once per video)", worker_labels),
+            ("export of a video without labels.npz (older videos)", per_frame),
         ):
-            t2.add_column(col, justify="right")
-        for what, pf in (("masks (old)", per_frame), ("labels.npz", per_frame_labels)):
-            t2.add_row(what, str(n), f"{pf * 1000:.1f}", f"{pf * 100_000 / 60:.1f} min")
+            t2.add_row(what, f"{pf * 1000:.1f}", f"{pf * 100_000 / 60:.1f} min")
         console.print(t2)
         console.print(
-            f"worker, labels.npz at promotion (smplx + masks + coverage, both subjects): "
-            f"{worker_labels * 1000:.1f} ms per frame"
+            f"the same {n}-frame export with labels.npz: {per_frame_labels * 1000:.1f} ms per "
+            "frame, mostly hashing the SMPL models once per export (measured at scale above: "
+            "'computed, first export'); its JSON is byte-identical to the one without"
         )
         console.print(f"annotation JSON (HybrIK JSON mode): {size / 1e6:.0f} MB in {n_files} files")
     finally:
