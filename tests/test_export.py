@@ -623,19 +623,26 @@ def test_export_from_label_files_equals_the_mask_computation(farm_run, exported,
 
 
 def test_parallel_export_equals_serial_and_hands_smplx_back(farm_run, exported, tmp_path) -> None:
-    """Worker processes build the same bytes; a video without labels.npz needs smplx,
-    which a forked worker may not run: it is built in the parent."""
+    """Worker processes build the same bytes. A video without labels.npz needs smplx,
+    which a forked worker may not run: it is handed back and built in the parent (one
+    such video) or in spawned processes (several)."""
     out, _ = exported
     farm = tmp_path / "farm"
     shutil.copytree(farm_run.root, farm, symlinks=True, ignore=shutil.ignore_patterns(".farm"))
-    gone = next(iter(farm.glob(f"test/*/*/{LABELS_FILE}")))
-    gone.unlink()
+    labels = sorted(farm.glob(f"*/*/*/{LABELS_FILE}"))
+    labels[0].unlink()
     copy = FarmRun(farm, farm_run.sample, farm_run.run, farm_run.jobs, {})
     report = _export(copy, tmp_path / "parallel", options=ExportOptions(jobs=2))
     assert _split_bytes(tmp_path / "parallel") == _split_bytes(out)
     assert report.label_sources == {"videos from labels.npz": 2, "videos computed": 1}
-    assert report.handed_back == [f"test/{gone.parent.name}"]
+    key = f"{labels[0].parents[2].name}/{labels[0].parent.name}"
+    assert report.handed_back == [key]
     assert len(report.written) == 3 and not report.skipped
+    labels[1].unlink()
+    report = _export(copy, tmp_path / "spawned", options=ExportOptions(jobs=2))
+    assert _split_bytes(tmp_path / "spawned") == _split_bytes(out)
+    assert report.label_sources == {"videos from labels.npz": 1, "videos computed": 2}
+    assert len(report.handed_back) == 2 and not report.skipped
     user = tmp_path / "3DPW_test_new.json"
     _user_json(_load(out), user)
     derived = {}

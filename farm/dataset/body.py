@@ -45,7 +45,8 @@ class BodyModel:
     """One SMPL model ready to pose: ``forward(poses, betas, trans)``.
 
     Computes in float32 (smplx's default) unless built with ``dtype=torch.float64``,
-    which the job inputs use so that shifting the body to the origin loses nothing.
+    which the job inputs use so that shifting the body to the origin loses nothing, and
+    the export so that its ground truth does not depend on torch's thread count.
     """
 
     def __init__(self, model: SmplModelData, gender: str = "neutral", *, dtype=torch.float32):
@@ -75,14 +76,16 @@ class BodyModel:
             ).eval()
 
     @classmethod
-    def from_dir(cls, smpl_dir: Path, gender: str, *, neutral_fallback: bool = False) -> BodyModel:
+    def from_dir(
+        cls, smpl_dir: Path, gender: str, *, neutral_fallback: bool = False, dtype=torch.float32
+    ) -> BodyModel:
         """The model for ``gender`` ('m'/'f' as 3DPW writes it, or a full name)."""
         gender = normalize_gender(gender)
         path = find_smpl_model(smpl_dir, gender, neutral_fallback=neutral_fallback)
         neutral_names = {n.lower() for n in model_file_names("neutral")}
         used = "neutral" if path.name.lower() in neutral_names else gender
         st = path.stat()
-        return cls(_cached_model(path, st.st_mtime_ns, st.st_size), used)
+        return cls(_cached_model(path, st.st_mtime_ns, st.st_size), used, dtype=dtype)
 
     @property
     def faces(self) -> np.ndarray:

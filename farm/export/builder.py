@@ -10,10 +10,11 @@ megabytes of JSON, which one Python process does at one core's pace.
 The workers are forked, so they share the parent's parsed annotation source (a
 user's HybrIK JSON is read once) without pickling it. They never evaluate SMPL
 bodies: torch's thread pools do not survive a fork. A video that would need smplx
-(its ``labels.npz`` is absent or was made from other inputs) is handed back and
-built in the parent once the pool is done (:func:`farm.export.dataset.forbid_bodies`).
-Results travel between these processes of one machine over multiprocessing's pipes;
-nothing is read from the network.
+(its ``labels.npz`` is absent or was made from other inputs) is handed back
+(:func:`farm.export.dataset.forbid_bodies`) and built once the pool is done, by a
+pool of *spawned* processes (fresh interpreters, one torch thread each) when there
+are several such videos. Work and results travel between these processes of one
+machine over multiprocessing's pipes; nothing is read from the network.
 """
 
 from __future__ import annotations
@@ -156,11 +157,13 @@ def build_video(out: Path, source: AnnotationSource, options: ExportOptions, bui
     return done
 
 
-#: The work of a pool, set in the parent just before it forks (inherited, not sent).
+#: The work of a forked pool, set in the parent just before it forks (inherited).
 _POOL_WORK: tuple[Path, AnnotationSource, ExportOptions, list[Build]] | None = None
+#: The work of a spawned pool's process, sent once when it starts.
+_SPAWNED_WORK: tuple[Path, AnnotationSource, ExportOptions] | None = None
 
 
-def _worker_init() -> None:
+def _forked_init() -> None:
     dataset_mod.forbid_bodies()
 
 
@@ -168,6 +171,22 @@ def _build_nth(i: int) -> Built:
     assert _POOL_WORK is not None
     out, source, options, builds = _POOL_WORK
     return build_video(out, source, options, builds[i])
+
+
+def _spawned_init(out: Path, source: AnnotationSource, options: ExportOptions) -> None:
+    global _SPAWNED_WORK
+    import torch  # one thread each: the pool already has a process per core
+
+    torch.set_num_threads(1)
+    _SPAWNED_WORK = (out, source, options)
+
+
+def _build_spawned(build: Build) -> Built:
+    assert _SPAWNED_WORK is not None
+    out, source, options = _SPAWNED_WORK
+    done = build_video(out, source, options, build)
+    done.handed_back = True
+    return done
 
 
 def worker_count(options: ExportOptions, n_builds: int) -> int:
@@ -182,6 +201,23 @@ def worker_count(options: ExportOptions, n_builds: int) -> int:
     return max(1, min(cores, n_builds // _MIN_VIDEOS_PER_WORKER))
 
 
+def _build_with_bodies(
+    out: Path, source: AnnotationSource, options: ExportOptions, builds: list[Build], jobs: int
+) -> list[Built]:
+    """Build videos that need smplx: in spawned processes (fresh interpreters, where
+    torch is safe; each loads the source again: the user's JSON, the models) when
+    there are several, else here."""
+    jobs = min(jobs, len(builds))
+    if jobs <= 1:
+        done = [build_video(out, source, options, b) for b in builds]
+        for d in done:
+            d.handed_back = True
+        return done
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(jobs, initializer=_spawned_init, initargs=(out, source, options)) as pool:
+        return pool.map(_build_spawned, builds, chunksize=1)
+
+
 def build_all(
     out: Path, source: AnnotationSource, options: ExportOptions, builds: list[Build]
 ) -> list[Built]:
@@ -190,20 +226,18 @@ def build_all(
     jobs = worker_count(options, len(builds))
     if jobs <= 1 or "fork" not in multiprocessing.get_all_start_methods():
         return [build_video(out, source, options, b) for b in builds]
-    prepare = getattr(source, "prepare", None)
-    if prepare is not None:
-        prepare()  # parse the user's JSON once, before the fork
+    source.prepare()  # parse the user's JSON once, before the fork
     _POOL_WORK = (out, source, options, builds)
     try:
         ctx = multiprocessing.get_context("fork")
         chunk = max(1, min(8, len(builds) // (jobs * 8)))
-        with ctx.Pool(jobs, initializer=_worker_init) as pool:
+        with ctx.Pool(jobs, initializer=_forked_init) as pool:
             results = pool.map(_build_nth, range(len(builds)), chunksize=chunk)
     finally:
         _POOL_WORK = None
-    # Videos that need smplx: here, in the parent, one after the other.
-    for i, r in enumerate(results):
-        if r.needs_bodies:
-            results[i] = build_video(out, source, options, builds[i])
-            results[i].handed_back = True
+    back = [i for i, r in enumerate(results) if r.needs_bodies]
+    if back:
+        redone = _build_with_bodies(out, source, options, [builds[i] for i in back], jobs)
+        for i, r in zip(back, redone, strict=True):
+            results[i] = r
     return results

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from farm.dataset.body import BodyModel
 from farm.dataset.smpl_model import find_smpl_model
@@ -72,6 +73,13 @@ class Dataset:
         self._file_sha: dict[str, str] = {}
         self._geometry_digests: dict[str, str] = {}
 
+    def __getstate__(self) -> dict:
+        """Sent to an export's spawned workers without its caches (they load their own)."""
+        return {"dataset_root": self.dataset_root, "smpl_dir": self.smpl_dir}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["dataset_root"], state["smpl_dir"])
+
     def roots(self, entry: VideoEntry) -> tuple[Path, Path]:
         return (
             self.dataset_root or Path(entry.dataset_root),
@@ -99,7 +107,10 @@ class Dataset:
         smpl_dir = self.roots(entry)[1]
         key = (smpl_dir, gender)
         if key not in self._models:
-            self._models[key] = BodyModel.from_dir(smpl_dir, gender)
+            # float64: in float32 smplx's sums change with torch's thread count (by
+            # 2e-7 m, enough to flip the sixth decimal the JSON keeps), and the ground
+            # truth must not depend on which machine or process computed it.
+            self._models[key] = BodyModel.from_dir(smpl_dir, gender, dtype=torch.float64)
         return self._models[key]
 
     def h36m_regressor(self, entry: VideoEntry) -> np.ndarray:

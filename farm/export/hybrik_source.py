@@ -181,6 +181,11 @@ class HybrikJsonSource:
         """Parse the user's files (once, before the export's workers fork)."""
         self._load()
 
+    def __getstate__(self) -> dict:
+        """Sent to an export's spawned workers without the parsed files (each parses
+        them again: a spawned process shares no memory)."""
+        return {**self.__dict__, "_index": None}
+
     def _load(self) -> dict[tuple[str, str], _SourceImage]:
         if self._index is not None:
             return self._index
