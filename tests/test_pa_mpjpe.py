@@ -13,6 +13,8 @@ from scipy.spatial.transform import Rotation
 from farm.errors import DataError
 from farm.evaluate import (
     H36M_TO_LSP14,
+    annotation_file,
+    load_ground_truth,
     load_predictions,
     pa_joint_errors,
     pa_mpjpe_mm,
@@ -168,3 +170,52 @@ def test_mismatched_predictions_are_named(tmp_path: Path, mutate, key: str, text
     assert err.value.file == str(path)
     assert err.value.key == key
     assert text in str(err.value)
+
+
+def _split_file(tmp_path: Path, anns: list[dict]) -> Path:
+    path = annotation_file(tmp_path, "test")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"images": [], "annotations": anns}))
+    return tmp_path
+
+
+def _gt_ann(i: int, **extra) -> dict:
+    rng = np.random.default_rng(i)
+    return {
+        "id": i,
+        "h36m_joints": rng.normal(size=(17, 3)).tolist(),
+        "smpl_joint_cam": rng.normal(size=(24, 3)).tolist(),
+        "bbox": [1, 2, 3, 4],
+        **extra,
+    }
+
+
+def test_ground_truth_reads_the_scored_fields_of_an_export(tmp_path: Path) -> None:
+    anns = [_gt_ann(3, occluded=True, smpl_joint_occluded=[1] * 24), _gt_ann(1)]
+    gt = load_ground_truth(_split_file(tmp_path, anns), "test")
+    assert gt.ids.tolist() == [1, 3] and gt.occluded.tolist() == [False, True]
+    assert np.array_equal(gt.smpl24[1], np.array(anns[0]["smpl_joint_cam"]))
+    assert np.array_equal(gt.lsp14[0], np.array(anns[1]["h36m_joints"])[list(H36M_TO_LSP14)])
+    assert gt.smpl24_joint_occluded.sum(axis=1).tolist() == [0, 24]  # absent: unoccluded
+    assert not gt.lsp14_joint_occluded.any()
+
+
+@pytest.mark.parametrize(
+    ("anns", "key", "text"),
+    [
+        ([_gt_ann(1), {"id": 2, "smpl_joint_cam": []}], "annotations[id=2].h36m_joints", "missing"),
+        ([_gt_ann(1, h36m_joints=[[0, 0, 0]])], "annotations[id=1].h36m_joints", "(17, 3)"),
+        (
+            [_gt_ann(1, smpl_joint_cam=[["a"] * 3] * 24)],
+            "annotations[id=1].smpl_joint_cam",
+            "numbers",
+        ),
+        ([_gt_ann(1), {"h36m_joints": []}], "annotations[1]", "id"),
+        ([_gt_ann(1), _gt_ann(1)], "annotations[].id", "unique"),
+        ([], "annotations", "at least one"),
+    ],
+)
+def test_ground_truth_errors_name_the_annotation(tmp_path: Path, anns, key: str, text: str) -> None:
+    with pytest.raises(DataError) as err:
+        load_ground_truth(_split_file(tmp_path, anns), "test")
+    assert err.value.key == key and text in str(err.value), str(err.value)

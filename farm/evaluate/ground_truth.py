@@ -10,9 +10,11 @@ see :mod:`farm.export.annotations`.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import orjson
 
@@ -41,52 +43,95 @@ class GroundTruth:
         return len(self.ids)
 
 
-def _array(path: Path, ann: dict, key: str, shape: tuple[int, ...]) -> np.ndarray:
-    aid = ann.get("id")
-    if key not in ann:
-        raise DataError(
-            path, f"annotations[id={aid}].{key}", f"an array of shape {shape}", "missing"
-        )
+class _Annotation(msgspec.Struct):
+    """The fields scored, of one annotation; every other field is skipped unparsed."""
+
+    id: int
+    h36m_joints: msgspec.Raw = msgspec.Raw()  # empty: absent
+    smpl_joint_cam: msgspec.Raw = msgspec.Raw()
+    occluded: bool | int = False
+    smpl_joint_occluded: msgspec.Raw = msgspec.Raw()
+    h36m_joint_occluded: msgspec.Raw = msgspec.Raw()
+
+
+class _Split(msgspec.Struct):
+    annotations: list[_Annotation]
+
+
+_DECODER = msgspec.json.Decoder(_Split)
+_AT = re.compile(r" - at `\$\.?(.*)`$")
+
+
+def _one(path: Path, ann: _Annotation, key: str, shape: tuple[int, ...]) -> np.ndarray:
+    where = f"annotations[id={ann.id}].{key}"
+    raw = getattr(ann, key)
+    if not len(raw):
+        raise DataError(path, where, f"an array of shape {shape}", "missing")
     try:
-        value = np.asarray(ann[key], dtype=np.float64)
-    except (TypeError, ValueError):
-        raise DataError(path, f"annotations[id={aid}].{key}", "numbers") from None
+        value = np.asarray(orjson.loads(bytes(raw)), dtype=np.float64)
+    except (TypeError, ValueError, orjson.JSONDecodeError):
+        raise DataError(path, where, "numbers") from None
     if value.size != int(np.prod(shape)):
-        raise DataError(path, f"annotations[id={aid}].{key}", f"{shape}", f"{value.shape}")
+        raise DataError(path, where, f"{shape}", f"{value.shape}")
     return value.reshape(shape)
+
+
+def _block(
+    path: Path, anns: list[_Annotation], key: str, shape: tuple[int, ...], optional: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """Field ``key`` of every annotation as (N, *shape), parsed in one call when it is
+    well formed everywhere (else one by one, for an error that names the annotation);
+    with ``optional``, annotations without it get zeros. Returns (values, present)."""
+    raws = [getattr(a, key) for a in anns]
+    present = np.array([len(r) > 0 for r in raws], dtype=bool)
+    out = np.zeros((len(anns), *shape))
+    if not optional and not present.all():
+        first = anns[int(np.argmin(present))]
+        raise DataError(path, f"annotations[id={first.id}].{key}", f"an array of shape {shape}",
+                        "missing")  # fmt: skip
+    rows = np.flatnonzero(present)
+    if not len(rows):
+        return out, present
+    try:
+        block = np.asarray(
+            orjson.loads(b"[" + b",".join(raws[i] for i in rows) + b"]"), dtype=np.float64
+        )
+        ok = block.shape == (len(rows), *shape)
+    except (TypeError, ValueError, orjson.JSONDecodeError):
+        ok = False
+    if not ok:
+        block = np.stack([_one(path, anns[i], key, shape) for i in rows])
+    out[rows] = block
+    return out, present
 
 
 def load_ground_truth(export_dir: Path, split: str) -> GroundTruth:
     """Read one split of an export; errors name the file and the annotation id."""
     path = annotation_file(export_dir, split)
     try:
-        doc = orjson.loads(path.read_bytes())
+        doc = _DECODER.decode(path.read_bytes())
     except FileNotFoundError:
         raise DataError(
             path, None, f"the {split} annotations of an export (farm export)", "no such file"
         ) from None
-    except orjson.JSONDecodeError as exc:
+    except msgspec.ValidationError as exc:
+        m = _AT.search(str(exc))
+        raise DataError(path, m.group(1) if m else "annotations", "an export's annotations",
+                        str(exc)) from None  # fmt: skip
+    except msgspec.DecodeError as exc:
         raise DataError(path, None, "valid JSON", str(exc)) from None
-    anns = doc.get("annotations") if isinstance(doc, dict) else None
-    if not isinstance(anns, list):
-        raise DataError(path, "annotations", "a list of annotations")
+    anns = doc.annotations
     if not anns:
         raise DataError(path, "annotations", "at least one annotation", "none (nothing exported?)")
-    anns = sorted(anns, key=lambda a: int(a["id"]))
-    n = len(anns)
-    ids = np.array([int(a["id"]) for a in anns], dtype=np.int64)
-    if len(np.unique(ids)) != n:
+    anns = sorted(anns, key=lambda a: a.id)
+    ids = np.array([a.id for a in anns], dtype=np.int64)
+    if len(np.unique(ids)) != len(anns):
         raise DataError(path, "annotations[].id", "unique ids", "duplicates")
-    h36m = np.stack([_array(path, a, "h36m_joints", (17, 3)) for a in anns])
-    smpl = np.stack([_array(path, a, "smpl_joint_cam", (24, 3)) for a in anns])
-    occ = np.array([bool(a.get("occluded", False)) for a in anns])
-    smpl_occ = np.zeros((n, 24), dtype=bool)
-    h36m_occ = np.zeros((n, 17), dtype=bool)
-    for i, a in enumerate(anns):
-        if "smpl_joint_occluded" in a:
-            smpl_occ[i] = _array(path, a, "smpl_joint_occluded", (24,)) > 0
-        if "h36m_joint_occluded" in a:
-            h36m_occ[i] = _array(path, a, "h36m_joint_occluded", (17,)) > 0
+    h36m, _ = _block(path, anns, "h36m_joints", (17, 3))
+    smpl, _ = _block(path, anns, "smpl_joint_cam", (24, 3))
+    occ = np.array([bool(a.occluded) for a in anns])
+    smpl_occ = _block(path, anns, "smpl_joint_occluded", (24,), optional=True)[0] > 0
+    h36m_occ = _block(path, anns, "h36m_joint_occluded", (17,), optional=True)[0] > 0
     lsp = list(H36M_TO_LSP14)
     return GroundTruth(
         source=path,
