@@ -85,8 +85,9 @@ def _camera(img: dict, file: Path, cache: dict) -> tuple[dict, list[float], list
     cam = img["cam_param"]
     try:
         key = (tuple(cam["focal"]), tuple(cam["princpt"]))
+        hash(key)
     except (KeyError, TypeError):
-        key = None
+        key = None  # malformed: the parse below names it
     if key is None or key not in cache:
         try:
             focal = [float(v) for v in cam["focal"]]
