@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 import orjson
 
+from farm.atomic_file import atomic_write
 from farm.errors import DataError
 
 LABELS_FILE = "labels.npz"
@@ -182,11 +183,7 @@ class VideoLabels:
 
 
 def write_labels(folder: Path, labels: VideoLabels) -> Path:
-    path = Path(folder) / LABELS_FILE
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(labels.to_bytes())
-    tmp.replace(path)
-    return path
+    return atomic_write(Path(folder) / LABELS_FILE, labels.to_bytes())
 
 
 def _array(path: Path, npz: np.lib.npyio.NpzFile, key: str, kind: str) -> np.ndarray:

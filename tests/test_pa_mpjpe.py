@@ -210,7 +210,7 @@ def test_ground_truth_reads_the_scored_fields_of_an_export(tmp_path: Path) -> No
             "annotations[id=1].smpl_joint_cam",
             "numbers",
         ),
-        ([_gt_ann(1), {"h36m_joints": []}], "annotations[1]", "id"),
+        ([_gt_ann(1), {"h36m_joints": []}], "annotations[1].id", "missing required field"),
         ([_gt_ann(1), _gt_ann(1)], "annotations[].id", "unique"),
         ([], "annotations", "at least one"),
     ],

@@ -10,7 +10,6 @@ see :mod:`farm.export.annotations`.
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +19,7 @@ import orjson
 
 from farm.errors import DataError
 from farm.evaluate.pa_mpjpe import H36M_TO_LSP14
+from farm.raw_json import error_place, parse_many
 
 
 def annotation_file(export_dir: Path, split: str) -> Path:
@@ -59,7 +59,6 @@ class _Split(msgspec.Struct):
 
 
 _DECODER = msgspec.json.Decoder(_Split)
-_AT = re.compile(r" - at `\$\.?(.*)`$")
 
 
 def _one(path: Path, ann: _Annotation, key: str, shape: tuple[int, ...]) -> np.ndarray:
@@ -92,14 +91,8 @@ def _block(
     rows = np.flatnonzero(present)
     if not len(rows):
         return out, present
-    try:
-        block = np.asarray(
-            orjson.loads(b"[" + b",".join(raws[i] for i in rows) + b"]"), dtype=np.float64
-        )
-        ok = block.shape == (len(rows), *shape)
-    except (TypeError, ValueError, orjson.JSONDecodeError):
-        ok = False
-    if not ok:
+    block = parse_many([raws[i] for i in rows])
+    if block is None or block.shape != (len(rows), *shape):
         block = np.stack([_one(path, anns[i], key, shape) for i in rows])
     out[rows] = block
     return out, present
@@ -115,9 +108,8 @@ def load_ground_truth(export_dir: Path, split: str) -> GroundTruth:
             path, None, f"the {split} annotations of an export (farm export)", "no such file"
         ) from None
     except msgspec.ValidationError as exc:
-        m = _AT.search(str(exc))
-        raise DataError(path, m.group(1) if m else "annotations", "an export's annotations",
-                        str(exc)) from None  # fmt: skip
+        place = error_place(exc) or "annotations"
+        raise DataError(path, place, "an export's annotations", str(exc)) from None
     except msgspec.DecodeError as exc:
         raise DataError(path, None, "valid JSON", str(exc)) from None
     anns = doc.annotations

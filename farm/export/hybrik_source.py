@@ -20,10 +20,9 @@ so the output is compact JSON either way.
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgspec
 import numpy as np
@@ -42,10 +41,10 @@ from farm.export.dataset import (
 from farm.export.sources import RECORDS_VERSION, VideoRecords
 from farm.export.video_labels import JointLabeler, Reference, reference_labels
 from farm.export.videos import VideoEntry
+from farm.raw_json import error_place, parse_many
 
 #: The fields of an image HybrIK's loader reads; the export sets them itself.
 IMAGE_FIELDS = ("id", "file_name", "sequence", "width", "height", "cam_param")
-_AT = re.compile(r" - at `\$\.?(.*)`$")
 #: Annotation values, undecoded.
 RawAnnotation = dict[str, msgspec.Raw]
 
@@ -63,6 +62,17 @@ class _SourceImage:
     image: dict
     file: Path
     annotations: list[RawAnnotation] = field(default_factory=list)
+
+
+class _Found(NamedTuple):
+    """One of the user's annotations, on one frame of the video."""
+
+    row: int  # the frame's position in the video
+    img_id: int  # the augmented frame's image id
+    src: _SourceImage
+    ann: RawAnnotation
+    focal: list[float]
+    princpt: list[float]
 
 
 def _value(raw: msgspec.Raw | None, file: Path, where: str) -> Any:
@@ -102,17 +112,12 @@ def _camera(img: dict, file: Path, cache: dict) -> tuple[dict, list[float], list
     return cache[key]
 
 
-def _joint_block(anns: list, key: str, counts: tuple[int, ...]) -> np.ndarray:
+def _joint_block(anns: list[_Found], key: str, counts: tuple[int, ...]) -> np.ndarray:
     """One joints field of a video's annotations as (A, J, 3): parsed in one call when
     every annotation has it with the same shape, else one by one (mixed 24 and 29
     joints, or an error that names the annotation)."""
-    raws = [a[3].get(key) for a in anns]
-    block = None
-    if all(r is not None for r in raws):
-        try:
-            block = np.asarray(orjson.loads(b"[" + b",".join(raws) + b"]"), dtype=np.float64)
-        except (orjson.JSONDecodeError, TypeError, ValueError):
-            block = None
+    raws = [a.ann.get(key) for a in anns]
+    block = parse_many(raws) if all(r is not None for r in raws) else None
     if (
         block is not None
         and block.ndim == 3
@@ -121,7 +126,7 @@ def _joint_block(anns: list, key: str, counts: tuple[int, ...]) -> np.ndarray:
         and np.isfinite(block).all()
     ):
         return block[:, : min(counts[0], 24)]
-    return np.stack([_joints(a[3], key, a[2].file, counts) for a in anns])
+    return np.stack([_joints(a.ann, key, a.src.file, counts) for a in anns])
 
 
 def _joints(ann: RawAnnotation, key: str, file: Path, counts: tuple[int, ...]) -> np.ndarray:
@@ -154,15 +159,8 @@ def _decode(path: Path) -> _UserFile:
     try:
         return _DECODER.decode(_compact(data))
     except msgspec.ValidationError as exc:
-        msg = str(exc)
-        m = _AT.search(msg)
-        key = m.group(1) if m else None
-        if "missing required field" in msg:
-            missing = msg.split("`")[1]
-            key = f"{key}.{missing}" if key else missing
-        raise DataError(
-            path, key or None, "a COCO-style file with images[] and annotations[] of objects", msg
-        ) from None
+        expected = "a COCO-style file with images[] and annotations[] of objects"
+        raise DataError(path, error_place(exc), expected, str(exc)) from None
     except msgspec.DecodeError as exc:
         raise DataError(path, None, "valid JSON", str(exc)) from None
 
@@ -247,7 +245,7 @@ class HybrikJsonSource:
         index = self._load()
         out = VideoRecords(raw_values=True)
         cameras: dict[tuple, tuple[dict, list[float], list[float]]] = {}
-        anns: list[tuple[int, int, _SourceImage, RawAnnotation]] = []  # row, image id, ...
+        anns: list[_Found] = []
         for row, frame in enumerate(entry.frames):
             src_name = entry.images[row].rsplit("/", 1)[-1]
             src = index.get((entry.sequence, src_name))
@@ -257,18 +255,18 @@ class HybrikJsonSource:
                 continue
             img = src.image
             img_id = ann_mod.image_id(slot, frame)
-            camera = _camera(img, src.file, cameras)
+            cam_param, focal, princpt = _camera(img, src.file, cameras)
             extra = {k: v for k, v in img.items() if k not in IMAGE_FIELDS}
             out.images.append(
                 ann_mod.image_record(
                     img_id=img_id, video=entry.video, split=entry.split, sequence=entry.sequence,
                     frame=frame, source_file_name=src_name, width=int(img["width"]),
-                    height=int(img["height"]), camera=camera[0], extra=extra,
+                    height=int(img["height"]), camera=cam_param, extra=extra,
                 )
             )  # fmt: skip
             if not src.annotations:
                 out.frames_without_annotation += 1
-            anns += [(row, img_id, src, ann) for ann in src.annotations]
+            anns += [_Found(row, img_id, src, a, focal, princpt) for a in src.annotations]
         if not anns:
             return out
         ref = reference_labels(self.dataset, entry, use_file=self.use_label_files)
@@ -276,26 +274,24 @@ class HybrikJsonSource:
             out.label_sources["videos without ground truth here"] += 1
         else:
             out.label_sources["videos from labels.npz" if ref.from_file else "videos computed"] += 1
-        rows = np.array([a[0] for a in anns])
-        persons = np.array([self._person(ann, src.file, ref, row) for row, _, src, ann in anns])
-        cams = [_camera(src.image, src.file, cameras) for _, _, src, _ in anns]
-        sizes = np.array([(int(a[2].image["width"]), int(a[2].image["height"])) for a in anns])
+        persons = np.array([self._person(a.ann, a.src.file, ref, a.row) for a in anns])
+        sizes = [(int(a.src.image["width"]), int(a.src.image["height"])) for a in anns]
         labeler = JointLabeler(entry, ref, self._mesh(entry))
         labels = labeler.labels(
-            rows,
+            np.array([a.row for a in anns]),
             persons,
             _joint_block(anns, "smpl_joint_cam", (24, 29)),
             _joint_block(anns, "h36m_joints", (17,)),
-            np.array([c[1] for c in cams], dtype=np.float64),
-            np.array([c[2] for c in cams], dtype=np.float64),
-            sizes,
+            np.array([a.focal for a in anns], dtype=np.float64),
+            np.array([a.princpt for a in anns], dtype=np.float64),
+            np.array(sizes, dtype=np.int64),
         )
         out.label_sources["annotations labelled from labels.npz"] += labeler.from_reference
         out.label_sources["annotations labelled from the masks"] += labeler.from_mask
-        for (_, img_id, _, ann), person, lab in zip(anns, persons.tolist(), labels, strict=True):
+        for a, person, lab in zip(anns, persons.tolist(), labels, strict=True):
             out.annotations.append(
                 ann_mod.derived_annotation(
-                    ann, ann_id=ann_mod.annotation_id(img_id, person), img_id=img_id,
+                    a.ann, ann_id=ann_mod.annotation_id(a.img_id, person), img_id=a.img_id,
                     person_id=person, occluded=person == entry.subject, video=entry.video,
                     labels=lab,
                 )

@@ -17,6 +17,7 @@ from typing import BinaryIO
 import msgspec
 import orjson
 
+from farm.atomic_file import atomic_write
 from farm.errors import DataError
 from farm.export.sources import VideoRecords
 
@@ -27,14 +28,6 @@ _ENCODER = msgspec.json.Encoder()
 def records_path(out: Path, key: str) -> Path:
     split, video = key.split("/", 1)
     return Path(out) / RECORDS_DIR / split / f"{video}.records"
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to a temporary name and rename it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
 
 
 def write_records(path: Path, rec: VideoRecords) -> None:

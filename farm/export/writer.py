@@ -49,13 +49,14 @@ from typing import Literal
 
 import orjson
 
+from farm.atomic_file import atomic_write, temporary_name
 from farm.contract import SPLITS
 from farm.errors import DataError, SettingsError
 from farm.evaluate.ground_truth import annotation_file
 from farm.export.builder import Build, build_all
 from farm.export.exclusions import ExclusionSource, NoExclusions, Verdict
 from farm.export.options import ExportOptions
-from farm.export.records_cache import atomic_write, copy_range, fragment_ranges, records_path
+from farm.export.records_cache import copy_range, fragment_ranges, records_path
 from farm.export.sources import AnnotationSource
 from farm.export.stats import DatasetStats
 from farm.export.videos import VideoEntry, discover
@@ -158,7 +159,7 @@ def _write_split(out: Path, split: str, keys: list[str]) -> Path:
     then every video's annotations, copied from the records files in the kernel."""
     path = annotation_file(out, split)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = temporary_name(path)
     ranges = [(records_path(out, key), *fragment_ranges(records_path(out, key))) for key in keys]
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     try:
@@ -242,6 +243,7 @@ def _gc_paused() -> Iterator[None]:
             gc.enable()
 
 
+@_gc_paused()
 def export(
     farm_out: Path | str,
     out: Path,
@@ -258,26 +260,6 @@ def export(
     ``out/.export/source`` (only the ones whose manifest changed), endpoint and
     credentials from ``storage_settings`` (default: the ``FARM_*`` environment).
     """
-    with _gc_paused():
-        return _export(
-            farm_out,
-            out,
-            source,
-            exclusions=exclusions,
-            options=options,
-            storage_settings=storage_settings,
-        )
-
-
-def _export(
-    farm_out: Path | str,
-    out: Path,
-    source: AnnotationSource,
-    *,
-    exclusions: ExclusionSource | None = None,
-    options: ExportOptions | None = None,
-    storage_settings: FarmSettings | None = None,
-) -> ExportReport:
     started = time.perf_counter()
     options = options or ExportOptions()
     exclusions = exclusions or NoExclusions()
