@@ -311,7 +311,8 @@ def test_missing_image(sample_root, tmp_path: Path) -> None:
     gone.unlink()
     with pytest.raises(DataError) as err:
         load_sequence(path)
-    _expect(gone, "img_frame_ids[23]", "image", "missing")(err.value)
+    _expect(gone, None, "image", "every frame", "missing")(err.value)
+    assert err.value.key is None
     # Without the per-frame check the sequence reads (the size comes from frame 0).
     assert load_sequence(path, check_images=False).n_frames == 40
 
@@ -322,11 +323,11 @@ def test_missing_or_unreadable_first_image(sample_root, tmp_path: Path) -> None:
     first.write_bytes(b"not a jpeg")
     with pytest.raises(DataError) as err:
         load_sequence(path)
-    _expect(first, "img_frame_ids[0]", "readable image")(err.value)
+    _expect(first, None, "readable image")(err.value)
     first.unlink()
     with pytest.raises(DataError) as err:
         load_sequence(path)
-    _expect(first, "img_frame_ids[0]", "missing")(err.value)
+    _expect(first, None, "first frame", "missing")(err.value)
 
 
 def test_image_size_comes_from_the_image(sample_root, tmp_path: Path) -> None:

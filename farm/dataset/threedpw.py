@@ -9,14 +9,25 @@ A sequence file is a Python 2 pickle (read with ``encoding="latin1"`` through th
 restricted unpickler) of a dict: per-sequence keys (``sequence``, ``img_frame_ids``,
 ``cam_intrinsics``, ``cam_poses`` world-to-camera) and per-subject lists with one
 entry per actor (``genders``, ``poses``, ``trans``, ``betas``, ``campose_valid``,
-``poses2d``, ``jointPositions``; the 60 Hz, clothed-template and texture keys are not
-needed here and not checked).
+``poses2d``, ``jointPositions``; the clothed-template and texture keys are not needed
+here and not checked).
+
+Frames and images: frame ``k`` of ``poses``, ``trans``, ``cam_poses``,
+``campose_valid`` and ``poses2d`` (a 30 Hz video frame) is the image
+``imageFiles/<sequence>/image_{k:05d}.jpg``, as every public loader names them
+(``range(num_frames)``). ``img_frame_ids`` is *not* an image number: the dataset's
+readme calls it "an index-array to down-sample 60 Hz 3D poses to corresponding image
+frame ids", i.e. ``poses_60Hz[img_frame_ids[k]]`` is the pose at frame ``k`` (the ids
+are about ``2 k``). It is kept on the :class:`Sequence` and checked as such (integers,
+non-negative, non-decreasing, one per frame, and below the length of each subject's
+``poses_60Hz`` / ``trans_60Hz`` where the file has them: real files do, but they are
+not required here, as nothing else of them is used).
 
 Everything a job relies on is checked once, here, so that a damaged file fails the
 job at once with the file, the key and what was expected, rather than as a shape
 error in smplx or a misplaced body in Blender: shapes, finite values, equal frame
 counts across keys, a proper intrinsics matrix, rigid camera poses, the images on
-disk. The image size is read from the first image, never assumed.
+disk. The image size is read from the first image (frame 0), never assumed.
 """
 
 from __future__ import annotations
@@ -51,6 +62,8 @@ SUBJECT_KEYS: tuple[str, ...] = (
     "poses2d",
     "jointPositions",
 )
+#: Per-subject 60 Hz keys that ``img_frame_ids`` indexes: checked where present.
+SUBJECT_60HZ_KEYS: tuple[str, ...] = ("poses_60Hz", "trans_60Hz")
 
 _ROTATION_TOL = 1e-3
 _BOTTOM_ROW_TOL = 1e-6
@@ -84,7 +97,9 @@ class Sequence:
     dataset_root: Path
     K: np.ndarray  # (3, 3) float64
     cam_poses: np.ndarray  # (N, 4, 4) float64 world-to-camera, OpenCV axes
-    img_frame_ids: np.ndarray  # (N,) int64: image file number of each frame
+    #: (N,) int64: row of each frame in the subjects' ``poses_60Hz`` / ``trans_60Hz``
+    #: (60 Hz indices, about 2 k); *not* an image number: frame k is image k.
+    img_frame_ids: np.ndarray
     width: int
     height: int
     subjects: tuple[Subject, ...] = field(default_factory=tuple)
@@ -102,8 +117,12 @@ class Sequence:
         return self.cam_poses[:, :3, 3]
 
     def image_path(self, frame: int) -> Path:
-        """Image of frame index ``frame`` (0-based position in the sequence)."""
-        return image_path(self.dataset_root, self.name, int(self.img_frame_ids[frame]))
+        """Image of frame index ``frame`` (0-based position in the sequence):
+        ``imageFiles/<sequence>/image_{frame:05d}.jpg``."""
+        frame = int(frame)
+        if not 0 <= frame < self.n_frames:
+            raise IndexError(f"frame {frame} outside 0..{self.n_frames - 1} of {self.name}")
+        return image_path(self.dataset_root, self.name, frame)
 
     def subject(self, index: int) -> Subject:
         if not 0 <= index < len(self.subjects):
@@ -236,13 +255,62 @@ def _per_subject(path: Path, raw: dict, key: str, n_subjects: int | None) -> lis
     return list(value)
 
 
-def _read_image_size(path: Path, key: str, image: Path) -> tuple[int, int]:
+def _read_image_size(image: Path) -> tuple[int, int]:
+    """(width, height) of the image of frame 0."""
     if not image.is_file():
-        raise DataError(image, key, "an image file for the sequence's first frame", "missing")
+        raise DataError(image, None, "an image file for the sequence's first frame", "missing")
     img = cv2.imread(str(image), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise DataError(image, key, "a readable image", "unreadable")
+        raise DataError(image, None, "a readable image (frame 0)", "unreadable")
     return int(img.shape[1]), int(img.shape[0])
+
+
+def _frame_ids(path: Path, value: Any, n_frames: int) -> np.ndarray:
+    """``img_frame_ids`` as int64: one 60 Hz pose index per frame, integers,
+    non-negative, non-decreasing."""
+    key = "img_frame_ids"
+    ids = _array(path, key, value, (None,), dtype=np.float64)
+    _check_frames(path, key, ids, n_frames)
+    frac = ids != np.round(ids)
+    if frac.any():
+        i = int(np.argmax(frac))
+        raise DataError(path, key, "integer 60 Hz pose indices", f"{float(ids[i])} at frame {i}")
+    if (ids < 0).any():
+        i = int(np.argmax(ids < 0))
+        raise DataError(path, key, "non-negative 60 Hz pose indices", f"{int(ids[i])} at frame {i}")
+    down = np.diff(ids) < 0
+    if down.any():
+        i = int(np.argmax(down)) + 1
+        raise DataError(
+            path,
+            key,
+            "non-decreasing 60 Hz pose indices (one per frame, in time order)",
+            f"{int(ids[i])} after {int(ids[i - 1])} at frame {i}",
+        )
+    return ids.astype(np.int64)
+
+
+def _check_60hz_ids(path: Path, raw: dict, ids: np.ndarray, n_subjects: int) -> None:
+    """Every ``img_frame_ids`` value is a row of each subject's 60 Hz arrays, where
+    the file has them (the keys are optional here)."""
+    top = int(ids.max())
+    for key in SUBJECT_60HZ_KEYS:
+        if key not in raw:
+            continue
+        for i, value in enumerate(_per_subject(path, raw, key, n_subjects)):
+            shape = np.shape(value)
+            if not shape:
+                raise DataError(
+                    path, f"{key}[{i}]", "an array with one row per 60 Hz sample", "a scalar"
+                )
+            if top >= shape[0]:
+                frame = int(np.argmax(ids >= shape[0]))
+                raise DataError(
+                    path,
+                    "img_frame_ids",
+                    f"60 Hz pose indices below {shape[0]} (the rows of '{key}[{i}]')",
+                    f"{int(ids[frame])} at frame {frame}",
+                )
 
 
 def load_sequence(
@@ -286,16 +354,11 @@ def load_sequence(
         raise DataError(path, "cam_poses", "at least one frame", "0 frames")
     K = _array(path, "cam_intrinsics", raw["cam_intrinsics"], (3, 3))
     _check_intrinsics(path, K)
-    ids = _array(path, "img_frame_ids", raw["img_frame_ids"], (None,), dtype=np.float64)
-    _check_frames(path, "img_frame_ids", ids, n)
-    if np.any(ids < 0) or np.any(ids != np.round(ids)):
-        raise DataError(
-            path, "img_frame_ids", "non-negative integer frame numbers", str(ids[:5].tolist())
-        )
-    img_frame_ids = ids.astype(np.int64)
+    img_frame_ids = _frame_ids(path, raw["img_frame_ids"], n)
 
     genders = _per_subject(path, raw, "genders", None)
     n_subjects = len(genders)
+    _check_60hz_ids(path, raw, img_frame_ids, n_subjects)
     per_key = {k: _per_subject(path, raw, k, n_subjects) for k in SUBJECT_KEYS[1:]}
     subjects: list[Subject] = []
     for i in range(n_subjects):
@@ -341,8 +404,7 @@ def load_sequence(
     any_valid = np.any([s.campose_valid for s in subjects], axis=0)
     _check_cam_poses(path, cam_poses, any_valid)
 
-    first = image_path(root, name, int(img_frame_ids[0]))
-    width, height = _read_image_size(path, "img_frame_ids[0]", first)
+    width, height = _read_image_size(image_path(root, name, 0))
     if not (0 < K[0, 2] < width and 0 < K[1, 2] < height):
         raise DataError(
             path,
@@ -351,11 +413,11 @@ def load_sequence(
             f"({K[0, 2]}, {K[1, 2]})",
         )
     if check_images:
-        for i, fid in enumerate(img_frame_ids):
-            p = image_path(root, name, int(fid))
+        for k in range(n):
+            p = image_path(root, name, k)
             if not p.is_file():
                 raise DataError(
-                    p, f"img_frame_ids[{i}]", "an image file for every frame", "missing"
+                    p, None, f"an image file for every frame ({n} in 'cam_poses')", "missing"
                 )
 
     return Sequence(
