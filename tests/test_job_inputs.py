@@ -109,6 +109,10 @@ def test_fields_and_valid_flags(sample_root, tmp_path: Path) -> None:
     invalid = set(seq_info.invalid_frames[0])
     assert {int(f) for f, v in zip(inputs.frames, inputs.valid, strict=True) if not v} == invalid
     assert inputs.image_paths[0].endswith(f"imageFiles/{PAIR}/image_00005.jpg")
+    # frame k is image k (img_frame_ids are 60 Hz pose indices, not image numbers)
+    assert [Path(p).name for p in inputs.image_paths] == [
+        f"image_{f:05d}.jpg" for f in inputs.frames
+    ]
     assert all(Path(p).is_file() for p in inputs.image_paths)
     other = prepare_job_inputs(_spec(sample_root, tmp_path, subject=1))
     assert other.gender == "female" and other.valid.all()

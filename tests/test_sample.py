@@ -49,7 +49,8 @@ def test_layout_and_keys(sample_root) -> None:
             assert key in raw, key
         assert raw["sequence"] == seq.name
         assert raw["cam_poses"].shape == (n, 4, 4) and raw["cam_poses"].dtype == np.float64
-        np.testing.assert_array_equal(raw["img_frame_ids"], np.arange(n))
+        # 60 Hz pose indices as in 3DPW (rows of poses_60Hz), not image numbers.
+        np.testing.assert_array_equal(raw["img_frame_ids"], 2 * np.arange(n) + 3)
         for key in PER_SUBJECT_KEYS:
             assert isinstance(raw[key], list) and len(raw[key]) == seq.n_subjects, key
         for i in range(seq.n_subjects):
@@ -59,10 +60,12 @@ def test_layout_and_keys(sample_root) -> None:
             assert raw["campose_valid"][i].shape == (n,)
             assert raw["poses2d"][i].shape == (n, 3, 18)
             assert raw["jointPositions"][i].shape == (n, 72)
-            assert raw["poses_60Hz"][i].shape == (2 * n, 72)
-            assert raw["trans_60Hz"][i].shape == (2 * n, 3)
-            np.testing.assert_allclose(raw["trans_60Hz"][i][::2], raw["trans"][i], atol=1e-9)
-            np.testing.assert_allclose(raw["poses_60Hz"][i][::2], raw["poses"][i], atol=1e-9)
+            ids = raw["img_frame_ids"]
+            assert raw["poses_60Hz"][i].shape[0] > ids.max()
+            assert raw["poses_60Hz"][i].shape[1:] == (72,)
+            assert raw["trans_60Hz"][i].shape == (len(raw["poses_60Hz"][i]), 3)
+            np.testing.assert_allclose(raw["trans_60Hz"][i][ids], raw["trans"][i], atol=1e-9)
+            np.testing.assert_allclose(raw["poses_60Hz"][i][ids], raw["poses"][i], atol=1e-9)
             assert raw["betas_clothed"][i].shape == (10,)
             assert raw["v_template_clothed"][i].shape == (6890, 3)
             tex = raw["texture_maps"][i]

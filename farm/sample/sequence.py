@@ -10,7 +10,8 @@ writes::
     out/smpl/SMPL_{NEUTRAL,MALE,FEMALE}.pkl, J_regressor_h36m.npy
 
 The sequence files are protocol-2 pickles holding every key the real files have
-(per-sequence ``sequence``, ``img_frame_ids``, ``cam_intrinsics``, ``cam_poses``;
+(per-sequence ``sequence``, ``img_frame_ids`` (as in 3DPW, 60 Hz pose indices, not
+image numbers: ``2 k + 3``, rows of ``poses_60Hz``), ``cam_intrinsics``, ``cam_poses``;
 per-subject lists ``genders``, ``poses``, ``trans``, ``betas``, ``campose_valid``,
 ``poses2d``, ``jointPositions``, ``poses_60Hz``, ``trans_60Hz``, ``betas_clothed``,
 ``v_template_clothed``, ``texture_maps``). People walk, the camera moves and pans,
@@ -203,7 +204,12 @@ def _write_scene(
     rng: np.random.Generator,
 ) -> SampleSequence:
     times = np.arange(n) / motion.FPS
-    times60 = np.arange(2 * n) / (2 * motion.FPS)
+    # img_frame_ids as in 3DPW: frame k's row in the 60 Hz arrays, about 2 k (from a
+    # small offset); the 60 Hz samples share the video's timeline, so that row
+    # frame_ids[k] is at times[k], and run a little past the last id.
+    offset = 3
+    frame_ids = 2 * np.arange(n, dtype=np.int64) + offset
+    times60 = (np.arange(int(frame_ids[-1]) + 3) - offset) / (2 * motion.FPS)
     subjects = []
     for plan in scene.subjects:
         model = models[plan.gender_code]
@@ -273,7 +279,7 @@ def _write_scene(
 
     data: dict[str, object] = {
         "sequence": scene.name,
-        "img_frame_ids": np.arange(n, dtype=np.int64),
+        "img_frame_ids": frame_ids,
         "cam_intrinsics": K,
         "cam_poses": cam_poses,
         **per_subject,
