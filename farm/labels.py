@@ -134,7 +134,7 @@ class VideoLabels:
     """``labels.npz``: the camera the labels were computed with and every subject's."""
 
     frames: tuple[int, ...]
-    source_frames: tuple[int, ...]  # 3DPW image number of each frame (img_frame_ids)
+    source_frames: tuple[int, ...]  # 3DPW image of each frame: k is image_{k:05d}.jpg (= frames)
     image_size: tuple[int, int]  # (width, height) of the frames
     mask_shape: tuple[int, int]  # (height, width) of the masks
     focal: tuple[float, float]

@@ -191,6 +191,8 @@ def test_occluded_subject_and_the_other_are_marked(farm_run, exported) -> None:
             assert a["blanket_video"] == img["video"]
             assert a["image_id"] == img["id"]
         assert img["file_name"] == f"{img['video']}/image_{img['frame_idx']:05d}.jpg"
+        # frame k was composited on 3DPW's image k (not on image img_frame_ids[k])
+        assert img["source_file_name"] == f"image_{img['frame_idx']:05d}.jpg"
 
 
 def test_occlusion_labels_follow_the_blanket_mask(exported) -> None:
@@ -598,6 +600,7 @@ def test_labels_file_is_promoted_and_checksummed_for_every_subject(farm_run) -> 
         assert LABELS_FILE in manifest.checksums, key
         labels = read_labels(folder)
         assert labels is not None and labels.frames == tuple(f.frame for f in manifest.frames)
+        assert labels.source_frames == labels.frames  # frame k is 3DPW's image k
         n_subjects = 2 if PAIR in key else 1
         assert sorted(s.person for s in labels.subjects) == list(range(n_subjects))
         for s in labels.subjects:

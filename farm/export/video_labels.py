@@ -101,7 +101,7 @@ def compute_video_labels(dataset: Dataset, entry: VideoEntry) -> VideoLabels:
             c["silhouette_area"][row] = -1 if cov.silhouette_px is None else cov.silhouette_px
     return VideoLabels(
         frames=tuple(entry.frames),
-        source_frames=tuple(int(f) for f in seq.img_frame_ids[idx]),
+        source_frames=tuple(int(f) for f in idx),  # frame k is 3DPW's image_{k:05d}.jpg
         image_size=size,
         mask_shape=mask_shape or (0, 0),
         focal=(float(focal[0]), float(focal[1])),
@@ -148,6 +148,10 @@ def reference_labels(
     stored = read_labels(entry.path) if use_file else None
     if stored is not None and stored.frames != tuple(entry.frames):
         stored = None  # not this video's frames: ignore it
+    if stored is not None and stored.source_frames != stored.frames:
+        # Written when image numbers were taken from img_frame_ids (60 Hz pose
+        # indices, not image numbers): its file names are wrong; compute afresh.
+        stored = None
     try:
         digest = dataset.geometry_digest(entry)
         if stored is not None and stored.inputs == digest:
