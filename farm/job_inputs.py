@@ -12,6 +12,10 @@ Blender side only places what it is given:
   ``t' = R c + t`` with ``c`` the root's world position.
 - Cameras stay in OpenCV convention (x right, y down, z forward); the conversion to
   Blender's camera axes happens in :mod:`farm.geometry`.
+- The sequence's other subjects (``others``) are put in the same frame: their world
+  bodies minus *this* subject's root of that frame, so the shifted camera sees them
+  where the original camera saw them. The Blender job holds them out (no collision:
+  the paper's one body per video) so a nearer person hides the blanket.
 
 The arrays are saved as one ``.npz`` next to the job spec so the Blender process needs
 neither torch nor the dataset reader (it prepares them itself if the file is absent).
@@ -47,6 +51,13 @@ class JobInputs:
     height: int
     image_paths: tuple[str, ...]  # (F,) source frame images
     gender: str  # 'neutral' | 'male' | 'female'
+    #: (S, F, V, 3) float32: the sequence's other subjects (S may be 0), same frame as
+    #: ``vertices`` (world body minus this subject's root of each frame).
+    others: np.ndarray | None = None
+    #: (S, F) bool: each other subject's campose_valid (its body matches the image).
+    others_valid: np.ndarray | None = None
+    #: (S,) int64: the other subjects' indices in the sequence.
+    other_subjects: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.frames)
@@ -59,6 +70,27 @@ class JobInputs:
             raise ValueError(
                 f"JobInputs.image_paths has {len(self.image_paths)} rows, expected {n}"
             )
+        v = self.vertices.shape[1] if self.vertices.ndim == 3 else 0
+        others = self.others
+        if others is None:
+            others = np.zeros((0, n, v, 3), np.float32)
+        others = np.asarray(others)
+        s = len(others)
+        if others.ndim != 4 or others.shape[1:] != (n, v, 3):
+            raise ValueError(
+                f"JobInputs.others has shape {others.shape}, expected ({s}, {n}, {v}, 3)"
+            )
+        valid = np.ones((s, n), bool) if self.others_valid is None else self.others_valid
+        if np.shape(valid) != (s, n):
+            raise ValueError(
+                f"JobInputs.others_valid has shape {np.shape(valid)}, expected ({s}, {n})"
+            )
+        ids = np.arange(s, dtype=np.int64) if self.other_subjects is None else self.other_subjects
+        if np.shape(ids) != (s,):
+            raise ValueError(f"JobInputs.other_subjects has shape {np.shape(ids)}, expected ({s},)")
+        object.__setattr__(self, "others", others)
+        object.__setattr__(self, "others_valid", np.asarray(valid, bool))
+        object.__setattr__(self, "other_subjects", np.asarray(ids, np.int64))
 
     @property
     def n_frames(self) -> int:
@@ -79,12 +111,17 @@ class JobInputs:
             size=np.array([self.width, self.height]),
             image_paths=np.array(self.image_paths, dtype=str),
             gender=np.array(self.gender),
+            others=self.others,
+            others_valid=self.others_valid,
+            other_subjects=self.other_subjects,
         )
         tmp.replace(path)
 
     @classmethod
     def load(cls, path: Path) -> JobInputs:
+        """Read :meth:`save`'s file; one written before ``others`` existed has none."""
         with np.load(path, allow_pickle=False) as z:
+            extra = {k: z[k] for k in ("others", "others_valid", "other_subjects") if k in z.files}
             return cls(
                 frames=z["frames"],
                 valid=z["valid"],
@@ -98,6 +135,7 @@ class JobInputs:
                 height=int(z["size"][1]),
                 image_paths=tuple(str(p) for p in z["image_paths"]),
                 gender=str(z["gender"]),
+                **extra,
             )
 
 
@@ -111,7 +149,9 @@ def prepare_job_inputs(spec: JobSpec, *, neutral_fallback: bool = False) -> JobI
     joint is at the origin, cameras moved by ``t' = R c + t``. Bodies are computed in
     float64 and stored as float32 only after the shift, so the projection through
     ``(R, t')`` matches the world-space body through the original camera to well
-    below a thousandth of a pixel.
+    below a thousandth of a pixel. The other subjects of the sequence (``others``) are
+    evaluated the same way with their own gender's model and shifted by this subject's
+    root, so they keep their place relative to it and to the camera.
 
     Raises :class:`~farm.errors.DataError` for a malformed sequence or model, a
     subject index or start frame outside the sequence.
@@ -153,6 +193,16 @@ def prepare_job_inputs(spec: JobSpec, *, neutral_fallback: bool = False) -> JobI
     t_shifted = np.einsum("nij,nj->ni", R, centre) + t
     vertices = (body.vertices.astype(np.float64) - root_rest).astype(np.float32)
     joints = (body.joints.astype(np.float64) - root_rest).astype(np.float32)
+    ids = [i for i in range(len(seq.subjects)) if i != spec.subject]
+    others = np.zeros((len(ids), len(frames), vertices.shape[1], 3), np.float32)
+    others_valid = np.zeros((len(ids), len(frames)), bool)
+    for row, i in enumerate(ids):
+        other = seq.subjects[i]
+        base_o = BodyModel.from_dir(spec.smpl_dir, other.gender, neutral_fallback=neutral_fallback)
+        model_o = BodyModel(base_o.model, base_o.gender, dtype=torch.float64)
+        world = model_o.forward(other.poses[frames], other.betas, other.trans[frames]).vertices
+        others[row] = (world.astype(np.float64) - centre[:, None, :]).astype(np.float32)
+        others_valid[row] = other.campose_valid[frames]
     return JobInputs(
         frames=frames,
         valid=subject.campose_valid[frames].astype(bool),
@@ -166,4 +216,7 @@ def prepare_job_inputs(spec: JobSpec, *, neutral_fallback: bool = False) -> JobI
         height=seq.height,
         image_paths=tuple(str(seq.image_path(int(f))) for f in frames),
         gender=model.gender,
+        others=others,
+        others_valid=others_valid,
+        other_subjects=np.array(ids, dtype=np.int64),
     )

@@ -131,6 +131,36 @@ def test_save_and_load_round_trip(sample_root, tmp_path: Path) -> None:
         np.testing.assert_array_equal(getattr(back, name), getattr(inputs, name))
     assert back.image_paths == inputs.image_paths and back.gender == "female"
     assert back.n_frames == sample_root.n_frames - 30
+    # A one-subject sequence has no other subjects.
+    assert back.others.shape == (0, back.n_frames, 6890, 3) and back.other_subjects.size == 0
+
+
+def test_other_subjects_round_trip_and_older_files(sample_root, tmp_path: Path) -> None:
+    """The other subjects are saved and loaded; a file written before they existed
+    loads with none (S = 0)."""
+    inputs = prepare_job_inputs(_spec(sample_root, tmp_path, subject=1, start=10))
+    n = sample_root.n_frames - 10
+    assert inputs.others.shape == (1, n, 6890, 3) and inputs.others.dtype == np.float32
+    assert inputs.other_subjects.tolist() == [0]
+    # Subject 0's stretch of invalid camera poses is carried along.
+    invalid = set(sample_root.sequence(PAIR).invalid_frames[0])
+    assert {
+        int(f) for f, v in zip(inputs.frames, inputs.others_valid[0], strict=True) if not v
+    } == (invalid & set(range(10, sample_root.n_frames)))
+    path = tmp_path / INPUTS_FILE
+    inputs.save(path)
+    back = JobInputs.load(path)
+    for name in ("others", "others_valid", "other_subjects"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(inputs, name))
+    with np.load(path) as z:
+        old = {k: z[k] for k in z.files if k not in ("others", "others_valid", "other_subjects")}
+    np.savez(path, **old)
+    back = JobInputs.load(path)
+    assert back.others.shape == (0, n, 6890, 3)
+    assert back.others_valid.shape == (0, n) and back.other_subjects.shape == (0,)
+    np.testing.assert_array_equal(back.vertices, inputs.vertices)
+    with pytest.raises(ValueError, match="others"):
+        JobInputs(**{**vars(inputs), "others": inputs.others[:, :-1]})
 
 
 def test_last_frame_is_a_one_frame_track(sample_root, tmp_path: Path) -> None:

@@ -13,8 +13,12 @@ one half is hidden by the blanket, without any depth test:
 - per annotation: the *blanket coverage* is the fraction of the body's silhouette
   (the projected SMPL mesh, rasterized with OpenCV) that the blanket covers.
 
-The same labels are computed for the other subject of a two-person frame: the
-blanket composited over it (it was no holdout in that video) hides its joints too.
+The same labels are computed for the other subject of a two-person frame. With
+``SceneSettings.other_subjects = "holdout"`` (the default) the other subject is a
+holdout too (no collider): where it stands in front of the blanket the mask is empty,
+so its joints there, and the video subject's joints hidden behind it, are not occluded
+by the blanket, while a blanket in front of it still hides its joints. With ``"none"``
+the blanket is composited over the other subject and hides its joints wherever it is.
 
 The mask may be smaller than the frame (a render at a reduced resolution): pixel
 coordinates are then mapped with the pixel-centre convention of
