@@ -1,4 +1,5 @@
-"""The subject's body (animated collider) and the bed (static collider).
+"""The subject's body (animated collider), the bed (static collider) and the
+sequence's other subjects (animated, held out, no collision).
 
 The body follows the ground truth through a Mesh Cache modifier reading a PC2 file:
 Blender reads one frame of vertex positions from the file at each frame change, the
@@ -10,6 +11,7 @@ frame into the .blend's memory up front and evaluates slower (see bench/).
 
 from __future__ import annotations
 
+import math
 import struct
 from pathlib import Path
 
@@ -20,15 +22,53 @@ from blender_jobs.scene import to_matrix
 
 PC2_MAGIC = b"POINTCACHE2\0"
 PC2_FILE = "body.pc2"
+#: Point caches of the other subjects' held-out bodies (see :func:`add_other_body`).
+OTHER_PC2_FILE = "other_{index}.pc2"
 
 
 def write_pc2(path: Path, frames: np.ndarray) -> None:
-    """PC2 point cache: 32-byte header, then float32 xyz per vertex per frame."""
+    """PC2 point cache: 32-byte header, then float32 xyz per vertex per frame.
+
+    Written beside and renamed into place: Blender's Mesh Cache modifier opens the
+    file at every frame change, so a rewritten timeline (see :func:`retime_body`) is
+    read from the next frame on without touching any Blender data, which would mark
+    the cloth's point cache outdated.
+    """
     frames = np.ascontiguousarray(frames, dtype="<f4")
     n_frames, n_verts, _ = frames.shape
-    with path.open("wb") as fh:
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("wb") as fh:
         fh.write(struct.pack("<12siiffi", PC2_MAGIC, 1, n_verts, 0.0, 1.0, n_frames))
         fh.write(frames.tobytes())
+    tmp.replace(path)
+
+
+def retime_body(
+    work_dir: Path, vertices: np.ndarray, settle_frames: int, pc2_name: str = PC2_FILE
+) -> None:
+    """Start the body's motion after ``settle_frames`` instead of the planned number.
+
+    The settle frames already simulated read the held start pose, which is the same
+    in the old and the new timeline, so the simulation carries on seamlessly.
+    ``pc2_name`` names the body's file: :data:`PC2_FILE` for the subject,
+    :func:`other_pc2_file` for another subject's held-out body.
+    """
+    write_pc2(work_dir / pc2_name, body_timeline(vertices, settle_frames))
+
+
+def other_pc2_file(index: int) -> str:
+    """The point cache of the job's ``index``-th other subject (row of ``inputs.others``)."""
+    return OTHER_PC2_FILE.format(index=index)
+
+
+def other_track(vertices: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Another subject's vertices per output frame, collapsed to one point (no area, so
+    it hides nothing) in frames where its camera pose is invalid: 3DPW's body then does
+    not match the image, and holding it out would cut a hole of the wrong shape."""
+    out = np.array(vertices, dtype=np.float32, copy=True)
+    bad = ~np.asarray(valid, dtype=bool)
+    out[bad] = out[bad].mean(axis=1, keepdims=True)
+    return out
 
 
 def body_timeline(vertices: np.ndarray, settle_frames: int) -> np.ndarray:
@@ -75,8 +115,33 @@ def add_body(
     me.materials.append(_emission_material("BodySilhouette"))
     obj = bpy.data.objects.new("Body", me)
     collection.objects.link(obj)
+    _animate(obj, timeline, work_dir / PC2_FILE, driver)
+    obj.modifiers.new("Collision", "COLLISION")
+    return obj
+
+
+def add_other_body(
+    collection: bpy.types.Collection,
+    timeline: np.ndarray,
+    faces: np.ndarray,
+    work_dir: Path,
+    index: int,
+    driver: str = "mesh_cache",
+) -> bpy.types.Object:
+    """Another subject of the sequence: animated like the subject's body (its own PC2
+    file, :func:`other_pc2_file`), but with no collision modifier, so the cloth never
+    touches it (one body per video, as in the paper). Its collection is held out in
+    the render, so a person in front of the blanket hides it."""
+    me = _mesh(f"Other{index}", timeline[0], faces)
+    obj = bpy.data.objects.new(f"Other{index}", me)
+    collection.objects.link(obj)
+    _animate(obj, timeline, work_dir / other_pc2_file(index), driver)
+    return obj
+
+
+def _animate(obj: bpy.types.Object, timeline: np.ndarray, path: Path, driver: str) -> None:
+    """Make ``obj`` follow ``timeline`` (one row per scene frame from frame 1)."""
     if driver == "mesh_cache":
-        path = work_dir / PC2_FILE
         write_pc2(path, timeline)
         mod = obj.modifiers.new("GroundTruth", "MESH_CACHE")
         mod.cache_format = "PC2"
@@ -93,8 +158,6 @@ def add_body(
         _add_shape_key_animation(obj, timeline)
     else:
         raise ValueError(f"unknown body driver {driver!r}")
-    obj.modifiers.new("Collision", "COLLISION")
-    return obj
 
 
 def _add_shape_key_animation(obj: bpy.types.Object, timeline: np.ndarray) -> None:
@@ -131,7 +194,14 @@ def _fcurves(anim: bpy.types.AnimData) -> list:
 def add_bed(
     collection: bpy.types.Collection, matrix: np.ndarray, size: tuple[float, float, float]
 ) -> bpy.types.Object:
-    """A cuboid bed (right x up x thickness) with a collision modifier."""
+    """A cuboid bed (right x up x thickness) with a collision modifier.
+
+    The faces are cut into cells of at most :data:`BED_CELL_M` (a Simple subdivision
+    before the collision modifier). Blender's cloth collision misses faces metres wide
+    in some orientations: with the bed as six big quads, a blanket dropped 0.8 m onto
+    a bed tilted 17 degrees fell straight through it, the same drop onto the bed
+    axis-aligned, or cut into 9 cm cells, came to rest (bpy 5.0.1, measured).
+    """
     sx, sy, sz = (s / 2.0 for s in size)
     verts = np.array(
         [[x, y, z] for z in (-sz, sz) for y in (-sy, sy) for x in (-sx, sx)], dtype=np.float64
@@ -143,5 +213,18 @@ def add_bed(
     obj = bpy.data.objects.new("Bed", me)
     collection.objects.link(obj)
     obj.matrix_world = to_matrix(matrix)
+    cells = obj.modifiers.new("Cells", "SUBSURF")
+    cells.subdivision_type = "SIMPLE"
+    cells.levels = cells.render_levels = bed_subdivision_levels(max(size))
     obj.modifiers.new("Collision", "COLLISION")
     return obj
+
+
+#: Largest face of the bed's collision mesh (see :func:`add_bed`).
+BED_CELL_M = 0.1
+
+
+def bed_subdivision_levels(extent_m: float) -> int:
+    """Simple-subdivision levels that cut ``extent_m`` into cells of at most
+    :data:`BED_CELL_M` (each level halves a face)."""
+    return max(0, math.ceil(math.log2(max(extent_m, BED_CELL_M) / BED_CELL_M)))

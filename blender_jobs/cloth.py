@@ -24,6 +24,7 @@ class Blanket:
     edges: np.ndarray  # (E, 2) vertex pairs of the cloth grid
     rest_lengths: np.ndarray  # (E,) metres
     n_vertices: int
+    triangles: np.ndarray  # (2Q, 3) the grid's quads split in two (occlusion tests)
 
 
 def blanket_material(color: tuple[float, float, float]) -> bpy.types.Material:
@@ -61,6 +62,8 @@ def add_blanket(
     s = mod.settings
     s.quality = cloth.quality_steps
     s.mass = cloth.mass_kg
+    s.bending_stiffness = cloth.bending_stiffness
+    s.air_damping = cloth.air_damping
     s.effector_weights.gravity = 1.0  # scene gravity, set perpendicular to the bed
     c = mod.collision_settings
     c.use_collision = True
@@ -71,7 +74,7 @@ def add_blanket(
     cache.frame_start = 1
     cache.frame_end = max(1, n_frames)
 
-    set_collider_friction(cloth.body_friction)
+    set_collider_settings(cloth.body_friction, cloth.collider_thickness_m)
 
     sub = obj.modifiers.new("RenderSubdivision", "SUBSURF")
     sub.levels = 0
@@ -80,18 +83,25 @@ def add_blanket(
 
     edges = geometry.quad_edges(quads)
     rest = np.linalg.norm(verts[edges[:, 0]] - verts[edges[:, 1]], axis=1)
-    return Blanket(obj=obj, edges=edges, rest_lengths=rest, n_vertices=len(verts))
+    return Blanket(
+        obj=obj,
+        edges=edges,
+        rest_lengths=rest,
+        n_vertices=len(verts),
+        triangles=geometry.quad_triangles(quads),
+    )
 
 
-def set_collider_friction(friction: float) -> None:
-    """The cloth friction of every collider (body, bed) already in the scene.
+def set_collider_settings(friction: float, thickness_m: float) -> None:
+    """The cloth friction and outer thickness of every collider (body, bed) in the scene.
 
-    Blender keeps the friction the cloth feels on the collider's collision settings,
-    not on the cloth, so it is set here, where the cloth settings are applied.
+    Blender keeps what the cloth feels on the collider's collision settings, not on
+    the cloth, so they are set here, where the cloth settings are applied.
     """
     for obj in bpy.data.objects:
         if any(m.type == "COLLISION" for m in obj.modifiers):
             obj.collision.cloth_friction = friction
+            obj.collision.thickness_outer = thickness_m
 
 
 def cloth_world_vertices(blanket: Blanket) -> np.ndarray:

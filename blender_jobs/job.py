@@ -2,8 +2,10 @@
 render one output frame at a time until a stop reason is reached.
 
 Scene frames: 1 is the blanket's start state, frames 2 .. S + 1 settle it on the body
-held in its start pose (S = ``settle_frames`` simulation steps), and scene frame
-``S + 1 + k`` is output frame ``k`` (source frame ``inputs.frames[k]``).
+held in its start pose, and scene frame ``S + 1 + k`` is output frame ``k`` (source
+frame ``inputs.frames[k]``). S is at least ``settle_frames`` (the paper's 24) and grows
+until the blanket is at rest, at most to ``settle_max_frames``: the body's point cache
+holds the start pose that long and is rewritten once S is known.
 """
 
 from __future__ import annotations
@@ -118,13 +120,15 @@ def run_job(
     """Simulate and render one video into ``spec.output_dir``; returns its result.
 
     ``stop("signal")`` is polled between frames; when it names a signal the job raises
-    :class:`Terminated` at that safe point. The body's point cache (derived data, tens
-    of MB for a long track) is removed afterwards.
+    :class:`Terminated` at that safe point. The bodies' point caches (derived data, tens
+    of MB each for a long track) are removed afterwards.
     """
     try:
         return _run_job(spec, inputs, inputs_source=inputs_source, emit=emit, stop=stop)
     finally:
         (spec.output_dir / body_mod.PC2_FILE).unlink(missing_ok=True)
+        for i in range(len(inputs.others)):
+            (spec.output_dir / body_mod.other_pc2_file(i)).unlink(missing_ok=True)
 
 
 def _run_job(
@@ -172,11 +176,20 @@ def _run_job(
             blanket_color=color,
             versions=versions(device),
             min_body_distance_m=distances,
+            coverage=coverages,
+            settle_frames=settle_used,
+            settle_residual_m_s=residual,
         )
 
     timings = {k: 0.0 for k in StageTimings.model_fields}
     distances: list[float] = []
+    coverages: list[float] = []
+    settle_used = 0
+    residual: float | None = None
     device = "unset"
+    # The body holds its start pose for up to settle_cap frames (retimed once at rest).
+    can_retime = st.body_driver == "mesh_cache"
+    settle_cap = max(cs.settle_frames, cs.settle_max_frames) if can_retime else cs.settle_frames
 
     # --- the scene (paper: Data loading, Positioning) --------------------------------
     t0 = time.perf_counter()
@@ -195,20 +208,46 @@ def _run_job(
         inputs.K, inputs.width, inputs.height, spec.profile.resolution_scale
     )
     camera = scene_mod.add_camera(scene, cam_params)
-    n_scene_frames = cs.settle_frames + n_out
+    n_scene_frames = settle_cap + n_out
     scene_mod.set_timeline(scene, n_scene_frames)
 
     first_body = inputs.vertices[0].astype(np.float64)
-    axes = geometry.farthest_vertex_axes(first_body, inputs.cam_R[0], inputs.cam_t[0])
+    axes = geometry.bed_axes(
+        first_body,
+        inputs.cam_R[0],
+        inputs.cam_t[0],
+        reading=st.bed_axes,
+        joints=inputs.joints[0],
+        track=inputs.vertices[:n_out] if st.bed_clearance == "track" else None,
+    )
     g = geometry.gravity(axes, cs.gravity_m_s2)
     scene.use_gravity = True
     scene.gravity = tuple(float(x) for x in g)
     scene_mod.add_world(scene)
     scene_mod.add_sun(scene, geometry.sun_direction(axes, st.sun_elevation_deg), st.sun_strength)
 
-    timeline = body_mod.body_timeline(inputs.vertices[:n_out], cs.settle_frames)
+    timeline = body_mod.body_timeline(inputs.vertices[:n_out], settle_cap)
     body_mod.add_body(cols[scene_mod.BODY], timeline, inputs.faces, out, driver=st.body_driver)
-    bed_M = geometry.bed_matrix(axes, st.bed_distance_m, st.bed_size_m[2])
+    # The other subjects: held out (a nearer person hides the blanket), never colliders.
+    others = [
+        body_mod.other_track(inputs.others[i, :n_out], inputs.others_valid[i, :n_out])
+        for i in range(len(inputs.others) if st.other_subjects == "holdout" else 0)
+    ]
+    for i, track in enumerate(others):
+        body_mod.add_other_body(
+            cols[scene_mod.OTHERS],
+            body_mod.body_timeline(track, settle_cap),
+            inputs.faces,
+            out,
+            i,
+            driver=st.body_driver,
+        )
+    bed_M = geometry.bed_matrix(
+        axes,
+        st.bed_distance_m,
+        st.bed_size_m[2],
+        first_body if st.bed_centre == "body" else None,
+    )
     body_mod.add_bed(cols[scene_mod.BED], bed_M, st.bed_size_m)
     blanket_M = geometry.blanket_matrix(first_body, axes, st.blanket)
     blanket = cloth_mod.add_blanket(
@@ -216,9 +255,9 @@ def _run_job(
     )
     timings["scene_s"] = time.perf_counter() - t0
 
-    def check(body_vertices: np.ndarray) -> geometry.ClothCheck:
+    def check(body_vertices: np.ndarray, cloth: np.ndarray) -> geometry.ClothCheck:
         return geometry.check_cloth(
-            cloth_mod.cloth_world_vertices(blanket),
+            cloth,
             body_vertices,
             blanket.edges,
             blanket.rest_lengths,
@@ -228,27 +267,61 @@ def _run_job(
             max_stretched_fraction=st.blowup_stretched_fraction,
         )
 
-    # --- settle (paper: 24 frames before the video starts) ---------------------------
+    # --- settle (paper: 24 frames before the video starts; then until at rest) -------
     t0 = time.perf_counter()
     scene.frame_set(1)
-    for i in range(1, cs.settle_frames + 1):
+    previous = cloth_mod.cloth_world_vertices(blanket)
+    for i in range(1, settle_cap + 1):
         check_stop(f"while settling (step {i})")
         scene.frame_set(1 + i)
-        verdict = check(first_body)
+        settle_used = i
+        current = cloth_mod.cloth_world_vertices(blanket)
+        verdict = check(first_body, current)
         if verdict.verdict == "unstable":
             timings["settle_s"] = time.perf_counter() - t0
             return result(
                 StopReason.SIMULATION_UNSTABLE,
                 frames[0],
                 [],
-                f"while settling (step {i} of {cs.settle_frames}): {verdict.message}",
+                f"while settling (step {i}, at least {cs.settle_frames}): {verdict.message}",
                 FailureClass.SIMULATION,
             )
-        emit({"stage": "settle", "done": i, "total": cs.settle_frames})
+        residual = geometry.max_vertex_speed(previous, current, scene.render.fps)
+        previous = current
+        emit(
+            {
+                "stage": "settle",
+                "done": i,
+                "total": cs.settle_frames if i <= cs.settle_frames else i,
+                "speed_m_s": round(residual, 4),
+            }
+        )
+        if i >= cs.settle_frames and residual < cs.rest_speed_m_s:
+            break
+    if settle_used < settle_cap:
+        body_mod.retime_body(out, inputs.vertices[:n_out], settle_used)
+        for i, track in enumerate(others):
+            body_mod.retime_body(out, track, settle_used, pc2_name=body_mod.other_pc2_file(i))
     timings["settle_s"] = time.perf_counter() - t0
 
     # --- the video ---------------------------------------------------------------
     written: list[int] = []
+    low_run: list[int] = []  # source frames of the current stretch of low coverage
+
+    def low_coverage(n_written_low: int) -> JobResult:
+        """Stop with the stretch of too little coverage left out of the video."""
+        keep = len(written) - n_written_low
+        for dropped in written[keep:]:
+            drop_renders(spec, dropped)
+        del written[keep:], distances[keep:], coverages[keep:]
+        return result(
+            StopReason.LOW_COVERAGE,
+            low_run[0],
+            written,
+            f"at frame {low_run[0]}: the blanket hid less than {st.min_coverage:.0%} of the"
+            f" torso and leg joints for {len(low_run)} frames in a row",
+        )
+
     for k, src in enumerate(frames):
         check_stop(f"before frame {src}")
         if not bool(inputs.valid[k]):
@@ -259,8 +332,9 @@ def _run_job(
                 f"campose_valid is false for subject {spec.subject} at frame {src}",
             )
         t0 = time.perf_counter()
-        scene.frame_set(cs.settle_frames + 1 + k)
-        verdict = check(inputs.vertices[k])
+        scene.frame_set(settle_used + 1 + k)
+        cloth = cloth_mod.cloth_world_vertices(blanket)
+        verdict = check(inputs.vertices[k], cloth)
         timings["simulate_s"] += time.perf_counter() - t0
         if verdict.verdict == "unstable":
             return result(
@@ -274,7 +348,13 @@ def _run_job(
             return result(
                 StopReason.BLANKET_FELL_OFF, src, written, f"at frame {src}: {verdict.message}"
             )
+        eye = geometry.camera_center(inputs.cam_R[k], inputs.cam_t[k])
+        cov = geometry.joint_coverage(inputs.joints[k], cloth, blanket.triangles, eye)
+        low_run = [*low_run, src] if cov < st.min_coverage else []
+        if len(low_run) >= st.coverage_frames:
+            return low_coverage(len(low_run) - 1)
         distances.append(verdict.min_distance_m)
+        coverages.append(round(cov, 4))
 
         t0 = time.perf_counter()
         scene_mod.set_camera_pose(camera, inputs.cam_R[k], inputs.cam_t[k])
@@ -289,11 +369,14 @@ def _run_job(
                 "done": len(written),
                 "total": n_out,
                 "min_distance_m": round(verdict.min_distance_m, 5),
+                "coverage": round(cov, 3),
                 "simulate_s": round(timings["simulate_s"] / len(written), 3),
                 "render_s": round(timings["render_s"] / len(written), 3),
             }
         )
 
+    if low_run:  # the video ends on too little coverage: those frames are no examples
+        return low_coverage(len(low_run))
     if n_out < inputs.n_frames:
         return result(
             StopReason.FRAME_LIMIT,
@@ -302,6 +385,12 @@ def _run_job(
             f"frame limit of {spec.frame_limit} output frames reached",
         )
     return result(StopReason.END_OF_SEQUENCE, None, written, "reached the end of the sequence")
+
+
+def drop_renders(spec: JobSpec, src: int) -> None:
+    """Remove the renders of a frame that will not be part of the video."""
+    for pattern in (RENDER_PATTERN, SILHOUETTE_PATTERN, NO_HOLDOUT_PATTERN):
+        (spec.output_dir / pattern.format(frame=src)).unlink(missing_ok=True)
 
 
 def render_frame(

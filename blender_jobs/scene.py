@@ -5,7 +5,8 @@ toggling object flags: changing ``is_holdout`` or ``hide_render`` on the body (a
 collider) marks the cloth's point cache outdated and drops simulated frames
 (measured with bpy 5.0.1), while each view layer's own collection flags leave the
 simulation alone. The main layer holds the body and bed collections as holdouts,
-which is exactly what ``object.is_holdout`` does for the render.
+which is exactly what ``object.is_holdout`` does for the render, and so the collection
+of the sequence's other subjects (no colliders): a nearer person hides the blanket.
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ from mathutils import Matrix
 from farm import geometry
 
 BODY, BED, BLANKET = "Body", "Bed", "Blanket"
+#: The sequence's other subjects: held out wherever the blanket is rendered, never colliders.
+OTHERS = "Others"
 #: View layers: the blanket with holdouts, the body's silhouette, the blanket alone.
 MAIN_LAYER, SILHOUETTE_LAYER, NO_HOLDOUT_LAYER = "blanket", "silhouette", "noholdout"
 #: Blender's default world colour (a factory-empty scene has no world at all).
@@ -36,7 +39,7 @@ def to_matrix(M: np.ndarray) -> Matrix:
 def make_collections(scene: bpy.types.Scene) -> dict[str, bpy.types.Collection]:
     """One collection per role, so view layers can hold them out or exclude them."""
     out = {}
-    for name in (BODY, BED, BLANKET):
+    for name in (BODY, BED, BLANKET, OTHERS):
         col = bpy.data.collections.new(name)
         scene.collection.children.link(col)
         out[name] = col
@@ -51,21 +54,27 @@ def setup_view_layers(
     silhouette_samples: int,
     no_holdout_samples: int,
 ) -> None:
-    """Main layer with body and bed held out; optional diagnostic layers."""
+    """Main layer with body, bed and other subjects held out; optional diagnostic layers:
+    the subject's own silhouette, and the blanket without the subject's holdout (the
+    other subjects still hold it out, so it differs from the main layer exactly where
+    the subject hides the blanket)."""
     main = scene.view_layers[0]
     main.name = MAIN_LAYER
     main.layer_collection.children[BODY].holdout = True
     main.layer_collection.children[BED].holdout = True
+    main.layer_collection.children[OTHERS].holdout = True
     if silhouette:
         layer = scene.view_layers.new(SILHOUETTE_LAYER)
         layer.layer_collection.children[BLANKET].exclude = True
         layer.layer_collection.children[BED].exclude = True
+        layer.layer_collection.children[OTHERS].exclude = True
         layer.samples = silhouette_samples
         layer.cycles.use_denoising = False
     if no_holdout:
         layer = scene.view_layers.new(NO_HOLDOUT_LAYER)
         layer.layer_collection.children[BODY].exclude = True
         layer.layer_collection.children[BED].holdout = True
+        layer.layer_collection.children[OTHERS].holdout = True
         layer.samples = no_holdout_samples
         layer.cycles.use_denoising = False
     # The simulation runs in the window's view layer: the main one, with every collider.

@@ -28,6 +28,21 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+#: Collider friction and bending stiffness of the blanket (measured: see their docs).
+FRICTION_DEFAULT = 80.0
+FRICTION_DOC = (
+    "Friction of the cloth on the colliders (Blender collision ``cloth_friction``, 0..80;"
+    " the paper does not say, Blender's default is 5). A person standing in 3DPW lies on"
+    " the bed as on their side or back, and the legs are a lower ridge than the hips and"
+    " chest: with 5 the blanket slides down that slope to the feet while it settles (the"
+    " sample, bed along the body, 75 x 75: off both walkers after 15 and 23 frames, down"
+    " a calm sideways subject's legs after 10), with 80, fabric on fabric, both walkers"
+    " kept it for all 36 frames asked (measured; see bench/bench_fidelity.py)."
+)
+BENDING_DEFAULT = 0.5
+BENDING_DOC = "Bending stiffness of the cloth (Blender's default 0.5; the paper says nothing)."
+
+
 class ClothSettings(_Model):
     """Cloth simulation of the blanket (paper, section Cloth simulation)."""
 
@@ -39,20 +54,52 @@ class ClothSettings(_Model):
     collision_steps: int = Field(10, ge=1, description="Collision steps per frame.")
     collision_distance_m: float = Field(0.0005, gt=0, description="Collision distance (0.5 mm).")
     self_collision: bool = Field(False, description="Cloth self collision (off in the paper).")
-    settle_frames: int = Field(24, ge=0, description="Frames simulated before the first output.")
+    settle_frames: int = Field(
+        24, ge=0, description="Frames simulated before the first output (paper: 24)."
+    )
+    settle_max_frames: int = Field(
+        72,
+        ge=0,
+        description=(
+            "Beyond the paper: settling goes on past ``settle_frames`` until the blanket is"
+            " at rest (its fastest vertex slower than ``rest_speed_m_s``), at most this many"
+            " frames in all. The frames used and the residual speed are in ``meta.json``."
+        ),
+    )
+    rest_speed_m_s: float = Field(
+        0.1,
+        gt=0,
+        description=(
+            "The blanket is at rest when no cloth vertex moves faster than this (0.1 m/s"
+            " is 3.3 mm per frame at 30 fps). After the paper's 24 frames the fastest"
+            " vertex of a 75 x 75 blanket dropped onto the sample's bodies still moved 0.8-2"
+            " m/s, 0.1-0.8 m/s after 72 (its free edges; measured)."
+        ),
+    )
     mass_kg: float = Field(0.3, gt=0, description="Vertex mass of the cloth (Blender default).")
     gravity_m_s2: float = Field(9.81, ge=0, description="Gravity, perpendicular to the bed.")
     body_friction: float = Field(
-        80.0,
+        FRICTION_DEFAULT,
         ge=0,
         le=80,
+        description=FRICTION_DOC,
+    )
+    bending_stiffness: float = Field(
+        BENDING_DEFAULT,
+        ge=0,
+        description=BENDING_DOC,
+    )
+    air_damping: float = Field(
+        1.0,
+        ge=0,
+        description="Air viscosity slowing the cloth's motion (Blender's default 1).",
+    )
+    collider_thickness_m: float = Field(
+        0.02,
+        ge=0,
         description=(
-            "Friction of the cloth on the colliders (Blender collision ``cloth_friction``,"
-            " 0..80; the paper leaves it at Blender's 5). The positioning step tilts the"
-            " standing body against the bed (the bed faces the camera's ray to the farthest"
-            " vertex, usually a foot), so the blanket rests on a slope; with friction 5 a"
-            " 75 x 75 blanket slid off the sample's body during settling, with 80 it stayed"
-            " draped over the torso for 12+ output frames (measured)."
+            "Outer collision thickness of body and bed (Blender's default 2 cm): the"
+            " blanket rests this far plus ``collision_distance_m`` above them."
         ),
     )
 
@@ -60,24 +107,26 @@ class ClothSettings(_Model):
 class BlanketPlacement(_Model):
     """Blanket size and where it starts, in the bed's axes.
 
-    ``up`` is the camera's up direction projected onto the bed, ``right`` the third
-    axis. ``center_up`` is the blanket centre's offset from the body's centre along
-    ``up``, as a fraction of the body's extent along ``up`` (negative: towards the
-    feet).
+    ``up`` is the bed's up axis (the body's long axis, or the camera's up: see
+    ``SceneSettings.bed_axes``), ``right`` the third axis. ``center_up`` is the blanket
+    centre's offset from the body's centre along ``up``, as a fraction of the body's
+    extent along ``up`` (negative: towards the feet). The defaults are the ``paper``
+    preset: a blanket over the legs and feet, as the paper's output was.
     """
 
-    width_m: float = Field(1.4, gt=0, description="Extent along the bed's right axis.")
-    length_m: float = Field(1.1, gt=0, description="Extent along the bed's up axis.")
+    width_m: float = Field(1.5, gt=0, description="Extent along the bed's right axis.")
+    length_m: float = Field(1.2, gt=0, description="Extent along the bed's up axis.")
     center_up: float = Field(
-        0.2,
+        -0.3,
         ge=-1.5,
         le=1.5,
         description=(
-            "Centre offset along ``up`` as a fraction of the body's extent. The paper's"
-            " blankets covered legs and feet, but centred there (-0.3) the blanket lands on"
-            " the thin, steeply tilted legs and slides off or falls between them (sample,"
-            " measured); centred on the torso (0.2) it rests on the broad chest and hangs"
-            " over the hips."
+            "Centre offset along ``up`` as a fraction of the body's extent. At -0.3 a 1.2 m"
+            " blanket reaches from the hips to past the feet of a standing body, the"
+            ' paper\'s "mostly only occluding the legs and feet, and not the upper body".'
+            " (Before the bed was laid along the body and the friction raised, a blanket"
+            " centred there slid off the legs, so the default had been the torso, 0.2,"
+            " which covered the head in 80-100% of frames.)"
         ),
     )
     center_right: float = Field(0.0, ge=-1.5, le=1.5)
@@ -92,13 +141,44 @@ class BlanketPlacement(_Model):
 
 BLANKET_PRESETS: dict[str, BlanketPlacement] = {
     "paper": BlanketPlacement(),
-    "full_body": BlanketPlacement(width_m=1.6, length_m=2.3, center_up=0.05),
+    # A single bed blanket (1.5 x 2.0 m) from the shoulders to past the feet: the
+    # full-body occlusions the paper's discussion asks for, the head left free.
+    "full_body": BlanketPlacement(width_m=1.5, length_m=2.0, center_up=-0.25),
 }
 
 
 class SceneSettings(_Model):
     """The scene around one subject (paper, section Positioning)."""
 
+    bed_axes: Literal["camera_ray", "camera_axes", "body_axis"] = Field(
+        "body_axis",
+        description=(
+            "How the paper's axes at the farthest vertex are read (farm.geometry.bed_axes):"
+            " ``camera_ray`` (away = the ray from the camera through that vertex),"
+            " ``camera_axes`` (the camera's forward and up axes: the bed parallel to the"
+            " image plane) or ``body_axis`` (up = the body's long axis, away = the camera's"
+            " forward made orthogonal to it: the bed parallel to the body, so gravity has no"
+            " component along the body when the camera looks down at it)."
+        ),
+    )
+    bed_clearance: Literal["first_frame", "track"] = Field(
+        "track",
+        description=(
+            "``first_frame``: the bed is ``bed_distance_m`` behind the first frame's"
+            " farthest vertex (paper). ``track``: behind the deepest point any output frame's"
+            " body reaches along the bed's normal, so a limb swinging back later never cuts"
+            " into the bed and pinches the blanket against it."
+        ),
+    )
+    bed_centre: Literal["farthest_vertex", "body"] = Field(
+        "body",
+        description=(
+            "Where the bed is centred in its plane: on the farthest vertex (the paper's"
+            " origin) or on the middle of the body's extent. Centred on a vertex near the"
+            " head or the heels, a 3 m bed ends a few centimetres past the other end of the"
+            " body, and a blanket hanging over that edge never comes to rest."
+        ),
+    )
     bed_distance_m: float = Field(
         0.05, ge=0, description="Gap between the body's farthest vertex and the bed."
     )
@@ -114,6 +194,22 @@ class SceneSettings(_Model):
             "The video stops when the blanket's vertex nearest the body is farther than"
             " this from the body."
         ),
+    )
+    min_coverage: float = Field(
+        0.15,
+        ge=0,
+        le=1,
+        description=(
+            "Beyond the paper: the video also stops when the blanket hides less than this"
+            " share of the subject's torso and leg joints (farm.geometry.TORSO_LEG_JOINTS,"
+            " seen from the camera) for ``coverage_frames`` frames in a row (a blanket slid"
+            " down to the feet passes the fall-off check but occludes nothing). Those frames"
+            " are left out of the video, so every output frame is an occlusion example;"
+            " 0 turns the check off."
+        ),
+    )
+    coverage_frames: int = Field(
+        5, ge=1, description="Consecutive frames of too little coverage that stop the video."
     )
     blowup_max_distance_m: float = Field(
         5.0, gt=0, description="A cloth vertex farther than this from the body is a blow-up."
@@ -136,6 +232,17 @@ class SceneSettings(_Model):
         description=(
             "How the body follows the ground truth in Blender: a PC2 file read by a Mesh"
             " Cache modifier (default), or one shape key per frame (bench comparison)."
+        ),
+    )
+    other_subjects: Literal["holdout", "none"] = Field(
+        "holdout",
+        description=(
+            "The sequence's other subjects (3DPW's two-person sequences): 'holdout' loads"
+            " their ground-truth bodies as holdouts without collision, so the cloth never"
+            " touches them (one body per video, as in the paper) but a person in front of"
+            " the blanket hides it, as in the real scene; frames where a subject's camera"
+            " pose is invalid hold nothing out for it. 'none' leaves them out, so a blanket"
+            " on the far subject is composited over the nearer person."
         ),
     )
     sun_strength: float = Field(3.0, ge=0)
@@ -263,6 +370,7 @@ def derive_seed(run: str, split: str, sequence: str, subject: int, start_frame: 
 class StopReason(StrEnum):
     END_OF_SEQUENCE = "end_of_sequence"
     BLANKET_FELL_OFF = "blanket_fell_off"
+    LOW_COVERAGE = "low_coverage"  # the blanket hides too little of the body
     SIMULATION_UNSTABLE = "simulation_unstable"
     INVALID_CAMERA_POSE = "invalid_camera_pose"
     FRAME_LIMIT = "frame_limit"
@@ -326,6 +434,14 @@ class JobResult(_Model):
     versions: dict[str, str] = Field(default_factory=dict)
     min_body_distance_m: list[float] = Field(
         default_factory=list, description="Per output frame: blanket-to-body distance check."
+    )
+    coverage: list[float] = Field(
+        default_factory=list,
+        description="Per output frame: share of the torso and leg joints the blanket hides.",
+    )
+    settle_frames: int = Field(0, ge=0, description="Frames simulated before the first output.")
+    settle_residual_m_s: float | None = Field(
+        None, description="Fastest cloth vertex at the end of settling (m/s)."
     )
 
     @property

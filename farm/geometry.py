@@ -151,15 +151,18 @@ def project(
 class BedAxes:
     """The paper's axes at the vertex farthest from the camera.
 
-    ``away`` points from the camera through that vertex, ``up`` is the camera's up
-    direction made orthogonal to ``away``, ``right = away x up`` (so right, up,
-    -away is right-handed and -away, the bed's top side, faces the camera).
+    ``away`` points from the camera's side into the bed (gravity's direction), ``up``
+    is the body's or the camera's up direction made orthogonal to ``away``, ``right =
+    away x up`` (so right, up, -away is right-handed and -away, the bed's top side,
+    faces the camera). ``depth_m`` is how far behind ``origin`` (along ``away``) the
+    body reaches over the frames it was fitted to: the bed goes behind that.
     """
 
     origin: np.ndarray  # (3,) the farthest vertex
     away: np.ndarray
     up: np.ndarray
     right: np.ndarray
+    depth_m: float = 0.0
 
     @property
     def rotation(self) -> np.ndarray:
@@ -172,21 +175,94 @@ class BedAxes:
         return np.column_stack([d @ self.right, d @ self.up, d @ self.away])
 
 
-def farthest_vertex_axes(vertices: np.ndarray, R: np.ndarray, t: np.ndarray) -> BedAxes:
-    """Axes of the paper's positioning step, from the body and the first camera."""
+#: How the paper's "one axis pointing directly away from the camera and another
+#: straight up from the camera's perspective" is read (``SceneSettings.bed_axes``).
+BedReading = Literal["camera_ray", "camera_axes", "body_axis"]
+
+#: SMPL joints that give a body's long axis: the two ankles and the head.
+_ANKLES, _HEAD = (7, 8), 15
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    if n < 1e-9:
+        raise ValueError("a direction of zero length")
+    return v / n
+
+
+def body_long_axis(joints: np.ndarray) -> np.ndarray:
+    """Unit vector from the midpoint of the ankles to the head (SMPL joints)."""
+    j = np.asarray(joints, dtype=np.float64)
+    return _unit(j[_HEAD] - j[list(_ANKLES)].mean(axis=0))
+
+
+def bed_axes(
+    vertices: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    *,
+    reading: BedReading = "camera_ray",
+    joints: np.ndarray | None = None,
+    track: np.ndarray | None = None,
+) -> BedAxes:
+    """Axes of the paper's positioning step, from the first frame's body and camera.
+
+    - ``camera_ray``: ``away`` is the ray from the camera centre through the vertex
+      farthest from it, ``up`` the camera's up made orthogonal to it (a literal reading;
+      a standing body is tilted 18-25 degrees against such a bed).
+    - ``camera_axes``: ``away`` is the camera's forward axis, ``up`` its up axis: the bed
+      is parallel to the image plane, as a bed filmed from straight above.
+    - ``body_axis``: ``up`` is the body's long axis (ankles to head, needs ``joints``),
+      ``away`` the camera's forward axis made orthogonal to it: the bed is parallel to
+      the body, so gravity has no component along the body when the camera looks down
+      or up at it (a departure from the paper, which never had to say).
+
+    Except for ``camera_ray`` (the distance from the camera), "farthest" is the depth
+    along ``away``, so no vertex lies behind the origin. ``track`` (F, V, 3): the bodies
+    of every output frame; ``depth_m`` is then how far behind the origin any of them
+    reaches, so a bed placed behind it is never cut by a limb later in the video.
+    """
     v = np.asarray(vertices, dtype=np.float64)
+    R = np.asarray(R, dtype=np.float64)
     c = camera_center(R, t)
-    far = v[int(np.argmax(np.linalg.norm(v - c, axis=1)))]
-    away = far - c
-    away /= np.linalg.norm(away)
-    cam_up = -np.asarray(R, dtype=np.float64)[1]  # OpenCV y is down
-    up = cam_up - (cam_up @ away) * away
-    norm = np.linalg.norm(up)
-    if norm < 1e-6:
+    cam_up = -R[1]  # OpenCV y is down
+    forward = R[2]
+    if reading == "camera_ray":
+        far = v[int(np.argmax(np.linalg.norm(v - c, axis=1)))]
+        away = _unit(far - c)
+        up_ref = cam_up
+    elif reading == "camera_axes":
+        away = _unit(forward)
+        up_ref = cam_up
+    elif reading == "body_axis":
+        if joints is None:
+            raise ValueError("the body_axis reading needs the body's joints")
+        up_ref = body_long_axis(joints)
+        if up_ref @ cam_up < 0:  # a body upside down in the image keeps the camera's up
+            up_ref = -up_ref
+        away = forward - (forward @ up_ref) * up_ref
+        if np.linalg.norm(away) < 1e-6:
+            raise ValueError("the camera looks straight along the body's long axis")
+        away = _unit(away)
+    else:
+        raise ValueError(f"unknown bed axes reading {reading!r}")
+    up = up_ref - (up_ref @ away) * away
+    if np.linalg.norm(up) < 1e-6:
         raise ValueError("the camera looks straight along its own up axis")
-    up /= norm
+    up = _unit(up)
+    if reading != "camera_ray":
+        far = v[int(np.argmax(v @ away))]
     right = np.cross(away, up)
-    return BedAxes(origin=far, away=away, up=up, right=right)
+    depth = 0.0
+    if track is not None:
+        tr = np.asarray(track, dtype=np.float64).reshape(-1, 3)
+        depth = max(0.0, float((tr @ away).max() - far @ away))
+    return BedAxes(origin=far, away=away, up=up, right=right, depth_m=depth)
+
+
+def farthest_vertex_axes(vertices: np.ndarray, R: np.ndarray, t: np.ndarray) -> BedAxes:
+    """The literal reading (``camera_ray``) of the paper's axes, first frame only."""
+    return bed_axes(vertices, R, t, reading="camera_ray")
 
 
 def _matrix(rotation: np.ndarray, location: np.ndarray) -> np.ndarray:
@@ -196,10 +272,23 @@ def _matrix(rotation: np.ndarray, location: np.ndarray) -> np.ndarray:
     return M
 
 
-def bed_matrix(axes: BedAxes, distance_m: float, thickness_m: float) -> np.ndarray:
+def bed_matrix(
+    axes: BedAxes, distance_m: float, thickness_m: float, vertices: np.ndarray | None = None
+) -> np.ndarray:
     """World matrix of a unit-centred cuboid bed whose front face is ``distance_m``
-    behind the farthest vertex (scale the object by the bed size separately)."""
-    centre = axes.origin + axes.away * (distance_m + thickness_m / 2.0)
+    behind the farthest vertex, or behind the deepest point the body reaches over its
+    track (``axes.depth_m``), whichever is farther; scale by the bed size separately.
+
+    In its plane the bed is centred on the farthest vertex, or on the middle of the
+    body's extent when ``vertices`` are given: centred on a vertex near the head or
+    the heels, a 3 m bed ends a few centimetres past the feet or the head, and a
+    blanket hanging over that edge falls past the bed and never comes to rest.
+    """
+    centre = axes.origin + axes.away * (axes.depth_m + distance_m + thickness_m / 2.0)
+    if vertices is not None:
+        c = axes.coords(vertices)
+        mid = (c.min(axis=0) + c.max(axis=0)) / 2.0
+        centre = centre + mid[0] * axes.right + mid[1] * axes.up
     return _matrix(axes.rotation, centre)
 
 
@@ -369,3 +458,63 @@ def bbox_of_points(
     if u1 <= u0 or v1 <= v0:
         return None
     return float(u0), float(u1), float(1.0 - v1), float(1.0 - v0)
+
+
+#: SMPL joints of the torso and legs: pelvis, hips, spine, knees, ankles, feet. The
+#: coverage stop counts how many of them the blanket hides (the head and arms are not
+#: what a bed blanket is meant to cover).
+TORSO_LEG_JOINTS: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11)
+
+
+def quad_triangles(quads: np.ndarray) -> np.ndarray:
+    """(2Q, 3) triangles of a quad mesh (each quad split along its 0-2 diagonal)."""
+    q = np.asarray(quads)
+    return np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+
+
+def hidden_behind(
+    points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, eye: np.ndarray
+) -> np.ndarray:
+    """(N,) bool: does a triangle of the mesh lie on the segment from ``eye`` to each
+    point, i.e. hide the point from a camera at ``eye``? (Moeller-Trumbore, vectorised.)
+
+    A joint is inside the body, so a blanket lying on the body's camera side crosses
+    the segment and one hanging behind the body does not: this is the blanket's
+    occlusion of the joint as the camera sees it, without a render.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    v = np.asarray(vertices, dtype=np.float64)
+    tri = np.asarray(triangles)
+    o = np.asarray(eye, dtype=np.float64)
+    a, b, c = v[tri[:, 0]], v[tri[:, 1]], v[tri[:, 2]]
+    e1, e2 = b - a, c - a  # (T, 3)
+    d = p - o  # (N, 3): t in (0, 1) lies between the eye and the point
+    s = o - a  # (T, 3)
+    h = np.cross(d[:, None, :], e2[None, :, :])  # (N, T, 3)
+    det = np.einsum("ntk,tk->nt", h, e1)
+    ok = np.abs(det) > 1e-12
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    u = np.einsum("ntk,tk->nt", h, s) * inv
+    q = np.cross(s, e1)  # (T, 3)
+    w = np.einsum("nk,tk->nt", d, q) * inv
+    tt = np.einsum("tk,tk->t", e2, q)[None, :] * inv
+    hit = ok & (u >= 0) & (w >= 0) & (u + w <= 1) & (tt > 0) & (tt < 1)
+    return hit.any(axis=1)
+
+
+def joint_coverage(
+    joints: np.ndarray,
+    cloth_vertices: np.ndarray,
+    triangles: np.ndarray,
+    eye: np.ndarray,
+    which: tuple[int, ...] = TORSO_LEG_JOINTS,
+) -> float:
+    """Share of the ``which`` joints that the blanket hides from the camera at ``eye``."""
+    pts = np.asarray(joints, dtype=np.float64)[list(which)]
+    return float(hidden_behind(pts, cloth_vertices, triangles, eye).mean())
+
+
+def max_vertex_speed(previous: np.ndarray, current: np.ndarray, fps: float) -> float:
+    """Largest vertex speed (m/s) between two consecutive frames of the cloth."""
+    step = np.linalg.norm(np.asarray(current) - np.asarray(previous), axis=1)
+    return float(step.max() * fps)

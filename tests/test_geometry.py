@@ -228,3 +228,93 @@ def test_bbox_of_points() -> None:
     # Blender's border y runs from the bottom
     assert y1 == pytest.approx(1 - 5.5 / 50) and y0 == pytest.approx(1 - 20.5 / 50)
     assert g.bbox_of_points(np.array([[-50.0, -50.0], [-40.0, -45.0]]), 100, 50, 0.0) is None
+
+
+def _standing_joints() -> np.ndarray:
+    """24 SMPL-like joints of a body standing along +y (ankles low, head high)."""
+    j = np.zeros((24, 3))
+    j[:, 1] = np.linspace(-0.9, 0.7, 24)
+    j[7], j[8] = [-0.1, -0.85, 0.0], [0.1, -0.85, 0.0]  # ankles
+    j[15] = [0.0, 0.75, 0.0]  # head
+    return j
+
+
+@pytest.mark.parametrize("reading", ["camera_ray", "camera_axes", "body_axis"])
+def test_bed_axes_readings_are_orthonormal_and_behind_the_body(reading: str) -> None:
+    rng = np.random.default_rng(11)
+    body = _body(rng)
+    # A camera 3 m in front, 1 m above the pelvis, looking down at it (pitch ~18 deg).
+    R = Rotation.from_euler("x", -np.arctan2(1.0, 3.0)).as_matrix()
+    c = np.array([0.0, 1.0, 3.0])
+    R = R @ np.diag([1.0, -1.0, -1.0])  # OpenCV axes: z forward towards -world z
+    t = -R @ c
+    axes = g.bed_axes(body, R, t, reading=reading, joints=_standing_joints())  # type: ignore[arg-type]
+    B = np.column_stack([axes.right, axes.up, axes.away])
+    np.testing.assert_allclose(B.T @ B, np.eye(3), atol=1e-12)
+    assert np.linalg.det(axes.rotation) == pytest.approx(1.0)
+    assert axes.away @ (np.zeros(3) - c) > 0  # away from the camera
+    assert axes.up @ -R[1] > 0  # up in the camera's view
+    if reading == "camera_axes":
+        np.testing.assert_allclose(axes.away, R[2], atol=1e-12)
+    if reading == "body_axis":
+        # the bed is parallel to the body: gravity has no component along it
+        long_axis = g.body_long_axis(_standing_joints())
+        assert axes.away @ long_axis == pytest.approx(0.0, abs=1e-12)
+        np.testing.assert_allclose(axes.up, long_axis, atol=1e-12)
+    if reading != "camera_ray":
+        # "farthest" is depth along away: no vertex lies behind the origin's plane
+        assert np.all(axes.coords(body)[:, 2] <= 1e-9)
+
+
+def test_bed_axes_body_axis_needs_joints() -> None:
+    with pytest.raises(ValueError, match="joints"):
+        g.bed_axes(
+            _body(np.random.default_rng(1)), np.eye(3), np.array([0, 0, 3.0]), reading="body_axis"
+        )
+
+
+def test_bed_behind_the_whole_track_and_centred_on_the_body() -> None:
+    rng = np.random.default_rng(12)
+    body = _body(rng)
+    R, t = np.eye(3), np.array([0.0, 0.0, 3.0])  # camera at z = -3 looking along +z
+    later = body + [0.0, 0.0, 0.2]  # a later frame reaches 20 cm deeper
+    track = np.stack([body, later])
+    axes = g.bed_axes(body, R, t, reading="camera_axes", track=track)
+    assert axes.depth_m == pytest.approx(0.2)
+    bed = g.bed_matrix(axes, distance_m=0.05, thickness_m=0.3, vertices=body)
+    front = bed[:3, 3] + bed[:3, :3] @ [0, 0, 0.15]
+    assert axes.coords(front[None])[0, 2] == pytest.approx(0.25)
+    assert np.all(axes.coords(later)[:, 2] < axes.coords(front[None])[0, 2])
+    # centred on the body's extent in the bed plane, not on the farthest vertex
+    c = axes.coords(body)
+    mid = (c.min(0) + c.max(0)) / 2
+    np.testing.assert_allclose(axes.coords(bed[:3, 3][None])[0, :2], mid[:2], atol=1e-12)
+    first_only = g.bed_axes(body, R, t, reading="camera_axes")
+    assert first_only.depth_m == 0.0
+
+
+def test_hidden_behind_and_joint_coverage() -> None:
+    verts, quads = g.grid_plane(8, 1.0, 1.0)  # the plane z = 0, 1 x 1 m
+    tri = g.quad_triangles(quads)
+    assert tri.shape == (2 * len(quads), 3)
+    eye = np.array([0.0, 0.0, 2.0])
+    pts = np.array(
+        [
+            [0.1, 0.2, -0.3],  # behind the plane, inside its outline: hidden
+            [0.1, 0.2, 0.5],  # between the eye and the plane: visible
+            [0.9, 0.0, -0.3],  # behind, but the ray passes beside the plane
+            [0.0, 0.0, -0.0001],  # just behind the centre (a vertex of the grid)
+        ]
+    )
+    np.testing.assert_array_equal(g.hidden_behind(pts, verts, tri, eye), [True, False, False, True])
+    joints = np.zeros((24, 3))
+    joints[:, 2] = 0.5  # every joint in front of the plane
+    joints[list(g.TORSO_LEG_JOINTS[:3]), 2] = -0.2  # three behind it
+    assert g.joint_coverage(joints, verts, tri, eye) == pytest.approx(3 / 12)
+
+
+def test_max_vertex_speed() -> None:
+    a = np.zeros((5, 3))
+    b = a.copy()
+    b[3] = [0.0, 0.003, 0.004]  # 5 mm in one frame
+    assert g.max_vertex_speed(a, b, fps=30.0) == pytest.approx(0.15)

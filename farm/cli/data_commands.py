@@ -24,12 +24,25 @@ def sample_command(
     width: Annotated[int, typer.Option("--width", min=64, help="Image width.")] = DEFAULT_WIDTH,
     height: Annotated[int, typer.Option("--height", min=64, help="Image height.")] = DEFAULT_HEIGHT,
     seed: Annotated[int, typer.Option("--seed", min=0, help="Random seed (betas, camera).")] = 0,
+    scenes: Annotated[
+        str,
+        typer.Option(
+            "--scenes",
+            help="Which sequences: default (a walking pair, one walker), full (also a calm"
+            " subject square to the camera and one sideways), calm (only those two).",
+        ),
+    ] = "default",
 ) -> None:
     """Generate sample sequences, frames and SMPL models (no licensed data needed)."""
     from farm.sample import write_sample
 
     started = time.perf_counter()
-    info = write_sample(out, n_frames=frames, width=width, height=height, seed=seed)
+    try:
+        info = write_sample(
+            out, n_frames=frames, width=width, height=height, seed=seed, scenes=scenes
+        )
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--scenes") from exc
     elapsed = time.perf_counter() - started
     console.print(f"sample written to {info.root} in {elapsed:.1f} s")
     for seq in info.sequences:

@@ -262,11 +262,13 @@ app.command("worker")(worker_main)
 
 #: The demo's settings: a few minutes on two CPU cores. The sample's sequences have
 #: 96 frames, so with at most 24 frames per video every subject gets a follow-up video
-#: 48 frames after its first (the paper's restart rule) where its stretch allows.
+#: 48 frames after its first (the paper's restart rule) where its stretch allows. The
+#: blanket settles as in a real run (24 frames, then until at rest), so the first
+#: frame shows it lying on the body, not still falling.
 DEMO = {
     "profile": "fast",
     "grid": 24,
-    "settle": 6,
+    "settle": 24,
     "scale": 0.5,
     "samples": 16,
     "frames": 24,

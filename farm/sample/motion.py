@@ -46,8 +46,63 @@ def _rotvec(*rotations: tuple[str, np.ndarray | float], n: int) -> np.ndarray:
     return r.as_rotvec()
 
 
-def walking_poses(walker: Walker, times: np.ndarray) -> np.ndarray:
-    """SMPL poses (N, 72) of a walk at the given times (seconds)."""
+@dataclass(frozen=True)
+class Stander:
+    """A calm person: standing on one spot, swaying a little, arms hanging.
+
+    The calm subjects of the sample (3DPW has many: people waiting, talking, posing)
+    are where a blanket should stay on longest; they test the positioning itself
+    rather than the cloth's response to a walk.
+    """
+
+    start: tuple[float, float]  # (x, z) of the root on the ground
+    heading_deg: float  # which way the person faces, 0 = +z, 90 = +x
+    sway_hz: float = 0.25
+    sway: float = 0.03  # radians of the slow sway of the root and torso
+    phase: float = 0.0
+
+    @property
+    def direction(self) -> np.ndarray:
+        h = np.radians(self.heading_deg)
+        return np.array([np.sin(h), 0.0, np.cos(h)])
+
+
+Person = Walker | Stander
+
+
+def standing_poses(stander: Stander, times: np.ndarray) -> np.ndarray:
+    """SMPL poses (N, 72) of a calm stance at the given times (seconds)."""
+    n = len(times)
+    out = np.zeros((n, N_JOINTS, 3))
+    heading = np.radians(stander.heading_deg)
+    ph = 2 * np.pi * stander.sway_hz * np.asarray(times, float) + stander.phase
+    s, c = np.sin(ph), np.cos(ph)
+    a = stander.sway
+    out[:, 0] = _rotvec(("y", heading + 0.5 * a * s), ("z", 0.6 * a * c), n=n)
+    # Feet a little apart, knees soft, weight shifting slowly from leg to leg.
+    out[:, 1] = _rotvec(("z", -0.06 - 0.6 * a * c), ("x", -0.02), n=n)
+    out[:, 2] = _rotvec(("z", 0.06 - 0.6 * a * c), ("x", -0.02), n=n)
+    out[:, 4] = _rotvec(("x", 0.05 + 0.5 * a * np.maximum(0.0, c)), n=n)
+    out[:, 5] = _rotvec(("x", 0.05 + 0.5 * a * np.maximum(0.0, -c)), n=n)
+    out[:, 7] = _rotvec(("z", 0.06), n=n)
+    out[:, 8] = _rotvec(("z", -0.06), n=n)
+    out[:, 3] = _rotvec(("y", -0.3 * a * s), n=n)
+    out[:, 6] = _rotvec(("z", -0.3 * a * c), n=n)
+    out[:, 12] = _rotvec(("y", 0.5 * a * s), n=n)
+    out[:, 15] = _rotvec(("x", 0.05 + 0.3 * a * c), n=n)
+    # Arms hanging by the sides, elbows slightly bent, a small drift.
+    out[:, 16] = _rotvec(("x", 0.05 * s), ("z", -1.25), n=n)
+    out[:, 17] = _rotvec(("x", -0.05 * s), ("z", 1.25), n=n)
+    out[:, 18] = _rotvec(("y", -0.2), n=n)
+    out[:, 19] = _rotvec(("y", 0.2), n=n)
+    return out.reshape(n, 3 * N_JOINTS)
+
+
+def walking_poses(walker: Person, times: np.ndarray) -> np.ndarray:
+    """SMPL poses (N, 72) of a walk at the given times (seconds); a :class:`Stander`
+    gets its calm stance."""
+    if isinstance(walker, Stander):
+        return standing_poses(walker, times)
     n = len(times)
     out = np.zeros((n, N_JOINTS, 3))
     heading = np.radians(walker.heading_deg)
@@ -78,10 +133,12 @@ def walking_poses(walker: Walker, times: np.ndarray) -> np.ndarray:
     return out.reshape(n, 3 * N_JOINTS)
 
 
-def walking_ground_track(walker: Walker, times: np.ndarray) -> np.ndarray:
-    """Root translation on the ground plane (N, 3), height 0 (set from the feet)."""
+def walking_ground_track(walker: Person, times: np.ndarray) -> np.ndarray:
+    """Root translation on the ground plane (N, 3), height 0 (set from the feet); a
+    :class:`Stander` stays on its spot."""
     base = np.array([walker.start[0], 0.0, walker.start[1]])
-    return base + np.outer(times * walker.speed_m_s, walker.direction)
+    speed = walker.speed_m_s if isinstance(walker, Walker) else 0.0
+    return base + np.outer(np.asarray(times, float) * speed, walker.direction)
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 1.0, 0.0)) -> np.ndarray:

@@ -4,8 +4,10 @@ Neither 3DPW nor SMPL can ship with the project, yet the farm, the Blender job, 
 export and the tests must run on data of exactly their formats. ``write_sample``
 writes::
 
-    out/3DPW/sequenceFiles/test/courtyard_pair_00.pkl     two subjects (m, f)
-    out/3DPW/sequenceFiles/train/outdoors_solo_00.pkl     one subject
+    out/3DPW/sequenceFiles/test/courtyard_pair_00.pkl     two walkers, seen from the side
+    out/3DPW/sequenceFiles/train/outdoors_solo_00.pkl     one walking towards the camera
+    out/3DPW/sequenceFiles/validation/downtown_standing_00.pkl   calm, square (``full``)
+    out/3DPW/sequenceFiles/validation/courtyard_standing_00.pkl  calm, sideways (``full``)
     out/3DPW/imageFiles/<sequence>/image_00000.jpg ...
     out/smpl/SMPL_{NEUTRAL,MALE,FEMALE}.pkl, J_regressor_h36m.npy
 
@@ -14,8 +16,9 @@ The sequence files are protocol-2 pickles holding every key the real files have
 image numbers: ``2 k + 3``, rows of ``poses_60Hz``), ``cam_intrinsics``, ``cam_poses``;
 per-subject lists ``genders``, ``poses``, ``trans``, ``betas``, ``campose_valid``,
 ``poses2d``, ``jointPositions``, ``poses_60Hz``, ``trans_60Hz``, ``betas_clothed``,
-``v_template_clothed``, ``texture_maps``). People walk, the camera moves and pans,
-and the two-subject sequence has a stretch of invalid camera poses for subject 0 in
+``v_template_clothed``, ``texture_maps``). People walk or stand calmly (the
+``full`` scene set, :data:`SCENE_SETS`), the camera moves and pans, and the two-subject
+sequence has a stretch of invalid camera poses for subject 0 in
 the middle. The frames are rendered from the same poses, betas, translations and
 cameras through the generated models, so the people are where the file says.
 """
@@ -63,7 +66,7 @@ OPENPOSE18_FROM_SMPLX: tuple[int, ...] = (
 
 @dataclass(frozen=True)
 class _SubjectPlan:
-    walker: motion.Walker
+    walker: motion.Person
     gender_code: str  # 'm' | 'f' as 3DPW writes it
     palette: images.Palette
 
@@ -109,7 +112,52 @@ def _scenes() -> tuple[_ScenePlan, ...]:
             camera_travel=(-1.5, 0.0, 0.1),
             invalid_subject=None,
         ),
+        _ScenePlan(
+            split="validation",
+            name="downtown_standing_00",
+            subjects=(_SubjectPlan(motion.Stander((0.0, 0.0), 0.0), "m", images.PALETTES[0]),),
+            camera_offset=(0.15, 0.45, 3.0),
+            camera_travel=(0.6, 0.0, 0.0),
+            invalid_subject=None,
+        ),
+        _ScenePlan(
+            split="validation",
+            name="courtyard_standing_00",
+            subjects=(
+                _SubjectPlan(
+                    motion.Stander((0.0, 0.0), 90.0, sway_hz=0.3, phase=1.1),
+                    "f",
+                    images.PALETTES[1],
+                ),
+            ),
+            camera_offset=(-0.2, 0.4, 3.1),
+            camera_travel=(-0.5, 0.0, 0.2),
+            invalid_subject=None,
+        ),
     )
+
+
+#: Which sequences ``write_sample`` writes: ``default`` (a walking pair seen from the
+#: side with a stretch of invalid camera poses, one subject walking towards the camera)
+#: keeps tests cheap; ``full`` adds a calm subject standing square to the camera and one
+#: standing sideways (bench/bench_fidelity.py, ``farm sample --scenes full``).
+SCENE_SETS: dict[str, tuple[str, ...]] = {
+    "default": ("courtyard_pair_00", "outdoors_solo_00"),
+    "full": (
+        "courtyard_pair_00",
+        "outdoors_solo_00",
+        "downtown_standing_00",
+        "courtyard_standing_00",
+    ),
+    "calm": ("downtown_standing_00", "courtyard_standing_00"),
+}
+
+
+def _selected_scenes(scenes: str) -> tuple[_ScenePlan, ...]:
+    if scenes not in SCENE_SETS:
+        raise ValueError(f"unknown scene set {scenes!r}; expected one of {list(SCENE_SETS)}")
+    wanted = SCENE_SETS[scenes]
+    return tuple(s for s in _scenes() if s.name in wanted)
 
 
 @dataclass(frozen=True)
@@ -161,8 +209,10 @@ def write_sample(
     width: int = DEFAULT_WIDTH,
     height: int = DEFAULT_HEIGHT,
     seed: int = 0,
+    scenes: str = "default",
 ) -> SampleInfo:
-    """Write the sample dataset and SMPL models under ``out`` (see the module doc)."""
+    """Write the sample dataset and SMPL models under ``out`` (see the module doc);
+    ``scenes`` names a set of :data:`SCENE_SETS`."""
     if n_frames < 8:
         raise ValueError(f"n_frames must be at least 8, got {n_frames}")
     if width < 64 or height < 64:
@@ -174,7 +224,7 @@ def write_sample(
     rng = np.random.default_rng(seed)
     models = {code: BodyModel.from_dir(smpl_dir, code) for code in ("m", "f")}
     written = []
-    for scene in _scenes():
+    for scene in _selected_scenes(scenes):
         written.append(_write_scene(scene, dataset_root, models, n_frames, width, height, rng))
     return SampleInfo(
         root=out,
