@@ -18,8 +18,8 @@ cloth is the paper's (75 x 75, 15 quality and 10 collision steps, 0.5 mm); rende
 uses the fast profile at ``--scale`` (the paper's Cycles budget does not change the
 cloth). All configurations share one sample and run one after the other.
 
-    .venv/bin/python bench/bench_fidelity.py [--frames 150] [--limit 96] [--workers 2]
-        [--configs paper,full_body,previous] [--grid 75] [--keep DIR]
+    .venv/bin/python bench/bench_fidelity.py [--frames 120] [--limit 0] [--workers 2]
+        [--configs paper,previous,full_body] [--grid 75] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -179,13 +179,13 @@ def _totals(rows: list[VideoRow]) -> dict[str, str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=150, help="frames per sample sequence")
-    ap.add_argument("--limit", type=int, default=96, help="at most N frames per video")
+    ap.add_argument("--frames", type=int, default=120, help="frames per sample sequence")
+    ap.add_argument("--limit", type=int, default=0, help="at most N frames per video (0: no limit)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--grid", type=int, default=75, help="blanket grid (paper: 75)")
     ap.add_argument("--scale", type=float, default=0.5, help="render resolution scale")
     ap.add_argument("--samples", type=int, default=16, help="Cycles samples per pixel")
-    ap.add_argument("--configs", default="paper,full_body,previous")
+    ap.add_argument("--configs", default="paper,previous,full_body")
     ap.add_argument("--keep", type=Path, help="work in this folder and keep it")
     args = ap.parse_args()
     names = [c for c in args.configs.split(",") if c]
@@ -213,7 +213,7 @@ def main() -> None:
                 grid=args.grid,
                 scale=args.scale,
                 samples=args.samples,
-                frames=args.limit,
+                frames=args.limit or None,
             )
             grid = rs.scene.cloth.grid
             scene = CONFIGS[name]()

@@ -46,6 +46,7 @@ def tiny_run(
     cloth = ClothSettings(
         grid=grid,
         settle_frames=settle_frames,
+        settle_max_frames=settle_frames,
         quality_steps=quality_steps,
         collision_steps=collision_steps,
     )
@@ -67,7 +68,7 @@ def small_run(
 ) -> RunSettings:
     """Like :func:`tiny_run`, with a cloth that settles on the body (grid 16, 6 settle
     frames, the paper's step counts), as ``--profile fast --grid 16 --settle 6
-    --samples 8`` on the command line: a job still takes seconds."""
+    --settle-max 6 --samples 8`` on the command line: a job still takes seconds."""
     base: dict[str, object] = {
         "grid": 16,
         "settle_frames": 6,

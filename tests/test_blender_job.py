@@ -50,7 +50,7 @@ pytestmark = pytest.mark.blender
 
 PAIR = "courtyard_pair_00"  # two subjects, moving and panning camera
 TEST_PROFILE = RenderProfile.named("fast").model_copy(update={"max_samples": 16})
-TEST_CLOTH = ClothSettings(grid=16, settle_frames=6)
+TEST_CLOTH = ClothSettings(grid=16, settle_frames=6, settle_max_frames=6)
 
 
 @dataclass(frozen=True)
@@ -310,7 +310,7 @@ def test_invalid_camera_pose_ends_the_video(sample_root, tmp_path_factory) -> No
         out,
         start=first_invalid - 2,
         frames=None,
-        scene=SceneSettings(cloth=ClothSettings(grid=8, settle_frames=2)),
+        scene=SceneSettings(cloth=ClothSettings(grid=8, settle_frames=2, settle_max_frames=2)),
         diagnostics=Diagnostics(),
     )
     r = run_job(spec, out).result
@@ -337,7 +337,7 @@ def test_body_holds_out_the_blanket_behind_it(sample_root, tmp_path_factory, wor
                 blanket=blanket,
                 bed_distance_m=0.4,
                 falloff_threshold_m=2.0,
-                cloth=ClothSettings(grid=16, settle_frames=2),
+                cloth=ClothSettings(grid=16, settle_frames=2, settle_max_frames=2),
             ),
             "diagnostics": Diagnostics(body_silhouette=True, blanket_without_holdout=True),
         }

@@ -72,7 +72,7 @@ def finished_run(sample_root, tmp_path_factory: pytest.TempPathFactory) -> Path:
     cmd = [
         *FARM, "run", str(dataset), "--smpl", str(sample_root.smpl_dir), "--out", str(out),
         "--run", RUN, "--workers", "1", "--profile", "fast", "--grid", "10", "--settle", "2",
-        "--scale", "0.25", "--samples", "4", "--frames", "3",
+        "--settle-max", "2", "--scale", "0.25", "--samples", "4", "--frames", "3",
     ]  # fmt: skip
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     # Exit status 1: the run finished with a failed job (the unreadable sequence).

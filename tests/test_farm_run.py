@@ -182,7 +182,7 @@ def test_submitting_the_same_run_twice_plans_nothing_new(local_run: tuple) -> No
         sys.executable, "-c", "from farm.cli import app; app(prog_name='farm')", "submit",
         str(run.dataset_root), "--smpl", str(run.smpl_dir), "--out", str(out),
         "--redis", url, "--run", run.name, "--profile", "fast", "--frames", "2",
-        "--grid", "16", "--settle", "6", "--scale", "0.25", "--samples", "8",
+        "--grid", "16", "--settle", "6", "--settle-max", "6", "--scale", "0.25", "--samples", "8",
     ]  # fmt: skip
     # The CLI builds the same settings as small_run: check that first.
     from farm.cli.farm_commands import build_run_settings
@@ -425,7 +425,7 @@ def test_an_interrupted_local_run_resumes_where_it_stopped(
         sys.executable, "-c", "from farm.cli import app; app(prog_name='farm')", "run",
         str(sample.dataset_root), "--smpl", str(sample.smpl_dir), "--out", str(out),
         "--run", "resume", "--profile", "fast", "--frames", "2", "--grid", "16", "--settle", "6",
-        "--scale", "0.25", "--samples", "8",
+        "--settle-max", "6", "--scale", "0.25", "--samples", "8",
     ]  # fmt: skip
     env = {**os.environ, **FAST.as_env()}
     first = subprocess.Popen(
@@ -495,7 +495,8 @@ def test_a_malformed_sequence_fails_its_job_and_the_rest_succeed(
     cmd = [
         sys.executable, "-c", "from farm.cli import app; app(prog_name='farm')", "run", str(root),
         "--smpl", str(sample.smpl_dir), "--out", str(out), "--run", "bad", "--profile", "fast",
-        "--frames", "1", "--grid", "16", "--settle", "6", "--scale", "0.25", "--samples", "8",
+        "--frames", "1", "--grid", "16", "--settle", "6", "--settle-max", "6", "--scale", "0.25",
+        "--samples", "8",
     ]  # fmt: skip
     env = {**os.environ, **FAST.as_env()}
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=400, env=env)

@@ -37,6 +37,7 @@ def build_run_settings(
     frames: int | None = None,
     grid: int | None = None,
     settle: int | None = None,
+    settle_max: int | None = None,
     scale: float | None = None,
     samples: int | None = None,
     window: int | None = None,
@@ -63,6 +64,8 @@ def build_run_settings(
         c_update["grid"] = grid
     if settle is not None:
         c_update["settle_frames"] = settle
+    if settle_max is not None:
+        c_update["settle_max_frames"] = settle_max
     if c_update:
         cloth = scene.cloth.model_validate({**scene.cloth.model_dump(), **c_update})
         scene = scene.model_copy(update={"cloth": cloth})
@@ -115,7 +118,18 @@ Frames = Annotated[
 ]
 Grid = Annotated[int | None, typer.Option("--grid", min=2, help="Blanket grid (paper: 75).")]
 Settle = Annotated[
-    int | None, typer.Option("--settle", min=0, help="Settle frames before the video (paper: 24).")
+    int | None,
+    typer.Option(
+        "--settle", min=0, help="Settle frames before the video, at least (paper: 24)."
+    ),
+]
+SettleMax = Annotated[
+    int | None,
+    typer.Option(
+        "--settle-max",
+        min=0,
+        help="Keep settling until the blanket is at rest, at most N frames (default 72).",
+    ),
 ]
 Scale = Annotated[
     float | None, typer.Option("--scale", min=0.01, max=1.0, help="Render resolution scale.")
@@ -141,6 +155,7 @@ def run_command(
     frames: Frames = None,
     grid: Grid = None,
     settle: Settle = None,
+    settle_max: SettleMax = None,
     scale: Scale = None,
     samples: Samples = None,
     window: Window = None,
@@ -165,6 +180,7 @@ def run_command(
             frames=frames,
             grid=grid,
             settle=settle,
+            settle_max=settle_max,
             scale=scale,
             samples=samples,
             window=window,
@@ -201,6 +217,7 @@ def submit_command(
     frames: Frames = None,
     grid: Grid = None,
     settle: Settle = None,
+    settle_max: SettleMax = None,
     scale: Scale = None,
     samples: Samples = None,
     window: Window = None,
@@ -228,6 +245,7 @@ def submit_command(
             frames=frames,
             grid=grid,
             settle=settle,
+            settle_max=settle_max,
             scale=scale,
             samples=samples,
             window=window,
