@@ -189,7 +189,7 @@ def test_submitting_the_same_run_twice_plans_nothing_new(local_run: tuple) -> No
 
     same = build_run_settings(
         name=run.name, dataset_root=run.dataset_root, smpl_dir=run.smpl_dir, output_root=out,
-        profile="fast", frames=2, grid=16, settle=6, scale=0.25, samples=8,
+        profile="fast", frames=2, grid=16, settle=6, settle_max=6, scale=0.25, samples=8,
     )  # fmt: skip
     assert same.comparable() == run.comparable()
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
