@@ -21,8 +21,9 @@ from typing import Protocol
 
 from farm.export.videos import VideoEntry
 
-#: Bump when the records' content changes, so every video is rebuilt once.
-RECORDS_VERSION = 2
+#: Bump when the records' content changes, so every video is rebuilt once. 3: a
+#: frame's source file name is image_{k:05d}.jpg (was named by img_frame_ids[k]).
+RECORDS_VERSION = 3
 
 
 @dataclass

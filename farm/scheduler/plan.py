@@ -304,8 +304,9 @@ SequenceFinder = Callable[[Path, Sequence[str] | None], Iterable[tuple[str, str,
 def read_track_validity(path: Path) -> TrackValidity:
     """Read one 3DPW sequence file with the project's validating reader.
 
-    Frame numbers are indices into the sequence's arrays (3DPW numbers its images
-    0 .. N-1, ``img_frame_ids``); a job's start frame and stop frame are such indices.
+    Frame numbers are indices into the sequence's 30 Hz arrays, and frame k is the image
+    ``image_{k:05d}.jpg`` (``img_frame_ids`` indexes the 60 Hz poses, not the images);
+    a job's start frame and stop frame are such indices.
     """
     from farm.dataset.threedpw import load_sequence
 
