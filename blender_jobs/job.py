@@ -349,7 +349,13 @@ def _run_job(
                 StopReason.BLANKET_FELL_OFF, src, written, f"at frame {src}: {verdict.message}"
             )
         eye = geometry.camera_center(inputs.cam_R[k], inputs.cam_t[k])
-        cov = geometry.joint_coverage(inputs.joints[k], cloth, blanket.triangles, eye)
+        cov = geometry.joint_coverage(
+            inputs.joints[k],
+            cloth,
+            blanket.triangles,
+            eye,
+            body=(inputs.vertices[k], inputs.faces),
+        )
         low_run = [*low_run, src] if cov < st.min_coverage else []
         if len(low_run) >= st.coverage_frames:
             return low_coverage(len(low_run) - 1)

@@ -472,16 +472,12 @@ def quad_triangles(quads: np.ndarray) -> np.ndarray:
     return np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
 
 
-def hidden_behind(
+def first_crossing(
     points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, eye: np.ndarray
 ) -> np.ndarray:
-    """(N,) bool: does a triangle of the mesh lie on the segment from ``eye`` to each
-    point, i.e. hide the point from a camera at ``eye``? (Moeller-Trumbore, vectorised.)
-
-    A joint is inside the body, so a blanket lying on the body's camera side crosses
-    the segment and one hanging behind the body does not: this is the blanket's
-    occlusion of the joint as the camera sees it, without a render.
-    """
+    """(N,) where the segment from ``eye`` to each point first crosses the mesh, as the
+    fraction t in (0, 1) of the way; ``inf`` where it never does (Moeller-Trumbore,
+    vectorised over points and triangles)."""
     p = np.asarray(points, dtype=np.float64)
     v = np.asarray(vertices, dtype=np.float64)
     tri = np.asarray(triangles)
@@ -499,7 +495,15 @@ def hidden_behind(
     w = np.einsum("nk,tk->nt", d, q) * inv
     tt = np.einsum("tk,tk->t", e2, q)[None, :] * inv
     hit = ok & (u >= 0) & (w >= 0) & (u + w <= 1) & (tt > 0) & (tt < 1)
-    return hit.any(axis=1)
+    return np.where(hit, tt, np.inf).min(axis=1)
+
+
+def hidden_behind(
+    points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, eye: np.ndarray
+) -> np.ndarray:
+    """(N,) bool: does a triangle of the mesh lie on the segment from ``eye`` to each
+    point, i.e. hide the point from a camera at ``eye``?"""
+    return np.isfinite(first_crossing(points, vertices, triangles, eye))
 
 
 def joint_coverage(
@@ -508,10 +512,24 @@ def joint_coverage(
     triangles: np.ndarray,
     eye: np.ndarray,
     which: tuple[int, ...] = TORSO_LEG_JOINTS,
+    *,
+    body: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> float:
-    """Share of the ``which`` joints that the blanket hides from the camera at ``eye``."""
+    """Share of the ``which`` joints that the blanket hides from the camera at ``eye``.
+
+    A joint is inside the body, so a blanket lying on the body's camera side crosses
+    the segment from the camera to it, and one hanging behind the body does not. With
+    ``body`` (vertices, faces) the blanket must also be the first thing the segment
+    crosses: a blanket bunched behind the near leg lies in front of the far leg's
+    joints but is held out by the near leg, so it hides nothing in the image.
+    """
     pts = np.asarray(joints, dtype=np.float64)[list(which)]
-    return float(hidden_behind(pts, cloth_vertices, triangles, eye).mean())
+    t_cloth = first_crossing(pts, cloth_vertices, triangles, eye)
+    hidden = np.isfinite(t_cloth)
+    if body is not None:
+        t_body = first_crossing(pts, body[0], body[1], eye)
+        hidden &= t_cloth < t_body
+    return float(hidden.mean())
 
 
 def max_vertex_speed(previous: np.ndarray, current: np.ndarray, fps: float) -> float:

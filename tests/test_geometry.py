@@ -318,3 +318,21 @@ def test_max_vertex_speed() -> None:
     b = a.copy()
     b[3] = [0.0, 0.003, 0.004]  # 5 mm in one frame
     assert g.max_vertex_speed(a, b, fps=30.0) == pytest.approx(0.15)
+
+
+def test_joint_coverage_counts_only_a_blanket_in_front_of_the_body() -> None:
+    """A blanket behind a near 'leg' (a plane between it and the joints) is held out
+    by it: with the body given, those joints are not covered."""
+    verts, quads = g.grid_plane(8, 1.0, 1.0)
+    tri = g.quad_triangles(quads)
+    eye = np.array([0.0, 0.0, 2.0])
+    joints = np.zeros((24, 3))
+    joints[:, 2] = -0.5  # every joint behind the blanket plane z = 0
+    assert g.joint_coverage(joints, verts, tri, eye) == pytest.approx(1.0)
+    leg = verts + [0.0, 0.0, 0.3]  # a surface of the body in front of the blanket
+    assert g.joint_coverage(joints, verts, tri, eye, body=(leg, tri)) == 0.0
+    behind = verts - [0.0, 0.0, 0.2]  # the body surface behind the blanket
+    assert g.joint_coverage(joints, verts, tri, eye, body=(behind, tri)) == pytest.approx(1.0)
+    np.testing.assert_array_equal(
+        g.first_crossing(joints[:2], verts, tri, eye), [0.8, 0.8]
+    )  # z = 0 is 2 / 2.5 of the way from the eye at z = 2 to z = -0.5
