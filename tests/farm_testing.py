@@ -5,6 +5,8 @@ Not collected by pytest (no ``test_`` prefix); test modules import it directly.
 
 from __future__ import annotations
 
+import pickle
+import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -91,3 +93,24 @@ def wait_for(cond: Callable[[], object], timeout: float, what: str, poll: float 
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout} s waiting for {what}")
         time.sleep(poll)
+
+
+def raw_sequence(sample_root, name: str) -> dict:
+    """A sample sequence file's raw dict, read as 3DPW's are (Python 2 pickle)."""
+    with sample_root.sequence(name).path.open("rb") as fh:
+        return pickle.load(fh, encoding="latin1")
+
+
+def copy_dataset_root(sample_root, tmp_path: Path, data: dict, name: str) -> Path:
+    """A dataset root under tmp_path with ``data`` as the sequence file and the images;
+    returns the sequence file's path."""
+    from farm.dataset.threedpw import sequence_path
+
+    root = tmp_path / "3DPW"
+    seq = sample_root.sequence(name)
+    path = sequence_path(root, seq.split, name)
+    path.parent.mkdir(parents=True)
+    with path.open("wb") as fh:
+        pickle.dump(data, fh, protocol=2)
+    shutil.copytree(sample_root.dataset_root / "imageFiles" / name, root / "imageFiles" / name)
+    return path

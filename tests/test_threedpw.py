@@ -4,13 +4,13 @@ naming the file, the key and what was expected."""
 from __future__ import annotations
 
 import os
-import pickle
 import shutil
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
+from farm_testing import copy_dataset_root, raw_sequence
 
 from farm.dataset.threedpw import (
     SEQUENCE_KEYS,
@@ -18,7 +18,6 @@ from farm.dataset.threedpw import (
     find_sequences,
     image_path,
     load_sequence,
-    sequence_path,
 )
 from farm.errors import DataError
 
@@ -27,20 +26,11 @@ SOLO = "outdoors_solo_00"
 
 
 def _raw(sample_root, name: str = PAIR) -> dict:
-    with sample_root.sequence(name).path.open("rb") as fh:
-        return pickle.load(fh, encoding="latin1")
+    return raw_sequence(sample_root, name)
 
 
 def _copy_root(sample_root, tmp_path: Path, data: dict, name: str = PAIR) -> Path:
-    """A dataset root under tmp_path with ``data`` as the sequence file and the images."""
-    root = tmp_path / "3DPW"
-    seq = sample_root.sequence(name)
-    path = sequence_path(root, seq.split, name)
-    path.parent.mkdir(parents=True)
-    with path.open("wb") as fh:
-        pickle.dump(data, fh, protocol=2)
-    shutil.copytree(sample_root.dataset_root / "imageFiles" / name, root / "imageFiles" / name)
-    return path
+    return copy_dataset_root(sample_root, tmp_path, data, name)
 
 
 def test_find_sequences_and_paths(sample_root) -> None:
