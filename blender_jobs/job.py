@@ -100,6 +100,9 @@ def check_inputs(spec: JobSpec, inputs: JobInputs, n_out: int, source: Path) -> 
     v = inputs.vertices[:n_out]
     if not np.all(np.isfinite(v)):
         raise DataError(source, "vertices", "finite body vertices", "NaN or inf")
+    others = inputs.others
+    if others is not None and others.size and not np.all(np.isfinite(others[:, :n_out])):
+        raise DataError(source, "others", "finite bodies of the other subjects", "NaN or inf")
     faces = inputs.faces
     if faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= v.shape[1]:
         raise DataError(source, "faces", f"(T, 3) vertex indices below {v.shape[1]}")
