@@ -61,16 +61,6 @@ def other_pc2_file(index: int) -> str:
     return OTHER_PC2_FILE.format(index=index)
 
 
-def other_track(vertices: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Another subject's vertices per output frame, collapsed to one point (no area, so
-    it hides nothing) in frames where its camera pose is invalid: 3DPW's body then does
-    not match the image, and holding it out would cut a hole of the wrong shape."""
-    out = np.array(vertices, dtype=np.float32, copy=True)
-    bad = ~np.asarray(valid, dtype=bool)
-    out[bad] = out[bad].mean(axis=1, keepdims=True)
-    return out
-
-
 def body_timeline(vertices: np.ndarray, settle_frames: int) -> np.ndarray:
     """Body positions per scene frame: the start pose while the blanket settles, then
     the ground truth (scene frame ``settle_frames + 1 + k`` shows output frame ``k``)."""

@@ -231,9 +231,12 @@ def _run_job(
 
     timeline = body_mod.body_timeline(inputs.vertices[:n_out], settle_cap)
     body_mod.add_body(cols[scene_mod.BODY], timeline, inputs.faces, out, driver=st.body_driver)
-    # The other subjects: held out (a nearer person hides the blanket), never colliders.
+    # The other subjects: held out (a nearer person hides the blanket), never colliders;
+    # in every frame, also where 3DPW marks their camera pose invalid: their body is
+    # then less exact, but a blanket drawn over a nearer person is the worse error (it
+    # showed on the demo's pair while the near subject's camera poses were invalid).
     others = [
-        body_mod.other_track(inputs.others[i, :n_out], inputs.others_valid[i, :n_out])
+        inputs.others[i, :n_out]
         for i in range(len(inputs.others) if st.other_subjects == "holdout" else 0)
     ]
     for i, track in enumerate(others):

@@ -240,8 +240,9 @@ class SceneSettings(_Model):
             "The sequence's other subjects (3DPW's two-person sequences): 'holdout' loads"
             " their ground-truth bodies as holdouts without collision, so the cloth never"
             " touches them (one body per video, as in the paper) but a person in front of"
-            " the blanket hides it, as in the real scene; frames where a subject's camera"
-            " pose is invalid hold nothing out for it. 'none' leaves them out, so a blanket"
+            " the blanket hides it, as in the real scene; also in frames where 3DPW marks a"
+            " subject's camera pose invalid (the body is less exact there, but a blanket"
+            " over a nearer person is the worse error). 'none' leaves them out, so a blanket"
             " on the far subject is composited over the nearer person."
         ),
     )

@@ -198,16 +198,12 @@ def test_job_inputs_carry_the_other_subject(sample_root, world, tmp_path, subjec
 
 
 @pytest.mark.blender
-def test_other_track_and_retime(tmp_path: Path) -> None:
-    """Frames with an invalid camera pose hide nothing (the body collapses to a point);
-    retiming an other body's point cache rewrites its own file."""
+def test_other_body_retime(tmp_path: Path) -> None:
+    """Retiming an other body's point cache rewrites its own file."""
     from blender_jobs import body as body_mod
 
     rng = np.random.default_rng(0)
-    v = rng.normal(size=(4, 10, 3)).astype(np.float32)
-    track = body_mod.other_track(v, np.array([True, False, True, True]))
-    np.testing.assert_array_equal(track[[0, 2, 3]], v[[0, 2, 3]])
-    assert np.ptp(track[1], axis=0).max() == 0.0
+    track = rng.normal(size=(4, 10, 3)).astype(np.float32)
     name = body_mod.other_pc2_file(1)
     assert name != body_mod.PC2_FILE
     body_mod.retime_body(tmp_path, track, 3, pc2_name=name)
