@@ -95,7 +95,7 @@ class VideoRow:
 def _rows(farm_out: Path, run: str) -> list[VideoRow]:
     conn = connect(farm_out=farm_out, holder="bench_fidelity")
     try:
-        ledger = conn.ledger()
+        ledger = conn.ledger
         jobs = ledger.jobs(list(ledger.iter_jobs(run)))
     finally:
         conn.close()
@@ -186,7 +186,12 @@ def main() -> None:
     ap.add_argument("--scale", type=float, default=0.5, help="render resolution scale")
     ap.add_argument("--samples", type=int, default=16, help="Cycles samples per pixel")
     ap.add_argument("--configs", default="paper,previous,full_body")
-    ap.add_argument("--keep", type=Path, help="work in this folder and keep it")
+    ap.add_argument(
+        "--keep",
+        type=Path,
+        help="work in this folder and keep it (a second run reuses its sample and resumes"
+        " its farm runs, so configurations already run cost nothing)",
+    )
     args = ap.parse_args()
     names = [c for c in args.configs.split(",") if c]
     for c in names:
@@ -199,15 +204,17 @@ def main() -> None:
     totals: dict[str, dict[str, str]] = {}
     try:
         t0 = time.perf_counter()
-        sample = write_sample(work / "sample", n_frames=args.frames, scenes="full")
-        console.print(f"sample: {args.frames} frames, {sample.width}x{sample.height},"
-                      f" {time.perf_counter() - t0:.0f} s")  # fmt: skip
+        root = work / "sample"
+        if not (root / "3DPW" / "sequenceFiles").is_dir():  # --keep DIR reuses its sample
+            write_sample(root, n_frames=args.frames, scenes="full")
+        dataset_root, smpl_dir = root / "3DPW", root / "smpl"
+        console.print(f"sample: {root}, {time.perf_counter() - t0:.0f} s")
         for name in names:
             out = work / f"farm-{name}"
             rs = build_run_settings(
                 name=name.replace("_", "-"),
-                dataset_root=sample.dataset_root,
-                smpl_dir=sample.smpl_dir,
+                dataset_root=dataset_root,
+                smpl_dir=smpl_dir,
                 output_root=out,
                 profile="fast",
                 grid=args.grid,
