@@ -28,20 +28,12 @@ PAIR = "courtyard_pair_00"
 SOLO = "outdoors_solo_00"
 
 
-def _raw(sample_root, name: str = PAIR) -> dict:
-    return raw_sequence(sample_root, name)
-
-
-def _copy_root(sample_root, tmp_path: Path, data: dict, name: str = PAIR) -> Path:
-    return copy_dataset_root(sample_root, tmp_path, data, name)
-
-
 # --- the reader ----------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("name", [PAIR, SOLO])
 def test_reader_opens_image_k_for_frame_k(sample_root, name: str) -> None:
-    raw = _raw(sample_root, name)
+    raw = raw_sequence(sample_root, name)
     ids = np.asarray(raw["img_frame_ids"])
     n = sample_root.n_frames
     # The sample's ids run at 60 Hz: most of them are not image numbers of this video.
@@ -60,8 +52,8 @@ def test_reader_opens_image_k_for_frame_k(sample_root, name: str) -> None:
 
 
 def test_size_comes_from_image_0_not_from_img_frame_ids_0(sample_root, tmp_path: Path) -> None:
-    raw = _raw(sample_root)
-    path = _copy_root(sample_root, tmp_path, raw)
+    raw = raw_sequence(sample_root, PAIR)
+    path = copy_dataset_root(sample_root, tmp_path, raw, PAIR)
     root = path.parents[2]
     first = image_path(root, PAIR, 0)
     img = cv2.imread(str(first))
@@ -71,18 +63,23 @@ def test_size_comes_from_image_0_not_from_img_frame_ids_0(sample_root, tmp_path:
 
 
 def test_the_60hz_keys_are_optional(sample_root, tmp_path: Path) -> None:
-    raw = _raw(sample_root)
+    raw = raw_sequence(sample_root, PAIR)
     del raw["poses_60Hz"], raw["trans_60Hz"]
-    seq = load_sequence(_copy_root(sample_root, tmp_path, raw))
-    np.testing.assert_array_equal(seq.img_frame_ids, _raw(sample_root)["img_frame_ids"])
+    seq = load_sequence(copy_dataset_root(sample_root, tmp_path, raw, PAIR))
+    np.testing.assert_array_equal(
+        seq.img_frame_ids, raw_sequence(sample_root, PAIR)["img_frame_ids"]
+    )
 
 
 def test_60hz_arrays_just_long_enough_are_accepted(sample_root, tmp_path: Path) -> None:
-    raw = _raw(sample_root)
+    raw = raw_sequence(sample_root, PAIR)
     top = int(np.max(raw["img_frame_ids"]))
     for key in ("poses_60Hz", "trans_60Hz"):
         raw[key] = [a[: top + 1] for a in raw[key]]
-    assert load_sequence(_copy_root(sample_root, tmp_path, raw)).n_frames == sample_root.n_frames
+    assert (
+        load_sequence(copy_dataset_root(sample_root, tmp_path, raw, PAIR)).n_frames
+        == sample_root.n_frames
+    )
 
 
 def _ids(fn: Callable[[np.ndarray], np.ndarray]) -> Callable[[dict], None]:
@@ -145,10 +142,10 @@ ID_DAMAGE = {
 @pytest.mark.parametrize("case", sorted(ID_DAMAGE))
 def test_bad_img_frame_ids(sample_root, tmp_path: Path, case: str) -> None:
     mutate, fragments = ID_DAMAGE[case]
-    raw = _raw(sample_root)
+    raw = raw_sequence(sample_root, PAIR)
     assert np.array_equal(raw["img_frame_ids"], 2 * np.arange(sample_root.n_frames) + 3)
     mutate(raw)
-    path = _copy_root(sample_root, tmp_path, raw)
+    path = copy_dataset_root(sample_root, tmp_path, raw, PAIR)
     with pytest.raises(DataError) as err:
         load_sequence(path)
     e = err.value
@@ -165,7 +162,7 @@ def test_bad_img_frame_ids(sample_root, tmp_path: Path, case: str) -> None:
 
 @pytest.mark.parametrize("name", [PAIR, SOLO])
 def test_sample_ids_index_the_60hz_arrays(sample_root, name: str) -> None:
-    raw = _raw(sample_root, name)
+    raw = raw_sequence(sample_root, name)
     n = sample_root.n_frames
     ids = np.asarray(raw["img_frame_ids"])
     assert ids.dtype.kind == "i" and ids.shape == (n,)
@@ -238,7 +235,7 @@ def test_composited_frame_k_is_source_image_k_outside_the_blanket(
     src_dir = sample_root.dataset_root / "imageFiles" / PAIR
     names = sorted(p.name for p in video.glob("image_*.jpg"))
     assert names == [FRAME_NAME.format(frame=k) for k in result.frames_written]
-    ids = np.asarray(_raw(sample_root)["img_frame_ids"])
+    ids = np.asarray(raw_sequence(sample_root, PAIR)["img_frame_ids"])
     for k in result.frames_written:
         comp = _image(video / FRAME_NAME.format(frame=k))
         outside = _outside_blanket(video / MASK_DIR / MASK_NAME.format(frame=k))
@@ -307,7 +304,7 @@ def test_labels_numbered_by_img_frame_ids_are_recomputed(sample_root, numbered_j
     entry = entry_from_manifest(copy / MANIFEST, "x")
     good = read_labels(copy)
     assert reference_labels(Dataset(), entry).from_file  # current: used as it is
-    ids = _raw(sample_root)["img_frame_ids"]
+    ids = raw_sequence(sample_root, PAIR)["img_frame_ids"]
     stale = dataclasses.replace(
         good, source_frames=tuple(int(ids[k]) for k in result.frames_written)
     )

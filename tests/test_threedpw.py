@@ -25,14 +25,6 @@ PAIR = "courtyard_pair_00"
 SOLO = "outdoors_solo_00"
 
 
-def _raw(sample_root, name: str = PAIR) -> dict:
-    return raw_sequence(sample_root, name)
-
-
-def _copy_root(sample_root, tmp_path: Path, data: dict, name: str = PAIR) -> Path:
-    return copy_dataset_root(sample_root, tmp_path, data, name)
-
-
 def test_find_sequences_and_paths(sample_root) -> None:
     found = find_sequences(sample_root.dataset_root)
     assert [(s, n) for s, n, _ in found] == [("train", SOLO), ("test", PAIR)]
@@ -48,7 +40,7 @@ def test_find_sequences_and_paths(sample_root) -> None:
 def test_sample_sequence_reads_back(sample_root) -> None:
     path = sample_root.sequence(PAIR).path
     seq = load_sequence(path, "test")
-    raw = _raw(sample_root)
+    raw = raw_sequence(sample_root, PAIR)
     assert seq.name == PAIR and seq.split == "test" and seq.dataset_root == sample_root.dataset_root
     assert seq.n_frames == sample_root.n_frames
     assert (seq.width, seq.height) == (sample_root.width, sample_root.height)
@@ -72,16 +64,16 @@ def test_sample_sequence_reads_back(sample_root) -> None:
 
 
 def test_longer_betas_are_sliced(sample_root, tmp_path: Path) -> None:
-    raw = _raw(sample_root)
+    raw = raw_sequence(sample_root, PAIR)
     raw["betas"] = [np.concatenate([b, np.full(290, 0.5)]) for b in raw["betas"]]
-    seq = load_sequence(_copy_root(sample_root, tmp_path, raw))
+    seq = load_sequence(copy_dataset_root(sample_root, tmp_path, raw, PAIR))
     np.testing.assert_array_equal(seq.subjects[1].betas, raw["betas"][1][:10])
 
 
 def test_integer_campose_valid_is_accepted(sample_root, tmp_path: Path) -> None:
-    raw = _raw(sample_root)
+    raw = raw_sequence(sample_root, PAIR)
     raw["campose_valid"] = [v.astype(np.int64) for v in raw["campose_valid"]]
-    seq = load_sequence(_copy_root(sample_root, tmp_path, raw))
+    seq = load_sequence(copy_dataset_root(sample_root, tmp_path, raw, PAIR))
     assert seq.subjects[0].campose_valid.dtype == bool
     assert not seq.subjects[0].campose_valid.all()
 
@@ -102,7 +94,7 @@ def _expect(path: Path, key: str | None, *fragments: str) -> Callable[[DataError
 
 
 def test_truncated_pickle(sample_root, tmp_path: Path) -> None:
-    path = _copy_root(sample_root, tmp_path, _raw(sample_root))
+    path = copy_dataset_root(sample_root, tmp_path, raw_sequence(sample_root, PAIR), PAIR)
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(DataError) as err:
@@ -111,14 +103,14 @@ def test_truncated_pickle(sample_root, tmp_path: Path) -> None:
 
 
 def test_pickle_with_code_is_refused(sample_root, tmp_path: Path) -> None:
-    path = _copy_root(sample_root, tmp_path, {"sequence": os.system})
+    path = copy_dataset_root(sample_root, tmp_path, {"sequence": os.system}, PAIR)
     with pytest.raises(DataError) as err:
         load_sequence(path)
     _expect(path, None, "posix.system")(err.value)
 
 
 def test_top_level_must_be_a_dict(sample_root, tmp_path: Path) -> None:
-    path = _copy_root(sample_root, tmp_path, [1, 2, 3])  # type: ignore[arg-type]
+    path = copy_dataset_root(sample_root, tmp_path, [1, 2, 3], PAIR)  # type: ignore[arg-type]
     with pytest.raises(DataError) as err:
         load_sequence(path)
     _expect(path, None, "dict")(err.value)
@@ -126,9 +118,9 @@ def test_top_level_must_be_a_dict(sample_root, tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("key", SEQUENCE_KEYS + SUBJECT_KEYS)
 def test_missing_key(sample_root, tmp_path: Path, key: str) -> None:
-    raw = _raw(sample_root)
+    raw = raw_sequence(sample_root, PAIR)
     del raw[key]
-    path = _copy_root(sample_root, tmp_path, raw)
+    path = copy_dataset_root(sample_root, tmp_path, raw, PAIR)
     with pytest.raises(DataError) as err:
         load_sequence(path)
     _expect(path, key, "missing")(err.value)
@@ -244,58 +236,58 @@ DAMAGE = {
 @pytest.mark.parametrize("case", sorted(DAMAGE))
 def test_damaged_sequence(sample_root, tmp_path: Path, case: str) -> None:
     mutate, key, fragments = DAMAGE[case]
-    raw = _raw(sample_root)
+    raw = raw_sequence(sample_root, PAIR)
     mutate(raw)
-    path = _copy_root(sample_root, tmp_path, raw)
+    path = copy_dataset_root(sample_root, tmp_path, raw, PAIR)
     with pytest.raises(DataError) as err:
         load_sequence(path)
     _expect(path, key, *fragments)(err.value)
 
 
 def test_subject_lists_must_agree(sample_root, tmp_path: Path) -> None:
-    raw = _raw(sample_root)
+    raw = raw_sequence(sample_root, PAIR)
     raw["trans"] = raw["trans"][:1]
-    path = _copy_root(sample_root, tmp_path, raw)
+    path = copy_dataset_root(sample_root, tmp_path, raw, PAIR)
     with pytest.raises(DataError) as err:
         load_sequence(path)
     _expect(path, "trans", "2 entries", "1 entries")(err.value)
 
 
 def test_bad_gender(sample_root, tmp_path: Path) -> None:
-    raw = _raw(sample_root)
+    raw = raw_sequence(sample_root, PAIR)
     raw["genders"] = ["m", "x"]
-    path = _copy_root(sample_root, tmp_path, raw)
+    path = copy_dataset_root(sample_root, tmp_path, raw, PAIR)
     with pytest.raises(DataError) as err:
         load_sequence(path)
     _expect(path, "genders[1]", "'m', 'f'")(err.value)
 
 
 def test_sequence_name_must_match_the_file(sample_root, tmp_path: Path) -> None:
-    raw = _raw(sample_root)
+    raw = raw_sequence(sample_root, PAIR)
     raw["sequence"] = "downtown_walking_00"
-    path = _copy_root(sample_root, tmp_path, raw)
+    path = copy_dataset_root(sample_root, tmp_path, raw, PAIR)
     with pytest.raises(DataError) as err:
         load_sequence(path)
     _expect(path, "sequence", PAIR, "downtown_walking_00")(err.value)
     # Loosely: case and separators do not matter.
     raw["sequence"] = PAIR.upper().replace("_", "-")
-    path = _copy_root(sample_root, tmp_path / "again", raw)
+    path = copy_dataset_root(sample_root, tmp_path / "again", raw, PAIR)
     assert load_sequence(path).name == PAIR
 
 
 def test_non_rigid_pose_allowed_where_no_subject_is_valid(sample_root, tmp_path: Path) -> None:
-    raw = _raw(sample_root)
+    raw = raw_sequence(sample_root, PAIR)
     frame = sample_root.sequence(PAIR).invalid_frames[0][0]
     for v in raw["campose_valid"]:
         v[frame] = False
     raw["cam_poses"][frame, :3, :3] *= 1.2
-    path = _copy_root(sample_root, tmp_path, raw)
+    path = copy_dataset_root(sample_root, tmp_path, raw, PAIR)
     seq = load_sequence(path)
     assert not any(s.campose_valid[frame] for s in seq.subjects)
 
 
 def test_missing_image(sample_root, tmp_path: Path) -> None:
-    path = _copy_root(sample_root, tmp_path, _raw(sample_root))
+    path = copy_dataset_root(sample_root, tmp_path, raw_sequence(sample_root, PAIR), PAIR)
     root = path.parents[2]
     gone = image_path(root, PAIR, 23)
     gone.unlink()
@@ -308,7 +300,7 @@ def test_missing_image(sample_root, tmp_path: Path) -> None:
 
 
 def test_missing_or_unreadable_first_image(sample_root, tmp_path: Path) -> None:
-    path = _copy_root(sample_root, tmp_path, _raw(sample_root))
+    path = copy_dataset_root(sample_root, tmp_path, raw_sequence(sample_root, PAIR), PAIR)
     first = image_path(path.parents[2], PAIR, 0)
     first.write_bytes(b"not a jpeg")
     with pytest.raises(DataError) as err:
@@ -323,7 +315,7 @@ def test_missing_or_unreadable_first_image(sample_root, tmp_path: Path) -> None:
 def test_image_size_comes_from_the_image(sample_root, tmp_path: Path) -> None:
     import cv2
 
-    path = _copy_root(sample_root, tmp_path, _raw(sample_root))
+    path = copy_dataset_root(sample_root, tmp_path, raw_sequence(sample_root, PAIR), PAIR)
     first = image_path(path.parents[2], PAIR, 0)
     img = cv2.imread(str(first))
     cv2.imwrite(str(first), cv2.resize(img, (img.shape[1] * 2, img.shape[0] * 2)))
