@@ -119,9 +119,7 @@ Frames = Annotated[
 Grid = Annotated[int | None, typer.Option("--grid", min=2, help="Blanket grid (paper: 75).")]
 Settle = Annotated[
     int | None,
-    typer.Option(
-        "--settle", min=0, help="Settle frames before the video, at least (paper: 24)."
-    ),
+    typer.Option("--settle", min=0, help="Settle frames before the video, at least (paper: 24)."),
 ]
 SettleMax = Annotated[
     int | None,
