@@ -244,7 +244,7 @@ def main() -> None:
         t.add_column("")
         for name in totals:
             t.add_column(name, justify="right")
-        t.add_column("paper", justify="right")
+        t.add_column("BlanketGen paper", justify="right")
         paper = {
             "videos": str(PAPER_VIDEOS),
             "frames": str(PAPER_FRAMES),
