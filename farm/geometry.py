@@ -260,11 +260,6 @@ def bed_axes(
     return BedAxes(origin=far, away=away, up=up, right=right, depth_m=depth)
 
 
-def farthest_vertex_axes(vertices: np.ndarray, R: np.ndarray, t: np.ndarray) -> BedAxes:
-    """The literal reading (``camera_ray``) of the paper's axes, first frame only."""
-    return bed_axes(vertices, R, t, reading="camera_ray")
-
-
 def _matrix(rotation: np.ndarray, location: np.ndarray) -> np.ndarray:
     M = np.eye(4)
     M[:3, :3] = rotation
@@ -496,14 +491,6 @@ def first_crossing(
     tt = np.einsum("tk,tk->t", e2, q)[None, :] * inv
     hit = ok & (u >= 0) & (w >= 0) & (u + w <= 1) & (tt > 0) & (tt < 1)
     return np.where(hit, tt, np.inf).min(axis=1)
-
-
-def hidden_behind(
-    points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray, eye: np.ndarray
-) -> np.ndarray:
-    """(N,) bool: does a triangle of the mesh lie on the segment from ``eye`` to each
-    point, i.e. hide the point from a camera at ``eye``?"""
-    return np.isfinite(first_crossing(points, vertices, triangles, eye))
 
 
 def joint_coverage(

@@ -328,7 +328,13 @@ def test_body_holds_out_the_blanket_behind_it(sample_root, tmp_path_factory, wor
     out = tmp_path_factory.mktemp("holdout")
     base = make_spec(sample_root, out, frames=2)
     inputs = prepare_job_inputs(base)
-    axes = geometry.farthest_vertex_axes(inputs.vertices[0], inputs.cam_R[0], inputs.cam_t[0])
+    axes = geometry.bed_axes(
+        inputs.vertices[0],
+        inputs.cam_R[0],
+        inputs.cam_t[0],
+        reading=base.scene.bed_axes,  # the job's own axes
+        joints=inputs.joints[0],
+    )
     nearest = axes.coords(inputs.vertices[0])[:, 2].min()  # < 0: in front of the far vertex
     blanket = BlanketPlacement(start_distance_m=float(nearest - 0.03), center_up=0.0)
     spec = base.model_copy(
@@ -337,6 +343,7 @@ def test_body_holds_out_the_blanket_behind_it(sample_root, tmp_path_factory, wor
                 blanket=blanket,
                 bed_distance_m=0.4,
                 falloff_threshold_m=2.0,
+                min_coverage=0.0,  # a blanket behind the body covers nothing, by design
                 cloth=ClothSettings(grid=16, settle_frames=2, settle_max_frames=2),
             ),
             "diagnostics": Diagnostics(body_silhouette=True, blanket_without_holdout=True),
@@ -346,6 +353,7 @@ def test_body_holds_out_the_blanket_behind_it(sample_root, tmp_path_factory, wor
     inputs.save(spec.output_dir / INPUTS_FILE)
     run = run_job(spec, out)
     assert run.result.ok, run.result.message
+    assert run.result.frames_written == [0, 1]
     kernel = np.ones((5, 5), np.uint8)
     for f in run.result.frames_written:
         body = (world0.coverage(f) > 0.99).astype(np.uint8)

@@ -104,12 +104,12 @@ def _body(rng: np.random.Generator) -> np.ndarray:
     return p * [0.25, 0.85, 0.15]
 
 
-def test_farthest_vertex_axes() -> None:
+def test_camera_ray_axes() -> None:
     rng = np.random.default_rng(3)
     body = _body(rng)
     R = Rotation.from_euler("y", 0.4).as_matrix()
     t = np.array([0.0, 0.0, 4.0])
-    axes = g.farthest_vertex_axes(body, R, t)
+    axes = g.bed_axes(body, R, t, reading="camera_ray")
     c = g.camera_center(R, t)
     d = np.linalg.norm(body - c, axis=1)
     np.testing.assert_allclose(axes.origin, body[np.argmax(d)])
@@ -131,7 +131,7 @@ def test_bed_and_blanket_placement() -> None:
     rng = np.random.default_rng(4)
     body = _body(rng)
     R, t = np.eye(3), np.array([0.0, 0.0, 3.0])
-    axes = g.farthest_vertex_axes(body, R, t)
+    axes = g.bed_axes(body, R, t, reading="camera_ray")
     bed = g.bed_matrix(axes, distance_m=0.05, thickness_m=0.3)
     front = bed[:3, 3] + bed[:3, :3] @ [0, 0, 0.15]  # local +Z face, towards the camera
     depth = axes.coords(front[None])[0, 2]
@@ -156,7 +156,7 @@ def test_bed_and_blanket_placement() -> None:
 
 def test_sun_and_look_rotation() -> None:
     rng = np.random.default_rng(5)
-    axes = g.farthest_vertex_axes(_body(rng), np.eye(3), np.array([0, 0, 3.0]))
+    axes = g.bed_axes(_body(rng), np.eye(3), np.array([0, 0, 3.0]), reading="camera_ray")
     d = g.sun_direction(axes, 50.0)
     assert np.degrees(np.arcsin(d @ -axes.away)) == pytest.approx(50.0)
     L = g.look_rotation(d)
@@ -293,7 +293,7 @@ def test_bed_behind_the_whole_track_and_centred_on_the_body() -> None:
     assert first_only.depth_m == 0.0
 
 
-def test_hidden_behind_and_joint_coverage() -> None:
+def test_first_crossing_and_joint_coverage() -> None:
     verts, quads = g.grid_plane(8, 1.0, 1.0)  # the plane z = 0, 1 x 1 m
     tri = g.quad_triangles(quads)
     assert tri.shape == (2 * len(quads), 3)
@@ -306,7 +306,8 @@ def test_hidden_behind_and_joint_coverage() -> None:
             [0.0, 0.0, -0.0001],  # just behind the centre (a vertex of the grid)
         ]
     )
-    np.testing.assert_array_equal(g.hidden_behind(pts, verts, tri, eye), [True, False, False, True])
+    hidden = np.isfinite(g.first_crossing(pts, verts, tri, eye))
+    np.testing.assert_array_equal(hidden, [True, False, False, True])
     joints = np.zeros((24, 3))
     joints[:, 2] = 0.5  # every joint in front of the plane
     joints[list(g.TORSO_LEG_JOINTS[:3]), 2] = -0.2  # three behind it
