@@ -2,7 +2,7 @@
 
 Builds a synthetic farm output root (manifests of ``--frames`` frames in videos of
 ``--frames-per-video``, frames and masks hard-linked from one rendered sample frame,
-and each video's ``labels.npz`` as the worker writes it, :mod:`farm.labels`) and a
+and each video's ``labels.npz`` as the worker writes it, :mod:`farm.labels.labels_file`) and a
 synthetic HybrIK 3DPW JSON with one annotation per frame, then times:
 
 1. the first export the old way (occlusion labels from every mask, labels.npz
@@ -48,13 +48,13 @@ from farm.export import (
     export,
     write_exclusions,
 )
-from farm.export.annotations import project
-from farm.export.occlusion import blanket_pixels, joint_pixels, visibility_at
-from farm.export.video_labels import compute_video_labels
-from farm.export.videos import entry_from_manifest
-from farm.labels import SubjectLabels, VideoLabels, write_labels
-from farm.output_layout import MANIFEST, ManifestFrame, VideoManifest
+from farm.labels.camera import project
+from farm.labels.compute import compute_video_labels
+from farm.labels.labels_file import SubjectLabels, VideoLabels, write_labels
+from farm.labels.occlusion import blanket_pixels, joint_pixels, visibility_at
 from farm.sample import write_sample
+from farm.storage.finished_videos import entry_from_manifest
+from farm.storage.layout import MANIFEST, ManifestFrame, VideoManifest
 
 #: (sequence, frame) -> the user JSON's smpl joints, h36m joints, focal, princpt.
 UserJoints = dict[tuple[str, int], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]

@@ -40,10 +40,10 @@ from rich.table import Table
 from farm.cli.farm_commands import build_run_settings
 from farm.contract import BlanketPlacement, JobResult, SceneSettings
 from farm.dataset.smpl_layout import JOINT_NAMES
-from farm.labels import read_labels
-from farm.local_mode import run_local
-from farm.operator.connect import connect
+from farm.labels.labels_file import read_labels
+from farm.local.run import run_local
 from farm.sample import write_sample
+from farm.scheduler.connection import connect
 
 #: The paper's own totals (BlanketGen, section Results).
 PAPER_VIDEOS, PAPER_FRAMES, PAPER_CLOTH_FAILURES = 1275, 134_422, 66

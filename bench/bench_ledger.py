@@ -35,14 +35,14 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from farm.embedded_redis import EmbeddedRedis
-from farm.local_mode import start_local_worker, stop_local_worker
-from farm.redis_connection import parse_redis_url
+from farm.broker.celery_app import make_celery, publish_jobs
+from farm.broker.connection import parse_redis_url
+from farm.broker.embedded_redis import EmbeddedRedis
+from farm.local.run import start_local_worker, stop_local_worker
 from farm.scheduler.ledger import JobState, Ledger
 from farm.scheduler.plan import RunSettings, TrackValidity, make_job, plan_run
 from farm.scheduler.submit import submit_run
 from farm.settings import FarmSettings
-from farm.worker.celery_app import make_celery, publish_jobs
 
 SPLITS = ("train", "validation", "test")
 

@@ -36,10 +36,10 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from farm.broker.embedded_redis import EmbeddedRedis
 from farm.contract import FailureClass
-from farm.embedded_redis import EmbeddedRedis
-from farm.operator.connect import connect
 from farm.operator.views import RunTracker, filter_rows, overview
+from farm.scheduler.connection import connect
 from farm.scheduler.ledger import JobState, Ledger
 from farm.scheduler.plan import RunSettings, make_job
 from farm.settings import FarmSettings

@@ -10,8 +10,8 @@ renders many scenes, and a crash or a timeout must not take a worker with it).
 - :mod:`blender_jobs.render`  Cycles settings, device choice, per-layer renders
 - :mod:`blender_jobs.job`     the frame loop: settle, simulate, check, render
 - :mod:`blender_jobs.__main__`  reads the spec, writes ``result.json`` whatever happens
-- :mod:`blender_jobs.bench_body`  cost of the two body drivers (for bench/)
+- :mod:`bench.bench_body`  cost of the two body drivers (for bench/)
 
-The numbers (camera, placement, checks) come from :mod:`farm.geometry`; this package
+The numbers (camera, placement, checks) come from :mod:`farm.render.geometry`; this package
 only copies them into Blender.
 """

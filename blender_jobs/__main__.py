@@ -76,7 +76,7 @@ def _load_spec(path: Path) -> JobSpec:
 
 def _load_inputs(spec: JobSpec):  # -> (JobInputs, Path)
     """The job's inputs: the prepared ``inputs.npz`` if present, else computed now."""
-    from farm.job_inputs import INPUTS_FILE, JobInputs
+    from farm.render.job_inputs import INPUTS_FILE, JobInputs
 
     path = spec.output_dir / INPUTS_FILE
     if path.exists():
@@ -84,7 +84,7 @@ def _load_inputs(spec: JobSpec):  # -> (JobInputs, Path)
             return JobInputs.load(path), path
         except (OSError, KeyError, ValueError) as exc:
             raise DataError(path, None, "job inputs written by JobInputs.save", str(exc)) from exc
-    from farm.job_inputs import prepare_job_inputs
+    from farm.render.job_inputs import prepare_job_inputs
 
     inputs = prepare_job_inputs(spec)
     inputs.save(path)  # compositing on the worker reads the image paths from it

@@ -14,8 +14,8 @@ import bpy
 import numpy as np
 
 from blender_jobs.scene import to_matrix
-from farm import geometry
 from farm.contract import BlanketPlacement, ClothSettings
+from farm.render import geometry
 
 
 @dataclass

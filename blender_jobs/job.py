@@ -27,7 +27,6 @@ from blender_jobs import body as body_mod
 from blender_jobs import cloth as cloth_mod
 from blender_jobs import render as render_mod
 from blender_jobs import scene as scene_mod
-from farm import geometry
 from farm.contract import (
     NO_HOLDOUT_PATTERN,
     PROGRESS_PREFIX,
@@ -40,7 +39,8 @@ from farm.contract import (
     StopReason,
 )
 from farm.errors import DataError
-from farm.job_inputs import JobInputs
+from farm.render import geometry
+from farm.render.job_inputs import JobInputs
 
 #: Samples of the diagnostic layers. The silhouette's alpha is thresholded at 0.5 by
 #: the camera-alignment test: with 2 samples a pixel half covered by one sample reads
@@ -60,7 +60,7 @@ class Terminated(Exception):
 
 
 def emit_progress(event: dict[str, Any]) -> None:
-    """One machine-readable progress line on stdout (parsed by farm.local_job)."""
+    """One machine-readable progress line on stdout (parsed by farm.worker.execute)."""
     sys.stdout.write(PROGRESS_PREFIX + json.dumps(event, separators=(",", ":")) + "\n")
     sys.stdout.flush()
 

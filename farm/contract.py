@@ -153,7 +153,7 @@ class SceneSettings(_Model):
     bed_axes: Literal["camera_ray", "camera_axes", "body_axis"] = Field(
         "body_axis",
         description=(
-            "How the paper's axes at the farthest vertex are read (farm.geometry.bed_axes):"
+            "How the paper's axes at the farthest vertex are read (farm.render.geometry.bed_axes):"
             " ``camera_ray`` (away = the ray from the camera through that vertex),"
             " ``camera_axes`` (the camera's forward and up axes: the bed parallel to the"
             " image plane) or ``body_axis`` (up = the body's long axis, away = the camera's"
@@ -201,7 +201,7 @@ class SceneSettings(_Model):
         le=1,
         description=(
             "Beyond the paper: the video also stops when the blanket hides less than this"
-            " share of the subject's torso and leg joints (farm.geometry.TORSO_LEG_JOINTS,"
+            " share of the subject's torso and leg joints (farm.render.geometry.TORSO_LEG_JOINTS,"
             " seen from the camera) for ``coverage_frames`` frames in a row (a blanket slid"
             " down to the feet passes the fall-off check but occludes nothing). Those frames"
             " are left out of the video, so every output frame is an occlusion example;"

@@ -67,7 +67,7 @@ class FarmSettings(BaseSettings):
     keep_work_dirs: bool = Field(
         False, description="Keep each attempt's Blender work dir (renders, logs) for debugging."
     )
-    # An s3:// output root (farm.storage). Credentials left unset come from botocore's
+    # An s3:// output root (farm.storage.roots). Credentials left unset come from botocore's
     # usual chain: AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY, AWS_SHARED_CREDENTIALS_FILE,
     # AWS_PROFILE, an instance role.
     s3_endpoint: str | None = Field(

@@ -11,8 +11,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from farm.broker.embedded_redis import EmbeddedRedis
 from farm.contract import ClothSettings, RenderProfile, SceneSettings
-from farm.embedded_redis import EmbeddedRedis
 from farm.scheduler.plan import RunSettings
 
 

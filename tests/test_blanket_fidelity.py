@@ -29,8 +29,8 @@ from farm.contract import (
     SceneSettings,
     StopReason,
 )
-from farm.local_job import execute_job
-from farm.output_layout import read_manifest, staging_dir
+from farm.storage.layout import read_manifest, staging_dir
+from farm.worker.execute import execute_job
 
 pytestmark = pytest.mark.blender
 

@@ -1,6 +1,6 @@
 """The Blender job end to end with real bpy cloth and Cycles, on the generated sample.
 
-Each job runs as ``python -m blender_jobs`` through :func:`farm.local_job.execute_job`
+Each job runs as ``python -m blender_jobs`` through :func:`farm.worker.execute.execute_job`
 exactly as a worker runs it, with small settings (16 x 16 cloth, a few settle and
 output frames, few samples). Jobs are module-scoped and shared between tests. The
 expected silhouettes are computed independently of the job: the world-space body
@@ -22,7 +22,6 @@ import cv2
 import numpy as np
 import pytest
 
-from farm import geometry
 from farm.contract import (
     NO_HOLDOUT_PATTERN,
     RENDER_PATTERN,
@@ -42,9 +41,10 @@ from farm.contract import (
 )
 from farm.dataset.body import BodyModel
 from farm.dataset.safe_pickle import load_restricted_pickle
-from farm.job_inputs import INPUTS_FILE, prepare_job_inputs
-from farm.local_job import execute_job
-from farm.output_layout import promote, read_manifest, staging_dir, verify_checksums, video_dir
+from farm.render import geometry
+from farm.render.job_inputs import INPUTS_FILE, prepare_job_inputs
+from farm.storage.layout import promote, read_manifest, staging_dir, verify_checksums, video_dir
+from farm.worker.execute import execute_job
 
 pytestmark = pytest.mark.blender
 

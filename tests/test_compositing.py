@@ -8,10 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
-from farm import compositing
 from farm.contract import JobResult, JobSpec, StopReason
 from farm.errors import DataError
-from farm.output_layout import (
+from farm.render import compositing
+from farm.storage.layout import (
     ManifestFrame,
     promote,
     read_manifest,

@@ -28,11 +28,11 @@ import httpx
 import pytest
 from farm_testing import wait_for
 
+from farm.broker.celery_app import broker_job_ids
+from farm.broker.connection import parse_redis_url
 from farm.contract import FailureClass
-from farm.redis_connection import parse_redis_url
 from farm.scheduler.ledger import JobState, Ledger
 from farm.settings import FarmSettings
-from farm.worker.celery_app import broker_job_ids
 
 pytestmark = [pytest.mark.redis, pytest.mark.blender]
 
@@ -477,7 +477,7 @@ def test_workers_page_shows_device_current_job_and_heartbeat(page, served: Serve
 def test_the_dashboard_outlives_the_local_run_it_watched(tmp_path: Path) -> None:
     """Opened on a live local run, the dashboard keeps working when the run ends and
     its Redis stops: it then serves the run's data itself (and says so in redis.json)."""
-    from farm.embedded_redis import EmbeddedRedis
+    from farm.broker.embedded_redis import EmbeddedRedis
     from farm.scheduler.plan import RunSettings, make_job
 
     out = tmp_path / "out"

@@ -39,11 +39,11 @@ from farm.export import (
     export,
     write_exclusions,
 )
-from farm.export.occlusion import rasterize_silhouette
-from farm.labels import LABELS_FILE, read_labels
-from farm.local_job import execute_job
-from farm.output_layout import promote, read_manifest, staging_dir, verify_checksums
+from farm.labels.labels_file import LABELS_FILE, read_labels
+from farm.labels.occlusion import rasterize_silhouette
 from farm.scheduler.plan import make_job
+from farm.storage.layout import promote, read_manifest, staging_dir, verify_checksums
+from farm.worker.execute import execute_job
 
 pytestmark = pytest.mark.blender
 
@@ -587,7 +587,7 @@ def test_farm_export_command_with_exclusions_file(farm_run, tmp_path) -> None:
     assert bad.exit_code == 2 and "--out must differ" in bad.output
 
 
-# --- labels computed when the video was made (farm.labels) ----------------------------
+# --- labels computed when the video was made (farm.labels.labels_file) ----------------------------
 
 
 def _split_bytes(out: Path) -> dict[str, bytes]:

@@ -10,13 +10,13 @@ from pathlib import Path
 import pytest
 from farm_testing import start_redis
 
-from farm.embedded_redis import EmbeddedRedis
-from farm.redis_connection import parse_redis_url
+from farm.broker.celery_app import broker_job_ids, broker_message_count, make_celery, publish_jobs
+from farm.broker.connection import parse_redis_url
+from farm.broker.embedded_redis import EmbeddedRedis
 from farm.scheduler.ledger import JobState, Ledger
+from farm.scheduler.maintenance import Maintenance
 from farm.scheduler.plan import RunSettings, make_job
-from farm.scheduler.reaper import Maintenance
 from farm.settings import FarmSettings
-from farm.worker.celery_app import broker_job_ids, broker_message_count, make_celery, publish_jobs
 
 pytestmark = pytest.mark.redis
 

@@ -21,14 +21,14 @@ from farm_testing import wait_for
 from redis.backoff import NoBackoff
 from redis.retry import Retry
 
-from farm.embedded_redis import EmbeddedRedis
+from farm.broker.celery_app import make_celery, publish_jobs
+from farm.broker.connection import parse_redis_url
+from farm.broker.embedded_redis import EmbeddedRedis
 from farm.errors import SettingsError
-from farm.local_mode import start_local_worker, stop_local_worker
-from farm.redis_connection import parse_redis_url
+from farm.local.run import start_local_worker, stop_local_worker
 from farm.scheduler.ledger import JobState, Ledger
 from farm.scheduler.plan import RunSettings, make_job
 from farm.settings import FarmSettings
-from farm.worker.celery_app import make_celery, publish_jobs
 from farm.worker.runner import check_redis
 
 pytestmark = pytest.mark.redis

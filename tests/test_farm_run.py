@@ -26,18 +26,18 @@ import psutil
 import pytest
 from farm_testing import small_run, wait_for
 
+from farm.broker.celery_app import make_celery, publish_jobs
+from farm.broker.connection import parse_redis_url
+from farm.broker.embedded_redis import EmbeddedRedis
 from farm.contract import MIN_RESTART_GAP
 from farm.dataset.safe_pickle import load_restricted_pickle
-from farm.embedded_redis import EmbeddedRedis
-from farm.local_mode import LocalRunReport, run_local, start_local_worker, stop_local_worker
-from farm.output_layout import STAGING, read_manifest, verify_checksums
-from farm.redis_connection import parse_redis_url
+from farm.local.run import LocalRunReport, run_local, start_local_worker, stop_local_worker
 from farm.sample import SampleInfo, write_sample
 from farm.scheduler.ledger import JobRecord, JobState, Ledger
 from farm.scheduler.plan import RunSettings, next_start
 from farm.scheduler.submit import submit_run
 from farm.settings import FarmSettings
-from farm.worker.celery_app import make_celery, publish_jobs
+from farm.storage.layout import STAGING, read_manifest, verify_checksums
 
 pytestmark = [pytest.mark.redis, pytest.mark.blender]
 

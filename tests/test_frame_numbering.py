@@ -20,9 +20,9 @@ import numpy as np
 import pytest
 from farm_testing import copy_dataset_root, raw_sequence, tiny_run
 
-from farm.compositing import FRAME_NAME, MASK_DIR, MASK_NAME
 from farm.dataset.threedpw import image_path, load_sequence
 from farm.errors import DataError
+from farm.render.compositing import FRAME_NAME, MASK_DIR, MASK_NAME
 
 PAIR = "courtyard_pair_00"
 SOLO = "outdoors_solo_00"
@@ -205,9 +205,9 @@ def numbered_job(sample_root, tmp_path_factory):
     """One real Blender job (tiny cloth, grid 20) over frames START .. START+3 of
     subject 0 of the pair, promoted into a farm output root."""
     from farm.dataset.threedpw import load_sequence as load
-    from farm.local_job import execute_job
-    from farm.output_layout import promote, staging_dir
     from farm.scheduler.plan import make_job
+    from farm.storage.layout import promote, staging_dir
+    from farm.worker.execute import execute_job
 
     root = tmp_path_factory.mktemp("numbering")
     run = tiny_run(
@@ -268,7 +268,7 @@ def test_composited_frame_k_is_source_image_k_outside_the_blanket(
 @pytest.mark.blender
 def test_export_file_name_of_frame_k_is_image_k(sample_root, numbered_job, tmp_path) -> None:
     from farm.export import ComputedSource, Dataset, export
-    from farm.labels import read_labels
+    from farm.labels.labels_file import read_labels
 
     root, video, result = numbered_job
     labels = read_labels(video)
@@ -292,11 +292,11 @@ def test_export_file_name_of_frame_k_is_image_k(sample_root, numbered_job, tmp_p
 def test_labels_numbered_by_img_frame_ids_are_recomputed(sample_root, numbered_job, tmp_path):
     """A labels.npz from before the fix (source frames taken from img_frame_ids) names
     the wrong images: the export computes the video's labels afresh instead."""
-    from farm.export.dataset import Dataset
-    from farm.export.video_labels import reference_labels
-    from farm.export.videos import entry_from_manifest
-    from farm.labels import read_labels, write_labels
-    from farm.output_layout import MANIFEST
+    from farm.labels.compute import reference_labels
+    from farm.labels.ground_truth import Dataset
+    from farm.labels.labels_file import read_labels, write_labels
+    from farm.storage.finished_videos import entry_from_manifest
+    from farm.storage.layout import MANIFEST
 
     _, video, result = numbered_job
     copy = tmp_path / "test" / PAIR / video.name

@@ -19,14 +19,14 @@ import redis
 from farm_testing import start_redis
 from typer.testing import CliRunner
 
+from farm.broker.celery_app import broker_job_ids
+from farm.broker.embedded_redis import EmbeddedRedis
 from farm.cli import app
 from farm.contract import FailureClass
-from farm.embedded_redis import EmbeddedRedis
 from farm.operator.logs import attempt_log_path
 from farm.scheduler.ledger import JobState, Ledger
 from farm.scheduler.plan import RunSettings, make_job
 from farm.settings import FarmSettings
-from farm.worker.celery_app import broker_job_ids
 
 pytestmark = pytest.mark.redis
 

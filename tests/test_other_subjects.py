@@ -23,7 +23,6 @@ import numpy as np
 import pytest
 import torch
 
-from farm import geometry
 from farm.contract import (
     NO_HOLDOUT_PATTERN,
     SILHOUETTE_PATTERN,
@@ -37,10 +36,11 @@ from farm.contract import (
 )
 from farm.dataset.body import BodyModel
 from farm.dataset.safe_pickle import load_restricted_pickle
-from farm.job_inputs import prepare_job_inputs
-from farm.labels import read_labels
-from farm.local_job import execute_job
-from farm.output_layout import promote, read_manifest, staging_dir, video_dir
+from farm.labels.labels_file import read_labels
+from farm.render import geometry
+from farm.render.job_inputs import prepare_job_inputs
+from farm.storage.layout import promote, read_manifest, staging_dir, video_dir
+from farm.worker.execute import execute_job
 
 PAIR = "courtyard_pair_00"
 N_FRAMES = 4

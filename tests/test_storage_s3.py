@@ -38,19 +38,19 @@ import pytest
 from farm_testing import small_run, wait_for
 from pydantic import SecretStr
 
+from farm.broker.celery_app import make_celery, publish_jobs
+from farm.broker.connection import parse_redis_url
+from farm.broker.embedded_redis import EmbeddedRedis
 from farm.contract import JobResult, JobSpec, StopReason
-from farm.embedded_redis import EmbeddedRedis
 from farm.errors import DataError, SettingsError
-from farm.local_mode import LocalWorker, stop_local_worker, worker_command
-from farm.output_layout import MANIFEST, ManifestFrame, write_manifest
-from farm.procutil import child_preexec
-from farm.redis_connection import parse_redis_url
+from farm.local.run import LocalWorker, stop_local_worker, worker_command
 from farm.sample import SampleInfo, write_sample
 from farm.scheduler.ledger import JobRecord, JobState, Ledger
 from farm.scheduler.plan import RunSettings, make_job
 from farm.scheduler.submit import submit_run
 from farm.settings import FarmSettings
-from farm.storage import (
+from farm.storage.layout import MANIFEST, ManifestFrame, write_manifest
+from farm.storage.roots import (
     LocalRoot,
     ObjectRoot,
     OutputRoot,
@@ -58,7 +58,7 @@ from farm.storage import (
     StorageError,
     VideoKey,
 )
-from farm.worker.celery_app import make_celery, publish_jobs
+from farm.util.child_process import child_preexec
 
 KEY, SECRET = "farmtestkey", "farmtestsecret-0123456789"
 FARM = [sys.executable, "-c", "from farm.cli import app; app(prog_name='farm')"]
@@ -418,7 +418,7 @@ def ledger_with_a_job(
 
 
 def _processor(led: Ledger, tmp_path: Path, published: list[str]):  # noqa: ANN202
-    from farm.worker.job_process import JobProcessor, WorkerIdentity
+    from farm.worker.procedure import JobProcessor, WorkerIdentity
 
     def no_render(*args: object, **kw: object) -> JobResult:
         raise AssertionError("Blender must not run: the video is already in the store")

@@ -20,16 +20,16 @@ import psutil
 import pytest
 from farm_testing import small_run, wait_for
 
-from farm.embedded_redis import EmbeddedRedis
-from farm.local_mode import start_local_worker, stop_local_worker
-from farm.output_layout import STAGING, read_manifest, verify_checksums
-from farm.redis_connection import parse_redis_url
+from farm.broker.celery_app import make_celery, publish_jobs
+from farm.broker.connection import parse_redis_url
+from farm.broker.embedded_redis import EmbeddedRedis
+from farm.local.run import start_local_worker, stop_local_worker
 from farm.sample import SampleInfo, write_sample
 from farm.scheduler.ledger import JobState, Ledger
 from farm.scheduler.plan import RunSettings
 from farm.scheduler.submit import submit_run
 from farm.settings import FarmSettings
-from farm.worker.celery_app import make_celery, publish_jobs
+from farm.storage.layout import STAGING, read_manifest, verify_checksums
 
 pytestmark = [pytest.mark.redis, pytest.mark.blender]
 

@@ -76,7 +76,7 @@ def dashboard_command(
 
     from farm.dashboard import auth
     from farm.dashboard.app import Dashboard, create_app
-    from farm.operator.connect import connect
+    from farm.scheduler.connection import connect
 
     token = token or os.environ.get(auth.TOKEN_ENV) or None
     printed = token is None

@@ -40,7 +40,7 @@ def _exclusions(
     """
     from farm.export import JsonExclusions, LedgerExclusions, NoExclusions
     from farm.settings import FarmSettings
-    from farm.storage import normalize_location
+    from farm.storage.roots import normalize_location
 
     root = normalize_location(farm_out) if farm_out else None
     local_out = root if isinstance(root, Path) else None
@@ -58,7 +58,7 @@ def _exclusions(
     if not want:
         yield NoExclusions(), root, run
         return
-    from farm.operator.connect import connect
+    from farm.scheduler.connection import connect
 
     conn = connect(redis_url, None if redis_url else local_out, holder="farm export")
     try:

@@ -18,7 +18,7 @@ from farm.contract import SPLITS, RenderProfile, SceneSettings
 from farm.errors import FarmError, SettingsError
 from farm.scheduler.plan import RunSettings
 from farm.settings import FarmSettings
-from farm.storage import OutputRoot, normalize_location
+from farm.storage.roots import OutputRoot, normalize_location
 from farm.worker.cli import worker_main
 
 console = Console()
@@ -165,7 +165,7 @@ def run_command(
     threads: Annotated[int, typer.Option("--threads", min=0, help="CPU render threads.")] = 0,
 ) -> None:
     """Run the whole farm on this machine (embedded Redis, local workers) until done."""
-    from farm.local_mode import print_report, run_local
+    from farm.local.run import print_report, run_local
 
     try:
         settings = build_run_settings(
@@ -224,11 +224,11 @@ def submit_command(
     run: RunName = "main",
 ) -> None:
     """Plan a run and queue its jobs on a cluster's Redis (idempotent)."""
-    from farm.redis_connection import parse_redis_url
+    from farm.broker.celery_app import make_celery, publish_jobs
+    from farm.broker.connection import parse_redis_url
     from farm.scheduler.ledger import Ledger
-    from farm.scheduler.reaper import Maintenance
+    from farm.scheduler.maintenance import Maintenance
     from farm.scheduler.submit import submit_run
-    from farm.worker.celery_app import make_celery, publish_jobs
     from farm.worker.runner import check_redis
 
     try:
@@ -310,7 +310,7 @@ def demo_command(
     workers: Annotated[int, typer.Option("--workers", min=1, help="Local worker processes.")] = 2,
 ) -> None:
     """Make the bundled sample and run it through the local farm."""
-    from farm.local_mode import print_report, run_local
+    from farm.local.run import print_report, run_local
     from farm.sample import write_sample
 
     out = out.resolve()

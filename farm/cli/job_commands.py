@@ -1,7 +1,7 @@
 """``farm job``: one job on this machine, promoted into the output layout.
 
-The same path a farm worker takes (``farm.local_job.execute_job`` then
-``farm.output_layout.promote``), without Redis or Celery, with a progress bar.
+The same path a farm worker takes (``farm.worker.execute.execute_job`` then
+``farm.storage.layout.promote``), without Redis or Celery, with a progress bar.
 """
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ from farm.contract import (
     derive_seed,
     video_name,
 )
-from farm.local_job import execute_job
-from farm.output_layout import promote, staging_dir, video_dir
+from farm.storage.layout import promote, staging_dir, video_dir
+from farm.worker.execute import execute_job
 
 WORK = ".work"
 

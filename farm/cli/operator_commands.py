@@ -1,7 +1,7 @@
 """``farm status``, ``farm requeue``, ``farm exclude``, ``farm include``, ``farm logs``.
 
 Every command reads the ledger the workers write: ``--redis URL`` on a cluster,
-``--farm-out OUT`` for a local run (live, or ended: see :mod:`farm.operator.connect`),
+``--farm-out OUT`` for a local run (live, or ended: see :mod:`farm.scheduler.connection`),
 else ``FARM_REDIS_URL``. ``--json`` prints one JSON document on stdout for scripts;
 everything else is Rich tables for people.
 """
@@ -27,11 +27,11 @@ from rich.text import Text
 from farm.cli import app
 from farm.errors import FarmError
 from farm.operator import actions
-from farm.operator.connect import LedgerConnection, connect
 from farm.operator.logs import job_logs, store_logs, tail
 from farm.operator.views import RunOverview, RunTracker, format_duration, overview, pick_run
+from farm.scheduler.connection import LedgerConnection, connect
 from farm.scheduler.ledger import JobState, LedgerError
-from farm.storage import OutputRoot
+from farm.storage.roots import OutputRoot
 
 console = Console()
 err_console = Console(stderr=True)

@@ -40,13 +40,11 @@ from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 from pydantic import BaseModel, Field
 
-from farm.compositing import PREVIEW_NAME
 from farm.contract import FailureClass
 from farm.dashboard import auth
 from farm.dashboard.files import Forbidden, check_served, relative_url_path, resolve_inside
 from farm.errors import FarmError
 from farm.operator import actions
-from farm.operator.connect import LedgerConnection
 from farm.operator.logs import job_logs, latest_render, store_logs, tail
 from farm.operator.views import (
     JobRow,
@@ -56,9 +54,11 @@ from farm.operator.views import (
     overview,
     worker_rows,
 )
+from farm.render.compositing import PREVIEW_NAME
+from farm.scheduler.connection import LedgerConnection
 from farm.scheduler.ledger import JobRecord, JobState, LedgerError
 from farm.scheduler.plan import RunSettings
-from farm.storage import OutputRoot, StorageError, VideoKey
+from farm.storage.roots import OutputRoot, StorageError, VideoKey
 
 HERE = Path(__file__).resolve().parent
 PAGE_SIZE = 100

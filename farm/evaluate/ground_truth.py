@@ -19,7 +19,7 @@ import orjson
 
 from farm.errors import DataError
 from farm.evaluate.pa_mpjpe import H36M_TO_LSP14
-from farm.raw_json import error_place, parse_many
+from farm.util.raw_json import error_place, parse_many
 
 
 def annotation_file(export_dir: Path, split: str) -> Path:

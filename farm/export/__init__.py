@@ -10,7 +10,6 @@ user's HybrIK JSON (:class:`HybrikJsonSource`); exclusions from the ledger
 from pathlib import Path
 
 from farm.export.computed_source import ComputedSource
-from farm.export.dataset import Dataset
 from farm.export.exclusions import (
     ExclusionSource,
     JsonExclusions,
@@ -22,6 +21,7 @@ from farm.export.exclusions import (
 from farm.export.hybrik_source import HybrikJsonSource
 from farm.export.options import ExportOptions
 from farm.export.writer import ExportReport, export
+from farm.labels.ground_truth import Dataset
 
 __all__ = [
     "ComputedSource",

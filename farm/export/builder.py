@@ -11,7 +11,7 @@ The workers are forked, so they share the parent's parsed annotation source (a
 user's HybrIK JSON is read once) without pickling it. They never evaluate SMPL
 bodies: torch's thread pools do not survive a fork. A video that would need smplx
 (its ``labels.npz`` is absent or was made from other inputs) is handed back
-(:func:`farm.export.dataset.forbid_bodies`) and built once the pool is done, by a
+(:func:`farm.labels.ground_truth.forbid_bodies`) and built once the pool is done, by a
 pool of *spawned* processes (fresh interpreters, one torch thread each) when there
 are several such videos. Work and results travel between these processes of one
 machine over multiprocessing's pipes; nothing is read from the network.
@@ -28,12 +28,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from farm.errors import DataError
-from farm.export import dataset as dataset_mod
 from farm.export.options import ExportOptions
 from farm.export.records_cache import records_path, write_records
 from farm.export.sources import AnnotationSource
-from farm.export.videos import VideoEntry
-from farm.output_layout import MANIFEST
+from farm.labels import ground_truth as dataset_mod
+from farm.storage.finished_videos import VideoEntry
+from farm.storage.layout import MANIFEST
 
 _SAFE_REL = re.compile(r"^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*$")
 #: Below this many videos per worker the pool costs more than it saves.

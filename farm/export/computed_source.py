@@ -1,6 +1,6 @@
 """Annotations computed from the 3DPW sequence files and the SMPL models.
 
-Every field comes from the video's ground truth (:class:`farm.labels.VideoLabels`):
+Every field comes from the video's ground truth (:class:`farm.labels.labels_file.VideoLabels`):
 the ``labels.npz`` the worker wrote when it made the video, when that was made from
 the same sequence file, models and regressor as this export sees (checked by content
 digest), else computed now with smplx and the video's masks. Either way the JSON is
@@ -16,11 +16,12 @@ import numpy as np
 
 from farm.dataset.threedpw import IMAGE_PATTERN
 from farm.export import annotations as ann_mod
-from farm.export.dataset import Dataset, short_digest
 from farm.export.sources import RECORDS_VERSION, VideoRecords
-from farm.export.video_labels import reference_labels
-from farm.export.videos import VideoEntry
-from farm.labels import SubjectLabels, VideoLabels
+from farm.labels.camera import project
+from farm.labels.compute import reference_labels
+from farm.labels.ground_truth import Dataset, short_digest
+from farm.labels.labels_file import SubjectLabels, VideoLabels
+from farm.storage.finished_videos import VideoEntry
 
 
 def _ints(a: np.ndarray) -> list:
@@ -36,7 +37,7 @@ class _Formatted:
         self.pose = r(s.pose_cam)
         self.trans = r(s.trans_cam)
         self.joints = r(s.joints_cam)
-        self.joints_img = r(ann_mod.project(s.joints_cam, focal, princpt))
+        self.joints_img = r(project(s.joints_cam, focal, princpt))
         self.h36m = r(s.h36m_cam)
         self.joint_2d = r(s.joint_2d)
         self.bbox = r(s.bbox)

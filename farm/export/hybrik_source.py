@@ -30,7 +30,9 @@ import orjson
 
 from farm.errors import DataError
 from farm.export import annotations as ann_mod
-from farm.export.dataset import (
+from farm.export.sources import RECORDS_VERSION, VideoRecords
+from farm.labels.compute import JointLabeler, Reference, reference_labels
+from farm.labels.ground_truth import (
     Dataset,
     SubjectFrames,
     frame_indices,
@@ -38,10 +40,8 @@ from farm.export.dataset import (
     stat_key,
     subject_frames,
 )
-from farm.export.sources import RECORDS_VERSION, VideoRecords
-from farm.export.video_labels import JointLabeler, Reference, reference_labels
-from farm.export.videos import VideoEntry
-from farm.raw_json import error_place, parse_many
+from farm.storage.finished_videos import VideoEntry
+from farm.util.raw_json import error_place, parse_many
 
 #: The fields of an image HybrIK's loader reads; the export sets them itself.
 IMAGE_FIELDS = ("id", "file_name", "sequence", "width", "height", "cam_param")

@@ -17,9 +17,9 @@ from typing import BinaryIO
 import msgspec
 import orjson
 
-from farm.atomic_file import atomic_write
 from farm.errors import DataError
 from farm.export.sources import VideoRecords
+from farm.storage.atomic import atomic_write
 
 RECORDS_DIR = Path(".export") / "records"
 _ENCODER = msgspec.json.Encoder()

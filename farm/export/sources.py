@@ -19,7 +19,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from farm.export.videos import VideoEntry
+from farm.storage.finished_videos import VideoEntry
 
 #: Bump when the records' content changes, so every video is rebuilt once. 3: a
 #: frame's source file name is image_{k:05d}.jpg (was named by img_frame_ids[k]).

@@ -49,7 +49,6 @@ from typing import Literal
 
 import orjson
 
-from farm.atomic_file import atomic_write, temporary_name
 from farm.contract import SPLITS
 from farm.errors import DataError, SettingsError
 from farm.evaluate.ground_truth import annotation_file
@@ -59,10 +58,11 @@ from farm.export.options import ExportOptions
 from farm.export.records_cache import copy_range, fragment_ranges, records_path
 from farm.export.sources import AnnotationSource
 from farm.export.stats import DatasetStats
-from farm.export.videos import VideoEntry, discover
-from farm.output_layout import video_dir
 from farm.settings import FarmSettings
-from farm.storage import OutputRoot
+from farm.storage.atomic import atomic_write, temporary_name
+from farm.storage.finished_videos import VideoEntry, discover
+from farm.storage.layout import video_dir
+from farm.storage.roots import OutputRoot
 
 INDEX_FILE = "export_index.json"
 STATS_FILE = "stats.json"

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 
 from farm.contract import SPLITS
-from farm.operator.connect import LedgerConnection
+from farm.scheduler.connection import LedgerConnection
 from farm.scheduler.ledger import JobRecord, JobState, LedgerError
 
 

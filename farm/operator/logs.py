@@ -20,14 +20,14 @@ from farm.contract import RENDER_PATTERN
 from farm.scheduler.ledger import Attempt, JobRecord, JobState
 
 if TYPE_CHECKING:
-    from farm.storage import OutputRoot
+    from farm.storage.roots import OutputRoot
 
 #: Read at most this much from the end of a log (Blender logs can be long).
 TAIL_BYTES = 256 * 1024
 
 
 def attempt_log_path(output_root: Path, run: str, split: str, video: str, attempt: int) -> Path:
-    """The log of one attempt (the worker's naming, farm/worker/job_process.py)."""
+    """The log of one attempt (the worker's naming, farm/worker/procedure.py)."""
     return Path(output_root) / ".farm" / "logs" / run / split / f"{video}.attempt{attempt}.log"
 
 
@@ -62,7 +62,7 @@ def store_logs(
     of those that are there. A worker uploads its attempt's log when the attempt ends
     (while it runs, the log is on the worker's own disk); ``path`` is the log's place
     relative to the root."""
-    from farm.storage import StorageError, log_rel
+    from farm.storage.roots import StorageError, log_rel
 
     logs: list[AttemptLog] = []
     tails: dict[int, list[str]] = {}

@@ -3,5 +3,5 @@
 - :mod:`farm.scheduler.plan`    jobs of a dataset root; the 48-frame follow-up rule
 - :mod:`farm.scheduler.ledger`  job records, states, leases, attempts, events (Lua)
 - :mod:`farm.scheduler.submit`  plan a run and enqueue what the ledger lacks
-- :mod:`farm.scheduler.reaper`  expired leases back to the queue; queue reconciliation
+- :mod:`farm.scheduler.maintenance`  expired leases back to the queue; queue reconciliation
 """

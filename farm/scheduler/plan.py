@@ -41,8 +41,8 @@ from farm.contract import (
     video_name,
 )
 from farm.errors import DataError
-from farm.output_layout import video_dir
-from farm.storage import OutputLocation, VideoKey
+from farm.storage.layout import video_dir
+from farm.storage.roots import OutputLocation, VideoKey
 
 
 class RunSettings(BaseModel):

@@ -36,12 +36,12 @@ import redis
 from redis.backoff import NoBackoff
 from redis.retry import Retry
 
-from farm.procutil import child_preexec
-from farm.redis_connection import parse_redis_url
+from farm.broker.celery_app import make_celery, publish_jobs
+from farm.broker.connection import parse_redis_url
 from farm.scheduler.ledger import Ledger
-from farm.scheduler.reaper import Maintenance
+from farm.scheduler.maintenance import Maintenance
 from farm.settings import FarmSettings, WorkerSettings
-from farm.worker.celery_app import make_celery, publish_jobs
+from farm.util.child_process import child_preexec
 
 log = logging.getLogger("farm.worker")
 
@@ -138,7 +138,7 @@ def run_worker(
         "-m",
         "celery",
         "-A",
-        "farm.worker.celery_app",
+        "farm.broker.celery_app",
         "worker",
         "--pool",
         "prefork",

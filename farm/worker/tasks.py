@@ -11,12 +11,12 @@ import logging
 import os
 from pathlib import Path
 
+from farm.broker.celery_app import TASK_NAME, app, publish_jobs
+from farm.broker.connection import parse_redis_url
 from farm.contract import RenderDevice
-from farm.redis_connection import parse_redis_url
 from farm.scheduler.ledger import Ledger
 from farm.settings import FarmSettings, WorkerSettings
-from farm.worker.celery_app import TASK_NAME, app, publish_jobs
-from farm.worker.job_process import JobProcessor, WorkerIdentity
+from farm.worker.procedure import JobProcessor, WorkerIdentity
 
 log = logging.getLogger("farm.worker")
 
@@ -53,7 +53,7 @@ def processor() -> JobProcessor:
 
 @app.task(name=TASK_NAME, ignore_result=True, acks_late=True, reject_on_worker_lost=True)
 def run_job(job_id: str) -> None:
-    """Run one job through the ledger (see :mod:`farm.worker.job_process`)."""
+    """Run one job through the ledger (see :mod:`farm.worker.procedure`)."""
     if not isinstance(job_id, str) or not 0 < len(job_id) <= 400:
         log.error("dropping a malformed message: job id %r", job_id)
         return

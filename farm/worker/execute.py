@@ -24,7 +24,6 @@ from typing import Any, TextIO
 
 import cv2
 
-from farm import compositing
 from farm.contract import (
     PROGRESS_PREFIX,
     RENDER_PATTERN,
@@ -37,9 +36,10 @@ from farm.contract import (
     StopReason,
 )
 from farm.errors import DataError
-from farm.job_inputs import INPUTS_FILE, JobInputs
-from farm.output_layout import ManifestFrame, write_manifest
-from farm.procutil import child_preexec
+from farm.render import compositing
+from farm.render.job_inputs import INPUTS_FILE, JobInputs
+from farm.storage.layout import ManifestFrame, write_manifest
+from farm.util.child_process import child_preexec
 
 #: Seconds between SIGTERM and SIGKILL of the Blender process group.
 KILL_GRACE_S = 10.0
@@ -91,7 +91,7 @@ def _pump(
                 on_progress(event)
             except Exception as exc:  # a callback bug must not stall the job's output
                 if log is not None:
-                    log.write(f"farm.local_job: on_progress raised {exc!r}\n")
+                    log.write(f"farm.worker.execute: on_progress raised {exc!r}\n")
 
 
 def _failed(spec: JobSpec, failure: FailureClass, message: str, total_s: float) -> JobResult:
@@ -214,7 +214,7 @@ def execute_job(
     """Render one job and composite it into ``video_staging_dir`` with its manifest.
 
     On success the staging folder holds the finished video (frames, masks,
-    ``meta.json``, ``preview.jpg``), ready for :func:`farm.output_layout.promote`.
+    ``meta.json``, ``preview.jpg``), ready for :func:`farm.storage.layout.promote`.
     A failed job leaves it without a manifest and returns the error result.
     """
     t_start = time.monotonic()
@@ -266,7 +266,7 @@ def execute_job(
 
 
 def write_frame_labels(spec: JobSpec, staging: Path, frames: list[ManifestFrame]) -> bool:
-    """Write the video's ``labels.npz`` (:mod:`farm.labels`) so the export need not
+    """Write the video's ``labels.npz`` (:mod:`farm.labels.labels_file`) so the export need not
     decode its masks; written before the manifest, so it is checksummed and promoted
     with the video. Best effort: the labels are an export speed-up, not part of the
     render, so a video whose sequence files cannot be labelled here (e.g. no H36M
@@ -274,10 +274,10 @@ def write_frame_labels(spec: JobSpec, staging: Path, frames: list[ManifestFrame]
     its labels from the masks. Returns whether the file was written."""
     # Imported here: the export pulls in torch and smplx, which every `farm` command
     # would otherwise load through the CLI's import of this module.
-    from farm.export.dataset import Dataset
-    from farm.export.video_labels import compute_video_labels
-    from farm.export.videos import VideoEntry
-    from farm.labels import write_labels
+    from farm.labels.compute import compute_video_labels
+    from farm.labels.ground_truth import Dataset
+    from farm.labels.labels_file import write_labels
+    from farm.storage.finished_videos import VideoEntry
 
     entry = VideoEntry(
         split=spec.split,

@@ -38,8 +38,8 @@ from pathlib import Path
 import numpy as np
 import orjson
 
-from farm.atomic_file import atomic_write
 from farm.errors import DataError
+from farm.storage.atomic import atomic_write
 
 LABELS_FILE = "labels.npz"
 LABELS_FORMAT = "blanketgen-labels"

@@ -73,7 +73,7 @@ class Maintenance:
 
     def reconcile(self, *, force: bool = False) -> list[str]:
         """Publish queued jobs that have no message in the broker; returns their ids."""
-        from farm.worker.celery_app import broker_job_ids, broker_message_count
+        from farm.broker.celery_app import broker_job_ids, broker_message_count
 
         lock = f"{self.ledger.p}:lock:reconcile"
         if not self.broker.set(lock, self._me, nx=True, ex=120):

@@ -4,7 +4,7 @@ One concept, two kinds of place:
 
 - a **path** (local disk, or a shared filesystem such as NFS or Lustre that every
   worker mounts at the same path). A video is written under ``<out>/.staging/`` and
-  promoted with one ``os.rename`` (:func:`farm.output_layout.promote`), so a reader
+  promoted with one ``os.rename`` (:func:`farm.storage.layout.promote`), so a reader
   sees all of it or nothing.
 - an **object-store URL**, ``s3://bucket/prefix``, written through fsspec (s3fs), so a
   cloud cluster needs no shared filesystem. The endpoint and the credentials come
@@ -43,7 +43,7 @@ from pydantic import PlainSerializer, PlainValidator, ValidationError, WithJsonS
 
 from farm.contract import SPLITS
 from farm.errors import DataError, FarmError, SettingsError
-from farm.output_layout import (
+from farm.storage.layout import (
     MANIFEST,
     STAGING,
     VideoManifest,
@@ -51,8 +51,8 @@ from farm.output_layout import (
     staging_dir,
     video_dir,
 )
-from farm.output_layout import promote as promote_by_rename
-from farm.output_layout import read_manifest as read_manifest_file
+from farm.storage.layout import promote as promote_by_rename
+from farm.storage.layout import read_manifest as read_manifest_file
 
 if TYPE_CHECKING:
     from fsspec import AbstractFileSystem

@@ -1,4 +1,4 @@
-"""A video's ground truth (:class:`farm.labels.VideoLabels`): computed, or read back.
+"""A video's ground truth (:class:`farm.labels.labels_file.VideoLabels`): computed, or read back.
 
 :func:`compute_video_labels` evaluates every subject of the sequence over the video's
 frames with smplx, projects it, reads each frame's blanket mask and derives the
@@ -19,18 +19,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from farm.errors import DataError
-from farm.export import annotations as ann_mod
-from farm.export.annotations import OcclusionLabels
-from farm.export.dataset import Dataset, SubjectFrames, frame_indices, subject_frames
-from farm.export.occlusion import (
+from farm.labels import camera
+from farm.labels.ground_truth import Dataset, SubjectFrames, frame_indices, subject_frames
+from farm.labels.labels_file import N_H36M, N_SMPL, SubjectLabels, VideoLabels, read_labels
+from farm.labels.occlusion import (
+    OcclusionLabels,
     blanket_coverage,
     joint_occlusion,
     joint_pixels,
     read_mask,
     visibility_at,
 )
-from farm.export.videos import VideoEntry
-from farm.labels import N_H36M, N_SMPL, SubjectLabels, VideoLabels, read_labels
+from farm.storage.finished_videos import VideoEntry
 
 #: Intrinsics (pixels) closer than this to the ground truth's count as the same camera.
 CAMERA_ATOL_PX = 1e-3
@@ -83,12 +83,12 @@ def compute_video_labels(dataset: Dataset, entry: VideoEntry) -> VideoLabels:
             ):
                 continue
             c = cols[s.person]
-            v_img = ann_mod.project(s.vertices_cam[row], focal, princpt)
-            bbox = ann_mod.bbox_xywh(v_img[v_img[:, 2] > 0, :2], seq.width, seq.height)
+            v_img = camera.project(s.vertices_cam[row], focal, princpt)
+            bbox = camera.bbox_xywh(v_img[v_img[:, 2] > 0, :2], seq.width, seq.height)
             if bbox is not None:
                 c["bbox"][row] = bbox
-            j_img = ann_mod.project(s.joints_cam[row], focal, princpt)
-            h_img = ann_mod.project(s.h36m_cam[row], focal, princpt)
+            j_img = camera.project(s.joints_cam[row], focal, princpt)
+            h_img = camera.project(s.h36m_cam[row], focal, princpt)
             sp = joint_pixels(j_img[:, :2], j_img[:, 2], blanket.shape, size)
             hp = joint_pixels(h_img[:, :2], h_img[:, 2], blanket.shape, size)
             cov = blanket_coverage(v_img[:, :2], v_img[:, 2], faces, blanket, size)
@@ -212,7 +212,7 @@ class JointLabeler:
         body = next((b for b in bodies if b.person == person), None)
         if body is None:
             return None, None
-        v_img = ann_mod.project(body.vertices_cam[row], focal, princpt)
+        v_img = camera.project(body.vertices_cam[row], focal, princpt)
         cov = blanket_coverage(v_img[:, :2], v_img[:, 2], faces, self.mask(row), size)
         return cov.fraction, cov.silhouette_px
 
@@ -230,8 +230,8 @@ class JointLabeler:
         and H36M joints (A, 17, 3) in the camera frame, focal / princpt (A, 2), image
         sizes (A, 2) as (width, height)."""
         n = len(rows)
-        j_img = ann_mod.project(joints, focal[:, None, :], princpt[:, None, :])
-        h_img = ann_mod.project(h36m, focal[:, None, :], princpt[:, None, :])
+        j_img = camera.project(joints, focal[:, None, :], princpt[:, None, :])
+        h_img = camera.project(h36m, focal[:, None, :], princpt[:, None, :])
         agree = np.zeros(n, dtype=bool)
         ref = self.ref.labels
         sp = hp = None

@@ -27,9 +27,9 @@ import redis
 from redis.backoff import NoBackoff
 from redis.retry import Retry
 
+from farm.broker.connection import parse_redis_url
 from farm.errors import FarmError
-from farm.procutil import child_preexec
-from farm.redis_connection import parse_redis_url
+from farm.util.child_process import child_preexec
 
 
 class EmbeddedRedisError(FarmError):

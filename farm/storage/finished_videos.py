@@ -1,6 +1,6 @@
 """The farm's finished videos, found from their manifests alone.
 
-Every promoted video folder holds a ``meta.json`` (:mod:`farm.output_layout`) with its
+Every promoted video folder holds a ``meta.json`` (:mod:`farm.storage.layout`) with its
 job spec, its result and its frames; the exporter needs nothing else to know what
 exists. A manifest is read (and validated by pydantic) only when its bytes changed
 since the last export: the export index keeps each video's entry by the manifest's
@@ -15,7 +15,7 @@ from pathlib import Path
 
 from farm.contract import SPLITS, StopReason
 from farm.errors import DataError
-from farm.output_layout import MANIFEST, read_manifest
+from farm.storage.layout import MANIFEST, read_manifest
 
 
 @dataclass(frozen=True)

@@ -30,9 +30,9 @@ import redis
 from redis.backoff import ExponentialBackoff, NoBackoff
 from redis.retry import Retry
 
-from farm.embedded_redis import EmbeddedRedis
+from farm.broker.connection import RedisTarget, parse_redis_url
+from farm.broker.embedded_redis import EmbeddedRedis
 from farm.errors import SettingsError
-from farm.redis_connection import RedisTarget, parse_redis_url
 from farm.scheduler.ledger import Ledger
 from farm.settings import FarmSettings
 
@@ -71,7 +71,7 @@ class LedgerConnection:
 
     @cached_property
     def celery(self) -> Celery:
-        from farm.worker.celery_app import make_celery
+        from farm.broker.celery_app import make_celery
 
         return make_celery(self.target, self.settings)
 
@@ -79,7 +79,7 @@ class LedgerConnection:
         """Send "run job X" for each id (after the ledger moved them to ``queued``)."""
         if not job_ids:
             return 0
-        from farm.worker.celery_app import publish_jobs
+        from farm.broker.celery_app import publish_jobs
 
         return publish_jobs(self.celery, job_ids, self.settings.queue)
 
@@ -136,7 +136,7 @@ class LedgerConnection:
             with contextlib.suppress(Exception):
                 self.celery.close()
         if self.server is not None:
-            from farm.local_mode import REDIS_INFO, farm_dir
+            from farm.local.run import REDIS_INFO, farm_dir
 
             assert self.farm_out is not None
             info = farm_dir(self.farm_out) / REDIS_INFO
@@ -166,7 +166,7 @@ def _farm_lock(fdir: Path):
 def _local_run(farm_out: Path, settings: FarmSettings, holder: str) -> LedgerConnection:
     """The ledger of the local run under ``farm_out``: its live server, or one we start
     on its data when the run has ended."""
-    from farm.local_mode import REDIS_INFO, farm_dir, read_redis_info
+    from farm.local.run import REDIS_INFO, farm_dir, read_redis_info
 
     farm_out = Path(farm_out).resolve()
     fdir = farm_dir(farm_out)

@@ -1,4 +1,4 @@
-"""``python -m blender_jobs.bench_body INPUTS.npz DRIVER N``: cost of driving the body.
+"""``python -m bench.bench_body INPUTS.npz DRIVER N``: cost of driving the body.
 
 Builds only the body (no cloth, no render) for an N-frame track (the inputs' frames
 repeated) with the given driver (``mesh_cache`` or ``shape_keys``), evaluates it at
@@ -20,7 +20,7 @@ import bpy
 import numpy as np
 
 from blender_jobs import body, scene
-from farm.job_inputs import JobInputs
+from farm.render.job_inputs import JobInputs
 
 
 def main(argv: list[str]) -> None:

@@ -22,7 +22,7 @@ the blanket is composited over the other subject and hides its joints wherever i
 
 The mask may be smaller than the frame (a render at a reduced resolution): pixel
 coordinates are then mapped with the pixel-centre convention of
-:func:`farm.geometry.scale_intrinsics`.
+:func:`farm.render.geometry.scale_intrinsics`.
 """
 
 from __future__ import annotations
@@ -210,3 +210,14 @@ def blanket_coverage(
         return Coverage(0.0, 0, 0)
     covered = int(np.count_nonzero(sil.astype(bool) & blanket[y0:y1, x0:x1]))
     return Coverage(covered / sil_px, sil_px, covered)
+
+
+@dataclass(frozen=True)
+class OcclusionLabels:
+    """Per-annotation labels from the blanket mask (:mod:`farm.labels.occlusion`)."""
+
+    smpl_joint_occluded: np.ndarray  # (24,) bool
+    smpl_joint_in_image: np.ndarray  # (24,) bool
+    h36m_joint_occluded: np.ndarray  # (17,) bool
+    coverage: float | None
+    silhouette_area: int | None

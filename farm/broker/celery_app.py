@@ -14,7 +14,7 @@ Redis transport need (see the queue-reliability notes):
   guards against that anyway; this keeps it from happening in normal operation.
 - no result backend: results live in the ledger.
 
-``celery -A farm.worker.celery_app worker`` builds the app from ``FARM_REDIS_URL``;
+``celery -A farm.broker.celery_app worker`` builds the app from ``FARM_REDIS_URL``;
 the publishing side (``farm submit``, the reaper) builds one with :func:`make_celery`.
 """
 
@@ -28,7 +28,7 @@ from collections.abc import Iterable
 import redis
 from celery import Celery
 
-from farm.redis_connection import RedisTarget, parse_redis_url
+from farm.broker.connection import RedisTarget, parse_redis_url
 from farm.settings import FarmSettings
 
 #: The one task: its only argument is a job id.

@@ -32,16 +32,16 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from farm.embedded_redis import EmbeddedRedis
+from farm.broker.celery_app import make_celery, publish_jobs
+from farm.broker.connection import parse_redis_url
+from farm.broker.embedded_redis import EmbeddedRedis
 from farm.errors import FarmError, SettingsError
-from farm.procutil import child_preexec
-from farm.redis_connection import parse_redis_url
 from farm.scheduler.ledger import JobRecord, JobState, Ledger, RunSummary
+from farm.scheduler.maintenance import Maintenance
 from farm.scheduler.plan import RunSettings
-from farm.scheduler.reaper import Maintenance
 from farm.scheduler.submit import SubmitResult, submit_run
 from farm.settings import FarmSettings
-from farm.worker.celery_app import make_celery, publish_jobs
+from farm.util.child_process import child_preexec
 
 REDIS_INFO = "redis.json"
 

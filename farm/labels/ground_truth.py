@@ -5,7 +5,7 @@ sizes and times (:meth:`Dataset.input_key`, cheap, for the writer's "did anythin
 change" digest) and by content (:meth:`Dataset.geometry_digest`, comparable across
 machines, for trusting a video's ``labels.npz``). :func:`subject_frames` evaluates
 every subject of a sequence over a video's frames in the camera frame with smplx,
-exactly as the worker does when it writes the labels (:mod:`farm.labels`).
+exactly as the worker does when it writes the labels (:mod:`farm.labels.labels_file`).
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ from farm.dataset.body import BodyModel
 from farm.dataset.smpl_model import find_smpl_model
 from farm.dataset.threedpw import Sequence, load_sequence, sequence_path
 from farm.errors import DataError
-from farm.export import annotations as ann_mod
-from farm.export.videos import VideoEntry
-from farm.output_layout import sha256_file
+from farm.labels import camera
+from farm.storage.finished_videos import VideoEntry
+from farm.storage.layout import sha256_file
 
 H36M_REGRESSOR = "J_regressor_h36m.npy"
 GENDERS = ("male", "female", "neutral")
@@ -216,7 +216,7 @@ def subject_frames(
     for subj in seq.subjects:
         model = dataset.model(entry, subj.gender)
         bodies = model.forward(subj.poses[idx], subj.betas, subj.trans[idx])
-        verts = ann_mod.to_camera(bodies.vertices.astype(np.float64), R, t)
+        verts = camera.to_camera(bodies.vertices.astype(np.float64), R, t)
         if reg.shape[1] != verts.shape[1]:
             raise DataError(
                 dataset.roots(entry)[1] / H36M_REGRESSOR,
@@ -224,7 +224,7 @@ def subject_frames(
                 f"a regressor over the model's {verts.shape[1]} vertices",
                 f"{reg.shape[1]} columns",
             )
-        cam = ann_mod.camera_frame_smpl(subj.poses[idx], subj.trans[idx], bodies.joints[:, 0], R, t)
+        cam = camera.camera_frame_smpl(subj.poses[idx], subj.trans[idx], bodies.joints[:, 0], R, t)
         out.append(
             SubjectFrames(
                 person=subj.index,
@@ -233,7 +233,7 @@ def subject_frames(
                 betas=subj.betas[:10],
                 pose_cam=cam.pose,
                 trans_cam=cam.trans,
-                joints_cam=ann_mod.to_camera(bodies.joints.astype(np.float64), R, t),
+                joints_cam=camera.to_camera(bodies.joints.astype(np.float64), R, t),
                 vertices_cam=verts,
                 h36m_cam=np.einsum("jv,fvc->fjc", reg, verts),
                 joint_2d=np.swapaxes(subj.poses2d[idx], 1, 2),

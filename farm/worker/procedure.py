@@ -6,7 +6,7 @@
 3. If its video was already promoted (a redelivery after the worker died between
    promotion and completion, or a ledger that lost its last second), complete it
    from the manifest without rendering.
-4. Render it with :func:`farm.local_job.execute_job` (Blender in its own process
+4. Render it with :func:`farm.worker.execute.execute_job` (Blender in its own process
    group) into a per-attempt work dir and a per-attempt staging folder, while a
    heartbeat thread renews the lease and reports frames done; if the lease is lost,
    the heartbeat cancels the job, which kills Blender.
@@ -14,7 +14,7 @@
    existing video) only if this attempt still owns the job; complete it, creating
    the subject's follow-up job in the same ledger step, and publish the follow-up.
 
-The output root is a path or an object store (:mod:`farm.storage`): promotion is a
+The output root is a path or an object store (:mod:`farm.storage.roots`): promotion is a
 rename there, or an upload whose manifest goes last; a failed upload is an
 infrastructure failure (``storage``) and the job is retried.
 
@@ -47,7 +47,7 @@ from farm.errors import DataError
 from farm.scheduler.ledger import JobRecord, JobState, Ledger
 from farm.scheduler.plan import RunSettings, follow_up_job
 from farm.settings import FarmSettings
-from farm.storage import OutputRoot, Promotion, StorageError, VideoKey, log_rel
+from farm.storage.roots import OutputRoot, Promotion, StorageError, VideoKey, log_rel
 
 log = logging.getLogger("farm.worker")
 
@@ -194,7 +194,7 @@ class JobProcessor:
         self.identity = identity
         self.settings = settings or ledger.settings
         if execute is None:
-            from farm.local_job import execute_job
+            from farm.worker.execute import execute_job
 
             execute = execute_job
         self.execute = execute
