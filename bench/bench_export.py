@@ -40,15 +40,15 @@ from rich.table import Table
 from farm.contract import JobResult, JobSpec, StopReason
 from farm.export import (
     ComputedSource,
-    Dataset,
     ExportOptions,
+    GroundTruthInputs,
     HybrikJsonSource,
     JsonExclusions,
     Verdict,
     export,
     write_exclusions,
 )
-from farm.labels.camera import project
+from farm.labels.camera import cam_to_pixels
 from farm.labels.compute import compute_video_labels
 from farm.labels.labels_file import SubjectLabels, VideoLabels, write_labels
 from farm.labels.occlusion import blanket_pixels, joint_pixels, visibility_at
@@ -123,7 +123,7 @@ def _labels(seq: str, frames: list[int], user: UserJoints, blanket: np.ndarray) 
         cols["j"].append(j)
         cols["h"].append(h)
         for name, pts in (("s", j), ("h", h)):
-            uvd = project(pts, focal, princpt)
+            uvd = cam_to_pixels(pts, focal, princpt)
             pix = joint_pixels(uvd[:, :2], uvd[:, 2], blanket.shape, size)
             cols[name + "p"].append(pix)
             cols[name + "o"].append(visibility_at(pix, flat).occluded)
@@ -178,7 +178,7 @@ def _computed_farm(
     with source_pkl.open("rb") as fh:
         sequence_doc = pickle.load(fh, encoding="latin1")  # noqa: S301
     farm = work / "farm_computed"
-    dataset = Dataset()
+    dataset = GroundTruthInputs()
     labels_by_k: dict[int, VideoLabels] = {}
     for i, (split, seq, k) in enumerate(videos):
         pkl = sample.dataset_root / "sequenceFiles" / split / f"{seq}.pkl"
@@ -274,11 +274,15 @@ def _computed_per_frame(sample, work: Path) -> tuple[float, float, float, int]:
     )  # fmt: skip
     t = time.perf_counter()
     entry = entry_from_manifest(folder / MANIFEST, "")
-    write_labels(folder, compute_video_labels(Dataset(), entry))
+    write_labels(folder, compute_video_labels(GroundTruthInputs(), entry))
     times = [(time.perf_counter() - t) / n]  # paid by the worker, once, at promotion
     for use in (False, True):
         t = time.perf_counter()
-        export(farm, work / f"sample_export_{use}", ComputedSource(Dataset(), use_label_files=use))
+        export(
+            farm,
+            work / f"sample_export_{use}",
+            ComputedSource(GroundTruthInputs(), use_label_files=use),
+        )
         times.append((time.perf_counter() - t) / n)
     same = all(
         (work / "sample_export_True" / "json" / p.name).read_bytes() == p.read_bytes()
@@ -326,7 +330,7 @@ def main() -> None:
         for i, (split, seq, k) in enumerate(videos[:n_videos]):
             _video(farm, split, seq, k, fpv, jpgs[i % 64], pngs[i % 64], joints, blanket)
         out = work / "export"
-        source = HybrikJsonSource([user], Dataset())
+        source = HybrikJsonSource([user], GroundTruthInputs())
         rows: list[tuple[str, object, float]] = []
 
         def timed(label: str, dest: Path = out, src: object = source, **kw: object) -> None:
@@ -334,7 +338,7 @@ def main() -> None:
             rep = export(farm, dest, src, options=ExportOptions(), **kw)  # type: ignore[arg-type]
             rows.append((label, rep, time.perf_counter() - t))
 
-        old = HybrikJsonSource([user], Dataset(), use_label_files=False)
+        old = HybrikJsonSource([user], GroundTruthInputs(), use_label_files=False)
         timed("first export, labels from the masks (old)", work / "export_old", old)
         timed("first export, labels from labels.npz")
         if (work / "export_old" / "json").is_dir():
@@ -358,7 +362,7 @@ def main() -> None:
         shutil.rmtree(out)
         console.print("setting up the farm for the computed annotations ...")
         computed_farm = _computed_farm(work, videos[:n_videos], fpv, jpgs, pngs)
-        computed = ComputedSource(Dataset())
+        computed = ComputedSource(GroundTruthInputs())
         for label in ("computed, first export, from labels.npz", "computed, again"):
             t = time.perf_counter()
             rep = export(computed_farm, work / "export_computed", computed)

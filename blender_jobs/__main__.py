@@ -18,7 +18,7 @@ from types import FrameType
 
 from pydantic import ValidationError
 
-from farm.contract import RESULT_FILE, FailureClass, JobResult, JobSpec, StopReason
+from farm.contract import RESULT_FILE, FailureClass, JobResult, JobSpec
 from farm.errors import DataError, SettingsError
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
@@ -34,21 +34,9 @@ def _on_sigterm(signum: int, frame: FrameType | None) -> None:
     _STOP["signal"] = signal.Signals(signum).name
 
 
-def _error_result(
-    failure: FailureClass, message: str, spec: JobSpec | None, started: float
-) -> JobResult:
-    from farm.contract import StageTimings
-
-    return JobResult(
-        spec_digest=spec.digest() if spec else "",
-        video=spec.video_name if spec else "",
-        frames_written=[],
-        stop_reason=StopReason.ERROR,
-        failure_class=failure,
-        message=message,
-        timings=StageTimings(total_s=time.perf_counter() - started),
-        blanket_color=(0.0, 0.0, 0.0),
-    )
+def _fail(failure: FailureClass, message: str, spec: JobSpec | None, started: float) -> JobResult:
+    """:meth:`JobResult.failure` timed from the process's start."""
+    return JobResult.failure(spec, failure, message, time.perf_counter() - started)
 
 
 def _write_result(result: JobResult, out_dir: Path) -> None:
@@ -117,24 +105,22 @@ def main(argv: list[str]) -> int:
                 update={"timings": result.timings.model_copy(update={"prepare_s": prepare_s})}
             )
         except DeviceUnavailable as exc:
-            result = _error_result(FailureClass.DEVICE, str(exc), spec, started)
+            result = _fail(FailureClass.DEVICE, str(exc), spec, started)
         except RenderError as exc:
-            result = _error_result(FailureClass.RENDER, str(exc), spec, started)
+            result = _fail(FailureClass.RENDER, str(exc), spec, started)
         except Terminated as exc:
-            result = _error_result(FailureClass.KILLED, str(exc), spec, started)
+            result = _fail(FailureClass.KILLED, str(exc), spec, started)
     except ValidationError as exc:
         source = job_path if spec is None else spec.output_dir
-        result = _error_result(
-            FailureClass.BAD_INPUT, _describe_validation(exc, source), spec, started
-        )
+        result = _fail(FailureClass.BAD_INPUT, _describe_validation(exc, source), spec, started)
     except (DataError, SettingsError) as exc:
-        result = _error_result(FailureClass.BAD_INPUT, str(exc), spec, started)
+        result = _fail(FailureClass.BAD_INPUT, str(exc), spec, started)
     except MemoryError:
-        result = _error_result(FailureClass.OUT_OF_MEMORY, "out of memory", spec, started)
+        result = _fail(FailureClass.OUT_OF_MEMORY, "out of memory", spec, started)
     except Exception as exc:  # a bug: keep the traceback for whoever reads the result
         tb = traceback.format_exc()
         print(tb, file=sys.stderr)
-        result = _error_result(
+        result = _fail(
             FailureClass.INTERNAL,
             f"{type(exc).__name__}: {exc}\n{tb[-4000:]}",
             spec,

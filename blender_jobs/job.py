@@ -1,6 +1,12 @@
 """One job's frame loop: build the scene, settle the blanket, then simulate, check and
 render one output frame at a time until a stop reason is reached.
 
+The numbers come first, without bpy: :func:`farm.render.scene_plan.build_scene_plan`
+places camera, bed, blanket, sun and bodies. This module only applies that plan:
+:func:`build_scene` copies it into Blender, :func:`settle_cloth` lets the blanket come
+to rest and :func:`render_frames` runs the video, while a :class:`JobTally` keeps what
+the job's :class:`~farm.contract.JobResult` reports.
+
 Scene frames: 1 is the blanket's start state, frames 2 .. S + 1 settle it on the body
 held in its start pose, and scene frame ``S + 1 + k`` is output frame ``k`` (source
 frame ``inputs.frames[k]``). S is at least ``settle_frames`` (the paper's 24) and grows
@@ -15,6 +21,7 @@ import platform
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -35,12 +42,18 @@ from farm.contract import (
     FailureClass,
     JobResult,
     JobSpec,
+    SceneSettings,
     StageTimings,
     StopReason,
 )
-from farm.errors import DataError
 from farm.render import geometry
 from farm.render.job_inputs import JobInputs
+from farm.render.scene_plan import (
+    ScenePlan,
+    build_scene_plan,
+    check_inputs,
+    output_frame_count,
+)
 
 #: Samples of the diagnostic layers. The silhouette's alpha is thresholded at 0.5 by
 #: the camera-alignment test: with 2 samples a pixel half covered by one sample reads
@@ -65,13 +78,8 @@ def emit_progress(event: dict[str, Any]) -> None:
     sys.stdout.flush()
 
 
-def blanket_color(seed: int) -> tuple[float, float, float]:
-    """The video's colour, uniform in RGB, drawn from the job's seed."""
-    r, g, b = np.random.default_rng(seed).uniform(0.0, 1.0, 3)
-    return float(r), float(g), float(b)
-
-
 def versions(device: str) -> dict[str, str]:
+    """What made the renders (recorded in the result, so renders stay comparable)."""
     return {
         "blanketgen-farm": farm.__version__,
         "blender": bpy.app.version_string,
@@ -81,35 +89,73 @@ def versions(device: str) -> dict[str, str]:
     }
 
 
-def output_frame_count(spec: JobSpec, inputs: JobInputs) -> int:
-    n = inputs.n_frames
-    return n if spec.frame_limit is None else min(n, spec.frame_limit)
+def check_stop(stop: StopRequested, where: str) -> None:
+    """Raise :class:`Terminated` if a signal asked the job to stop (a safe point)."""
+    sig = stop("signal")
+    if sig:
+        raise Terminated(f"terminated by {sig} {where}")
 
 
-def check_inputs(spec: JobSpec, inputs: JobInputs, n_out: int, source: Path) -> None:
-    """Refuse inputs that cannot make a video, naming what is wrong."""
-    if n_out == 0:
-        raise DataError(source, "frames", f"at least one frame from start frame {spec.start_frame}")
-    if int(inputs.frames[0]) != spec.start_frame:
-        raise DataError(
-            source,
-            "frames",
-            f"the track to start at frame {spec.start_frame}",
-            str(int(inputs.frames[0])),
+@dataclass
+class JobTally:
+    """What the job has done so far: the numbers its :class:`JobResult` reports.
+
+    One object the three stages update in turn, so a stop at any point (fall-off,
+    blow-up, invalid pose, low coverage, the end) reports everything up to there.
+    """
+
+    spec: JobSpec
+    plan: ScenePlan
+    t_start: float
+    device: str = "unset"
+    timings: dict[str, float] = field(
+        default_factory=lambda: {k: 0.0 for k in StageTimings.model_fields}
+    )
+    written: list[int] = field(default_factory=list)  # source frames rendered
+    distances: list[float] = field(default_factory=list)  # per written frame
+    coverages: list[float] = field(default_factory=list)  # per written frame
+    settle_used: int = 0
+    residual: float | None = None
+
+    def result(
+        self,
+        reason: StopReason,
+        stop_frame: int | None,
+        message: str,
+        failure: FailureClass | None = None,
+    ) -> JobResult:
+        """The job's result, stopped now for ``reason`` before source frame ``stop_frame``."""
+        timings = self.timings
+        n = max(1, len(self.written))
+        timings["total_s"] = time.perf_counter() - self.t_start
+        return JobResult(
+            spec_digest=self.spec.digest(),
+            video=self.spec.video_name,
+            frames_written=self.written,
+            stop_frame=stop_frame,
+            stop_reason=reason,
+            failure_class=failure,
+            message=message,
+            timings=StageTimings(**timings),
+            per_frame_simulate_s=timings["simulate_s"] / n,
+            per_frame_render_s=timings["render_s"] / n,
+            blanket_color=self.plan.color,
+            versions=versions(self.device),
+            min_body_distance_m=self.distances,
+            coverage=self.coverages,
+            settle_frames=self.settle_used,
+            settle_residual_m_s=self.residual,
         )
-    v = inputs.vertices[:n_out]
-    if not np.all(np.isfinite(v)):
-        raise DataError(source, "vertices", "finite body vertices", "NaN or inf")
-    others = inputs.others
-    if others is not None and others.size and not np.all(np.isfinite(others[:, :n_out])):
-        raise DataError(source, "others", "finite bodies of the other subjects", "NaN or inf")
-    faces = inputs.faces
-    if faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= v.shape[1]:
-        raise DataError(source, "faces", f"(T, 3) vertex indices below {v.shape[1]}")
-    for k in range(n_out):
-        path = Path(inputs.image_paths[k])
-        if not path.is_file():
-            raise DataError(path, None, f"the source image of frame {int(inputs.frames[k])}")
+
+
+@dataclass
+class BuiltScene:
+    """The Blender objects the later stages drive (everything else stays as built)."""
+
+    scene: bpy.types.Scene
+    camera: bpy.types.Object
+    blanket: cloth_mod.Blanket
+    device: str  # the render device used, for the result's versions
 
 
 def run_job(
@@ -142,60 +188,27 @@ def _run_job(
     emit: Emit,
     stop: StopRequested,
 ) -> JobResult:
-    def check_stop(where: str) -> None:
-        sig = stop("signal")
-        if sig:
-            raise Terminated(f"terminated by {sig} {where}")
-
     t_start = time.perf_counter()
-    out = spec.output_dir
-    st = spec.scene
-    cs = st.cloth
-    n_out = output_frame_count(spec, inputs)
-    check_inputs(spec, inputs, n_out, inputs_source)
-    color = blanket_color(spec.seed)
-    frames = [int(f) for f in inputs.frames[:n_out]]
-
-    def result(
-        reason: StopReason,
-        stop_frame: int | None,
-        written: list[int],
-        message: str,
-        failure: FailureClass | None = None,
-    ) -> JobResult:
-        n = max(1, len(written))
-        timings["total_s"] = time.perf_counter() - t_start
-        return JobResult(
-            spec_digest=spec.digest(),
-            video=spec.video_name,
-            frames_written=written,
-            stop_frame=stop_frame,
-            stop_reason=reason,
-            failure_class=failure,
-            message=message,
-            timings=StageTimings(**timings),
-            per_frame_simulate_s=timings["simulate_s"] / n,
-            per_frame_render_s=timings["render_s"] / n,
-            blanket_color=color,
-            versions=versions(device),
-            min_body_distance_m=distances,
-            coverage=coverages,
-            settle_frames=settle_used,
-            settle_residual_m_s=residual,
-        )
-
-    timings = {k: 0.0 for k in StageTimings.model_fields}
-    distances: list[float] = []
-    coverages: list[float] = []
-    settle_used = 0
-    residual: float | None = None
-    device = "unset"
-    # The body holds its start pose for up to settle_cap frames (retimed once at rest).
-    can_retime = st.body_driver == "mesh_cache"
-    settle_cap = max(cs.settle_frames, cs.settle_max_frames) if can_retime else cs.settle_frames
-
+    check_inputs(spec, inputs, output_frame_count(spec, inputs), inputs_source)
     # --- the scene (paper: Data loading, Positioning) --------------------------------
     t0 = time.perf_counter()
+    plan = build_scene_plan(spec, inputs)
+    tally = JobTally(spec, plan, t_start)
+    built = build_scene(spec, plan)
+    tally.device = built.device
+    tally.timings["scene_s"] = time.perf_counter() - t0
+    failed = settle_cloth(spec, plan, built, tally, emit, stop)
+    if failed is not None:
+        return failed
+    return render_frames(spec, inputs, plan, built, tally, emit, stop)
+
+
+def build_scene(spec: JobSpec, plan: ScenePlan) -> BuiltScene:
+    """A fresh Blender scene with everything ``plan`` places, ready to simulate.
+
+    The order is the one every render was made with: the collider settings are set
+    when the blanket is added, for the body and the bed that exist by then.
+    """
     scene = scene_mod.new_empty_scene()
     cols = scene_mod.make_collections(scene)
     render_mod.configure_cycles(scene, spec.profile, spec.seed)
@@ -207,196 +220,249 @@ def _run_job(
         silhouette_samples=SILHOUETTE_SAMPLES,
         no_holdout_samples=NO_HOLDOUT_SAMPLES,
     )
-    cam_params = geometry.blender_camera(
-        inputs.K, inputs.width, inputs.height, spec.profile.resolution_scale
-    )
-    camera = scene_mod.add_camera(scene, cam_params)
-    n_scene_frames = settle_cap + n_out
-    scene_mod.set_timeline(scene, n_scene_frames)
-
-    first_body = inputs.vertices[0].astype(np.float64)
-    axes = geometry.bed_axes(
-        first_body,
-        inputs.cam_R[0],
-        inputs.cam_t[0],
-        reading=st.bed_axes,
-        joints=inputs.joints[0],
-        track=inputs.vertices[:n_out] if st.bed_clearance == "track" else None,
-    )
-    g = geometry.gravity(axes, cs.gravity_m_s2)
+    camera = scene_mod.add_camera(scene, plan.camera)
+    scene_mod.set_timeline(scene, plan.n_scene_frames)
     scene.use_gravity = True
-    scene.gravity = tuple(float(x) for x in g)
+    scene.gravity = tuple(float(x) for x in plan.gravity)
     scene_mod.add_world(scene)
-    scene_mod.add_sun(scene, geometry.sun_direction(axes, st.sun_elevation_deg), st.sun_strength)
+    scene_mod.add_sun(scene, plan.sun_direction, plan.sun_strength)
 
-    timeline = body_mod.body_timeline(inputs.vertices[:n_out], settle_cap)
-    body_mod.add_body(cols[scene_mod.BODY], timeline, inputs.faces, out, driver=st.body_driver)
-    # The other subjects: held out (a nearer person hides the blanket), never colliders;
-    # in every frame, also where 3DPW marks their camera pose invalid: their body is
-    # then less exact, but a blanket drawn over a nearer person is the worse error (it
-    # showed on the demo's pair while the near subject's camera poses were invalid).
-    others = [
-        inputs.others[i, :n_out]
-        for i in range(len(inputs.others) if st.other_subjects == "holdout" else 0)
-    ]
-    for i, track in enumerate(others):
+    out, driver = spec.output_dir, spec.scene.body_driver
+    timeline = body_mod.body_timeline(plan.body_track, plan.settle_cap)
+    body_mod.add_body(cols[scene_mod.BODY], timeline, plan.faces, out, driver=driver)
+    # The other subjects: held out (a nearer person hides the blanket), never colliders.
+    for i, track in enumerate(plan.other_tracks):
         body_mod.add_other_body(
             cols[scene_mod.OTHERS],
-            body_mod.body_timeline(track, settle_cap),
-            inputs.faces,
+            body_mod.body_timeline(track, plan.settle_cap),
+            plan.faces,
             out,
             i,
-            driver=st.body_driver,
+            driver=driver,
         )
-    bed_M = geometry.bed_matrix(
-        axes,
-        st.bed_distance_m,
-        st.bed_size_m[2],
-        first_body if st.bed_centre == "body" else None,
-    )
-    body_mod.add_bed(cols[scene_mod.BED], bed_M, st.bed_size_m)
-    blanket_M = geometry.blanket_matrix(first_body, axes, st.blanket)
+    body_mod.add_bed(cols[scene_mod.BED], plan.bed_matrix, plan.bed_size_m)
     blanket = cloth_mod.add_blanket(
-        cols[scene_mod.BLANKET], blanket_M, st.blanket, cs, n_scene_frames, color
+        cols[scene_mod.BLANKET],
+        plan.blanket_matrix,
+        plan.blanket,
+        plan.cloth,
+        plan.n_scene_frames,
+        plan.color,
     )
-    timings["scene_s"] = time.perf_counter() - t0
+    return BuiltScene(scene=scene, camera=camera, blanket=blanket, device=device)
 
-    def check(body_vertices: np.ndarray, cloth: np.ndarray) -> geometry.ClothCheck:
-        return geometry.check_cloth(
-            cloth,
-            body_vertices,
-            blanket.edges,
-            blanket.rest_lengths,
-            falloff_threshold_m=st.falloff_threshold_m,
-            max_distance_m=st.blowup_max_distance_m,
-            max_stretch=st.blowup_max_stretch,
-            max_stretched_fraction=st.blowup_stretched_fraction,
-        )
 
-    # --- settle (paper: 24 frames before the video starts; then until at rest) -------
+def check_blanket(
+    st: SceneSettings,
+    blanket: cloth_mod.Blanket,
+    body_vertices: np.ndarray,
+    cloth: np.ndarray,
+) -> geometry.ClothCheck:
+    """The per-frame checks of the simulated blanket with the scene's thresholds."""
+    return geometry.check_cloth(
+        cloth,
+        body_vertices,
+        blanket.edges,
+        blanket.rest_lengths,
+        falloff_threshold_m=st.falloff_threshold_m,
+        max_distance_m=st.blowup_max_distance_m,
+        max_stretch=st.blowup_max_stretch,
+        max_stretched_fraction=st.blowup_stretched_fraction,
+    )
+
+
+def settle_cloth(
+    spec: JobSpec,
+    plan: ScenePlan,
+    built: BuiltScene,
+    tally: JobTally,
+    emit: Emit,
+    stop: StopRequested,
+) -> JobResult | None:
+    """Let the blanket settle on the body held in its start pose (paper: 24 frames
+    before the video starts; then until at rest, at most ``plan.settle_cap``).
+
+    Records the frames used and the residual speed in ``tally``, and retimes the bodies
+    so their motion starts right after them. Returns the result of a blow-up while
+    settling, else None.
+    """
     t0 = time.perf_counter()
+    scene, blanket = built.scene, built.blanket
+    rest_speed = plan.cloth.rest_speed_m_s
     scene.frame_set(1)
     previous = cloth_mod.cloth_world_vertices(blanket)
-    for i in range(1, settle_cap + 1):
-        check_stop(f"while settling (step {i})")
+    for i in range(1, plan.settle_cap + 1):
+        check_stop(stop, f"while settling (step {i})")
         scene.frame_set(1 + i)
-        settle_used = i
+        tally.settle_used = i
         current = cloth_mod.cloth_world_vertices(blanket)
-        verdict = check(first_body, current)
+        verdict = check_blanket(spec.scene, blanket, plan.first_body, current)
         if verdict.verdict == "unstable":
-            timings["settle_s"] = time.perf_counter() - t0
-            return result(
+            tally.timings["settle_s"] = time.perf_counter() - t0
+            return tally.result(
                 StopReason.SIMULATION_UNSTABLE,
-                frames[0],
-                [],
-                f"while settling (step {i}, at least {cs.settle_frames}): {verdict.message}",
+                plan.frames[0],
+                f"while settling (step {i}, at least {plan.settle_min}): {verdict.message}",
                 FailureClass.SIMULATION,
             )
         residual = geometry.max_vertex_speed(previous, current, scene.render.fps)
+        tally.residual = residual
         previous = current
         emit(
             {
                 "stage": "settle",
                 "done": i,
-                "total": cs.settle_frames if i <= cs.settle_frames else i,
+                "total": plan.settle_min if i <= plan.settle_min else i,
                 "speed_m_s": round(residual, 4),
             }
         )
-        if i >= cs.settle_frames and residual < cs.rest_speed_m_s:
+        if i >= plan.settle_min and residual < rest_speed:
             break
-    if settle_used < settle_cap:
-        body_mod.retime_body(out, inputs.vertices[:n_out], settle_used)
-        for i, track in enumerate(others):
-            body_mod.retime_body(out, track, settle_used, pc2_name=body_mod.other_pc2_file(i))
-    timings["settle_s"] = time.perf_counter() - t0
+    if tally.settle_used < plan.settle_cap:
+        retime_bodies(spec.output_dir, plan, tally.settle_used)
+    tally.timings["settle_s"] = time.perf_counter() - t0
+    return None
 
-    # --- the video ---------------------------------------------------------------
-    written: list[int] = []
+
+def retime_bodies(work_dir: Path, plan: ScenePlan, settle_frames: int) -> None:
+    """Start every body's motion right after ``settle_frames`` instead of the cap the
+    scene was built for (their point caches are rewritten in place)."""
+    body_mod.retime_body(work_dir, plan.body_track, settle_frames)
+    for i, track in enumerate(plan.other_tracks):
+        pc2 = body_mod.other_pc2_file(i)
+        body_mod.retime_body(work_dir, track, settle_frames, pc2_name=pc2)
+
+
+def render_frames(
+    spec: JobSpec,
+    inputs: JobInputs,
+    plan: ScenePlan,
+    built: BuiltScene,
+    tally: JobTally,
+    emit: Emit,
+    stop: StopRequested,
+) -> JobResult:
+    """The video: simulate, check and render one output frame at a time until a stop
+    reason (an invalid camera pose, a blow-up, a fall-off, too little coverage, the
+    frame limit or the end of the track)."""
+    st = spec.scene
+    timings = tally.timings
     low_run: list[int] = []  # source frames of the current stretch of low coverage
-
-    def low_coverage(n_written_low: int) -> JobResult:
-        """Stop with the stretch of too little coverage left out of the video."""
-        keep = len(written) - n_written_low
-        for dropped in written[keep:]:
-            drop_renders(spec, dropped)
-        del written[keep:], distances[keep:], coverages[keep:]
-        return result(
-            StopReason.LOW_COVERAGE,
-            low_run[0],
-            written,
-            f"at frame {low_run[0]}: the blanket hid less than {st.min_coverage:.0%} of the"
-            f" torso and leg joints for {len(low_run)} frames in a row",
-        )
-
-    for k, src in enumerate(frames):
-        check_stop(f"before frame {src}")
+    for k, src in enumerate(plan.frames):
+        check_stop(stop, f"before frame {src}")
         if not bool(inputs.valid[k]):
-            return result(
+            return tally.result(
                 StopReason.INVALID_CAMERA_POSE,
                 src,
-                written,
                 f"campose_valid is false for subject {spec.subject} at frame {src}",
             )
-        t0 = time.perf_counter()
-        scene.frame_set(settle_used + 1 + k)
-        cloth = cloth_mod.cloth_world_vertices(blanket)
-        verdict = check(inputs.vertices[k], cloth)
-        timings["simulate_s"] += time.perf_counter() - t0
-        if verdict.verdict == "unstable":
-            return result(
-                StopReason.SIMULATION_UNSTABLE,
-                src,
-                written,
-                f"at frame {src}: {verdict.message}",
-                FailureClass.SIMULATION,
-            )
-        if verdict.verdict == "fell_off":
-            return result(
-                StopReason.BLANKET_FELL_OFF, src, written, f"at frame {src}: {verdict.message}"
-            )
-        eye = geometry.camera_center(inputs.cam_R[k], inputs.cam_t[k])
-        cov = geometry.joint_coverage(
-            inputs.joints[k],
-            cloth,
-            blanket.triangles,
-            eye,
-            body=(inputs.vertices[k], inputs.faces),
-        )
+        cloth, verdict = simulate_frame(spec, inputs, plan, built, tally, k)
+        if verdict.verdict != "ok":
+            return _cloth_stop(tally, verdict, src)
+        cov = frame_coverage(inputs, plan, built.blanket, cloth, k)
         low_run = [*low_run, src] if cov < st.min_coverage else []
         if len(low_run) >= st.coverage_frames:
-            return low_coverage(len(low_run) - 1)
-        distances.append(verdict.min_distance_m)
-        coverages.append(round(cov, 4))
+            return _low_coverage(spec, tally, low_run, len(low_run) - 1)
+        tally.distances.append(verdict.min_distance_m)
+        tally.coverages.append(round(cov, 4))
 
         t0 = time.perf_counter()
-        scene_mod.set_camera_pose(camera, inputs.cam_R[k], inputs.cam_t[k])
-        render_frame(spec, scene, blanket, cam_params, inputs.cam_R[k], inputs.cam_t[k], src)
+        R, t = inputs.cam_R[k], inputs.cam_t[k]
+        scene_mod.set_camera_pose(built.camera, R, t)
+        render_frame(spec, built.scene, built.blanket, plan.camera, R, t, src)
         timings["render_s"] += time.perf_counter() - t0
-        check_stop(f"while rendering frame {src}")  # Cycles may have been cut short
-        written.append(src)
-        emit(
-            {
-                "stage": "frame",
-                "frame": src,
-                "done": len(written),
-                "total": n_out,
-                "min_distance_m": round(verdict.min_distance_m, 5),
-                "coverage": round(cov, 3),
-                "simulate_s": round(timings["simulate_s"] / len(written), 3),
-                "render_s": round(timings["render_s"] / len(written), 3),
-            }
-        )
+        check_stop(stop, f"while rendering frame {src}")  # Cycles may have been cut short
+        tally.written.append(src)
+        emit(_frame_event(plan, tally, src, verdict, cov))
 
     if low_run:  # the video ends on too little coverage: those frames are no examples
-        return low_coverage(len(low_run))
-    if n_out < inputs.n_frames:
-        return result(
+        return _low_coverage(spec, tally, low_run, len(low_run))
+    if plan.limit_frame is not None:
+        return tally.result(
             StopReason.FRAME_LIMIT,
-            int(inputs.frames[n_out]),
-            written,
+            plan.limit_frame,
             f"frame limit of {spec.frame_limit} output frames reached",
         )
-    return result(StopReason.END_OF_SEQUENCE, None, written, "reached the end of the sequence")
+    return tally.result(StopReason.END_OF_SEQUENCE, None, "reached the end of the sequence")
+
+
+def simulate_frame(
+    spec: JobSpec,
+    inputs: JobInputs,
+    plan: ScenePlan,
+    built: BuiltScene,
+    tally: JobTally,
+    k: int,
+) -> tuple[np.ndarray, geometry.ClothCheck]:
+    """Step the simulation to output frame ``k``: the cloth's world vertices and the
+    checks against that frame's body (timed as simulation)."""
+    t0 = time.perf_counter()
+    built.scene.frame_set(plan.scene_frame(k, tally.settle_used))
+    cloth = cloth_mod.cloth_world_vertices(built.blanket)
+    verdict = check_blanket(spec.scene, built.blanket, inputs.vertices[k], cloth)
+    tally.timings["simulate_s"] += time.perf_counter() - t0
+    return cloth, verdict
+
+
+def _cloth_stop(tally: JobTally, verdict: geometry.ClothCheck, src: int) -> JobResult:
+    """The result of a frame whose cloth check failed (a blow-up or a fall-off)."""
+    if verdict.verdict == "unstable":
+        return tally.result(
+            StopReason.SIMULATION_UNSTABLE,
+            src,
+            f"at frame {src}: {verdict.message}",
+            FailureClass.SIMULATION,
+        )
+    return tally.result(StopReason.BLANKET_FELL_OFF, src, f"at frame {src}: {verdict.message}")
+
+
+def frame_coverage(
+    inputs: JobInputs, plan: ScenePlan, blanket: cloth_mod.Blanket, cloth: np.ndarray, k: int
+) -> float:
+    """Share of output frame ``k``'s torso and leg joints the blanket hides from its camera."""
+    eye = geometry.camera_center(inputs.cam_R[k], inputs.cam_t[k])
+    return geometry.joint_coverage(
+        inputs.joints[k],
+        cloth,
+        blanket.triangles,
+        eye,
+        body=(inputs.vertices[k], plan.faces),
+    )
+
+
+def _frame_event(
+    plan: ScenePlan, tally: JobTally, src: int, verdict: geometry.ClothCheck, cov: float
+) -> dict[str, Any]:
+    """The progress line of a frame just written (running per-frame averages)."""
+    n = len(tally.written)
+    return {
+        "stage": "frame",
+        "frame": src,
+        "done": n,
+        "total": plan.n_out,
+        "min_distance_m": round(verdict.min_distance_m, 5),
+        "coverage": round(cov, 3),
+        "simulate_s": round(tally.timings["simulate_s"] / n, 3),
+        "render_s": round(tally.timings["render_s"] / n, 3),
+    }
+
+
+def _low_coverage(
+    spec: JobSpec, tally: JobTally, low_run: list[int], n_written_low: int
+) -> JobResult:
+    """Stop with the stretch of too little coverage left out of the video: the last
+    ``n_written_low`` written frames of ``low_run`` are dropped with their renders."""
+    keep = len(tally.written) - n_written_low
+    for dropped in tally.written[keep:]:
+        drop_renders(spec, dropped)
+    del tally.written[keep:], tally.distances[keep:], tally.coverages[keep:]
+    st = spec.scene
+    return tally.result(
+        StopReason.LOW_COVERAGE,
+        low_run[0],
+        f"at frame {low_run[0]}: the blanket hid less than {st.min_coverage:.0%} of the"
+        f" torso and leg joints for {len(low_run)} frames in a row",
+    )
 
 
 def drop_renders(spec: JobSpec, src: int) -> None:
@@ -420,7 +486,7 @@ def render_frame(
     box = (0.0, 1.0, 0.0, 1.0)
     if spec.profile.crop_to_blanket:
         cloth = cloth_mod.cloth_world_vertices(blanket)
-        uv, depth = geometry.project(cloth, cam.K, R, t)
+        uv, depth = geometry.world_to_pixels(cloth, cam.K, R, t)
         uv = uv[depth > 0]
         box = geometry.bbox_of_points(uv, cam.resolution_x, cam.resolution_y, BORDER_MARGIN_PX)
     if box is None:  # the blanket is out of view: nothing to render

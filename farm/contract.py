@@ -449,6 +449,25 @@ class JobResult(_Model):
     def ok(self) -> bool:
         return self.stop_reason is not StopReason.ERROR
 
+    @classmethod
+    def failure(
+        cls, spec: JobSpec | None, failure: FailureClass, message: str, total_s: float
+    ) -> JobResult:
+        """The result of a job that failed before it could report more: no frames, no
+        colour, only its total time. The Blender process and the worker build it alike
+        (the worker when Blender died without a result); ``spec`` is None when the spec
+        itself could not be read, and the result then names no video."""
+        return cls(
+            spec_digest=spec.digest() if spec is not None else "",
+            video=spec.video_name if spec is not None else "",
+            frames_written=[],
+            stop_reason=StopReason.ERROR,
+            failure_class=failure,
+            message=message,
+            timings=StageTimings(total_s=total_s),
+            blanket_color=(0.0, 0.0, 0.0),
+        )
+
 
 RESULT_FILE = "result.json"
 SPEC_FILE = "job.json"

@@ -29,3 +29,9 @@ class DataError(FarmError):
 
 class SettingsError(FarmError):
     """A setting or command-line value that cannot be used."""
+
+
+class StorageError(FarmError):
+    """An output file or the output root could not be read or written (an
+    infrastructure fault: the same job on another attempt, or after the disk or the
+    store is back, can succeed)."""

@@ -124,7 +124,7 @@ class WorldBodies:
         w, h = geometry.render_resolution(self.width, self.height, scale)
         K = geometry.scale_intrinsics(self.K, w / self.width, h / self.height)
         R, t = self.cam_poses[frame, :3, :3], self.cam_poses[frame, :3, 3]
-        uv, depth = geometry.project(self.vertices[frame], K, R, t)
+        uv, depth = geometry.world_to_pixels(self.vertices[frame], K, R, t)
         assert np.all(depth > 0)
         big = np.zeros((h * ss, w * ss), np.uint8)
         pts = np.round(((uv + 0.5) * ss - 0.5) * 16).astype(np.int32)  # 4 fractional bits

@@ -30,8 +30,8 @@ from farm.errors import DataError
 from farm.evaluate import annotation_file, load_ground_truth, pa_mpjpe_mm, write_predictions
 from farm.export import (
     ComputedSource,
-    Dataset,
     ExportOptions,
+    GroundTruthInputs,
     HybrikJsonSource,
     JsonExclusions,
     LedgerExclusions,
@@ -81,7 +81,7 @@ def farm_run(sample_root, tmp_path_factory) -> FarmRun:
 
 
 def _export(farm: FarmRun, out: Path, **kw) -> object:
-    source = kw.pop("source", None) or ComputedSource(Dataset())
+    source = kw.pop("source", None) or ComputedSource(GroundTruthInputs())
     return export(farm.root, out, source, **kw)
 
 
@@ -437,7 +437,7 @@ def test_annotations_from_the_users_hybrik_json(farm_run, exported, tmp_path) ->
     user = tmp_path / "3DPW_test_new.json"
     _user_json(computed, user)
     out2 = tmp_path / "derived"
-    _export(farm_run, out2, source=HybrikJsonSource([user], Dataset()))
+    _export(farm_run, out2, source=HybrikJsonSource([user], GroundTruthInputs()))
     doc = _load(out2)
     COCO(str(annotation_file(out2, "test")))
     assert len(doc["images"]) == len(computed["images"])
@@ -458,7 +458,7 @@ def test_user_json_errors_name_the_field(farm_run, tmp_path) -> None:
         json.dumps({"images": [{"id": 1, "file_name": "image_00000.jpg"}], "annotations": []})
     )
     with pytest.raises(DataError) as err:
-        HybrikJsonSource([user], Dataset())._load()
+        HybrikJsonSource([user], GroundTruthInputs())._load()
     assert err.value.file == str(user) and err.value.key == "images[0].sequence"
 
 
@@ -478,7 +478,7 @@ def test_user_json_values_pass_through_and_layout_does_not_matter(
         path = tmp_path / f"{name}.json"
         path.write_text(text)
         outs[name] = tmp_path / f"out_{name}"
-        _export(farm_run, outs[name], source=HybrikJsonSource([path], Dataset()))
+        _export(farm_run, outs[name], source=HybrikJsonSource([path], GroundTruthInputs()))
     assert _split_bytes(outs["indented"]) == _split_bytes(outs["compact"])
     raw = annotation_file(outs["indented"], "test").read_bytes()
     assert b"\n" not in raw and b'"extra_field":{"note":"kept as is","score":0.5}' in raw
@@ -512,11 +512,11 @@ def test_user_json_structure_errors_name_the_place(tmp_path) -> None:
         path = tmp_path / name
         path.write_text(json.dumps(doc))
         with pytest.raises(DataError) as err:
-            HybrikJsonSource([path], Dataset())._load()
+            HybrikJsonSource([path], GroundTruthInputs())._load()
         assert err.value.file == str(path) and err.value.key == key, (name, str(err.value))
     (tmp_path / "broken.json").write_text('{"images": [')
     with pytest.raises(DataError, match="valid JSON"):
-        HybrikJsonSource([tmp_path / "broken.json"], Dataset())._load()
+        HybrikJsonSource([tmp_path / "broken.json"], GroundTruthInputs())._load()
 
 
 # --- evaluation on the export ---------------------------------------------------------
@@ -612,7 +612,7 @@ def test_export_from_label_files_equals_the_mask_computation(farm_run, exported,
     """Both modes: the JSON made from labels.npz is byte-identical to the old path's."""
     out, _ = exported
     old = tmp_path / "from_masks"
-    _export(farm_run, old, source=ComputedSource(Dataset(), use_label_files=False))
+    _export(farm_run, old, source=ComputedSource(GroundTruthInputs(), use_label_files=False))
     assert _split_bytes(old) == _split_bytes(out)
     assert any(a["blanket_coverage"] for a in _load(out)["annotations"])
     user = tmp_path / "3DPW_test_new.json"
@@ -620,7 +620,11 @@ def test_export_from_label_files_equals_the_mask_computation(farm_run, exported,
     derived = {}
     for use in (True, False):
         dest = tmp_path / f"derived_{use}"
-        _export(farm_run, dest, source=HybrikJsonSource([user], Dataset(), use_label_files=use))
+        _export(
+            farm_run,
+            dest,
+            source=HybrikJsonSource([user], GroundTruthInputs(), use_label_files=use),
+        )
         derived[use] = _split_bytes(dest)
     assert derived[True] == derived[False] and derived[True]
 
@@ -651,7 +655,7 @@ def test_parallel_export_equals_serial_and_hands_smplx_back(farm_run, exported, 
     derived = {}
     for jobs in (1, 2):
         dest = tmp_path / f"derived_{jobs}"
-        source = HybrikJsonSource([user], Dataset())
+        source = HybrikJsonSource([user], GroundTruthInputs())
         _export(copy, dest, source=source, options=ExportOptions(jobs=jobs))
         derived[jobs] = _split_bytes(dest)
     assert derived[1] == derived[2]

@@ -24,14 +24,14 @@ from pathlib import Path
 
 import psutil
 import pytest
-from farm_testing import small_run, wait_for
+from farm_testing import FAST, kill_worker, small_run, stop_workers, wait_for
 
 from farm.broker.celery_app import make_celery, publish_jobs
 from farm.broker.connection import parse_redis_url
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.contract import MIN_RESTART_GAP
 from farm.dataset.safe_pickle import load_restricted_pickle
-from farm.local.run import LocalRunReport, run_local, start_local_worker, stop_local_worker
+from farm.local.run import LocalRunReport, run_local, start_local_worker
 from farm.sample import SampleInfo, write_sample
 from farm.scheduler.ledger import JobRecord, JobState, Ledger
 from farm.scheduler.plan import RunSettings, next_start
@@ -42,14 +42,6 @@ from farm.storage.layout import STAGING, read_manifest, verify_checksums
 pytestmark = [pytest.mark.redis, pytest.mark.blender]
 
 N_FRAMES = 60
-#: Short leases so that a lost worker is noticed in seconds.
-FAST = FarmSettings(
-    lease_s=4.0,
-    heartbeat_s=1.0,
-    reaper_interval_s=1.0,
-    reconcile_interval_s=3.0,
-    reconcile_grace_s=2.0,
-)
 
 
 @pytest.fixture(scope="module")
@@ -250,8 +242,7 @@ def test_sigkill_of_a_worker_mid_job_another_worker_finishes_it(
         assert rec.frames_done < 16, "the job must still be running when its worker is killed"  # type: ignore[union-attr]
         token_a = rec.token  # type: ignore[union-attr]
         assert _blender_processes(token_a), "worker A's Blender process should be running"
-        os.killpg(a.pgid, signal.SIGKILL)
-        a.proc.wait()
+        kill_worker(a)
         # Blender dies with its worker (parent-death signal): nothing renders for A.
         wait_for(lambda: not _blender_processes(token_a), 20, "A's Blender process to die")
         b = start_local_worker(srv.url, "kill-b", FAST, base / "logs")
@@ -262,9 +253,7 @@ def test_sigkill_of_a_worker_mid_job_another_worker_finishes_it(
         )
         wait_for(lambda: led.summary("kill").done, 180, "the follow-up job")
     finally:
-        if b is not None:
-            stop_local_worker(b)
-        stop_local_worker(a)
+        stop_workers(b, a)
     att = led.attempts(first)
     assert len(att) == 2
     assert (att[0].outcome, att[0].failure_class, att[0].infrastructure) == (
@@ -312,8 +301,7 @@ def test_a_duplicate_delivery_of_a_running_job_renders_nothing_twice(
         publish_jobs(make_celery(parse_redis_url(srv.url), FAST), [job], FAST.queue)
         wait_for(lambda: led.summary("dup").done, 180, "the run to finish")
     finally:
-        stop_local_worker(a)
-        stop_local_worker(b)
+        stop_workers(a, b)
     att = led.attempts(job)
     assert len(att) == 1 and att[0].outcome == "succeeded" and att[0].worker == owner
     events = led.job_events("dup", job)
@@ -365,9 +353,7 @@ def test_sigterm_hands_the_running_job_back_at_once(
         b = start_local_worker(srv.url, "term-b", FAST, base / "logs")
         wait_for(lambda: led.summary("term").done, 180, "worker B to finish the run")
     finally:
-        if b is not None:
-            stop_local_worker(b)
-        stop_local_worker(a)
+        stop_workers(b, a)
     released, done = led.attempts(job)
     assert released.outcome == "released" and released.worker.startswith("term-a:")
     assert "SIGTERM" in released.message
@@ -406,8 +392,7 @@ def test_redis_restarted_during_a_run_loses_no_job(sample: SampleInfo, tmp_path:
         wait_for(lambda: led.summary("restart").done, 300, "the run to finish after the restart")
         assert all(w.proc.poll() is None for w in workers), "the workers rode out the restart"
     finally:
-        for w in workers:
-            stop_local_worker(w)
+        stop_workers(*workers)
         recs = _records(Ledger(srv.client(), FAST), "restart") if srv.running else []
         srv.close()
     assert recs and all(r.state is JobState.SUCCEEDED for r in recs), [

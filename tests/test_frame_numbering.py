@@ -267,7 +267,7 @@ def test_composited_frame_k_is_source_image_k_outside_the_blanket(
 
 @pytest.mark.blender
 def test_export_file_name_of_frame_k_is_image_k(sample_root, numbered_job, tmp_path) -> None:
-    from farm.export import ComputedSource, Dataset, export
+    from farm.export import ComputedSource, GroundTruthInputs, export
     from farm.labels.labels_file import read_labels
 
     root, video, result = numbered_job
@@ -275,7 +275,7 @@ def test_export_file_name_of_frame_k_is_image_k(sample_root, numbered_job, tmp_p
     assert labels is not None
     assert labels.frames == labels.source_frames == tuple(result.frames_written)
     out = tmp_path / "export"
-    export(root, out, ComputedSource(Dataset()))
+    export(root, out, ComputedSource(GroundTruthInputs()))
     doc = json.loads((out / "json" / "3DPW_test_new.json").read_text())
     images = [i for i in doc["images"] if i["video"] == video.name]
     assert [i["frame_idx"] for i in images] == result.frames_written
@@ -293,7 +293,7 @@ def test_labels_numbered_by_img_frame_ids_are_recomputed(sample_root, numbered_j
     """A labels.npz from before the fix (source frames taken from img_frame_ids) names
     the wrong images: the export computes the video's labels afresh instead."""
     from farm.labels.compute import reference_labels
-    from farm.labels.ground_truth import Dataset
+    from farm.labels.ground_truth import GroundTruthInputs
     from farm.labels.labels_file import read_labels, write_labels
     from farm.storage.finished_videos import entry_from_manifest
     from farm.storage.layout import MANIFEST
@@ -303,12 +303,12 @@ def test_labels_numbered_by_img_frame_ids_are_recomputed(sample_root, numbered_j
     shutil.copytree(video, copy)
     entry = entry_from_manifest(copy / MANIFEST, "x")
     good = read_labels(copy)
-    assert reference_labels(Dataset(), entry).from_file  # current: used as it is
+    assert reference_labels(GroundTruthInputs(), entry).from_file  # current: used as it is
     ids = raw_sequence(sample_root, PAIR)["img_frame_ids"]
     stale = dataclasses.replace(
         good, source_frames=tuple(int(ids[k]) for k in result.frames_written)
     )
     write_labels(copy, stale)
-    ref = reference_labels(Dataset(), entry)
+    ref = reference_labels(GroundTruthInputs(), entry)
     assert not ref.from_file and ref.labels is not None
     assert ref.labels.source_frames == tuple(result.frames_written)

@@ -58,7 +58,7 @@ def test_blender_camera_reproduces_K(K: np.ndarray, size: tuple[int, int], scale
     R, t = _random_pose(rng)
     M = g.camera_to_world_blender(R, t)
     X = rng.uniform(-1, 1, (200, 3))
-    expected, depth = g.project(X, cam.K, R, t)
+    expected, depth = g.world_to_pixels(X, cam.K, R, t)
     assert np.all(depth > 0)
     got = _blender_project(cam, M, X)
     np.testing.assert_allclose(got, expected, atol=1e-6)
@@ -119,8 +119,8 @@ def test_camera_ray_axes() -> None:
     np.testing.assert_allclose(B.T @ B, np.eye(3), atol=1e-12)
     assert np.linalg.det(axes.rotation) == pytest.approx(1.0)
     # up is "up in the camera's view": it projects to the image's -v direction
-    uv0, _ = g.project(axes.origin[None], np.eye(3), R, t)
-    uv1, _ = g.project((axes.origin + 0.1 * axes.up)[None], np.eye(3), R, t)
+    uv0, _ = g.world_to_pixels(axes.origin[None], np.eye(3), R, t)
+    uv1, _ = g.world_to_pixels((axes.origin + 0.1 * axes.up)[None], np.eye(3), R, t)
     assert uv1[0, 1] < uv0[0, 1]
     assert abs(uv1[0, 0] - uv0[0, 0]) < 1e-9  # no sideways component in the image
     # every body vertex lies in front of the plane through the farthest vertex

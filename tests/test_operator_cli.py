@@ -23,10 +23,10 @@ from farm.broker.celery_app import broker_job_ids
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.cli import app
 from farm.contract import FailureClass
-from farm.operator.logs import attempt_log_path
 from farm.scheduler.ledger import JobState, Ledger
 from farm.scheduler.plan import RunSettings, make_job
 from farm.settings import FarmSettings
+from farm.storage.paths import attempt_log_path
 
 pytestmark = pytest.mark.redis
 

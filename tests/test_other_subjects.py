@@ -74,7 +74,7 @@ class World:
         return self.cam_poses[frame, :3, :3], self.cam_poses[frame, :3, 3]
 
     def project(self, points: np.ndarray, frame: int) -> tuple[np.ndarray, np.ndarray]:
-        return geometry.project(points, self.K, *self._cam(frame))
+        return geometry.world_to_pixels(points, self.K, *self._cam(frame))
 
     def depth(self, subject: int, frame: int) -> float:
         return float(np.median(self.project(self.vertices[subject][frame], frame)[1]))
@@ -183,7 +183,7 @@ def test_job_inputs_carry_the_other_subject(sample_root, world, tmp_path, subjec
     for k in range(n):
         expected, depth = world.project(world.vertices[other][start + k], start + k)
         assert np.all(depth > 0)
-        got, _ = geometry.project(
+        got, _ = geometry.world_to_pixels(
             inputs.others[0, k].astype(np.float64), inputs.K, inputs.cam_R[k], inputs.cam_t[k]
         )
         worst = max(worst, float(np.abs(got - expected).max()))

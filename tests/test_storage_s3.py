@@ -24,7 +24,6 @@ import hashlib
 import json
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -35,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-from farm_testing import small_run, wait_for
+from farm_testing import FAST, kill_worker, small_run, start_worker, stop_workers, wait_for
 from pydantic import SecretStr
 
 from farm.broker.celery_app import make_celery, publish_jobs
@@ -43,20 +42,19 @@ from farm.broker.connection import parse_redis_url
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.contract import JobResult, JobSpec, StopReason
 from farm.errors import DataError, SettingsError
-from farm.local.run import LocalWorker, stop_local_worker, worker_command
+from farm.local.run import LocalWorker
 from farm.sample import SampleInfo, write_sample
 from farm.scheduler.ledger import JobRecord, JobState, Ledger
 from farm.scheduler.plan import RunSettings, make_job
 from farm.scheduler.submit import submit_run
 from farm.settings import FarmSettings
-from farm.storage.layout import MANIFEST, ManifestFrame, write_manifest
+from farm.storage.layout import MANIFEST, ManifestFrame, VideoKey, write_manifest
 from farm.storage.roots import (
     LocalRoot,
     ObjectRoot,
     OutputRoot,
     Promotion,
     StorageError,
-    VideoKey,
 )
 from farm.util.child_process import child_preexec
 
@@ -507,40 +505,10 @@ def test_an_unreachable_store_is_an_infrastructure_failure_and_the_job_is_retrie
 
 # -- the farm writing to the object store ----------------------------------------------------
 
-#: Short leases so that a killed worker's job comes back in seconds.
-FAST = FarmSettings(
-    lease_s=4.0,
-    heartbeat_s=1.0,
-    reaper_interval_s=1.0,
-    reconcile_interval_s=3.0,
-    reconcile_grace_s=2.0,
-)
-
 
 @pytest.fixture(scope="module")
 def sample(tmp_path_factory: pytest.TempPathFactory) -> SampleInfo:
     return write_sample(tmp_path_factory.mktemp("s3-sample"), n_frames=60, width=180, height=320)
-
-
-def _start_worker(url: str, name: str, settings: FarmSettings, base: Path) -> LocalWorker:
-    """A ``farm worker`` process (own process group) with its scratch under ``base``."""
-    log_dir = base / "logs"
-    log_dir.mkdir(parents=True, exist_ok=True)
-    log_path = log_dir / f"{name}.log"
-    cmd = worker_command(url, name, device="cpu", gpu=None, threads=0)
-    cmd += ["--work-dir", str(base / "work" / name)]
-    env = {**os.environ, **settings.as_env(), "PYTHONUNBUFFERED": "1"}
-    env.pop("FARM_REDIS_URL", None)
-    with log_path.open("ab") as log:
-        proc = subprocess.Popen(
-            cmd,
-            stdin=subprocess.DEVNULL,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            env=env,
-            preexec_fn=child_preexec(new_session=True, death_signal=signal.SIGTERM),
-        )
-    return LocalWorker(name, proc, log_path)
 
 
 def _submit(srv: EmbeddedRedis, run: RunSettings, settings: FarmSettings) -> Ledger:
@@ -584,13 +552,15 @@ def s3_run(
     workers: list[LocalWorker] = []
     try:
         led = _submit(srv, run, settings)
-        workers = [_start_worker(srv.url, f"s3w{i}", settings, base) for i in (1, 2)]
+        workers = [
+            start_worker(srv.url, f"s3w{i}", settings, base / "logs", work_root=base / "work")
+            for i in (1, 2)
+        ]
         wait_for(lambda: led.summary("s3run").done, 600, f"the run (logs {base / 'logs'})")
         recs = _records(led, "s3run")
         attempts = {r.id: led.attempts(r.id) for r in recs}
     finally:
-        for w in workers:
-            stop_local_worker(w)
+        stop_workers(*workers)
     try:
         yield S3Run(url, _root(s3, "runs/sample"), srv, recs, attempts, base)
     finally:
@@ -627,12 +597,15 @@ def test_a_farm_run_of_the_sample_writes_its_videos_to_the_object_store(
 def test_the_export_reads_the_videos_from_the_object_store(
     s3_run: S3Run, s3: S3Server, tmp_path: Path
 ) -> None:
-    from farm.export import ComputedSource, Dataset, export
+    from farm.export import ComputedSource, GroundTruthInputs, export
 
     root, url = s3_run.root, s3_run.url
     keys = root.videos()
     report = export(
-        url, tmp_path / "export", ComputedSource(Dataset()), storage_settings=s3.settings()
+        url,
+        tmp_path / "export",
+        ComputedSource(GroundTruthInputs()),
+        storage_settings=s3.settings(),
     )
     assert sorted(report.written) == sorted(f"{k.split}/{k.video}" for k in keys)
     total_frames = sum(int(r.raw["frames_written"]) for r in s3_run.recs)
@@ -760,7 +733,9 @@ def test_a_worker_killed_during_its_upload_leaves_no_manifest_and_the_job_is_red
     a = b = None
     try:
         led = _submit(srv, run, settings)
-        a = _start_worker(srv.url, "s3kill-a", settings, tmp_path)
+        a = start_worker(
+            srv.url, "s3kill-a", settings, tmp_path / "logs", work_root=tmp_path / "work"
+        )
         rec = wait_for(
             lambda: (r := led.job(job)) and r.state is JobState.RUNNING and r,
             120,
@@ -770,12 +745,13 @@ def test_a_worker_killed_during_its_upload_leaves_no_manifest_and_the_job_is_red
         token_a = rec.token  # type: ignore[union-attr]
         # The render is done and the upload has begun: kill A's whole process group.
         wait_for(stored.exists, 300, f"A's upload to start (log {a.log_path})", 0.02)
-        os.killpg(a.pgid, signal.SIGKILL)
-        a.proc.wait()
+        kill_worker(a)
         root = _root(server, prefix)
         assert not (stored / MANIFEST).exists(), "the manifest went up before the frames"
         assert root.read_manifest(key) is None and root.videos() == []
-        b = _start_worker(srv.url, "s3kill-b", settings, tmp_path)
+        b = start_worker(
+            srv.url, "s3kill-b", settings, tmp_path / "logs", work_root=tmp_path / "work"
+        )
         done = wait_for(
             lambda: (r := led.job(job)) and r.state is JobState.SUCCEEDED and r,
             300,
@@ -785,9 +761,7 @@ def test_a_worker_killed_during_its_upload_leaves_no_manifest_and_the_job_is_red
         att = led.attempts(job)
         succeeded = [e for e in led.job_events("s3kill", job) if e.type == "succeeded"]
     finally:
-        for w in (b, a):
-            if w is not None:
-                stop_local_worker(w)
+        stop_workers(b, a)
         srv.close()
     try:
         assert [(x.outcome, x.failure_class) for x in att] == [

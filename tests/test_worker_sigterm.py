@@ -18,12 +18,12 @@ from pathlib import Path
 
 import psutil
 import pytest
-from farm_testing import small_run, wait_for
+from farm_testing import small_run, stop_workers, wait_for
 
 from farm.broker.celery_app import make_celery, publish_jobs
 from farm.broker.connection import parse_redis_url
 from farm.broker.embedded_redis import EmbeddedRedis
-from farm.local.run import start_local_worker, stop_local_worker
+from farm.local.run import start_local_worker
 from farm.sample import SampleInfo, write_sample
 from farm.scheduler.ledger import JobState, Ledger
 from farm.scheduler.plan import RunSettings
@@ -126,9 +126,7 @@ def test_sigterm_mid_job_releases_it_and_another_worker_finishes_it_at_once(
         events = led.job_events("term", job)
         workers_left = {w.name for w in led.workers()}
     finally:
-        if b is not None:
-            stop_local_worker(b)
-        stop_local_worker(a)
+        stop_workers(b, a)
 
     assert rc == 0, a.log_path.read_text()[-3000:]
     assert a_exit_s < STOP_WITHIN_S

@@ -24,6 +24,7 @@ import json
 import os
 import uuid
 from collections.abc import Iterable
+from dataclasses import dataclass
 
 import redis
 from celery import Celery
@@ -98,6 +99,19 @@ def publish_jobs(app: Celery, job_ids: Iterable[str], queue: str) -> int:
             )
             n += 1
     return n
+
+
+@dataclass(frozen=True)
+class JobPublisher:
+    """Sends "run job X" for job ids on one queue: the one publish callable that the
+    planner (submit), the worker (follow-up segments), the maintenance loop and the
+    operator's re-queue are all handed, instead of a closure of their own each."""
+
+    app: Celery
+    queue: str
+
+    def __call__(self, job_ids: Iterable[str]) -> int:
+        return publish_jobs(self.app, job_ids, self.queue)
 
 
 def broker_job_ids(r: redis.Redis, queue: str, *, chunk: int = 2000) -> set[str]:

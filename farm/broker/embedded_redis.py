@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from urllib.parse import quote
 
+import psutil
 import redis
 from redis.backoff import NoBackoff
 from redis.retry import Retry
@@ -253,3 +254,17 @@ class EmbeddedRedis:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def read_live_info(path: Path) -> dict[str, object] | None:
+    """What :meth:`EmbeddedRedis.write_info` recorded in ``path``, or None when the file
+    is missing or unreadable or its owner process is no longer alive (a server whose
+    owner died is not one to connect to)."""
+    try:
+        info = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    pid = info.get("owner_pid") if isinstance(info, dict) else None
+    if not isinstance(pid, int) or not psutil.pid_exists(pid):
+        return None
+    return info

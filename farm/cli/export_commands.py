@@ -40,6 +40,7 @@ def _exclusions(
     """
     from farm.export import JsonExclusions, LedgerExclusions, NoExclusions
     from farm.settings import FarmSettings
+    from farm.storage.paths import redis_data_dir
     from farm.storage.roots import normalize_location
 
     root = normalize_location(farm_out) if farm_out else None
@@ -49,7 +50,7 @@ def _exclusions(
             raise SettingsError("--exclusions and --ledger exclude each other")
         yield JsonExclusions(exclusions_file), root, run
         return
-    local = local_out is not None and (local_out / ".farm" / "redis").is_dir()
+    local = local_out is not None and redis_data_dir(local_out).is_dir()
     want = (
         use_ledger
         if use_ledger is not None
@@ -131,7 +132,13 @@ def export_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print the statistics as JSON.")] = False,
 ) -> None:
     """Write the augmented dataset as a drop-in replacement for 3DPW in HybrIK."""
-    from farm.export import ComputedSource, Dataset, ExportOptions, HybrikJsonSource, export
+    from farm.export import (
+        ComputedSource,
+        ExportOptions,
+        GroundTruthInputs,
+        HybrikJsonSource,
+        export,
+    )
     from farm.export.stats import print_export_report
 
     try:
@@ -142,7 +149,7 @@ def export_command(
         ):
             if root is None:
                 raise SettingsError("give --farm-out DIR (or --run with a ledger that knows it)")
-            dataset = Dataset(dataset_root, smpl)
+            dataset = GroundTruthInputs(dataset_root, smpl)
             source = (
                 HybrikJsonSource(hybrik_json, dataset) if hybrik_json else ComputedSource(dataset)
             )

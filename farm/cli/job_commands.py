@@ -7,6 +7,7 @@ The same path a farm worker takes (``farm.worker.execute.execute_job`` then
 from __future__ import annotations
 
 import secrets
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated
 
@@ -16,23 +17,21 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from rich.table import Table
 
 from farm.cli import app
-from farm.contract import (
-    RENDER_PROFILES,
-    SPLITS,
-    ClothSettings,
-    DeviceSettings,
-    JobResult,
-    JobSpec,
-    RenderDevice,
-    RenderProfile,
-    SceneSettings,
-    derive_seed,
-    video_name,
-)
-from farm.storage.layout import promote, staging_dir, video_dir
+from farm.cli.run_options import JOB_OPTIONS, RunOptions, Smpl, with_run_options
+from farm.contract import SPLITS, DeviceSettings, JobResult, RenderDevice, video_name
+from farm.errors import FarmError
+from farm.scheduler.plan import make_job
+from farm.storage.layout import promote, staging_dir
 from farm.worker.execute import execute_job
 
 WORK = ".work"
+#: The run name of a one-off job: JobSpec's default, so seeds are ``derive_seed("local",
+#: ...)`` as they always were for ``farm job``.
+JOB_RUN = "local"
+#: The job's segment is its whole sequence, whose length ``farm job`` does not read
+#: (Blender stops at its end): equal segment end and sequence length tell ``make_job``
+#: that only ``--frames`` limits the video.
+WHOLE_SEQUENCE = 2**31 - 1
 
 
 def find_split(dataset_root: Path, sequence: str) -> str:
@@ -73,21 +72,17 @@ def _result_table(result: JobResult, final: Path | None) -> Table:
 
 
 @app.command("job")
+@with_run_options(JOB_OPTIONS)
 def job(
     dataset_root: Annotated[Path, typer.Argument(help="3DPW root (sequenceFiles/, imageFiles/).")],
-    smpl: Annotated[Path, typer.Option("--smpl", help="Folder with the SMPL model files.")],
+    smpl: Smpl,
     sequence: Annotated[str, typer.Option(help="Sequence name, e.g. downtown_walking_00.")],
     out: Annotated[Path, typer.Option(help="Output root (the farm's output layout).")],
     subject: Annotated[int, typer.Option(min=0, max=9)] = 0,
     start: Annotated[int, typer.Option(min=0, help="Source frame the video starts at.")] = 0,
     split: Annotated[str, typer.Option(help="train|validation|test, or auto.")] = "auto",
-    frames: Annotated[int | None, typer.Option(min=1, help="Stop after N frames.")] = None,
-    profile: Annotated[
-        str, typer.Option(help=f"Render profile: {'|'.join(RENDER_PROFILES)}.")
-    ] = "paper",
-    preset: Annotated[str, typer.Option(help="Blanket preset: paper|full_body.")] = "paper",
-    grid: Annotated[int | None, typer.Option(min=2, help="Cloth rectangles per side.")] = None,
-    scale: Annotated[float | None, typer.Option(help="Render resolution scale (0, 1].")] = None,
+    *,
+    opts: RunOptions,
     device: Annotated[RenderDevice, typer.Option(help="Render device.")] = RenderDevice.CPU,
     gpu: Annotated[int | None, typer.Option(min=0, help="GPU index (cuda/optix).")] = None,
     seed: Annotated[int | None, typer.Option(min=0, help="Seed (default: from the job).")] = None,
@@ -102,33 +97,23 @@ def job(
             raise typer.BadParameter("--gpu needs --device cuda or optix", param_hint="--gpu")
         if split == "auto":
             split = find_split(dataset_root, sequence)
-        render = RenderProfile.named(profile)
-        if scale is not None:
-            render = RenderProfile.model_validate(
-                {**render.model_dump(), "resolution_scale": scale}
-            )
-        scene = SceneSettings.preset(preset)
-        if grid is not None:
-            cloth = ClothSettings.model_validate({**scene.cloth.model_dump(), "grid": grid})
-            scene = scene.model_copy(update={"cloth": cloth})
+        run = replace(opts, run=JOB_RUN).run_settings(dataset_root, smpl, out)
         token = secrets.token_hex(4)
         name = video_name(sequence, subject, start)
-        spec = JobSpec(
-            dataset_root=dataset_root,
-            smpl_dir=smpl.resolve(),
-            split=split,
-            sequence=sequence,
-            subject=subject,
-            start_frame=start,
-            frame_limit=frames,
-            seed=derive_seed("local", split, sequence, subject, start) if seed is None else seed,
-            profile=render,
-            scene=scene,
+        planned = make_job(
+            run,
+            split,
+            sequence,
+            subject,
+            start,
+            WHOLE_SEQUENCE,
+            WHOLE_SEQUENCE,
+            seed=seed,
             device=DeviceSettings(device=device, gpu_index=gpu),
             output_dir=out / WORK / f"{name}.{token}",
         )
-        final = video_dir(out, split, sequence, name)
-    except (ValueError, typer.BadParameter) as exc:
+        spec, final = planned.spec, Path(planned.output)
+    except (FarmError, ValueError, typer.BadParameter) as exc:
         console.print(f"[red]error:[/red] {exc}")
         raise typer.Exit(2) from exc
     if final.exists():

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
@@ -30,7 +30,7 @@ from farm.operator import actions
 from farm.operator.logs import job_logs, store_logs, tail
 from farm.operator.views import RunOverview, RunTracker, format_duration, overview, pick_run
 from farm.scheduler.connection import LedgerConnection, connect
-from farm.scheduler.ledger import JobState, LedgerError
+from farm.scheduler.ledger import JobRecord, JobState
 from farm.storage.roots import OutputRoot
 
 console = Console()
@@ -49,6 +49,7 @@ FarmOutOpt = Annotated[
 RunOpt = Annotated[str | None, typer.Option("--run", help="Run name (default: the only run).")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON for scripts.")]
 ByOpt = Annotated[str | None, typer.Option("--by", help="Who is recorded (default: user@host).")]
+VideoArg = Annotated[str, typer.Argument(help="Job id (run/split/video) or video name.")]
 
 STATE_STYLE = {
     "planned": "dim",
@@ -335,9 +336,28 @@ def requeue_command(
 # -- exclude / include -------------------------------------------------------------------
 
 
+def _change_membership(
+    video: str,
+    by: str | None,
+    redis_url: str | None,
+    farm_out: Path | None,
+    run: str | None,
+    change: Callable[[LedgerConnection, str, str], str],
+) -> tuple[str, str, JobRecord]:
+    """What exclude and include share: find the job, apply ``change(conn, job id, who)``
+    under the operator's name, and read the job back for the who and when the ledger
+    recorded. Returns the job id, what ``change`` returned and the job after."""
+    with _ledger(redis_url, farm_out) as conn:
+        rec = actions.resolve_job(conn, video, run)
+        result = change(conn, rec.id, by or actions.default_operator())
+        after = conn.ledger.job(rec.id)
+    assert after is not None
+    return rec.id, result, after
+
+
 @app.command("exclude")
 def exclude_command(
-    video: Annotated[str, typer.Argument(help="Job id (run/split/video) or video name.")],
+    video: VideoArg,
     reason: Annotated[
         actions.ExcludeReason,
         typer.Option(
@@ -352,16 +372,18 @@ def exclude_command(
     as_json: JsonOpt = False,
 ) -> None:
     """Take a video out of the run (who and when are recorded; export skips it)."""
-    with _ledger(redis_url, farm_out) as conn:
-        rec = actions.resolve_job(conn, video, run)
-        who = by or actions.default_operator()
-        prev = actions.exclude(conn, rec.id, reason, note=note, who=who)
-        after = conn.ledger.job(rec.id)
-    assert after is not None
+    job_id, prev, after = _change_membership(
+        video,
+        by,
+        redis_url,
+        farm_out,
+        run,
+        lambda conn, job_id, who: actions.exclude(conn, job_id, reason, note=note, who=who),
+    )
     if as_json:
         _print_json(
             {
-                "job": rec.id,
+                "job": job_id,
                 "previous_state": prev,
                 "state": after.state.value,
                 "reason": after.exclude_reason,
@@ -372,7 +394,7 @@ def exclude_command(
         )
         return
     console.print(
-        f"[magenta]excluded[/magenta] {rec.id} (was {prev}): {after.exclude_reason}"
+        f"[magenta]excluded[/magenta] {job_id} (was {prev}): {after.exclude_reason}"
         + (f" - {after.exclude_note}" if after.exclude_note else "")
         + f", by {after.excluded_by} at {_when(after.excluded_at)}",
         highlight=False,
@@ -381,7 +403,7 @@ def exclude_command(
 
 @app.command("include")
 def include_command(
-    video: Annotated[str, typer.Argument(help="Job id (run/split/video) or video name.")],
+    video: VideoArg,
     by: ByOpt = None,
     redis_url: RedisOpt = None,
     farm_out: FarmOutOpt = None,
@@ -389,22 +411,22 @@ def include_command(
     as_json: JsonOpt = False,
 ) -> None:
     """Take an excluded video back into the run."""
-    with _ledger(redis_url, farm_out) as conn:
-        rec = actions.resolve_job(conn, video, run)
-        who = by or actions.default_operator()
-        try:
-            state = actions.include(conn, rec.id, who=who)
-        except LedgerError as exc:
-            raise _fail(exc) from None
-        after = conn.ledger.job(rec.id)
-    assert after is not None
+    # A refusal (the job is not excluded) is a LedgerError, reported by _ledger.
+    job_id, state, after = _change_membership(
+        video,
+        by,
+        redis_url,
+        farm_out,
+        run,
+        lambda conn, job_id, who: actions.include(conn, job_id, who=who),
+    )
     included_at = after.raw.get("included_at")
     at = int(included_at) / 1000.0 if included_at else None
     if as_json:
-        _print_json({"job": rec.id, "state": state, "by": after.raw.get("included_by"), "at": at})
+        _print_json({"job": job_id, "state": state, "by": after.raw.get("included_by"), "at": at})
         return
     console.print(
-        f"[green]included[/green] {rec.id}: now {state}, by {after.raw.get('included_by')}"
+        f"[green]included[/green] {job_id}: now {state}, by {after.raw.get('included_by')}"
         f" at {_when(at)}" + (" (message sent to the queue)" if state == "queued" else ""),
         highlight=False,
     )
@@ -415,7 +437,7 @@ def include_command(
 
 @app.command("logs")
 def logs_command(
-    job: Annotated[str, typer.Argument(help="Job id (run/split/video) or video name.")],
+    job: VideoArg,
     redis_url: RedisOpt = None,
     farm_out: FarmOutOpt = None,
     run: RunOpt = None,

@@ -12,9 +12,10 @@ from __future__ import annotations
 
 from pathlib import Path, PurePosixPath
 
+from farm.storage.paths import FARM_DIR, LOGS_DIR, WORK_DIR
+
 ALLOWED_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".json", ".log", ".txt"})
-FARM_DIR = ".farm"
-FARM_SUBDIRS = frozenset({"logs", "work"})
+FARM_SUBDIRS = frozenset({LOGS_DIR, WORK_DIR})
 
 
 class Forbidden(Exception):

@@ -20,6 +20,7 @@ import torch
 
 from farm.dataset.smpl_layout import N_JOINTS
 from farm.dataset.smpl_model import (
+    REQUIRED_KEYS,
     SmplModelData,
     find_smpl_model,
     load_smpl_model,
@@ -56,15 +57,7 @@ class BodyModel:
         self.gender = normalize_gender(gender)
         self._dtype = dtype
         self._np_dtype = np.float64 if dtype == torch.float64 else np.float32
-        struct = SimpleNamespace(
-            v_template=model.v_template,
-            f=model.f,
-            shapedirs=model.shapedirs,
-            posedirs=model.posedirs,
-            J_regressor=model.J_regressor,
-            weights=model.weights,
-            kintree_table=model.kintree_table,
-        )
+        struct = SimpleNamespace(**{key: getattr(model, key) for key in REQUIRED_KEYS})
         # smplx prints a notice about 10-component models; keep the output clean.
         with contextlib.redirect_stdout(io.StringIO()):
             self._smpl = smplx.SMPL(

@@ -35,6 +35,8 @@ _GENDER_CODES = {
     "neutral": "neutral",
 }
 
+#: The arrays an SMPL model file must hold, in the order they are written: also the
+#: array fields of :class:`SmplModelData` (smplx's ``data_struct``) besides ``J``.
 REQUIRED_KEYS: tuple[str, ...] = (
     "v_template",
     "f",
@@ -230,14 +232,4 @@ def load_smpl_model(path: Path) -> SmplModelData:
 
 def save_smpl_npz(model: SmplModelData, path: Path) -> None:
     """Write a model as the common chumpy-free ``.npz`` conversion (same keys)."""
-    np.savez(
-        path,
-        v_template=model.v_template,
-        f=model.f,
-        shapedirs=model.shapedirs,
-        posedirs=model.posedirs,
-        J_regressor=model.J_regressor,
-        weights=model.weights,
-        kintree_table=model.kintree_table,
-        J=model.J,
-    )
+    np.savez(path, **{key: getattr(model, key) for key in (*REQUIRED_KEYS, "J")})

@@ -8,7 +8,7 @@ occlusion (:mod:`farm.evaluate.scores`) and prints the table
 (:mod:`farm.evaluate.report`).
 """
 
-from farm.evaluate.ground_truth import GroundTruth, annotation_file, load_ground_truth
+from farm.evaluate.ground_truth import GroundTruth, load_ground_truth
 from farm.evaluate.pa_mpjpe import (
     H36M_TO_LSP14,
     pa_joint_errors,
@@ -17,6 +17,7 @@ from farm.evaluate.pa_mpjpe import (
 )
 from farm.evaluate.predictions import Predictions, load_predictions, write_predictions
 from farm.evaluate.scores import ModelScores, SetScores, score
+from farm.export.layout import annotation_file
 
 __all__ = [
     "H36M_TO_LSP14",

@@ -1,7 +1,8 @@
 """The ground truth ``farm eval`` scores against: one split of an export.
 
 It is read from the same COCO-style JSON that HybrIK trains on
-(``<export>/json/3DPW_<split>_new.json``), so what is scored is exactly what a model
+(``<export>/json/3DPW_<split>_new.json``, named by the export:
+:func:`farm.export.layout.annotation_file`), so what is scored is exactly what a model
 was given. Besides HybrIK's fields the export carries, per annotation, whether the
 subject is the one under the blanket (``occluded``) and per-joint occlusion labels
 from the blanket's alpha mask (``smpl_joint_occluded``, ``h36m_joint_occluded``):
@@ -19,12 +20,8 @@ import orjson
 
 from farm.errors import DataError
 from farm.evaluate.pa_mpjpe import H36M_TO_LSP14
+from farm.export.layout import annotation_file
 from farm.util.raw_json import error_place, parse_many
-
-
-def annotation_file(export_dir: Path, split: str) -> Path:
-    """Where an export keeps one split's annotations (HybrIK's naming)."""
-    return Path(export_dir) / "json" / f"3DPW_{split}_new.json"
 
 
 @dataclass(frozen=True)

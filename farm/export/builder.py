@@ -28,8 +28,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from farm.errors import DataError
+from farm.export.layout import records_path
 from farm.export.options import ExportOptions
-from farm.export.records_cache import records_path, write_records
+from farm.export.records_cache import write_records
 from farm.export.sources import AnnotationSource
 from farm.labels import ground_truth as dataset_mod
 from farm.storage.finished_videos import VideoEntry

@@ -17,9 +17,9 @@ import numpy as np
 from farm.dataset.threedpw import IMAGE_PATTERN
 from farm.export import annotations as ann_mod
 from farm.export.sources import RECORDS_VERSION, VideoRecords
-from farm.labels.camera import project
+from farm.labels.camera import cam_to_pixels
 from farm.labels.compute import reference_labels
-from farm.labels.ground_truth import Dataset, short_digest
+from farm.labels.ground_truth import GroundTruthInputs, short_digest
 from farm.labels.labels_file import SubjectLabels, VideoLabels
 from farm.storage.finished_videos import VideoEntry
 
@@ -37,7 +37,7 @@ class _Formatted:
         self.pose = r(s.pose_cam)
         self.trans = r(s.trans_cam)
         self.joints = r(s.joints_cam)
-        self.joints_img = r(project(s.joints_cam, focal, princpt))
+        self.joints_img = r(cam_to_pixels(s.joints_cam, focal, princpt))
         self.h36m = r(s.h36m_cam)
         self.joint_2d = r(s.joint_2d)
         self.bbox = r(s.bbox)
@@ -105,7 +105,7 @@ class ComputedSource:
 
     description = "computed from the sequence files and SMPL models"
 
-    def __init__(self, dataset: Dataset, *, use_label_files: bool = True):
+    def __init__(self, dataset: GroundTruthInputs, *, use_label_files: bool = True):
         self.dataset = dataset
         #: False: ignore the videos' ``labels.npz`` and compute everything (smplx, masks).
         self.use_label_files = use_label_files

@@ -33,7 +33,7 @@ from farm.export import annotations as ann_mod
 from farm.export.sources import RECORDS_VERSION, VideoRecords
 from farm.labels.compute import JointLabeler, Reference, reference_labels
 from farm.labels.ground_truth import (
-    Dataset,
+    GroundTruthInputs,
     SubjectFrames,
     frame_indices,
     short_digest,
@@ -168,7 +168,9 @@ def _decode(path: Path) -> _UserFile:
 class HybrikJsonSource:
     """Annotations kept from the user's HybrIK / I2L 3DPW JSON files."""
 
-    def __init__(self, files: list[Path], dataset: Dataset, *, use_label_files: bool = True):
+    def __init__(
+        self, files: list[Path], dataset: GroundTruthInputs, *, use_label_files: bool = True
+    ):
         self.files = [Path(f) for f in files]
         self.dataset = dataset
         self.use_label_files = use_label_files

@@ -4,7 +4,8 @@
 lengths, then the video's ``images`` array and its ``annotations`` array as JSON. A
 split's annotation file is these arrays spliced together without decoding them, so a
 re-export after a few videos changed encodes only those. (A user's raw values may
-hold any bytes, so lengths, not a separator, delimit the arrays.)
+hold any bytes, so lengths, not a separator, delimit the arrays.) Where a video's
+file lies is the export's naming: :func:`farm.export.layout.records_path`.
 """
 
 from __future__ import annotations
@@ -21,13 +22,7 @@ from farm.errors import DataError
 from farm.export.sources import VideoRecords
 from farm.storage.atomic import atomic_write
 
-RECORDS_DIR = Path(".export") / "records"
 _ENCODER = msgspec.json.Encoder()
-
-
-def records_path(out: Path, key: str) -> Path:
-    split, video = key.split("/", 1)
-    return Path(out) / RECORDS_DIR / split / f"{video}.records"
 
 
 def write_records(path: Path, rec: VideoRecords) -> None:

@@ -15,6 +15,7 @@ opens ``DIR/imageFiles/<image.sequence>/<image.file_name>``, where ``file_name``
 ``<video>/image_XXXXX.jpg``; the ``imageFiles`` links lead into the paper's folders,
 so the frames exist once. (3DPW sequence names are unique across splits.) HybrIK
 caches a parsed copy next to the JSON (``<file>.pt``): a rewritten JSON removes it.
+The names themselves are :mod:`farm.export.layout`'s.
 
 Incremental: every exported video has a digest of its manifest (bytes), its
 annotation source's inputs (file sizes and times) and the export options. A
@@ -29,6 +30,11 @@ Fast at first export too: the videos to build go to worker processes
 worker wrote when it made them (no smplx, no mask decoding), and a user's HybrIK JSON
 is copied value by value without being parsed (:mod:`farm.export.hybrik_source`).
 ``bench/bench_export.py`` times it at 100,000 frames.
+
+:func:`export` runs four steps: :func:`_select` the videos to export (exclusions,
+failures, too short), :func:`_build` their records (reusing the unchanged ones),
+:func:`_write_splits` (drop the videos that left, splice each changed split's JSON,
+link the sequences under ``imageFiles``) and :func:`_finish` (statistics, index).
 """
 
 from __future__ import annotations
@@ -51,11 +57,19 @@ import orjson
 
 from farm.contract import SPLITS
 from farm.errors import DataError, SettingsError
-from farm.evaluate.ground_truth import annotation_file
 from farm.export.builder import Build, build_all
 from farm.export.exclusions import ExclusionSource, NoExclusions, Verdict
+from farm.export.layout import (
+    IMAGE_ROOT,
+    INDEX_FILE,
+    SOURCE_MIRROR,
+    STATS_FILE,
+    annotation_file,
+    hybrik_cache,
+    records_path,
+)
 from farm.export.options import ExportOptions
-from farm.export.records_cache import copy_range, fragment_ranges, records_path
+from farm.export.records_cache import copy_range, fragment_ranges
 from farm.export.sources import AnnotationSource
 from farm.export.stats import DatasetStats
 from farm.settings import FarmSettings
@@ -64,11 +78,6 @@ from farm.storage.finished_videos import VideoEntry, discover
 from farm.storage.layout import video_dir
 from farm.storage.roots import OutputRoot
 
-INDEX_FILE = "export_index.json"
-STATS_FILE = "stats.json"
-#: Where the videos of an object-store output root are mirrored for the export.
-SOURCE_MIRROR = Path(".export") / "source"
-IMAGE_ROOT = "imageFiles"
 INDEX_FORMAT = "blanketgen-export-index"
 _CATEGORIES = b'[{"id":1,"name":"person","supercategory":"person"}]'
 _INFO = b'{"description":"BlanketGen-3DPW: 3DPW with simulated blanket occlusions","version":"1.0"}'
@@ -90,6 +99,8 @@ class Skipped:
 
 @dataclass
 class ExportReport:
+    """What one export did: what ``farm export`` prints and the tests check."""
+
     out: Path
     stats: DatasetStats
     skipped: list[Skipped] = field(default_factory=list)
@@ -177,7 +188,7 @@ def _write_split(out: Path, split: str, keys: list[str]) -> Path:
     finally:
         os.close(fd)
     tmp.replace(path)
-    Path(str(path) + ".pt").unlink(missing_ok=True)  # HybrIK's parsed cache is now stale
+    hybrik_cache(path).unlink(missing_ok=True)  # HybrIK's parsed cache is now stale
     return path
 
 
@@ -243,6 +254,256 @@ def _gc_paused() -> Iterator[None]:
             gc.enable()
 
 
+# --- the steps of an export ----------------------------------------------------------
+
+
+def _open_farm_out(root: OutputRoot, farm_out: Path | str, out: Path) -> Path:
+    """The local folder the farm's videos are read from (made ready), and ``out`` made.
+
+    A local root is used in place, once checked not to overlap ``out``; an object
+    store's complete videos are mirrored under ``out`` first."""
+    if root.is_local:
+        local = Path(farm_out).resolve()
+        _check_roots(local, out)
+        out.mkdir(parents=True, exist_ok=True)
+        return local
+    out.mkdir(parents=True, exist_ok=True)
+    return root.mirror(out / SOURCE_MIRROR)
+
+
+def _record_skip(report: ExportReport, skip: Skipped) -> None:
+    """List a video left out and count its frames where the paper counts them: the
+    excluded by reason, the others by category."""
+    st = report.stats.splits[skip.split]
+    if skip.category == "excluded":
+        st.excluded.add(skip.frames)
+        st.excluded_by_reason[skip.reason].add(skip.frames)
+    else:
+        st.skipped[skip.category].add(skip.frames)
+    report.skipped.append(skip)
+
+
+def _why_skipped(e: VideoEntry, verdict: Verdict | None, min_frames: int) -> Skipped | None:
+    """Why a finished video stays out of the export, or None when it goes in. An
+    exclusion wins over a failure, which wins over being too short."""
+    n = len(e.frames)
+    if verdict is not None and verdict.state == "excluded":
+        return Skipped(e.key, e.split, n, "excluded", verdict.reason, verdict.note)
+    if not e.ok or (verdict is not None and verdict.state == "failed"):
+        reason = verdict.reason if verdict else (e.failure_class or e.stop_reason)
+        return Skipped(e.key, e.split, n, "failed", reason, e.message)
+    if n < min_frames:
+        return Skipped(e.key, e.split, n, "too_short", f"{n} < {min_frames} frames")
+    return None
+
+
+def _select(
+    farm_out: Path,
+    entries: list[VideoEntry],
+    unreadable: list[tuple[Path, str]],
+    verdicts: dict[str, Verdict],
+    options: ExportOptions,
+    report: ExportReport,
+) -> list[VideoEntry]:
+    """Step 1: the videos to export. Every finished video counts as generated; the
+    unreadable, excluded, failed and too short ones are reported and counted, and so
+    are the ledger's failed jobs that left no video."""
+    stats = report.stats
+    for path, why in unreadable:
+        split = path.parent.parent.parent.name
+        report.skipped.append(
+            Skipped(str(path.parent.relative_to(farm_out)), split, 0, "unreadable", why)
+        )
+
+    exportable: list[VideoEntry] = []
+    seen: set[str] = set()
+    for e in entries:
+        seen.add(e.key)
+        stats.splits[e.split].generated.add(len(e.frames))
+        skip = _why_skipped(e, verdicts.get(e.key), options.min_frames)
+        if skip is None:
+            exportable.append(e)
+        else:
+            _record_skip(report, skip)
+
+    for key, verdict in verdicts.items():
+        split = key.split("/", 1)[0]
+        if key in seen or split not in stats.splits:
+            continue
+        if verdict.state == "failed":
+            stats.splits[split].failed_jobs += 1
+            report.skipped.append(Skipped(key, split, 0, "failed", verdict.reason, verdict.note))
+    return exportable
+
+
+def _video_digest(e: VideoEntry, source: AnnotationSource, options: ExportOptions) -> str:
+    """What a video's export depends on: its manifest, its annotation source's inputs
+    and the options that change its output. Raises :class:`DataError` when the source
+    lacks the video's inputs."""
+    return hashlib.sha256(
+        f"{e.manifest_sha256}|{source.digest(e)}|{options.key()}".encode()
+    ).hexdigest()[:24]
+
+
+def _plan_builds(
+    out: Path,
+    exportable: list[VideoEntry],
+    source: AnnotationSource,
+    options: ExportOptions,
+    index: _Index,
+    report: ExportReport,
+) -> tuple[dict[str, dict], list[Build]]:
+    """The index entries of the videos kept as they are (same digest, folder and
+    records intact) and the builds of the others."""
+    keep: dict[str, dict] = {}
+    builds: list[Build] = []
+    for e in exportable:
+        key = e.key
+        try:
+            digest = _video_digest(e, source, options)
+        except DataError as exc:
+            _record_skip(report, Skipped(key, e.split, len(e.frames), "incomplete", str(exc)))
+            continue
+        old = index.videos.get(key)
+        rel_dir = video_dir(Path(), e.split, e.sequence, e.video).as_posix()
+        if (
+            old is not None
+            and old.get("digest") == digest
+            and (out / rel_dir).is_dir()
+            and _records_intact(out, key)
+        ):
+            keep[key] = old
+            report.unchanged += 1
+        else:
+            old_dir = old["dir"] if old is not None else None
+            builds.append(Build(e, index.slot(key), digest, rel_dir, old_dir))
+    return keep, builds
+
+
+def _build(
+    out: Path,
+    exportable: list[VideoEntry],
+    source: AnnotationSource,
+    options: ExportOptions,
+    index: _Index,
+    report: ExportReport,
+) -> dict[str, dict]:
+    """Step 2: every exported video's records, built where its digest changed and
+    reused otherwise; returns the index entries of the videos now in the export and
+    counts their frames and annotations."""
+    keep, builds = _plan_builds(out, exportable, source, options, index, report)
+    by_key = {e.key: e for e in exportable}
+    for done in build_all(out, source, options, builds):
+        e = by_key[done.key]
+        report.label_sources.update(done.label_sources)
+        if done.handed_back:
+            report.handed_back.append(done.key)
+        if done.info is None:
+            reason = done.skipped or "not built"
+            _record_skip(report, Skipped(done.key, e.split, len(e.frames), "incomplete", reason))
+            continue
+        keep[done.key] = done.info
+        report.written.append(done.key)
+
+    for e in exportable:
+        info = keep.get(e.key)
+        if info is None:
+            continue
+        st = report.stats.splits[e.split]
+        st.exported.add(info["frames"])
+        st.annotations += info["annotations"]
+        st.occluded_annotations += info["occluded"]
+        report.frames_without_annotation += info.get("frames_without_annotation", 0)
+    return keep
+
+
+def _splits_to_write(
+    out: Path, keep: dict[str, dict], index: _Index, report: ExportReport
+) -> dict[str, list[str]]:
+    """The splits whose JSON must be rewritten (their set of video digests changed, or
+    the file is gone), with their videos. A split left without videos loses its file."""
+    to_write: dict[str, list[str]] = {}
+    for split in SPLITS:
+        keys = sorted(k for k, v in keep.items() if v["split"] == split)
+        digest = hashlib.sha256(
+            "|".join(f"{k}:{keep[k]['digest']}" for k in keys).encode()
+        ).hexdigest()
+        path = annotation_file(out, split)
+        if not keys:
+            if path.exists():
+                path.unlink()
+                hybrik_cache(path).unlink(missing_ok=True)
+                report.splits_written.append(split)
+            index.splits.pop(split, None)
+            continue
+        if index.splits.get(split, {}).get("digest") != digest or not path.is_file():
+            to_write[split] = keys
+            report.splits_written.append(split)
+        index.splits[split] = {"digest": digest, "file": path.relative_to(out).as_posix()}
+    return to_write
+
+
+def _sequence_splits(farm_out: Path, keep: dict[str, dict]) -> dict[str, str]:
+    """Each exported sequence's split; one sequence in two splits is refused, since
+    HybrIK opens ``imageFiles/<sequence>/...`` whatever the split."""
+    seq_split: dict[str, str] = {}
+    for v in keep.values():
+        other = seq_split.setdefault(v["sequence"], v["split"])
+        if other != v["split"]:
+            raise DataError(
+                farm_out,
+                v["sequence"],
+                "each sequence in one split (HybrIK opens imageFiles/<sequence>/...)",
+                f"{other} and {v['split']}",
+            )
+    return seq_split
+
+
+def _write_splits(
+    farm_out: Path, out: Path, keep: dict[str, dict], index: _Index, report: ExportReport
+) -> None:
+    """Step 3: remove the videos that left the export, write the per-split JSON that
+    changed and link every exported sequence under ``imageFiles``."""
+    for key, info in index.videos.items():
+        if key not in keep:
+            _remove_video(out, key, info)
+            report.removed.append(key)
+    index.videos = keep
+
+    to_write = _splits_to_write(out, keep, index, report)
+    # One thread per split: the work is reading and writing files, which frees the GIL.
+    with ThreadPoolExecutor(max_workers=max(1, len(to_write))) as pool:
+        for done in [pool.submit(_write_split, out, s, k) for s, k in to_write.items()]:
+            done.result()
+
+    _sync_image_links(out, _sequence_splits(farm_out, keep))
+
+
+def _finish(
+    out: Path,
+    report: ExportReport,
+    about: dict[str, object],
+    index: _Index,
+    farm_out: Path,
+    entries: list[VideoEntry],
+) -> None:
+    """Step 4: ``stats.json`` (the counts, ``about`` the export, what was skipped),
+    then the index, last: until it is saved, the next export starts from the previous one."""
+    atomic_write(
+        out / STATS_FILE,
+        orjson.dumps(
+            {
+                **report.stats.to_dict(),
+                **about,
+                "exported_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                "skipped": [s.__dict__ for s in report.skipped],
+            },
+            option=orjson.OPT_INDENT_2,
+        ),
+    )
+    index.save(farm_out, entries)
+
+
 @_gc_paused()
 def export(
     farm_out: Path | str,
@@ -266,169 +527,24 @@ def export(
     out = Path(out).resolve()
     shown = str(farm_out)
     root = OutputRoot.open(farm_out, storage_settings)
-    if root.is_local:
-        farm_out = Path(farm_out).resolve()
-        _check_roots(farm_out, out)
-        out.mkdir(parents=True, exist_ok=True)
-    else:
-        out.mkdir(parents=True, exist_ok=True)
-        farm_out = root.mirror(out / SOURCE_MIRROR)
+    local = _open_farm_out(root, farm_out, out)
     index = _Index(out / INDEX_FILE)
     verdicts = exclusions.verdicts()
-    entries, unreadable = discover(farm_out, index.manifests)
+    entries, unreadable = discover(local, index.manifests)
     if options.run is not None:
         entries = [e for e in entries if e.run == options.run]
-    stats = DatasetStats()
-    report = ExportReport(out=out, stats=stats)
+    report = ExportReport(out=out, stats=DatasetStats())
 
-    for path, why in unreadable:
-        split = path.parent.parent.parent.name
-        report.skipped.append(
-            Skipped(str(path.parent.relative_to(farm_out)), split, 0, "unreadable", why)
-        )
-
-    exportable: list[VideoEntry] = []
-    seen: set[str] = set()
-    for e in entries:
-        seen.add(e.key)
-        n = len(e.frames)
-        st = stats.splits[e.split]
-        st.generated.add(n)
-        verdict: Verdict | None = verdicts.get(e.key)
-        if verdict is not None and verdict.state == "excluded":
-            st.excluded.add(n)
-            st.excluded_by_reason[verdict.reason].add(n)
-            report.skipped.append(
-                Skipped(e.key, e.split, n, "excluded", verdict.reason, verdict.note)
-            )
-            continue
-        if not e.ok or (verdict is not None and verdict.state == "failed"):
-            reason = verdict.reason if verdict else (e.failure_class or e.stop_reason)
-            st.skipped["failed"].add(n)
-            report.skipped.append(Skipped(e.key, e.split, n, "failed", reason, e.message))
-            continue
-        if n < options.min_frames:
-            st.skipped["too_short"].add(n)
-            report.skipped.append(
-                Skipped(e.key, e.split, n, "too_short", f"{n} < {options.min_frames} frames")
-            )
-            continue
-        exportable.append(e)
-
-    for key, verdict in verdicts.items():
-        split = key.split("/", 1)[0]
-        if key in seen or split not in stats.splits:
-            continue
-        if verdict.state == "failed":
-            stats.splits[split].failed_jobs += 1
-            report.skipped.append(Skipped(key, split, 0, "failed", verdict.reason, verdict.note))
-
-    keep: dict[str, dict] = {}
-    builds: list[Build] = []
-    for e in exportable:
-        key = e.key
-        try:
-            digest = hashlib.sha256(
-                f"{e.manifest_sha256}|{source.digest(e)}|{options.key()}".encode()
-            ).hexdigest()[:24]
-        except DataError as exc:
-            stats.splits[e.split].skipped["incomplete"].add(len(e.frames))
-            report.skipped.append(Skipped(key, e.split, len(e.frames), "incomplete", str(exc)))
-            continue
-        old = index.videos.get(key)
-        rel_dir = video_dir(Path(), e.split, e.sequence, e.video).as_posix()
-        if (
-            old is not None
-            and old.get("digest") == digest
-            and (out / rel_dir).is_dir()
-            and _records_intact(out, key)
-        ):
-            keep[key] = old
-            report.unchanged += 1
-        else:
-            old_dir = old["dir"] if old is not None else None
-            builds.append(Build(e, index.slot(key), digest, rel_dir, old_dir))
-
-    by_key = {e.key: e for e in exportable}
-    for done in build_all(out, source, options, builds):
-        e = by_key[done.key]
-        report.label_sources.update(done.label_sources)
-        if done.handed_back:
-            report.handed_back.append(done.key)
-        if done.info is None:
-            stats.splits[e.split].skipped["incomplete"].add(len(e.frames))
-            reason = done.skipped or "not built"
-            report.skipped.append(Skipped(done.key, e.split, len(e.frames), "incomplete", reason))
-            continue
-        keep[done.key] = done.info
-        report.written.append(done.key)
-
-    for e in exportable:
-        info = keep.get(e.key)
-        if info is None:
-            continue
-        st = stats.splits[e.split]
-        st.exported.add(info["frames"])
-        st.annotations += info["annotations"]
-        st.occluded_annotations += info["occluded"]
-        report.frames_without_annotation += info.get("frames_without_annotation", 0)
-
-    for key, info in index.videos.items():
-        if key not in keep:
-            _remove_video(out, key, info)
-            report.removed.append(key)
-    index.videos = keep
-
-    to_write: dict[str, list[str]] = {}
-    for split in SPLITS:
-        keys = sorted(k for k, v in keep.items() if v["split"] == split)
-        digest = hashlib.sha256(
-            "|".join(f"{k}:{keep[k]['digest']}" for k in keys).encode()
-        ).hexdigest()
-        path = annotation_file(out, split)
-        if not keys:
-            if path.exists():
-                path.unlink()
-                Path(str(path) + ".pt").unlink(missing_ok=True)
-                report.splits_written.append(split)
-            index.splits.pop(split, None)
-            continue
-        if index.splits.get(split, {}).get("digest") != digest or not path.is_file():
-            to_write[split] = keys
-            report.splits_written.append(split)
-        index.splits[split] = {"digest": digest, "file": path.relative_to(out).as_posix()}
-    # One thread per split: the work is reading and writing files, which frees the GIL.
-    with ThreadPoolExecutor(max_workers=max(1, len(to_write))) as pool:
-        for done in [pool.submit(_write_split, out, s, k) for s, k in to_write.items()]:
-            done.result()
-
-    seq_split: dict[str, str] = {}
-    for v in keep.values():
-        other = seq_split.setdefault(v["sequence"], v["split"])
-        if other != v["split"]:
-            raise DataError(
-                farm_out,
-                v["sequence"],
-                "each sequence in one split (HybrIK opens imageFiles/<sequence>/...)",
-                f"{other} and {v['split']}",
-            )
-    _sync_image_links(out, seq_split)
+    exportable = _select(local, entries, unreadable, verdicts, options, report)
+    keep = _build(out, exportable, source, options, index, report)
+    _write_splits(local, out, keep, index, report)
     report.seconds = time.perf_counter() - started
-    atomic_write(
-        out / STATS_FILE,
-        orjson.dumps(
-            {
-                **stats.to_dict(),
-                "annotation_source": source.description,
-                "exclusions": exclusions.description,
-                "min_frames": options.min_frames,
-                "run": options.run,
-                "farm_out": str(farm_out) if root.is_local else shown,
-                "exported_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                "skipped": [s.__dict__ for s in report.skipped],
-            },
-            option=orjson.OPT_INDENT_2,
-        ),
-    )
-    index.save(farm_out, entries)
+    about = {
+        "annotation_source": source.description,
+        "exclusions": exclusions.description,
+        "min_frames": options.min_frames,
+        "run": options.run,
+        "farm_out": str(local) if root.is_local else shown,
+    }
+    _finish(out, report, about, index, local, entries)
     return report

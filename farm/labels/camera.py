@@ -56,7 +56,7 @@ def to_camera(points_world: np.ndarray, cam_R: np.ndarray, cam_t: np.ndarray) ->
     return np.einsum("fij,fpj->fpi", cam_R, points_world) + np.asarray(cam_t)[:, None, :]
 
 
-def project(points_cam: np.ndarray, focal: np.ndarray, princpt: np.ndarray) -> np.ndarray:
+def cam_to_pixels(points_cam: np.ndarray, focal: np.ndarray, princpt: np.ndarray) -> np.ndarray:
     """Pinhole projection as HybrIK's ``cam2pixel``: (..., 3) -> (..., 3) u, v, depth.
 
     ``focal`` and ``princpt`` are (2,) or broadcast against the points' leading axes

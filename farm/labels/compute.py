@@ -20,7 +20,7 @@ import numpy as np
 
 from farm.errors import DataError
 from farm.labels import camera
-from farm.labels.ground_truth import Dataset, SubjectFrames, frame_indices, subject_frames
+from farm.labels.ground_truth import GroundTruthInputs, SubjectFrames, frame_indices, subject_frames
 from farm.labels.labels_file import N_H36M, N_SMPL, SubjectLabels, VideoLabels, read_labels
 from farm.labels.occlusion import (
     OcclusionLabels,
@@ -30,13 +30,13 @@ from farm.labels.occlusion import (
     read_mask,
     visibility_at,
 )
-from farm.storage.finished_videos import VideoEntry
+from farm.labels.video import LabelledVideo
 
 #: Intrinsics (pixels) closer than this to the ground truth's count as the same camera.
 CAMERA_ATOL_PX = 1e-3
 
 
-def compute_video_labels(dataset: Dataset, entry: VideoEntry) -> VideoLabels:
+def compute_video_labels(dataset: GroundTruthInputs, entry: LabelledVideo) -> VideoLabels:
     """Every subject's geometry and labels in every frame of a video, from its masks
     (what the worker writes as ``labels.npz``).
 
@@ -83,12 +83,12 @@ def compute_video_labels(dataset: Dataset, entry: VideoEntry) -> VideoLabels:
             ):
                 continue
             c = cols[s.person]
-            v_img = camera.project(s.vertices_cam[row], focal, princpt)
+            v_img = camera.cam_to_pixels(s.vertices_cam[row], focal, princpt)
             bbox = camera.bbox_xywh(v_img[v_img[:, 2] > 0, :2], seq.width, seq.height)
             if bbox is not None:
                 c["bbox"][row] = bbox
-            j_img = camera.project(s.joints_cam[row], focal, princpt)
-            h_img = camera.project(s.h36m_cam[row], focal, princpt)
+            j_img = camera.cam_to_pixels(s.joints_cam[row], focal, princpt)
+            h_img = camera.cam_to_pixels(s.h36m_cam[row], focal, princpt)
             sp = joint_pixels(j_img[:, :2], j_img[:, 2], blanket.shape, size)
             hp = joint_pixels(h_img[:, :2], h_img[:, 2], blanket.shape, size)
             cov = blanket_coverage(v_img[:, :2], v_img[:, 2], faces, blanket, size)
@@ -139,7 +139,7 @@ class Reference:
 
 
 def reference_labels(
-    dataset: Dataset, entry: VideoEntry, *, use_file: bool = True, strict: bool = False
+    dataset: GroundTruthInputs, entry: LabelledVideo, *, use_file: bool = True, strict: bool = False
 ) -> Reference:
     """The video's ``labels.npz`` when it was made from the current inputs; else labels
     computed now (smplx and the masks); else, when the sequence files or models cannot
@@ -172,7 +172,7 @@ class JointLabeler:
 
     def __init__(
         self,
-        entry: VideoEntry,
+        entry: LabelledVideo,
         reference: Reference,
         mesh: Callable[[], tuple[list[SubjectFrames], np.ndarray] | None] | None = None,
     ):
@@ -212,7 +212,7 @@ class JointLabeler:
         body = next((b for b in bodies if b.person == person), None)
         if body is None:
             return None, None
-        v_img = camera.project(body.vertices_cam[row], focal, princpt)
+        v_img = camera.cam_to_pixels(body.vertices_cam[row], focal, princpt)
         cov = blanket_coverage(v_img[:, :2], v_img[:, 2], faces, self.mask(row), size)
         return cov.fraction, cov.silhouette_px
 
@@ -230,8 +230,8 @@ class JointLabeler:
         and H36M joints (A, 17, 3) in the camera frame, focal / princpt (A, 2), image
         sizes (A, 2) as (width, height)."""
         n = len(rows)
-        j_img = camera.project(joints, focal[:, None, :], princpt[:, None, :])
-        h_img = camera.project(h36m, focal[:, None, :], princpt[:, None, :])
+        j_img = camera.cam_to_pixels(joints, focal[:, None, :], princpt[:, None, :])
+        h_img = camera.cam_to_pixels(h36m, focal[:, None, :], princpt[:, None, :])
         agree = np.zeros(n, dtype=bool)
         ref = self.ref.labels
         sp = hp = None

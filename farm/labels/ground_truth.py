@@ -1,8 +1,8 @@
 """The ground-truth inputs of an export: 3DPW sequences, SMPL models, H36M regressor.
 
-:class:`Dataset` loads each file once per export and names the inputs two ways: by
-sizes and times (:meth:`Dataset.input_key`, cheap, for the writer's "did anything
-change" digest) and by content (:meth:`Dataset.geometry_digest`, comparable across
+:class:`GroundTruthInputs` loads each file once per export and names the inputs two ways: by
+sizes and times (:meth:`GroundTruthInputs.input_key`, cheap, for the writer's "did anything
+change" digest) and by content (:meth:`GroundTruthInputs.geometry_digest`, comparable across
 machines, for trusting a video's ``labels.npz``). :func:`subject_frames` evaluates
 every subject of a sequence over a video's frames in the camera frame with smplx,
 exactly as the worker does when it writes the labels (:mod:`farm.labels.labels_file`).
@@ -24,7 +24,7 @@ from farm.dataset.smpl_model import find_smpl_model
 from farm.dataset.threedpw import Sequence, load_sequence, sequence_path
 from farm.errors import DataError
 from farm.labels import camera
-from farm.storage.finished_videos import VideoEntry
+from farm.labels.video import LabelledVideo
 from farm.storage.layout import sha256_file
 
 H36M_REGRESSOR = "J_regressor_h36m.npy"
@@ -57,7 +57,7 @@ def short_digest(*parts: str) -> str:
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:20]
 
 
-class Dataset:
+class GroundTruthInputs:
     """Sequences, body models and the H36M regressor, loaded once and cached.
 
     ``dataset_root`` / ``smpl_dir`` override the paths in the job specs (a farm that
@@ -80,16 +80,16 @@ class Dataset:
     def __setstate__(self, state: dict) -> None:
         self.__init__(state["dataset_root"], state["smpl_dir"])
 
-    def roots(self, entry: VideoEntry) -> tuple[Path, Path]:
+    def roots(self, entry: LabelledVideo) -> tuple[Path, Path]:
         return (
             self.dataset_root or Path(entry.dataset_root),
             self.smpl_dir or Path(entry.smpl_dir),
         )
 
-    def sequence_file(self, entry: VideoEntry) -> Path:
+    def sequence_file(self, entry: LabelledVideo) -> Path:
         return sequence_path(self.roots(entry)[0], entry.split, entry.sequence)
 
-    def sequence(self, entry: VideoEntry) -> Sequence:
+    def sequence(self, entry: LabelledVideo) -> Sequence:
         path = self.sequence_file(entry)
         seq = self._sequences.get(path)
         if seq is None:
@@ -101,7 +101,7 @@ class Dataset:
                 self._sequences.popitem(last=False)
         return seq
 
-    def model(self, entry: VideoEntry, gender: str) -> BodyModel:
+    def model(self, entry: LabelledVideo, gender: str) -> BodyModel:
         if not _bodies_allowed:
             raise BodiesNotHere(entry.key)
         smpl_dir = self.roots(entry)[1]
@@ -113,7 +113,7 @@ class Dataset:
             self._models[key] = BodyModel.from_dir(smpl_dir, gender, dtype=torch.float64)
         return self._models[key]
 
-    def h36m_regressor(self, entry: VideoEntry) -> np.ndarray:
+    def h36m_regressor(self, entry: LabelledVideo) -> np.ndarray:
         smpl_dir = self.roots(entry)[1]
         if smpl_dir not in self._h36m:
             path = smpl_dir / H36M_REGRESSOR
@@ -138,7 +138,7 @@ class Dataset:
                 files.append(find_smpl_model(smpl_dir, gender))
         return files
 
-    def input_key(self, entry: VideoEntry) -> str:
+    def input_key(self, entry: LabelledVideo) -> str:
         """Sizes and times of every file the computed records depend on."""
         smpl_dir = self.roots(entry)[1]
         parts = [stat_key(self.sequence_file(entry)), stat_key(smpl_dir / H36M_REGRESSOR)]
@@ -157,7 +157,7 @@ class Dataset:
             self._file_sha[key] = sha256_file(path) if path.is_file() else "missing"
         return self._file_sha[key]
 
-    def geometry_digest(self, entry: VideoEntry) -> str:
+    def geometry_digest(self, entry: LabelledVideo) -> str:
         """Digest of the *content* of the files the bodies come from (sequence file,
         SMPL models, H36M regressor), comparable across machines."""
         key = self.input_key(entry)
@@ -169,7 +169,7 @@ class Dataset:
         return self._geometry_digests[key]
 
 
-def frame_indices(seq: Sequence, entry: VideoEntry) -> np.ndarray:
+def frame_indices(seq: Sequence, entry: LabelledVideo) -> np.ndarray:
     """Positions in the sequence of the video's frames.
 
     A job's frame numbers are positions in the sequence (``prepare_job_inputs`` tracks
@@ -204,7 +204,7 @@ class SubjectFrames:
 
 
 def subject_frames(
-    dataset: Dataset, entry: VideoEntry, seq: Sequence, idx: np.ndarray
+    dataset: GroundTruthInputs, entry: LabelledVideo, seq: Sequence, idx: np.ndarray
 ) -> list[SubjectFrames]:
     """Every subject of the sequence over the video's frames, in the camera frame."""
     if not _bodies_allowed:

@@ -16,7 +16,6 @@ the dashboard); it is removed when the run ends.
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import signal
 import subprocess
@@ -27,40 +26,25 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import psutil
 from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from farm.broker.celery_app import make_celery, publish_jobs
-from farm.broker.connection import parse_redis_url
-from farm.broker.embedded_redis import EmbeddedRedis
+from farm.broker.embedded_redis import EmbeddedRedis, read_live_info
 from farm.errors import FarmError, SettingsError
+from farm.scheduler.connection import LedgerConnection
 from farm.scheduler.ledger import JobRecord, JobState, Ledger, RunSummary
 from farm.scheduler.maintenance import Maintenance
 from farm.scheduler.plan import RunSettings
 from farm.scheduler.submit import SubmitResult, submit_run
 from farm.settings import FarmSettings
+from farm.storage.paths import farm_dir, redis_data_dir, redis_info_path
 from farm.util.child_process import child_preexec
-
-REDIS_INFO = "redis.json"
-
-
-def farm_dir(output_root: Path) -> Path:
-    return Path(output_root) / ".farm"
 
 
 def read_redis_info(output_root: Path) -> dict[str, object] | None:
     """How to reach a running local run's Redis, or None if no run is live there."""
-    path = farm_dir(output_root) / REDIS_INFO
-    try:
-        info = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    pid = info.get("owner_pid")
-    if not isinstance(pid, int) or not psutil.pid_exists(pid):
-        return None
-    return info
+    return read_live_info(redis_info_path(output_root))
 
 
 @dataclass
@@ -213,6 +197,33 @@ def run_local(
         raise SettingsError(f"--workers must be at least 1, got {workers}")
     console = console or Console()
     settings = settings or FarmSettings()
+    out, fdir = _claim_output_root(run)
+    server = EmbeddedRedis(redis_data_dir(out))
+    server.start()
+    farm = _LocalFarm(server, redis_info_path(out))
+    started = time.monotonic()
+    try:
+        server.write_info(farm.info_path, owner_pid=os.getpid(), run=run.name)
+        conn = LedgerConnection.for_service(server.url, settings, str(farm.info_path))
+        ledger = conn.ledger
+        result = _submit(ledger, run, conn.publisher, console)
+        farm.start_maintenance(ledger, conn.publisher, settings)
+        farm.start_workers(
+            workers, settings, fdir / "logs" / "workers", device=device, gpu=gpu, threads=threads
+        )
+        if on_started is not None:
+            on_started(ledger, farm.workers)
+        interrupted = _wait_for_end(
+            ledger, run.name, farm.workers, console, show_progress, poll_s, started
+        )
+        return _report(ledger, run, result, started, interrupted)
+    finally:
+        farm.shut_down()
+
+
+def _claim_output_root(run: RunSettings) -> tuple[Path, Path]:
+    """The run's output root and its farm dir, refused unless it is a path (the ledger
+    lives there) and no other local run is live on it."""
     if not isinstance(run.output_root, Path):
         raise SettingsError(
             f"--out {run.output_root}: a local run keeps its ledger (an embedded Redis) under"
@@ -228,118 +239,175 @@ def run_local(
             f"another local run is using {out} (owner pid {live.get('owner_pid')}); wait for it"
             " or choose another --out"
         )
-    server = EmbeddedRedis(fdir / "redis")
-    server.start()
-    info_path = fdir / REDIS_INFO
-    started = time.monotonic()
-    local_workers: list[LocalWorker] = []
-    stop = threading.Event()
+    return out, fdir
+
+
+@dataclass
+class _LocalFarm:
+    """What :func:`run_local` starts and must stop again however it ends. Workers are
+    added as each one starts, so a failure half-way stops those already up."""
+
+    server: EmbeddedRedis
+    info_path: Path  # how to reach the live server; removed at the end
+    workers: list[LocalWorker] = field(default_factory=list)
+    stop: threading.Event = field(default_factory=threading.Event)
     maint_thread: threading.Thread | None = None
-    interrupted = False
-    try:
-        server.write_info(info_path, owner_pid=os.getpid(), run=run.name)
-        target = parse_redis_url(server.url)
-        ledger = Ledger(target.client(), settings)
-        app = make_celery(target, settings)
 
-        def publish(ids: list[str]) -> None:
-            publish_jobs(app, ids, settings.queue)
-
-        result = submit_run(ledger, run, publish)
-        if result.bad_sequences:
-            for split, seq, why in result.bad_sequences:
-                console.print(
-                    f"[yellow]unreadable sequence {split}/{seq}: its job will fail: {why}"
-                )
-        console.print(
-            f"run {run.name}: {result.planned} jobs planned over {result.tracks} subject tracks"
-            f" in {result.sequences} sequences; {len(result.added)} new"
-            + ("" if result.new_run else " (resumed)")
-        )
+    def start_maintenance(
+        self, ledger: Ledger, publish: Callable[[list[str]], None], settings: FarmSettings
+    ) -> None:
+        """Reaping and reconciliation, as every worker does, in a thread until ``stop``."""
         maint = Maintenance(ledger, publish, settings)
         maint.start()
-        maint_thread = threading.Thread(
-            target=maint.loop, args=(stop,), daemon=True, name="maintenance"
+        self.maint_thread = threading.Thread(
+            target=maint.loop, args=(self.stop,), daemon=True, name="maintenance"
         )
-        maint_thread.start()
-        for i in range(workers):
-            local_workers.append(
+        self.maint_thread.start()
+
+    def start_workers(
+        self,
+        count: int,
+        settings: FarmSettings,
+        log_dir: Path,
+        *,
+        device: str,
+        gpu: int | None,
+        threads: int,
+    ) -> None:
+        """``local-1`` to ``local-<count>``, each kept here as soon as it runs."""
+        for i in range(count):
+            self.workers.append(
                 start_local_worker(
-                    server.url,
+                    self.server.url,
                     f"local-{i + 1}",
                     settings,
-                    fdir / "logs" / "workers",
+                    log_dir,
                     device=device,
                     gpu=gpu,
                     threads=threads,
                 )
             )
-        if on_started is not None:
-            on_started(ledger, local_workers)
 
-        def finished() -> bool:
-            return ledger.summary(run.name).done
-
-        def check_workers() -> None:
-            dead = [w for w in local_workers if w.proc.poll() is not None]
-            if dead and len(dead) == len(local_workers):
-                tails = "\n".join(
-                    f"--- {w.log_path}:\n"
-                    + "\n".join(w.log_path.read_text(errors="replace").splitlines()[-15:])
-                    for w in dead
-                )
-                raise FarmError(f"every local worker exited; their logs end with:\n{tails}")
-
-        try:
-            if show_progress and console.is_terminal:
-                with Live(
-                    _progress_table(ledger, run.name, started),
-                    console=console,
-                    refresh_per_second=2,
-                ) as lv:
-                    while not finished():
-                        check_workers()
-                        time.sleep(poll_s)
-                        lv.update(_progress_table(ledger, run.name, started))
-            else:
-                last = ""
-                while not finished():
-                    check_workers()
-                    time.sleep(poll_s)
-                    s = ledger.summary(run.name)
-                    line = f"{s.terminal}/{s.total} done " + " ".join(
-                        f"{k}={v}" for k, v in s.by_state.items() if v
-                    )
-                    if show_progress and line != last:
-                        console.print(line)
-                        last = line
-        except KeyboardInterrupt:
-            interrupted = True
-            console.print(
-                "[yellow]interrupted: handing running jobs back; resume with the same command"
-            )
-        summary = ledger.summary(run.name)
-        failed = ledger.jobs(ledger.list_jobs(run.name, JobState.FAILED, limit=10_000))
-        return LocalRunReport(
-            run=run,
-            submit=result,
-            summary=summary,
-            failed=failed,
-            elapsed_s=time.monotonic() - started,
-            interrupted=interrupted,
-        )
-    finally:
-        for w in local_workers:
+    def shut_down(self) -> None:
+        """Every worker is signalled before any is waited for, so they hand their jobs
+        back in parallel; then the maintenance thread and the server stop."""
+        for w in self.workers:
             if w.proc.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(w.proc.pid, signal.SIGTERM)
-        for w in local_workers:
+        for w in self.workers:
             stop_local_worker(w)
-        stop.set()
-        if maint_thread is not None:
-            maint_thread.join(timeout=10)
-        server.close()
-        info_path.unlink(missing_ok=True)
+        self.stop.set()
+        if self.maint_thread is not None:
+            self.maint_thread.join(timeout=10)
+        self.server.close()
+        self.info_path.unlink(missing_ok=True)
+
+
+def _submit(
+    ledger: Ledger, run: RunSettings, publish: Callable[[list[str]], None], console: Console
+) -> SubmitResult:
+    """Plan and submit the run (a resumed run adds only what is new) and say so."""
+    result = submit_run(ledger, run, publish)
+    if result.bad_sequences:
+        for split, seq, why in result.bad_sequences:
+            console.print(f"[yellow]unreadable sequence {split}/{seq}: its job will fail: {why}")
+    console.print(
+        f"run {run.name}: {result.planned} jobs planned over {result.tracks} subject tracks"
+        f" in {result.sequences} sequences; {len(result.added)} new"
+        + ("" if result.new_run else " (resumed)")
+    )
+    return result
+
+
+def _wait_for_end(
+    ledger: Ledger,
+    run: str,
+    workers: list[LocalWorker],
+    console: Console,
+    show_progress: bool,
+    poll_s: float,
+    started: float,
+) -> bool:
+    """Wait (showing progress) until every job of the run is terminal; True when Ctrl-C
+    cut it short (the workers then hand their jobs back as they are stopped)."""
+    try:
+        if show_progress and console.is_terminal:
+            _watch_live(ledger, run, workers, console, poll_s, started)
+        else:
+            _watch_lines(ledger, run, workers, console, poll_s, show_progress)
+    except KeyboardInterrupt:
+        console.print(
+            "[yellow]interrupted: handing running jobs back; resume with the same command"
+        )
+        return True
+    return False
+
+
+def _watch_live(
+    ledger: Ledger,
+    run: str,
+    workers: list[LocalWorker],
+    console: Console,
+    poll_s: float,
+    started: float,
+) -> None:
+    """Progress as a live table, on a terminal."""
+    with Live(_progress_table(ledger, run, started), console=console, refresh_per_second=2) as lv:
+        while not ledger.summary(run).done:
+            _check_workers(workers)
+            time.sleep(poll_s)
+            lv.update(_progress_table(ledger, run, started))
+
+
+def _watch_lines(
+    ledger: Ledger,
+    run: str,
+    workers: list[LocalWorker],
+    console: Console,
+    poll_s: float,
+    show_progress: bool,
+) -> None:
+    """Progress as a line whenever the counts change (or nothing, without
+    ``show_progress``), for logs and pipes."""
+    last = ""
+    while not ledger.summary(run).done:
+        _check_workers(workers)
+        time.sleep(poll_s)
+        s = ledger.summary(run)
+        line = f"{s.terminal}/{s.total} done " + " ".join(
+            f"{k}={v}" for k, v in s.by_state.items() if v
+        )
+        if show_progress and line != last:
+            console.print(line)
+            last = line
+
+
+def _check_workers(workers: list[LocalWorker]) -> None:
+    """Fail the run once every worker has exited: nothing would ever finish its jobs."""
+    dead = [w for w in workers if w.proc.poll() is not None]
+    if dead and len(dead) == len(workers):
+        tails = "\n".join(
+            f"--- {w.log_path}:\n"
+            + "\n".join(w.log_path.read_text(errors="replace").splitlines()[-15:])
+            for w in dead
+        )
+        raise FarmError(f"every local worker exited; their logs end with:\n{tails}")
+
+
+def _report(
+    ledger: Ledger, run: RunSettings, submit: SubmitResult, started: float, interrupted: bool
+) -> LocalRunReport:
+    summary = ledger.summary(run.name)
+    failed = ledger.jobs(ledger.list_jobs(run.name, JobState.FAILED, limit=10_000))
+    return LocalRunReport(
+        run=run,
+        submit=submit,
+        summary=summary,
+        failed=failed,
+        elapsed_s=time.monotonic() - started,
+        interrupted=interrupted,
+    )
 
 
 def print_report(report: LocalRunReport, console: Console) -> None:

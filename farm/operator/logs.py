@@ -18,17 +18,13 @@ from typing import TYPE_CHECKING
 
 from farm.contract import RENDER_PATTERN
 from farm.scheduler.ledger import Attempt, JobRecord, JobState
+from farm.storage.paths import attempt_log_path, attempt_work_dir
 
 if TYPE_CHECKING:
     from farm.storage.roots import OutputRoot
 
 #: Read at most this much from the end of a log (Blender logs can be long).
 TAIL_BYTES = 256 * 1024
-
-
-def attempt_log_path(output_root: Path, run: str, split: str, video: str, attempt: int) -> Path:
-    """The log of one attempt (the worker's naming, farm/worker/procedure.py)."""
-    return Path(output_root) / ".farm" / "logs" / run / split / f"{video}.attempt{attempt}.log"
 
 
 @dataclass(frozen=True)
@@ -62,7 +58,8 @@ def store_logs(
     of those that are there. A worker uploads its attempt's log when the attempt ends
     (while it runs, the log is on the worker's own disk); ``path`` is the log's place
     relative to the root."""
-    from farm.storage.roots import StorageError, log_rel
+    from farm.storage.paths import log_rel
+    from farm.storage.roots import StorageError
 
     logs: list[AttemptLog] = []
     tails: dict[int, list[str]] = {}
@@ -101,8 +98,7 @@ def latest_render(output_root: Path, job: JobRecord) -> Path | None:
     token = job.token
     if job.state is not JobState.RUNNING or not token:
         return None
-    # RunSettings.work_root(): <out>/.farm/work/<run>
-    work = Path(output_root) / ".farm" / "work" / job.run / job.split / job.video / token
+    work = attempt_work_dir(Path(output_root), job.run, job.split, job.video, token)
     if not work.is_dir():
         return None
     pattern = RENDER_PATTERN.replace("{frame:05d}", "*")

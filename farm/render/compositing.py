@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from farm.errors import DataError, FarmError
+from farm.errors import DataError, StorageError
 
 #: Output names follow 3DPW's own frame names.
 FRAME_NAME = "image_{frame:05d}.jpg"
@@ -26,10 +26,6 @@ MASK_DIR = "masks"
 MASK_NAME = "image_{frame:05d}.png"
 PREVIEW_NAME = "preview.jpg"
 JPEG_QUALITY = 95
-
-
-class StorageError(FarmError):
-    """An output file could not be written."""
 
 
 @dataclass(frozen=True)

@@ -135,7 +135,7 @@ def camera_to_world_blender(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return M
 
 
-def project(
+def world_to_pixels(
     points: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pixel coordinates (N, 2) and camera depths (N,) of world points."""

@@ -31,13 +31,16 @@ from redis.backoff import ExponentialBackoff, NoBackoff
 from redis.retry import Retry
 
 from farm.broker.connection import RedisTarget, parse_redis_url
-from farm.broker.embedded_redis import EmbeddedRedis
+from farm.broker.embedded_redis import EmbeddedRedis, read_live_info
 from farm.errors import SettingsError
 from farm.scheduler.ledger import Ledger
 from farm.settings import FarmSettings
+from farm.storage.paths import operator_lock_path, redis_data_dir, redis_info_path
 
 if TYPE_CHECKING:
     from celery import Celery
+
+    from farm.broker.celery_app import JobPublisher
 
 
 @dataclass
@@ -54,14 +57,25 @@ class LedgerConnection:
     farm_out: Path | None = None
     server: EmbeddedRedis | None = field(default=None, repr=False)  # ours to stop
     holder: str = "operator command"
+    #: A service (a worker, a local run) rides out a Redis restart with the client's
+    #: own 30 s of retries; an operator command wants an answer and retries briefly.
+    patient: bool = False
     _client: redis.Redis | None = field(default=None, repr=False)
+
+    @classmethod
+    def for_service(cls, url: str, settings: FarmSettings, source: str) -> LedgerConnection:
+        """The connection of a long-running process (worker, local run, Celery task)."""
+        return cls(target=parse_redis_url(url), settings=settings, source=source, patient=True)
 
     @property
     def client(self) -> redis.Redis:
         if self._client is None:
-            # A few quick retries, not a worker's 30 s: an operator wants an answer.
-            self._client = self.target.client(
-                retry=Retry(ExponentialBackoff(cap=0.5, base=0.05), retries=3)
+            self._client = (
+                self.target.client()
+                if self.patient
+                else self.target.client(
+                    retry=Retry(ExponentialBackoff(cap=0.5, base=0.05), retries=3)
+                )
             )
         return self._client
 
@@ -79,9 +93,14 @@ class LedgerConnection:
         """Send "run job X" for each id (after the ledger moved them to ``queued``)."""
         if not job_ids:
             return 0
-        from farm.broker.celery_app import publish_jobs
+        return self.publisher(job_ids)
 
-        return publish_jobs(self.celery, job_ids, self.settings.queue)
+    @cached_property
+    def publisher(self) -> JobPublisher:
+        """The publish callable to hand to the planner and the maintenance loop."""
+        from farm.broker.celery_app import JobPublisher
+
+        return JobPublisher(self.celery, self.settings.queue)
 
     def check(self) -> None:
         """Fail early with a clear message when the server does not answer."""
@@ -91,6 +110,11 @@ class LedgerConnection:
         try:
             probe.ping()
         except redis.AuthenticationError as exc:
+            if not self.target.password:
+                raise SettingsError(
+                    f"the ledger's Redis at {self.target.display} needs a password"
+                    f" (redis://:PASSWORD@host...): {exc}"
+                ) from None
             raise SettingsError(
                 f"the ledger's Redis at {self.target.display} refused the credentials: {exc}"
             ) from None
@@ -136,10 +160,8 @@ class LedgerConnection:
             with contextlib.suppress(Exception):
                 self.celery.close()
         if self.server is not None:
-            from farm.local.run import REDIS_INFO, farm_dir
-
             assert self.farm_out is not None
-            info = farm_dir(self.farm_out) / REDIS_INFO
+            info = redis_info_path(self.farm_out)
             self.server.close()
             self.server = None
             info.unlink(missing_ok=True)
@@ -152,10 +174,11 @@ class LedgerConnection:
 
 
 @contextlib.contextmanager
-def _farm_lock(fdir: Path):
+def _farm_lock(farm_out: Path):
     """Serialise operator commands that may start a stopped run's server."""
-    fdir.mkdir(parents=True, exist_ok=True)
-    with open(fdir / "operator.lock", "a") as fh:
+    lock = operator_lock_path(farm_out)
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock, "a") as fh:
         fcntl.flock(fh, fcntl.LOCK_EX)
         try:
             yield
@@ -166,14 +189,11 @@ def _farm_lock(fdir: Path):
 def _local_run(farm_out: Path, settings: FarmSettings, holder: str) -> LedgerConnection:
     """The ledger of the local run under ``farm_out``: its live server, or one we start
     on its data when the run has ended."""
-    from farm.local.run import REDIS_INFO, farm_dir, read_redis_info
-
     farm_out = Path(farm_out).resolve()
-    fdir = farm_dir(farm_out)
-    info_path = fdir / REDIS_INFO
-    data = fdir / "redis"
-    with _farm_lock(fdir):
-        info = read_redis_info(farm_out)  # None unless its owner process is alive
+    info_path = redis_info_path(farm_out)
+    data = redis_data_dir(farm_out)
+    with _farm_lock(farm_out):
+        info = read_live_info(info_path)  # None unless its owner process is alive
         if info is not None:
             url = info.get("url")
             if not isinstance(url, str) or not url:

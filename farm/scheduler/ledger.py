@@ -620,32 +620,43 @@ class Ledger:
         """Queued job ids that entered ``queued`` before ``before`` (seconds)."""
         return self.r.zrangebyscore(self._run_key(run, "st:queued"), "-inf", int(before * 1000))
 
-    def events(self, run: str, *, after: str = "-", count: int = 100) -> list[Event]:
-        """Events of a run, oldest first, strictly after the stream id ``after``."""
-        start = after if after == "-" else f"({after}"
-        out = []
-        for eid, f in self.r.xrange(self._run_key(run, "events"), start, "+", count=count):
-            out.append(
-                Event(
+    def _walk_events(
+        self, run: str, start: str, *, newest_first: bool, page: int, limit: int | None = None
+    ) -> Iterator[Event]:
+        """The run's events from the stream bound ``start`` on (oldest first, or newest
+        first), read back in pages of ``page`` and at most ``limit`` entries; lazily, so
+        a reader that has seen enough stops the reads."""
+        key = self._run_key(run, "events")
+        seen = 0
+        while True:
+            n = page if limit is None else min(page, limit - seen)
+            if newest_first:
+                rows = self.r.xrevrange(key, start, "-", count=n)
+            else:
+                rows = self.r.xrange(key, start, "+", count=n)
+            for eid, f in rows:
+                yield Event(
                     id=eid,
                     job=f.get("job", ""),
                     type=f.get("type", ""),
                     ts=int(f.get("ts", 0)) / 1000.0,
                     fields=f,
                 )
-            )
-        return out
+            seen += len(rows)
+            if len(rows) < n or (limit is not None and seen >= limit):
+                return
+            start = "(" + rows[-1][0]
+
+    def events(self, run: str, *, after: str = "-", count: int = 100) -> list[Event]:
+        """Events of a run, oldest first, strictly after the stream id ``after``."""
+        start = after if after == "-" else f"({after}"
+        return list(self._walk_events(run, start, newest_first=False, page=count, limit=count))
 
     def job_events(self, run: str, job_id: str) -> list[Event]:
         """Every event of one job (scans the run's history: for tests and detail views)."""
-        out: list[Event] = []
-        after = "-"
-        while True:
-            page = self.events(run, after=after, count=5000)
-            out += [e for e in page if e.job == job_id]
-            if len(page) < 5000:
-                return out
-            after = page[-1].id
+        return [
+            e for e in self._walk_events(run, "-", newest_first=False, page=5000) if e.job == job_id
+        ]
 
     # -- workers -------------------------------------------------------------------
 
@@ -735,28 +746,14 @@ class Ledger:
         (reads back in pages and at most ``scan`` entries, so it stays cheap on a long
         history and stops as soon as ``count`` are found)."""
         wanted = set(types) if types is not None else None
-        key = self._run_key(run, "events")
         out: list[Event] = []
-        top, seen = "+", 0
-        while seen < scan and len(out) < count:
-            page = self.r.xrevrange(key, top, "-", count=min(250, scan - seen))
-            for eid, f in page:
-                if wanted is None or f.get("type", "") in wanted:
-                    out.append(
-                        Event(
-                            id=eid,
-                            job=f.get("job", ""),
-                            type=f.get("type", ""),
-                            ts=int(f.get("ts", 0)) / 1000.0,
-                            fields=f,
-                        )
-                    )
-                    if len(out) >= count:
-                        break
-            seen += len(page)
-            if len(page) < 250:
-                break
-            top = "(" + page[-1][0]
+        if count <= 0 or scan <= 0:
+            return out
+        for e in self._walk_events(run, "+", newest_first=True, page=250, limit=scan):
+            if wanted is None or e.type in wanted:
+                out.append(e)
+                if len(out) >= count:
+                    break
         return out
 
     def last_event_id(self, run: str) -> str | None:

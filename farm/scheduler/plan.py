@@ -21,7 +21,6 @@ same run twice, or two workers both creating the same follow-up, adds nothing.
 
 from __future__ import annotations
 
-import tempfile
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +32,7 @@ from farm import __version__
 from farm.contract import (
     MIN_RESTART_GAP,
     SPLITS,
+    DeviceSettings,
     Diagnostics,
     JobSpec,
     RenderProfile,
@@ -41,8 +41,8 @@ from farm.contract import (
     video_name,
 )
 from farm.errors import DataError
-from farm.storage.layout import video_dir
-from farm.storage.roots import OutputLocation, VideoKey
+from farm.storage.paths import run_work_root, video_location
+from farm.storage.roots import OutputLocation
 
 
 class RunSettings(BaseModel):
@@ -77,12 +77,8 @@ class RunSettings(BaseModel):
         return self.model_dump(mode="json", exclude={"farm_version"})
 
     def work_root(self) -> Path:
-        """Per-attempt scratch space of this run (Blender renders, logs): under a path
-        output root; on this machine's temporary disk for an object store (workers
-        there normally name their own with ``--work-dir``)."""
-        if isinstance(self.output_root, Path):
-            return self.output_root / ".farm" / "work" / self.name
-        return Path(tempfile.gettempdir()) / "blanketgen-farm" / "work" / self.name
+        """Per-attempt scratch space of this run (:func:`farm.storage.paths.run_work_root`)."""
+        return run_work_root(self.output_root, self.name)
 
 
 @dataclass(frozen=True)
@@ -124,12 +120,8 @@ def job_id(run: str, split: str, sequence: str, subject: int, start_frame: int) 
     return f"{run}/{split}/{video_name(sequence, subject, start_frame)}"
 
 
-def default_video_dir(output_root: Path | str, split: str, sequence: str, video: str) -> Path | str:
-    """``<out>/<split>/<sequence>/<video>`` (the design's output layout); a URL under an
-    object-store root."""
-    if isinstance(output_root, str):
-        return f"{output_root.rstrip('/')}/{VideoKey(split, sequence, video).rel}"
-    return video_dir(output_root, split, sequence, video)
+#: Where a planned video goes (a parameter of :func:`make_job`, for tests).
+default_video_dir = video_location
 
 
 # -- the pure rules -------------------------------------------------------------------
@@ -223,7 +215,14 @@ def make_job(
     plan_error: str | None = None,
     previous: str | None = None,
     video_dir: Callable[[Path | str, str, str, str], Path | str] = default_video_dir,
+    seed: int | None = None,
+    device: DeviceSettings | None = None,
+    output_dir: Path | None = None,
 ) -> PlannedJob:
+    """One job of ``run``. ``seed``, ``device`` and ``output_dir`` are for a job run by
+    hand (``farm job``: a chosen seed, this machine's device, its own scratch folder);
+    a planned job derives its seed, leaves the device to its worker and works under the
+    run's work root."""
     name = video_name(sequence, subject, start)
     spec = JobSpec(
         run=run.name,
@@ -234,11 +233,12 @@ def make_job(
         subject=subject,
         start_frame=start,
         frame_limit=job_frame_limit(run, start, segment_end, sequence_frames),
-        seed=derive_seed(run.name, split, sequence, subject, start),
+        seed=derive_seed(run.name, split, sequence, subject, start) if seed is None else seed,
         profile=run.profile,
         scene=run.scene,
         diagnostics=run.diagnostics,
-        output_dir=run.work_root() / split / name,
+        device=DeviceSettings() if device is None else device,
+        output_dir=run.work_root() / split / name if output_dir is None else output_dir,
     )
     return PlannedJob(
         spec=spec,

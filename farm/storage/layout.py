@@ -20,6 +20,7 @@ import errno
 import hashlib
 import os
 import re
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Literal
@@ -174,3 +175,23 @@ def promote(staging: Path, final: Path) -> bool:
             return False
         raise
     return True
+
+
+@dataclass(frozen=True, order=True)
+class VideoKey:
+    """One video's place in the layout: ``<split>/<sequence>/<video>``."""
+
+    split: str
+    sequence: str
+    video: str
+
+    def __post_init__(self) -> None:
+        video_dir(Path(), self.split, self.sequence, self.video)  # refuses unsafe names
+
+    @property
+    def rel(self) -> str:
+        return f"{self.split}/{self.sequence}/{self.video}"
+
+    @property
+    def manifest_rel(self) -> str:
+        return f"{self.rel}/{MANIFEST}"

@@ -34,7 +34,6 @@ import re
 import shutil
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING, Annotated, Any
@@ -42,10 +41,11 @@ from typing import TYPE_CHECKING, Annotated, Any
 from pydantic import PlainSerializer, PlainValidator, ValidationError, WithJsonSchema
 
 from farm.contract import SPLITS
-from farm.errors import DataError, FarmError, SettingsError
+from farm.errors import DataError, SettingsError, StorageError
 from farm.storage.layout import (
     MANIFEST,
     STAGING,
+    VideoKey,
     VideoManifest,
     sha256_file,
     staging_dir,
@@ -53,6 +53,7 @@ from farm.storage.layout import (
 )
 from farm.storage.layout import promote as promote_by_rename
 from farm.storage.layout import read_manifest as read_manifest_file
+from farm.storage.paths import FARM_DIR, LOGS_DIR
 
 if TYPE_CHECKING:
     from fsspec import AbstractFileSystem
@@ -61,18 +62,11 @@ if TYPE_CHECKING:
 
 #: Object-store schemes this build can write (``s3fs`` is installed with the farm).
 SUPPORTED_SCHEMES = ("s3",)
-FARM_DIR = ".farm"
-LOGS_DIR = "logs"
 _URL = re.compile(r"^(?P<scheme>[A-Za-z][A-Za-z0-9+.-]*)://(?P<rest>.*)$")
 # S3's bucket naming rules (lower case, digits, dots and hyphens, 3 to 63 characters).
 _BUCKET = re.compile(r"^[a-z0-9][a-z0-9.-]{1,61}[a-z0-9]$")
 _PART = re.compile(r"^[A-Za-z0-9_.=+-]{1,255}$")
 _REL_PART = re.compile(r"^[A-Za-z0-9_.-]{1,255}$")
-
-
-class StorageError(FarmError):
-    """The output root could not be read or written (an infrastructure fault: the
-    same job on another attempt, or after the store is back, can succeed)."""
 
 
 class Promotion(StrEnum):
@@ -157,31 +151,6 @@ def check_rel(rel: str) -> str:
     if not parts or any(p in (".", "..") or not _REL_PART.match(p) for p in parts):
         raise ValueError(f"{rel!r} is not a safe relative path inside the output root")
     return "/".join(parts)
-
-
-@dataclass(frozen=True, order=True)
-class VideoKey:
-    """One video's place in the layout: ``<split>/<sequence>/<video>``."""
-
-    split: str
-    sequence: str
-    video: str
-
-    def __post_init__(self) -> None:
-        video_dir(Path(), self.split, self.sequence, self.video)  # refuses unsafe names
-
-    @property
-    def rel(self) -> str:
-        return f"{self.split}/{self.sequence}/{self.video}"
-
-    @property
-    def manifest_rel(self) -> str:
-        return f"{self.rel}/{MANIFEST}"
-
-
-def log_rel(run: str, split: str, video: str, attempt: int) -> str:
-    """Where one attempt's Blender log lives under the output root."""
-    return f"{FARM_DIR}/{LOGS_DIR}/{run}/{split}/{video}.attempt{attempt}.log"
 
 
 # -- the output root ------------------------------------------------------------------------

@@ -32,10 +32,9 @@ from farm.contract import (
     FailureClass,
     JobResult,
     JobSpec,
-    StageTimings,
     StopReason,
 )
-from farm.errors import DataError
+from farm.errors import DataError, StorageError
 from farm.render import compositing
 from farm.render.job_inputs import INPUTS_FILE, JobInputs
 from farm.storage.layout import ManifestFrame, write_manifest
@@ -92,19 +91,6 @@ def _pump(
             except Exception as exc:  # a callback bug must not stall the job's output
                 if log is not None:
                     log.write(f"farm.worker.execute: on_progress raised {exc!r}\n")
-
-
-def _failed(spec: JobSpec, failure: FailureClass, message: str, total_s: float) -> JobResult:
-    return JobResult(
-        spec_digest=spec.digest(),
-        video=spec.video_name,
-        frames_written=[],
-        stop_reason=StopReason.ERROR,
-        failure_class=failure,
-        message=message,
-        timings=StageTimings(total_s=total_s),
-        blanket_color=(0.0, 0.0, 0.0),
-    )
 
 
 def run_blender(
@@ -166,16 +152,18 @@ def run_blender(
     last = "\n".join(tail)
 
     if why_killed is FailureClass.TIMEOUT:
-        return _failed(
+        return JobResult.failure(
             spec, why_killed, f"timed out after {timeout_s:.0f} s and was killed", elapsed
         )
     if why_killed is FailureClass.KILLED:
-        return _failed(spec, why_killed, "cancelled and killed", elapsed)
+        return JobResult.failure(spec, why_killed, "cancelled and killed", elapsed)
     if result_file.exists():
         try:
             return JobResult.model_validate_json(result_file.read_text())
         except ValueError as exc:
-            return _failed(spec, FailureClass.INTERNAL, f"unreadable {result_file}: {exc}", elapsed)
+            return JobResult.failure(
+                spec, FailureClass.INTERNAL, f"unreadable {result_file}: {exc}", elapsed
+            )
     if rc < 0:
         sig = signal.Signals(-rc).name
         oom_after = _cgroup_oom_kills()
@@ -184,17 +172,17 @@ def run_blender(
         counted = oom_before is not None and oom_after is not None
         oom = rc == -signal.SIGKILL and (not counted or oom_after > oom_before)
         if oom:
-            return _failed(
+            return JobResult.failure(
                 spec,
                 FailureClass.OUT_OF_MEMORY,
                 f"Blender was killed by {sig} without a result (most likely the kernel's"
                 f" out-of-memory killer); last output:\n{last}",
                 elapsed,
             )
-        return _failed(
+        return JobResult.failure(
             spec, FailureClass.KILLED, f"Blender died of {sig}; last output:\n{last}", elapsed
         )
-    return _failed(
+    return JobResult.failure(
         spec,
         FailureClass.INTERNAL,
         f"Blender exited with status {rc} without writing {result_file}; last output:\n{last}",
@@ -236,7 +224,7 @@ def execute_job(
                 "message": f"compositing failed: {exc}",
             }
         )
-    except (OSError, compositing.StorageError) as exc:
+    except (OSError, StorageError) as exc:
         return result.model_copy(
             update={
                 "stop_reason": StopReason.ERROR,
@@ -266,40 +254,31 @@ def execute_job(
 
 
 def write_frame_labels(spec: JobSpec, staging: Path, frames: list[ManifestFrame]) -> bool:
-    """Write the video's ``labels.npz`` (:mod:`farm.labels.labels_file`) so the export need not
-    decode its masks; written before the manifest, so it is checksummed and promoted
+    """Write the video's ``labels.npz`` (:mod:`farm.labels`) so the export need not decode
+    its masks; written before the manifest, so it is checksummed and promoted
     with the video. Best effort: the labels are an export speed-up, not part of the
     render, so a video whose sequence files cannot be labelled here (e.g. no H36M
     regressor next to the models) is still a finished video and the export computes
     its labels from the masks. Returns whether the file was written."""
-    # Imported here: the export pulls in torch and smplx, which every `farm` command
+    # Imported here: the labels pull in torch and smplx, which every `farm` command
     # would otherwise load through the CLI's import of this module.
     from farm.labels.compute import compute_video_labels
-    from farm.labels.ground_truth import Dataset
+    from farm.labels.ground_truth import GroundTruthInputs
     from farm.labels.labels_file import write_labels
-    from farm.storage.finished_videos import VideoEntry
+    from farm.labels.video import StagedVideo
 
-    entry = VideoEntry(
+    video = StagedVideo(
         split=spec.split,
         sequence=spec.sequence,
         video=spec.video_name,
-        subject=spec.subject,
-        start_frame=spec.start_frame,
-        run=spec.run,
-        folder=str(staging),
-        manifest_sha256="",
+        folder=staging,
         frames=tuple(f.frame for f in frames),
-        images=tuple(f.image for f in frames),
         masks=tuple(f.mask for f in frames),
         dataset_root=str(spec.dataset_root),
         smpl_dir=str(spec.smpl_dir),
-        ok=True,
-        stop_reason="",
-        failure_class=None,
-        message="",
     )
     try:
-        write_labels(staging, compute_video_labels(Dataset(), entry))
+        write_labels(staging, compute_video_labels(GroundTruthInputs(), video))
     except (DataError, OSError):
         return False
     return True

@@ -38,6 +38,7 @@ import threading
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -47,7 +48,9 @@ from farm.errors import DataError
 from farm.scheduler.ledger import JobRecord, JobState, Ledger
 from farm.scheduler.plan import RunSettings, follow_up_job
 from farm.settings import FarmSettings
-from farm.storage.roots import OutputRoot, Promotion, StorageError, VideoKey, log_rel
+from farm.storage.layout import VideoKey
+from farm.storage.paths import log_rel
+from farm.storage.roots import OutputRoot, Promotion, StorageError
 
 log = logging.getLogger("farm.worker")
 
@@ -79,12 +82,56 @@ class WorkerIdentity:
         return DeviceSettings(device=self.device, gpu_index=self.gpu, threads=self.threads)
 
 
+class Outcome(StrEnum):
+    """How one message ended for this worker. A ``StrEnum`` so that each member equals,
+    formats and serialises as the plain string that logs and the ledger's attempt
+    records have always carried (``Outcome.SUCCEEDED == "succeeded"``)."""
+
+    DROPPED = "dropped"  # a duplicate or stale message: nothing was run
+    SUCCEEDED = "succeeded"
+    ALREADY_PROMOTED = "already_promoted"  # completed from the manifest, not rendered
+    FAILED = "failed"
+    RETRY = "retry"  # failed, queued again and re-published
+    RELEASED = "released"  # handed back on SIGTERM
+    LOST = "lost"  # this attempt no longer held the lease
+
+
 @dataclass
 class JobOutcome:
     job_id: str
-    outcome: str  # dropped | succeeded | already_promoted | failed | retry | released | lost
+    outcome: Outcome
     detail: str = ""
     follow_up: str | None = None
+
+
+@dataclass(frozen=True)
+class _OwnedJob:
+    """A job this attempt has claimed and where its video goes: what every step after
+    the claim needs, gathered once (the planned spec is parsed from the record once)."""
+
+    rec: JobRecord
+    token: str
+    run: RunSettings
+    root: OutputRoot
+    key: VideoKey
+    final: str  # the video's place in the output root, a path or a URL
+    planned: JobSpec
+
+    @property
+    def job_id(self) -> str:
+        return self.rec.id
+
+
+@dataclass(frozen=True)
+class _Workspace:
+    """Where one attempt renders. Everything in it is named by the attempt's token, so
+    an attempt never shares a work dir or staging folder with one that died mid-way."""
+
+    work: Path  # Blender's work dir
+    stage: Path  # the video is assembled here, then promoted
+    rel_log: str  # the log's place in the output root
+    log_path: Path  # the log while the attempt runs
+    spec: JobSpec  # the planned spec, pointed at ``work`` and this worker's device
 
 
 class _Shutdown:
@@ -226,7 +273,7 @@ class JobProcessor:
         rec = led.job(job_id)
         if rec is None:
             log.warning("dropping a message for unknown job %s", job_id)
-            return JobOutcome(job_id, "dropped", "missing")
+            return JobOutcome(job_id, Outcome.DROPPED, "missing")
         if rec.state is not JobState.QUEUED and rec.state is not JobState.RUNNING:
             led.note(
                 rec.run,
@@ -235,7 +282,7 @@ class JobProcessor:
                 reason=f"state {rec.state.value}",
                 worker=self.identity.name,
             )
-            return JobOutcome(job_id, "dropped", rec.state.value)
+            return JobOutcome(job_id, Outcome.DROPPED, rec.state.value)
         token = uuid.uuid4().hex
         owner = self.identity.owner()
         claim = led.claim(job_id, owner, token)
@@ -250,18 +297,16 @@ class JobProcessor:
             log.info(
                 "dropping duplicate message for %s (%s %s)", job_id, claim.reason, claim.detail
             )
-            return JobOutcome(job_id, "dropped", claim.reason)
+            return JobOutcome(job_id, Outcome.DROPPED, claim.reason)
         with contextlib.suppress(Exception):  # the registry is informational
             led.set_worker_job(self.identity.name, job_id)
         try:
-            return self._owned(led.job(job_id) or rec, token, claim.attempt, cancel, shutdown)
+            current = led.job(job_id) or rec
+            return self._run_while_owned(current, token, claim.attempt, cancel, shutdown)
         except StorageError as exc:  # the output root is unreachable: retry elsewhere
             log.warning("job %s: storage failure: %s", job_id, exc)
             state = led.fail(job_id, token, FailureClass.STORAGE, str(exc))
-            if state is JobState.QUEUED:
-                self.publish([job_id])
-                return JobOutcome(job_id, "retry", f"storage: {exc}")
-            return JobOutcome(job_id, "failed" if state else "lost", f"storage: {exc}")
+            return self._failed_outcome(job_id, state, f"storage: {exc}")
         finally:
             with contextlib.suppress(Exception):
                 led.set_worker_job(self.identity.name, None)
@@ -272,9 +317,18 @@ class JobProcessor:
             _rmtree(stage)
         if self.ledger.release(job_id, token, "worker stopped (SIGTERM); handed back"):
             self.publish([job_id])
-        return JobOutcome(job_id, "released")
+        return JobOutcome(job_id, Outcome.RELEASED)
 
-    def _owned(
+    def _failed_outcome(self, job_id: str, state: JobState | None, detail: str) -> JobOutcome:
+        """What a failure the ledger has recorded means for this message: a job it queued
+        again is re-published (``retry``); a refusal (no state) means this attempt had
+        already lost the job."""
+        if state is JobState.QUEUED:
+            self.publish([job_id])
+            return JobOutcome(job_id, Outcome.RETRY, detail)
+        return JobOutcome(job_id, Outcome.FAILED if state else Outcome.LOST, detail)
+
+    def _run_while_owned(
         self,
         rec: JobRecord,
         token: str,
@@ -282,150 +336,187 @@ class JobProcessor:
         cancel: threading.Event,
         shutdown: _Shutdown,
     ) -> JobOutcome:
-        led = self.ledger
-        job_id = rec.id
+        """Steps 3 to 5 for a job this attempt has claimed: settle it without Blender when
+        its plan or its place in the output root decides it, else prepare its inputs,
+        render, promote and record it. The work dir goes afterwards whatever happened
+        (unless ``keep_work_dirs``); a :class:`StorageError` is left to :meth:`_process`,
+        which records it as an infrastructure failure."""
         if rec.plan_error:
-            state = led.fail(job_id, token, FailureClass.BAD_INPUT, rec.plan_error)
-            return JobOutcome(job_id, "failed", rec.plan_error if state else "stale")
+            state = self.ledger.fail(rec.id, token, FailureClass.BAD_INPUT, rec.plan_error)
+            return JobOutcome(rec.id, Outcome.FAILED, rec.plan_error if state else "stale")
+        job = self._owned_job(rec, token)
+        settled = self._settle_unrendered(job)
+        if settled is not None:
+            return settled
+        if shutdown.requested:  # stopped before Blender started
+            return self._release(job.job_id, token, None)
+        ws = self._prepare_inputs(job, attempt)
+        hb = _Heartbeat(self.ledger, job.job_id, token, self.settings.heartbeat_interval_s, cancel)
+        try:
+            return self._render_and_record(job, ws, hb, cancel, shutdown)
+        except StorageError:
+            _rmtree(ws.stage)
+            raise
+        except Exception as exc:
+            _rmtree(ws.stage)
+            return self._record_worker_error(job, exc)
+        finally:
+            if not self.settings.keep_work_dirs:
+                self._remove_work_dir(ws.work)
+
+    def _owned_job(self, rec: JobRecord, token: str) -> _OwnedJob:
         run = self._run(rec.run)
         root = self._root(run)
         key = VideoKey(rec.split, rec.sequence, rec.video)
-        final = root.video_location(key)
-        planned = rec.spec
+        return _OwnedJob(rec, token, run, root, key, root.video_location(key), rec.spec)
 
+    def _settle_unrendered(self, job: _OwnedJob) -> JobOutcome | None:
+        """Complete or fail a job whose place in the output root is already taken, so that
+        nothing is rendered twice or over another video; None: it is to be rendered."""
         # A redelivered job whose video is already in place is not rendered again.
-        done = self._already_promoted(root, key, planned)
+        done = self._already_promoted(job.root, job.key, job.planned)
         if done is not None:
-            return self._complete(
-                rec, token, run, done, final, outcome="already_promoted", log_path=None
-            )
-        if root.occupied(key):
+            return self._complete(job, done, outcome=Outcome.ALREADY_PROMOTED, log_path=None)
+        if job.root.occupied(job.key):
             msg = (
-                f"{final} exists but is not this job's video (no readable meta.json with the"
-                " same spec): remove it or use another output root"
+                f"{job.final} exists but is not this job's video (no readable meta.json with"
+                " the same spec): remove it or use another output root"
             )
-            state = led.fail(job_id, token, FailureClass.STORAGE, msg, final=True)
-            return JobOutcome(job_id, "failed", msg if state else "stale")
-        if shutdown.requested:  # stopped before Blender started
-            return self._release(job_id, token, None)
+            state = self.ledger.fail(job.job_id, job.token, FailureClass.STORAGE, msg, final=True)
+            return JobOutcome(job.job_id, Outcome.FAILED, msg if state else "stale")
+        return None
 
-        work_root = self.identity.work_root or run.work_root()
-        work = work_root / rec.split / rec.video / token
-        stage = root.staging_dir(work_root, rec.run, rec.video, token)
+    def _prepare_inputs(self, job: _OwnedJob, attempt: int) -> _Workspace:
+        """This attempt's work dir, staging folder, log and spec, after removing what
+        earlier attempts of the job left behind (a killed worker cannot clean up)."""
+        rec = job.rec
+        work_root = self.identity.work_root or job.run.work_root()
+        work = work_root / rec.split / rec.video / job.token
+        stage = job.root.staging_dir(work_root, rec.run, rec.video, job.token)
         self._remove_stale_staging(stage)
         self._remove_stale_work(work)
         rel_log = log_rel(rec.run, rec.split, rec.video, attempt)
-        log_path = root.local_log_path(work_root, rel_log)
+        log_path = job.root.local_log_path(work_root, rel_log)
         log_path.parent.mkdir(parents=True, exist_ok=True)
-        spec = planned.model_copy(
+        spec = job.planned.model_copy(
             update={"output_dir": work, "device": self.identity.device_settings()}
         )
+        return _Workspace(work, stage, rel_log, log_path, spec)
 
-        hb = _Heartbeat(led, job_id, token, self.settings.heartbeat_interval_s, cancel)
+    def _render_and_record(
+        self,
+        job: _OwnedJob,
+        ws: _Workspace,
+        hb: _Heartbeat,
+        cancel: threading.Event,
+        shutdown: _Shutdown,
+    ) -> JobOutcome:
+        """Render, then act on what the render, the lease and SIGTERM say: hand the job
+        back, give it up as lost, record the failure, or promote and complete it."""
+        result = self._execute(ws, hb, cancel)
+        published_log = self._publish_log(job.root, ws.log_path, ws.rel_log)
+        if shutdown.requested and not hb.lost.is_set() and not result.ok:
+            return self._release(job.job_id, job.token, ws.stage)  # a finished render is kept
+        if hb.lost.is_set():
+            _rmtree(ws.stage)
+            return JobOutcome(job.job_id, Outcome.LOST, "lease lost during the job")
+        if not result.ok:
+            _rmtree(ws.stage)
+            return self._record_render_failure(job, result, published_log)
+        return self._promote_and_complete(job, ws.stage, result, published_log)
+
+    def _execute(self, ws: _Workspace, hb: _Heartbeat, cancel: threading.Event) -> JobResult:
+        """Blender under the heartbeat: frame events renew the lease with the progress,
+        and the heartbeat stops with Blender (a lost lease has set ``cancel``)."""
 
         def on_progress(event: dict[str, Any]) -> None:
             if event.get("stage") == "frame":
                 hb.progress(int(event.get("done", 0)), event.get("total"))
 
+        hb.start()
         try:
-            hb.start()
-            try:
-                result = self.execute(
-                    spec,
-                    stage,
-                    on_progress=on_progress,
-                    cancel=cancel,
-                    timeout_s=self.settings.job_timeout_s,
-                    log_path=log_path,
-                )
-            finally:
-                hb.stop()
-            published_log = self._publish_log(root, log_path, rel_log)
-            if shutdown.requested and not hb.lost.is_set() and not result.ok:
-                return self._release(job_id, token, stage)  # a finished render is kept
-            if hb.lost.is_set():
-                _rmtree(stage)
-                return JobOutcome(job_id, "lost", "lease lost during the job")
-            if not result.ok:
-                _rmtree(stage)
-                cls = result.failure_class or FailureClass.INTERNAL
-                fields = _result_fields(result, output=final, log_path=published_log)
-                fields.pop("output")
-                state = led.fail(job_id, token, cls, result.message or "failed", fields=fields)
-                if state is JobState.QUEUED:
-                    self.publish([job_id])
-                    return JobOutcome(job_id, "retry", f"{cls.value}: {result.message}")
-                return JobOutcome(
-                    job_id, "failed" if state else "lost", f"{cls.value}: {result.message}"
-                )
-            # Promote only while still the owner (asked again right before the video
-            # becomes visible); promotion never replaces a complete video.
-            promoted = root.promote(stage, key, still_owner=lambda: led.owns(job_id, token))
-            _rmtree(stage)  # what is left of it (an object store's upload source)
-            if promoted is Promotion.LOST:
-                return JobOutcome(job_id, "lost", "lease lost before promotion")
-            if promoted is Promotion.EXISTS:
-                done = self._already_promoted(root, key, planned)
-                if done is None:
-                    msg = f"could not promote into {final}: another, different video is there"
-                    state = led.fail(job_id, token, FailureClass.STORAGE, msg, final=True)
-                    return JobOutcome(job_id, "failed", msg)
-                return self._complete(
-                    rec,
-                    token,
-                    run,
-                    done,
-                    final,
-                    outcome="already_promoted",
-                    log_path=published_log,
-                )
-            return self._complete(
-                rec, token, run, result, final, outcome="succeeded", log_path=published_log
+            return self.execute(
+                ws.spec,
+                ws.stage,
+                on_progress=on_progress,
+                cancel=cancel,
+                timeout_s=self.settings.job_timeout_s,
+                log_path=ws.log_path,
             )
-        except StorageError:
-            _rmtree(stage)
-            raise
-        except Exception as exc:
-            _rmtree(stage)
-            log.exception("job %s failed inside the worker", job_id)
-            state = led.fail(
-                job_id, token, FailureClass.INTERNAL, f"worker error: {type(exc).__name__}: {exc}"
-            )
-            if state is JobState.QUEUED:
-                self.publish([job_id])
-            return JobOutcome(job_id, "failed", str(exc))
         finally:
-            if not self.settings.keep_work_dirs:
-                _rmtree(work)
-                for parent in (work.parent, work.parent.parent):
-                    try:
-                        parent.rmdir()  # only if empty
-                    except OSError:
-                        break
+            hb.stop()
+
+    def _record_render_failure(
+        self, job: _OwnedJob, result: JobResult, published_log: str | None
+    ) -> JobOutcome:
+        """A render that failed: its failure class decides whether the ledger retries it."""
+        cls = result.failure_class or FailureClass.INTERNAL
+        fields = _result_fields(result, output=job.final, log_path=published_log)
+        fields.pop("output")  # no video came of it
+        message = result.message or "failed"
+        state = self.ledger.fail(job.job_id, job.token, cls, message, fields=fields)
+        return self._failed_outcome(job.job_id, state, f"{cls.value}: {result.message}")
+
+    def _promote_and_complete(
+        self, job: _OwnedJob, stage: Path, result: JobResult, published_log: str | None
+    ) -> JobOutcome:
+        """Make the finished video visible, then complete the job. Promotion never replaces
+        a complete video: one found in its place completes this job only if its manifest
+        says it is this job's video (see :meth:`_already_promoted`)."""
+        # Promote only while still the owner (asked again right before the video
+        # becomes visible).
+        promoted = job.root.promote(
+            stage, job.key, still_owner=lambda: self.ledger.owns(job.job_id, job.token)
+        )
+        _rmtree(stage)  # what is left of it (an object store's upload source)
+        if promoted is Promotion.LOST:
+            return JobOutcome(job.job_id, Outcome.LOST, "lease lost before promotion")
+        if promoted is Promotion.EXISTS:
+            done = self._already_promoted(job.root, job.key, job.planned)
+            if done is None:
+                msg = f"could not promote into {job.final}: another, different video is there"
+                self.ledger.fail(job.job_id, job.token, FailureClass.STORAGE, msg, final=True)
+                return JobOutcome(job.job_id, Outcome.FAILED, msg)
+            outcome = Outcome.ALREADY_PROMOTED
+            return self._complete(job, done, outcome=outcome, log_path=published_log)
+        return self._complete(job, result, outcome=Outcome.SUCCEEDED, log_path=published_log)
+
+    def _record_worker_error(self, job: _OwnedJob, exc: Exception) -> JobOutcome:
+        """An error of this process's own (not Blender's, not the storage's), failed as
+        ``internal``; call it from the ``except`` block, so the log has the traceback.
+        The outcome says ``failed`` even when the ledger has queued the job again."""
+        log.exception("job %s failed inside the worker", job.job_id)
+        message = f"worker error: {type(exc).__name__}: {exc}"
+        state = self.ledger.fail(job.job_id, job.token, FailureClass.INTERNAL, message)
+        if state is JobState.QUEUED:
+            self.publish([job.job_id])
+        return JobOutcome(job.job_id, Outcome.FAILED, str(exc))
 
     def _complete(
         self,
-        rec: JobRecord,
-        token: str,
-        run: RunSettings,
+        job: _OwnedJob,
         result: JobResult,
-        final: str,
         *,
-        outcome: str,
+        outcome: Outcome,
         log_path: str | None,
     ) -> JobOutcome:
+        """Record the video as this job's and create the subject's follow-up job in the
+        same ledger step, then publish the follow-up."""
+        rec = job.rec
         follow = follow_up_job(
-            run,
-            rec.spec,
+            job.run,
+            job.planned,
             stop_frame=result.stop_frame,
             segment_end=rec.segment_end,
             sequence_frames=rec.sequence_frames,
             previous=rec.id,
         )
-        fields = _result_fields(result, output=final, log_path=log_path)
-        ok, created = self.ledger.complete(rec.id, token, fields, outcome=outcome, follow_up=follow)
+        fields = _result_fields(result, output=job.final, log_path=log_path)
+        ok, created = self.ledger.complete(
+            rec.id, job.token, fields, outcome=outcome, follow_up=follow
+        )
         if not ok:
-            return JobOutcome(rec.id, "lost", "lease lost before completion")
+            return JobOutcome(rec.id, Outcome.LOST, "lease lost before completion")
         if created:
             self.publish([created])
         return JobOutcome(rec.id, outcome, result.stop_reason.value, created)
@@ -454,6 +545,17 @@ class JobProcessor:
         except StorageError as exc:
             log.warning("could not publish the log %s: %s", local, exc)
             return str(local)
+
+    @staticmethod
+    def _remove_work_dir(work: Path) -> None:
+        """The attempt's work dir, then the video's and the split's folders above it if
+        that left them empty."""
+        _rmtree(work)
+        for parent in (work.parent, work.parent.parent):
+            try:
+                parent.rmdir()  # only if empty
+            except OSError:
+                break
 
     @staticmethod
     def _remove_stale_work(work: Path) -> None:

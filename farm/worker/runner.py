@@ -36,14 +36,19 @@ import redis
 from redis.backoff import NoBackoff
 from redis.retry import Retry
 
-from farm.broker.celery_app import make_celery, publish_jobs
-from farm.broker.connection import parse_redis_url
+from farm.broker.connection import RedisTarget
+from farm.scheduler.connection import LedgerConnection
 from farm.scheduler.ledger import Ledger
 from farm.scheduler.maintenance import Maintenance
 from farm.settings import FarmSettings, WorkerSettings
 from farm.util.child_process import child_preexec
 
 log = logging.getLogger("farm.worker")
+
+# How often the worker's registry entry (and the heartbeat file) is refreshed.
+_REGISTRY_BEAT_S = 5.0
+# How long a cold shutdown may take before the worker's tree is killed.
+_COLD_SHUTDOWN_S = 15
 
 
 def default_worker_name(device: str, gpu: int | None) -> str:
@@ -53,27 +58,9 @@ def default_worker_name(device: str, gpu: int | None) -> str:
 
 def check_redis(url: str) -> redis.Redis:
     """Connect and ping, turning auth and connection errors into one clear message."""
-    from farm.errors import SettingsError
-
-    target = parse_redis_url(url)
-    client = target.client()
-    try:
-        client.ping()
-    except redis.AuthenticationError as exc:
-        if not target.password:
-            raise SettingsError(
-                f"Redis at {target.display} needs a password (redis://:PASSWORD@host...): {exc}"
-            ) from None
-        raise SettingsError(f"Redis at {target.display} refused the credentials: {exc}") from None
-    except redis.ResponseError as exc:
-        if "NOAUTH" in str(exc):
-            raise SettingsError(
-                f"Redis at {target.display} needs a password (redis://:PASSWORD@host...)"
-            ) from None
-        raise
-    except redis.ConnectionError as exc:
-        raise SettingsError(f"cannot reach Redis at {target.display}: {exc}") from None
-    return client
+    conn = LedgerConnection.for_service(url, FarmSettings(), "--redis")
+    conn.check()
+    return conn.client
 
 
 def _signal_tree(root_pid: int, sig: int) -> None:
@@ -102,16 +89,30 @@ def run_worker(
     loglevel: str = "INFO",
 ) -> int:
     """Run a worker until it is told to stop; returns Celery's exit status."""
-    client = check_redis(url)
-    target = parse_redis_url(url)
     settings = settings.model_copy(update={"redis_url": url})
-    ledger = Ledger(client, settings)
-    app = make_celery(target, settings)
+    conn = LedgerConnection.for_service(url, settings, "--redis")
+    conn.check()
+    ledger = conn.ledger
+    maint = Maintenance(ledger, conn.publisher, settings)
+    _register(ledger, worker, settings, concurrency)
+    maint.start()
+    proc = _start_celery(url, worker, settings, concurrency, loglevel)
+    supervisor = _Supervisor(proc, worker, settings, ledger, maint)
+    signal.signal(signal.SIGTERM, supervisor.on_signal)
+    signal.signal(signal.SIGINT, supervisor.on_signal)
+    try:
+        supervisor.run()
+    finally:
+        _stop_celery(proc, settings.shutdown_grace_s)
+        _unregister(conn.target, settings, worker.name)
+    return proc.returncode
 
-    def publish(ids: list[str]) -> None:
-        publish_jobs(app, ids, settings.queue)
 
-    maint = Maintenance(ledger, publish, settings)
+def _register(
+    ledger: Ledger, worker: WorkerSettings, settings: FarmSettings, concurrency: int
+) -> None:
+    """The worker's entry in the ledger's registry: where it runs and what it renders on,
+    for operators (the registry is informational; leases decide who owns a job)."""
     ledger.register_worker(
         worker.name,
         {
@@ -124,16 +125,14 @@ def run_worker(
             "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES", ""),
         },
     )
-    maint.start()
 
-    env = {
-        **os.environ,
-        **settings.as_env(),
-        **worker.as_env(),
-        "FARM_REDIS_URL": url,  # in the environment, not argv: `ps` shows argv to everyone
-        "PYTHONUNBUFFERED": "1",
-    }
-    cmd = [
+
+def _celery_command(
+    worker: WorkerSettings, settings: FarmSettings, concurrency: int, loglevel: str
+) -> list[str]:
+    """Celery's worker command line: one message at a time per pool child (no prefetch),
+    and none of Celery's own cluster chatter (the ledger keeps the farm's state)."""
+    return [
         sys.executable,
         "-m",
         "celery",
@@ -156,64 +155,113 @@ def run_worker(
         "--loglevel",
         loglevel,
     ]
-    proc = subprocess.Popen(
-        cmd, env=env, preexec_fn=child_preexec(new_session=False, death_signal=signal.SIGTERM)
-    )
-    stopping: dict[str, float | None] = {"since": None}
 
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        if stopping["since"] is not None:
+
+def _start_celery(
+    url: str, worker: WorkerSettings, settings: FarmSettings, concurrency: int, loglevel: str
+) -> subprocess.Popen[bytes]:
+    """Celery's main process, in our process group (one ``kill -<pgid>`` takes the whole
+    worker down) and told to stop when we die; its pool children read their settings
+    from the environment."""
+    env = {
+        **os.environ,
+        **settings.as_env(),
+        **worker.as_env(),
+        "FARM_REDIS_URL": url,  # in the environment, not argv: `ps` shows argv to everyone
+        "PYTHONUNBUFFERED": "1",
+    }
+    return subprocess.Popen(
+        _celery_command(worker, settings, concurrency, loglevel),
+        env=env,
+        preexec_fn=child_preexec(new_session=False, death_signal=signal.SIGTERM),
+    )
+
+
+class _Supervisor:
+    """The parent's side of a running worker: housekeeping while Celery runs; after
+    SIGTERM or SIGINT, a hand-back that is bounded (warm shutdown, then cold, then
+    SIGKILL), so that a task stuck on, say, a Redis that is gone cannot keep the worker
+    from stopping."""
+
+    def __init__(
+        self,
+        proc: subprocess.Popen[bytes],
+        worker: WorkerSettings,
+        settings: FarmSettings,
+        ledger: Ledger,
+        maint: Maintenance,
+    ):
+        self.proc = proc
+        self.worker = worker
+        self.settings = settings
+        self.ledger = ledger
+        self.maint = maint
+        self.heartbeat_file = Path(settings.heartbeat_file) if settings.heartbeat_file else None
+        self.stopping_since: float | None = None
+        self.last_beat = 0.0
+        self.escalated = 0  # 0: warm shutdown asked; 1: cold shutdown; 2: killed
+
+    def on_signal(self, signum: int, frame: FrameType | None) -> None:
+        if self.stopping_since is not None:
             return
-        stopping["since"] = time.monotonic()
+        self.stopping_since = time.monotonic()
         log.warning(
             "%s: stopping (%s): handing the current job back",
-            worker.name,
+            self.worker.name,
             signal.Signals(signum).name,
         )
-        _signal_tree(proc.pid, signal.SIGTERM)
+        _signal_tree(self.proc.pid, signal.SIGTERM)
 
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    heartbeat_file = Path(settings.heartbeat_file) if settings.heartbeat_file else None
-    last_beat = 0.0
-    escalated = 0
-    try:
-        while proc.poll() is None:
-            since = stopping["since"]
+    def run(self) -> None:
+        """Until Celery's main process exits."""
+        while self.proc.poll() is None:
+            since = self.stopping_since
             if since is None:
-                try:
-                    maint.tick()
-                    now = time.monotonic()
-                    if now - last_beat >= 5.0:
-                        ledger.worker_heartbeat(worker.name, celery_pid=proc.pid)
-                        last_beat = now
-                        if heartbeat_file is not None:
-                            heartbeat_file.touch()
-                except redis.RedisError as exc:
-                    log.warning("%s: Redis unavailable (%s); still trying", worker.name, exc)
+                self._housekeeping()
             else:
-                # The hand-back is bounded: a task stuck (say, on a Redis that is gone)
-                # must not keep the worker from stopping. Cold shutdown, then SIGKILL.
-                waited = time.monotonic() - since
-                if escalated == 0 and waited > settings.shutdown_grace_s:
-                    log.error("%s: still busy after %.0f s: cold shutdown", worker.name, waited)
-                    _signal_tree(proc.pid, signal.SIGQUIT)
-                    escalated = 1
-                elif escalated == 1 and waited > settings.shutdown_grace_s + 15:
-                    _signal_tree(proc.pid, signal.SIGKILL)
-                    escalated = 2
+                self._escalate(time.monotonic() - since)
             with contextlib.suppress(subprocess.TimeoutExpired):
-                proc.wait(timeout=1.0)
-    finally:
-        if proc.poll() is None:
-            _signal_tree(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(timeout=settings.shutdown_grace_s)
-            except subprocess.TimeoutExpired:
-                _signal_tree(proc.pid, signal.SIGKILL)
-                proc.wait()
-        # One quick try: a worker whose Redis is gone should not wait to say goodbye.
-        quick = Ledger(target.client(retry=Retry(NoBackoff(), 0), socket_timeout=5), settings)
-        with contextlib.suppress(redis.RedisError):
-            quick.unregister_worker(worker.name)
-    return proc.returncode
+                self.proc.wait(timeout=1.0)
+
+    def _housekeeping(self) -> None:
+        """Reaping and reconciliation, and the registry's heartbeat; a Redis that is away
+        is waited out (the worker keeps running)."""
+        try:
+            self.maint.tick()
+            now = time.monotonic()
+            if now - self.last_beat >= _REGISTRY_BEAT_S:
+                self.ledger.worker_heartbeat(self.worker.name, celery_pid=self.proc.pid)
+                self.last_beat = now
+                if self.heartbeat_file is not None:
+                    self.heartbeat_file.touch()
+        except redis.RedisError as exc:
+            log.warning("%s: Redis unavailable (%s); still trying", self.worker.name, exc)
+
+    def _escalate(self, waited: float) -> None:
+        """Cold shutdown once the grace period is over, SIGKILL if even that hangs."""
+        grace = self.settings.shutdown_grace_s
+        if self.escalated == 0 and waited > grace:
+            log.error("%s: still busy after %.0f s: cold shutdown", self.worker.name, waited)
+            _signal_tree(self.proc.pid, signal.SIGQUIT)
+            self.escalated = 1
+        elif self.escalated == 1 and waited > grace + _COLD_SHUTDOWN_S:
+            _signal_tree(self.proc.pid, signal.SIGKILL)
+            self.escalated = 2
+
+
+def _stop_celery(proc: subprocess.Popen[bytes], grace_s: float) -> None:
+    """Celery gone however the loop ended (an exception in it included)."""
+    if proc.poll() is None:
+        _signal_tree(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            _signal_tree(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def _unregister(target: RedisTarget, settings: FarmSettings, name: str) -> None:
+    """One quick try: a worker whose Redis is gone should not wait to say goodbye."""
+    quick = Ledger(target.client(retry=Retry(NoBackoff(), 0), socket_timeout=5), settings)
+    with contextlib.suppress(redis.RedisError):
+        quick.unregister_worker(name)

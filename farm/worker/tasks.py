@@ -11,10 +11,9 @@ import logging
 import os
 from pathlib import Path
 
-from farm.broker.celery_app import TASK_NAME, app, publish_jobs
-from farm.broker.connection import parse_redis_url
+from farm.broker.celery_app import TASK_NAME, JobPublisher, app
 from farm.contract import RenderDevice
-from farm.scheduler.ledger import Ledger
+from farm.scheduler.connection import LedgerConnection
 from farm.settings import FarmSettings, WorkerSettings
 from farm.worker.procedure import JobProcessor, WorkerIdentity
 
@@ -34,7 +33,7 @@ def processor() -> JobProcessor:
                 "FARM_REDIS_URL is not set: start workers with `farm worker --redis URL`"
             )
         ws = WorkerSettings()
-        ledger = Ledger(parse_redis_url(settings.redis_url).client(), settings)
+        ledger = LedgerConnection.for_service(settings.redis_url, settings, "FARM_REDIS_URL").ledger
         identity = WorkerIdentity(
             name=ws.name,
             device=RenderDevice(ws.device),
@@ -42,10 +41,7 @@ def processor() -> JobProcessor:
             threads=ws.threads,
             work_root=Path(ws.work_root) if ws.work_root else None,
         )
-
-        def publish(ids: list[str]) -> None:
-            publish_jobs(app, ids, settings.queue)
-
+        publish = JobPublisher(app, settings.queue)
         _processor = JobProcessor(ledger, publish, identity, settings)
         _processor_pid = os.getpid()
     return _processor

@@ -79,22 +79,27 @@ local function lose(id, run, group, cls, msg, lost_cap)
   return to
 end
 
+-- HSET the fields of a flat table (decoded JSON; values written as strings) on hash ``k``,
+-- then the name, value pairs of ``extra`` if given; no call when there is nothing to set.
+local function set_fields(k, fields, extra)
+  local args = {k}
+  for name, value in pairs(fields) do
+    args[#args + 1] = name
+    args[#args + 1] = tostring(value)
+  end
+  if extra then
+    for i = 1, #extra do args[#args + 1] = extra[i] end
+  end
+  if #args > 1 then redis.call('HSET', unpack(args)) end
+end
+
 -- Create a job unless it exists. ``fields`` is a flat JSON object of strings and must
 -- hold 'run' and 'group'. Returns true when the job was created.
 local function add_job(id, fields_json, state)
   local k = jkey(id)
   if redis.call('EXISTS', k) == 1 then return false end
   local f = cjson.decode(fields_json)
-  local args = {k}
-  for name, value in pairs(f) do
-    args[#args + 1] = name
-    args[#args + 1] = tostring(value)
-  end
-  args[#args + 1] = 'created_at'
-  args[#args + 1] = NOW
-  args[#args + 1] = 'attempts'
-  args[#args + 1] = 0
-  redis.call('HSET', unpack(args))
+  set_fields(k, f, {'created_at', NOW, 'attempts', 0})
   local run, group = f['run'], f['group']
   redis.call('ZADD', rkey(run, 'jobs'), 0, id)
   redis.call('HINCRBY', rkey(run, 'counts'), 'total', 1)

@@ -9,12 +9,7 @@ local j = redis.call('HMGET', k, 'state', 'run', 'group', 'token', 'last_token',
 if j[1] == 'succeeded' and j[5] == token then return {'ok', j[6] or ''} end
 if j[1] ~= 'running' or j[4] ~= token then return {'stale', j[1] or 'missing'} end
 local f = cjson.decode(ARGV[5])
-local args = {k}
-for name, value in pairs(f) do
-  args[#args + 1] = name
-  args[#args + 1] = tostring(value)
-end
-if #args > 1 then redis.call('HSET', unpack(args)) end
+set_fields(k, f)
 redis.call('HSET', k, 'finished_at', NOW)
 finish_attempt(id, {outcome = ARGV[6], frames_done = f['frames_done']})
 end_ownership(id)

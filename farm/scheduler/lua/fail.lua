@@ -8,12 +8,7 @@ local k = jkey(id)
 local j = redis.call('HMGET', k, 'state', 'run', 'group', 'token')
 if j[1] ~= 'running' or j[4] ~= token then return {'stale', j[1] or 'missing'} end
 local f = cjson.decode(ARGV[10])
-local args = {k}
-for name, value in pairs(f) do
-  args[#args + 1] = name
-  args[#args + 1] = tostring(value)
-end
-if #args > 1 then redis.call('HSET', unpack(args)) end
+set_fields(k, f)
 redis.call('HSET', k, 'failure_class', cls, 'message', msg)
 local to = 'queued'
 if kind == 'infra' then

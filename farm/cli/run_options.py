@@ -1,0 +1,225 @@
+"""The run options of ``farm run``, ``farm submit`` and ``farm job``, declared once.
+
+The three commands plan jobs from the same choices (render profile, blanket preset,
+grid, frames, settle, ...). Each used to declare and translate them itself, so their
+flags and the settings they produced could drift apart. Here they are one object,
+:class:`RunOptions`: its fields carry the Typer option types, :func:`with_run_options`
+hands a command all of them as one argument (as RQ's ``pass_cli_config`` hands its
+commands a ``CliConfig``), and :meth:`RunOptions.run_settings` is the one translation
+into the planner's input, :class:`~farm.scheduler.plan.RunSettings`.
+
+``farm job`` is older than the other two and spells a few options its own way
+(``--preset`` for ``--blanket``, other help texts); :data:`JOB_OPTIONS` keeps those
+spellings, so its command line stays as it was while the options behind it are the same.
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Annotated, Any, TypeVar, get_type_hints
+
+import typer
+
+from farm.contract import RENDER_PROFILES, SPLITS, RenderProfile, SceneSettings
+from farm.errors import SettingsError
+from farm.scheduler.plan import RunSettings
+from farm.storage.roots import normalize_location
+
+# -- the option types -------------------------------------------------------------------
+# ``farm run`` and ``farm submit`` use these as they are (the fields of RunOptions).
+
+Smpl = Annotated[Path, typer.Option("--smpl", help="Folder with the SMPL model files.")]
+RunName = Annotated[str, typer.Option("--run", help="Run name (ids, seeds and ledger keys).")]
+Profile = Annotated[str, typer.Option("--profile", help="Render profile: paper or fast.")]
+Blanket = Annotated[str, typer.Option("--blanket", help="Blanket preset: paper or full_body.")]
+Frames = Annotated[
+    int | None, typer.Option("--frames", min=1, help="At most N output frames per video.")
+]
+Grid = Annotated[int | None, typer.Option("--grid", min=2, help="Blanket grid (paper: 75).")]
+Settle = Annotated[
+    int | None,
+    typer.Option("--settle", min=0, help="Settle frames before the video, at least (paper: 24)."),
+]
+SettleMax = Annotated[
+    int | None,
+    typer.Option(
+        "--settle-max",
+        min=0,
+        help="Keep settling until the blanket is at rest, at most N frames (default 72).",
+    ),
+]
+Scale = Annotated[
+    float | None, typer.Option("--scale", min=0.01, max=1.0, help="Render resolution scale.")
+]
+Samples = Annotated[int | None, typer.Option("--samples", min=1, help="Max samples per pixel.")]
+Window = Annotated[
+    int | None, typer.Option("--window", min=1, help="Split valid stretches into N-frame windows.")
+]
+Split = Annotated[list[str] | None, typer.Option("--split", help="Only this split (repeatable).")]
+Seq = Annotated[
+    list[str] | None, typer.Option("--sequence", help="Only this sequence (repeatable).")
+]
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """What a person chooses about a run on the command line (None: the preset's value).
+
+    The field order is the order of the options in ``--help``.
+    """
+
+    profile: Profile = "paper"
+    blanket: Blanket = "paper"
+    frames: Frames = None
+    grid: Grid = None
+    settle: Settle = None
+    settle_max: SettleMax = None
+    scale: Scale = None
+    samples: Samples = None
+    window: Window = None
+    split: Split = None
+    sequence: Seq = None
+    run: RunName = "main"
+
+    def run_settings(
+        self,
+        dataset_root: Path,
+        smpl_dir: Path,
+        output_root: Path | str,
+        *,
+        min_frames: int = 1,
+    ) -> RunSettings:
+        """The planner's input for these choices. Paths are made absolute, because workers
+        elsewhere read them; an object-store URL is kept as it is."""
+        try:
+            prof = RenderProfile.named(self.profile)
+            scene = SceneSettings.preset(self.blanket)
+        except ValueError as exc:
+            raise SettingsError(str(exc)) from None
+        p_update: dict[str, object] = {}
+        if self.scale is not None:
+            p_update["resolution_scale"] = self.scale
+        if self.samples is not None:
+            p_update["max_samples"] = self.samples
+        if p_update:
+            prof = RenderProfile.model_validate({**prof.model_dump(), **p_update})
+        c_update: dict[str, object] = {}
+        if self.grid is not None:
+            c_update["grid"] = self.grid
+        if self.settle is not None:
+            c_update["settle_frames"] = self.settle
+        if self.settle_max is not None:
+            c_update["settle_max_frames"] = self.settle_max
+        if c_update:
+            cloth = scene.cloth.model_validate({**scene.cloth.model_dump(), **c_update})
+            scene = scene.model_copy(update={"cloth": cloth})
+        for s in self.split or []:
+            if s not in SPLITS:
+                raise SettingsError(f"--split must be one of {', '.join(SPLITS)}, got {s!r}")
+        out = normalize_location(output_root)
+        for label, path in (("DATASET_ROOT", dataset_root), ("--smpl", smpl_dir)):
+            if not path.is_dir():
+                raise SettingsError(f"{label} {path} is not a directory")
+        return RunSettings(
+            name=self.run,
+            dataset_root=dataset_root.resolve(),
+            smpl_dir=smpl_dir.resolve(),
+            output_root=out.resolve() if isinstance(out, Path) else out,
+            splits=tuple(self.split) if self.split else None,
+            sequences=tuple(self.sequence) if self.sequence else None,
+            window=self.window,
+            frame_limit=self.frames,
+            min_segment_frames=min_frames,
+            profile=prof,
+            scene=scene,
+        )
+
+
+# -- ``farm job``'s spellings ------------------------------------------------------------
+# The job renders one video, so it has no run name, window or split/sequence filters
+# (its --split and --sequence pick the one video), and it predates --settle and
+# --samples. Its flags keep their own help texts; --scale is checked by RenderProfile.
+
+JobFrames = Annotated[int | None, typer.Option("--frames", min=1, help="Stop after N frames.")]
+JobProfile = Annotated[
+    str, typer.Option("--profile", help=f"Render profile: {'|'.join(RENDER_PROFILES)}.")
+]
+JobPreset = Annotated[str, typer.Option("--preset", help="Blanket preset: paper|full_body.")]
+JobGrid = Annotated[int | None, typer.Option("--grid", min=2, help="Cloth rectangles per side.")]
+JobScale = Annotated[float | None, typer.Option("--scale", help="Render resolution scale (0, 1].")]
+
+#: RunOptions field -> its option type, in ``--help`` order: every field as declared.
+RUN_OPTIONS: Mapping[str, Any] = get_type_hints(RunOptions, include_extras=True)
+#: The fields ``farm job`` offers, as it spells them; the others keep their defaults.
+JOB_OPTIONS: Mapping[str, Any] = {
+    "frames": JobFrames,
+    "profile": JobProfile,
+    "blanket": JobPreset,
+    "grid": JobGrid,
+    "scale": JobScale,
+}
+
+R = TypeVar("R")
+
+
+def with_run_options(
+    options: Mapping[str, Any] = RUN_OPTIONS,
+) -> Callable[[Callable[..., R]], Callable[..., R]]:
+    """Give a command the run options as one ``opts: RunOptions`` parameter.
+
+    Typer only knows flat parameters, so the decorator shows it the command's signature
+    with ``opts`` replaced by one parameter per entry of ``options`` (a RunOptions field
+    and its option type), in place, and packs those values into a RunOptions before
+    calling the command. Where ``opts`` stands in the signature is where the options
+    appear in ``--help``.
+    """
+    defaults = {f.name: f.default for f in fields(RunOptions)}
+    unknown = set(options) - set(defaults)
+    if unknown:
+        raise TypeError(f"not RunOptions fields: {', '.join(sorted(unknown))}")
+
+    def decorate(command: Callable[..., R]) -> Callable[..., R]:
+        sig = inspect.signature(command, eval_str=True)
+        if "opts" not in sig.parameters:
+            raise TypeError(f"{command.__name__} has no 'opts: RunOptions' parameter")
+        kind = sig.parameters["opts"].kind
+        params: list[inspect.Parameter] = []
+        for p in sig.parameters.values():
+            if p.name != "opts":
+                params.append(p)
+                continue
+            params += [
+                inspect.Parameter(name, kind, default=defaults[name], annotation=annotation)
+                for name, annotation in options.items()
+            ]
+
+        @functools.wraps(command)
+        def wrapper(*args: Any, **kwargs: Any) -> R:
+            opts = RunOptions(**{name: kwargs.pop(name) for name in options})
+            return command(*args, opts=opts, **kwargs)
+
+        # Typer reads both: the signature for the option types, the annotations for the
+        # plain types. Both hold resolved objects, not the strings ``from __future__``
+        # leaves in the command's own annotations.
+        wrapper.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
+        hints = {p.name: p.annotation for p in params if p.annotation is not p.empty}
+        if sig.return_annotation is not sig.empty:
+            hints["return"] = sig.return_annotation
+        wrapper.__annotations__ = hints
+        return wrapper
+
+    return decorate
+
+
+__all__ = [
+    "JOB_OPTIONS",
+    "RUN_OPTIONS",
+    "RunName",
+    "RunOptions",
+    "Smpl",
+    "with_run_options",
+]

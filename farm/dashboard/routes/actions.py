@@ -1,0 +1,120 @@
+"""The actions: exclude, include and re-queue, the only requests that change the ledger.
+
+Each is a JSON POST under ``/api/`` and the whole router sits behind
+:func:`require_token` (the ``X-Farm-Token`` header, and a same-origin check; see
+:mod:`farm.dashboard.auth`). The work itself is :mod:`farm.operator.actions`, the same
+code as ``farm exclude`` / ``include`` / ``requeue``; its errors become HTTP statuses
+in one place (:func:`_act`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+from urllib.parse import urlsplit
+
+from fastapi import APIRouter, Depends, HTTPException, Request
+from pydantic import BaseModel, Field
+
+from farm.dashboard import auth
+from farm.dashboard.routes.api import job_json
+from farm.dashboard.state import DashboardDep, dashboard_of
+from farm.errors import FarmError
+from farm.operator import actions
+from farm.scheduler.ledger import LedgerError
+
+
+def require_token(request: Request) -> None:
+    """Refuse (403) a request without the dashboard token or from another site."""
+    # Defence in depth next to the token: a browser's cross-site POST says where it
+    # comes from, and that must be this dashboard.
+    origin = request.headers.get("origin")
+    if origin and urlsplit(origin).netloc != request.headers.get("host"):
+        raise HTTPException(403, "cross-origin request refused")
+    if not auth.header_ok(request, dashboard_of(request).token):
+        raise HTTPException(
+            403, "this action needs the dashboard token (open the login link printed at start)"
+        )
+
+
+router = APIRouter(dependencies=[Depends(require_token)])
+
+
+class ExcludeBody(BaseModel):
+    job: str = Field(min_length=1, max_length=400)
+    reason: actions.ExcludeReason
+    note: str = Field("", max_length=2000)
+    who: str = Field("", max_length=80)
+
+
+class IncludeBody(BaseModel):
+    job: str = Field(min_length=1, max_length=400)
+    who: str = Field("", max_length=80)
+
+
+class RequeueBody(BaseModel):
+    jobs: list[str] = Field(min_length=1, max_length=10_000)
+    clear: bool = False
+
+
+def _who(request: Request, given: str) -> str:
+    """Who the ledger records for a dashboard action: the reviewer's name if they gave
+    one (kept in their browser), else the dashboard and the client's address."""
+    name = "".join(ch for ch in given.strip() if ch.isprintable())[:80]
+    client = request.client.host if request.client else "?"
+    return name or f"dashboard@{client}"
+
+
+def _act(fn: Callable[[], Any]) -> Any:
+    """``fn()``, with the operator's errors as HTTP statuses: 404 for a job that cannot
+    be found, 409 for an action its state or the arguments refuse, 500 for any other
+    of the farm's errors."""
+    try:
+        return fn()
+    except LookupError as exc:
+        raise HTTPException(404, str(exc)) from None
+    except (LedgerError, ValueError) as exc:
+        raise HTTPException(409, str(exc)) from None
+    except FarmError as exc:
+        raise HTTPException(500, str(exc)) from None
+
+
+@router.post("/api/exclude")
+def api_exclude(request: Request, dash: DashboardDep, body: ExcludeBody) -> Any:
+    def go() -> Any:
+        rec = actions.resolve_job(dash.conn, body.job)
+        prev = actions.exclude(
+            dash.conn, rec.id, body.reason, note=body.note, who=_who(request, body.who)
+        )
+        dash.touch(rec.run, [rec.id])
+        after = dash.ledger.job(rec.id)
+        assert after is not None
+        return {"ok": True, "previous": prev, "job": job_json(after)}
+
+    return _act(go)
+
+
+@router.post("/api/include")
+def api_include(request: Request, dash: DashboardDep, body: IncludeBody) -> Any:
+    def go() -> Any:
+        rec = actions.resolve_job(dash.conn, body.job)
+        state = actions.include(dash.conn, rec.id, who=_who(request, body.who))
+        after = dash.ledger.job(rec.id)
+        assert after is not None
+        return {"ok": True, "state": state, "job": job_json(after)}
+
+    return _act(go)
+
+
+@router.post("/api/requeue")
+def api_requeue(dash: DashboardDep, body: RequeueBody) -> Any:
+    def go() -> Any:
+        res = actions.requeue(dash.conn, list(dict.fromkeys(body.jobs)), clear=body.clear)
+        return {
+            "ok": bool(res.queued),
+            "queued": res.queued,
+            "skipped": res.skipped,
+            "published": res.published,
+        }
+
+    return _act(go)

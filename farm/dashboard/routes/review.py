@@ -1,0 +1,79 @@
+"""The review page: a grid of the run's videos (contact sheet once promoted, newest
+frame while running) to go through with the keyboard and exclude the bad ones.
+
+Views pick jobs by state (:data:`REVIEW_VIEWS`); the page is cut in pages of
+:data:`REVIEW_PAGE_SIZE` cards so that only the shown jobs' full records and pictures
+are looked up, whatever the size of the run.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Request
+from fastapi.responses import HTMLResponse
+
+from farm.dashboard.state import DashboardDep
+from farm.dashboard.templating import page
+from farm.operator.views import filter_rows
+from farm.scheduler.ledger import JobState
+
+REVIEW_PAGE_SIZE = 48
+#: The review page's views: which jobs each one lists.
+REVIEW_VIEWS: dict[str, tuple[JobState, ...]] = {
+    "review": (JobState.SUCCEEDED,),
+    "excluded": (JobState.EXCLUDED,),
+    "failed": (JobState.FAILED,),
+    "running": (JobState.RUNNING,),
+    "all": tuple(JobState),
+}
+
+router = APIRouter()
+
+
+@router.get("/runs/{run}/review", response_class=HTMLResponse)
+def review_page(
+    request: Request,
+    dash: DashboardDep,
+    run: str,
+    show: str = "review",
+    sequence: str = "",
+    page_no: int = 1,
+) -> Any:
+    if show not in REVIEW_VIEWS:
+        raise HTTPException(400, f"show must be one of {list(REVIEW_VIEWS)}, got {show!r}")
+    rows = dash.tracker(run).refresh()
+    wanted = REVIEW_VIEWS[show]
+    matched = [
+        r for r in filter_rows(rows.values(), sequence=sequence or None) if r.state in wanted
+    ]
+    pages = max(1, math.ceil(len(matched) / REVIEW_PAGE_SIZE))
+    page_no = min(max(page_no, 1), pages)
+    shown = matched[(page_no - 1) * REVIEW_PAGE_SIZE : page_no * REVIEW_PAGE_SIZE]
+    records = dash.ledger.jobs([r.id for r in shown])
+    cards = []
+    for rec in records:
+        url, kind = dash.thumbnail(rec)
+        cards.append({"job": rec, "thumb": url, "thumb_kind": kind})
+    counts = {
+        name: sum(1 for r in rows.values() if r.state in states)
+        for name, states in REVIEW_VIEWS.items()
+    }
+    return page(
+        request,
+        "review.html",
+        {
+            "run": run,
+            "nav": "review",
+            "cards": cards,
+            "show": show,
+            "counts": counts,
+            "sequence": sequence,
+            "sequences": sorted({r.group for r in rows.values()}),
+            "page_no": page_no,
+            "pages": pages,
+            "matched": len(matched),
+            "params": {"show": show, "sequence": sequence},
+        },
+    )

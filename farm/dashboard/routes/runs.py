@@ -1,0 +1,111 @@
+"""The run pages: the list of runs, a run's overview (and its live fragment) and its
+job table with filters.
+
+Both read the run's :class:`~farm.operator.views.RunTracker`, which keeps every job's
+row in memory and re-reads only what changed, so a page over 100,000 jobs costs a
+filter, not a full ledger read; only the shown page's extra fields are fetched.
+"""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+from typing import Any
+from urllib.parse import quote
+
+from fastapi import APIRouter, HTTPException, Request
+from fastapi.responses import HTMLResponse, RedirectResponse
+
+from farm.dashboard.state import DashboardDep
+from farm.dashboard.templating import STATE_ORDER, page
+from farm.operator.views import filter_rows, overview
+
+PAGE_SIZE = 100
+
+router = APIRouter()
+
+
+@router.get("/", response_class=HTMLResponse)
+def index(request: Request, dash: DashboardDep) -> Any:
+    runs = dash.ledger.runs()
+    if dash.default_run and dash.default_run in runs:
+        return RedirectResponse(f"/runs/{quote(dash.default_run)}", status_code=303)
+    if len(runs) == 1:
+        return RedirectResponse(f"/runs/{quote(runs[0])}", status_code=303)
+    summaries = [dash.ledger.summary(r) for r in runs]
+    return page(request, "runs.html", {"summaries": summaries, "run": None})
+
+
+@router.get("/runs/{run}", response_class=HTMLResponse)
+def run_page(request: Request, dash: DashboardDep, run: str) -> Any:
+    ov = overview(dash.tracker(run))
+    return page(request, "overview.html", {"run": run, "ov": ov, "nav": "overview"})
+
+
+@router.get("/runs/{run}/partial/overview", response_class=HTMLResponse)
+def run_partial(request: Request, dash: DashboardDep, run: str) -> Any:
+    ov = overview(dash.tracker(run))
+    return page(request, "_overview_body.html", {"run": run, "ov": ov})
+
+
+@router.get("/runs/{run}/jobs", response_class=HTMLResponse)
+def jobs_page(
+    request: Request,
+    dash: DashboardDep,
+    run: str,
+    state: str = "",
+    sequence: str = "",
+    subject: str = "",
+    failure_class: str = "",
+    q: str = "",
+    page_no: int = 1,
+) -> Any:
+    if state and state not in STATE_ORDER:
+        raise HTTPException(400, f"state must be one of {STATE_ORDER}, got {state!r}")
+    try:
+        subj = int(subject) if subject.strip() else None
+    except ValueError:
+        raise HTTPException(400, f"subject must be a number, got {subject!r}") from None
+    rows = dash.tracker(run).refresh()
+    matched = filter_rows(
+        rows.values(),
+        state=state or None,
+        sequence=sequence or None,
+        subject=subj,
+        failure_class=failure_class or None,
+        text=q or None,
+    )
+    pages = max(1, math.ceil(len(matched) / PAGE_SIZE))
+    page_no = min(max(page_no, 1), pages)
+    shown = matched[(page_no - 1) * PAGE_SIZE : page_no * PAGE_SIZE]
+    extra = {
+        r.id: SimpleNamespace(**f)
+        for r, f in zip(
+            shown,
+            dash.ledger.field_rows([r.id for r in shown], ("owner", "attempts")),
+            strict=True,
+        )
+    }
+    params = {
+        "state": state,
+        "sequence": sequence,
+        "subject": subject,
+        "failure_class": failure_class,
+        "q": q,
+    }
+    sequences = sorted({r.group for r in rows.values()})
+    return page(
+        request,
+        "jobs.html",
+        {
+            "run": run,
+            "nav": "jobs",
+            "rows": shown,
+            "extra": extra,
+            "matched": len(matched),
+            "page_no": page_no,
+            "pages": pages,
+            "params": params,
+            "sequences": sequences,
+        },
+    )

@@ -1,0 +1,24 @@
+"""The workers page: every registered worker and the age of its last heartbeat.
+
+Workers are not per run (one pool serves every run in the ledger); ``?run=`` only
+keeps the navigation pointing back at the run the operator came from.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Request
+from fastapi.responses import HTMLResponse
+
+from farm.dashboard.state import DashboardDep
+from farm.dashboard.templating import page
+from farm.operator.views import worker_rows
+
+router = APIRouter()
+
+
+@router.get("/workers", response_class=HTMLResponse)
+def workers_page(request: Request, dash: DashboardDep, run: str | None = None) -> Any:
+    rows = worker_rows(dash.ledger)
+    return page(request, "workers.html", {"workers": rows, "run": run, "nav": "workers"})

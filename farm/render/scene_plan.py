@@ -1,0 +1,182 @@
+"""One job's scene as plain numbers: what the Blender job builds, before any bpy.
+
+:func:`build_scene_plan` turns a :class:`~farm.contract.JobSpec` and its
+:class:`~farm.render.job_inputs.JobInputs` into a :class:`ScenePlan`: the camera, the bed
+and blanket placement, gravity, the sun, the bodies' tracks, the blanket's colour and
+the scene's frame numbering. It is pure numpy, so the whole positioning step can be
+tested without Blender; :mod:`blender_jobs.job` only applies the plan (builds the scene,
+settles the cloth, renders the frames), the way Kubric keeps a renderer-agnostic scene
+in ``kubric.core`` and lets its Blender renderer copy it into bpy.
+
+Scene frames: 1 is the blanket's start state, frames 2 .. S + 1 settle it on the body
+held in its start pose, and scene frame ``S + 1 + k`` shows output frame ``k``. The plan
+fixes the most settle frames the scene is built for (:attr:`ScenePlan.settle_cap`); S
+itself is only known once the simulated blanket is at rest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from farm.contract import BlanketPlacement, ClothSettings, JobSpec
+from farm.errors import DataError
+from farm.render import geometry
+from farm.render.job_inputs import JobInputs
+
+
+# eq=False: the fields hold numpy arrays, whose == is elementwise, not a truth value.
+@dataclass(frozen=True, eq=False)
+class ScenePlan:
+    """Everything the Blender job places in its scene, in the world of :class:`JobInputs`."""
+
+    #: Source frame numbers of the output frames, in order (output frame k shows frames[k]).
+    frames: tuple[int, ...]
+    #: The first source frame left out by ``spec.frame_limit``; None when the track ends.
+    limit_frame: int | None
+    #: Frames the blanket settles for at least (the paper's 24) ...
+    settle_min: int
+    #: ... and at most: the bodies hold their start pose this long in the built scene.
+    #: Only the Mesh Cache driver can go past ``settle_min``: it reads a file that can be
+    #: rewritten (retimed) under a running simulation once the blanket is at rest.
+    settle_cap: int
+    #: The blanket's colour, uniform in RGB, drawn from the job's seed.
+    color: tuple[float, float, float]
+    camera: geometry.BlenderCamera
+    axes: geometry.BedAxes
+    #: (3,) m/s^2, perpendicular to the bed, away from the camera.
+    gravity: np.ndarray
+    #: (3,) unit vector towards the sun.
+    sun_direction: np.ndarray
+    sun_strength: float
+    #: (4, 4) world matrix of the unit-centred bed cuboid, and its size (right, up, thickness).
+    bed_matrix: np.ndarray
+    bed_size_m: tuple[float, float, float]
+    #: (4, 4) world matrix of the blanket plane (local +Z towards the camera).
+    blanket_matrix: np.ndarray
+    blanket: BlanketPlacement
+    cloth: ClothSettings
+    #: (V, 3) float64: the subject's body in the start pose (the settle frames' collider).
+    first_body: np.ndarray
+    #: (T, 3) triangles of every body mesh (the subject's and the other subjects').
+    faces: np.ndarray
+    #: (F, V, 3): the subject's body per output frame.
+    body_track: np.ndarray
+    #: One (F, V, 3) track per other subject held out in the render (none when
+    #: ``SceneSettings.other_subjects`` is "none").
+    other_tracks: tuple[np.ndarray, ...]
+
+    @property
+    def n_out(self) -> int:
+        """Output frames the video has at most."""
+        return len(self.frames)
+
+    @property
+    def n_scene_frames(self) -> int:
+        """Scene frames the timeline and the cloth's point cache are built for."""
+        return self.settle_cap + self.n_out
+
+    @staticmethod
+    def scene_frame(k: int, settle_frames: int) -> int:
+        """The scene frame of output frame ``k`` once the blanket settled ``settle_frames``."""
+        return settle_frames + 1 + k
+
+
+def blanket_color(seed: int) -> tuple[float, float, float]:
+    """The video's colour, uniform in RGB, drawn from the job's seed."""
+    r, g, b = np.random.default_rng(seed).uniform(0.0, 1.0, 3)
+    return float(r), float(g), float(b)
+
+
+def output_frame_count(spec: JobSpec, inputs: JobInputs) -> int:
+    """Output frames of the video: the track from the start frame, cut at the limit."""
+    n = inputs.n_frames
+    return n if spec.frame_limit is None else min(n, spec.frame_limit)
+
+
+def check_inputs(spec: JobSpec, inputs: JobInputs, n_out: int, source: Path) -> None:
+    """Refuse inputs that cannot make a video, naming what is wrong.
+
+    Run before :func:`build_scene_plan`, which would otherwise fail on the same inputs
+    with a less helpful error (a NaN body has no farthest vertex).
+    """
+    if n_out == 0:
+        raise DataError(source, "frames", f"at least one frame from start frame {spec.start_frame}")
+    if int(inputs.frames[0]) != spec.start_frame:
+        raise DataError(
+            source,
+            "frames",
+            f"the track to start at frame {spec.start_frame}",
+            str(int(inputs.frames[0])),
+        )
+    v = inputs.vertices[:n_out]
+    if not np.all(np.isfinite(v)):
+        raise DataError(source, "vertices", "finite body vertices", "NaN or inf")
+    others = inputs.others
+    if others is not None and others.size and not np.all(np.isfinite(others[:, :n_out])):
+        raise DataError(source, "others", "finite bodies of the other subjects", "NaN or inf")
+    faces = inputs.faces
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= v.shape[1]:
+        raise DataError(source, "faces", f"(T, 3) vertex indices below {v.shape[1]}")
+    for k in range(n_out):
+        path = Path(inputs.image_paths[k])
+        if not path.is_file():
+            raise DataError(path, None, f"the source image of frame {int(inputs.frames[k])}")
+
+
+def build_scene_plan(spec: JobSpec, inputs: JobInputs) -> ScenePlan:
+    """The paper's positioning step for one job, from the first frame's body and camera.
+
+    Deterministic: the same spec and inputs give the same plan (the seed only draws the
+    colour). The other subjects are held out in every frame, also where 3DPW marks
+    their camera pose invalid: their body is then less exact, but a blanket drawn over
+    a nearer person is the worse error (it showed on the demo's pair while the near
+    subject's camera poses were invalid).
+    """
+    st = spec.scene
+    cs = st.cloth
+    n_out = output_frame_count(spec, inputs)
+    can_retime = st.body_driver == "mesh_cache"
+    settle_cap = max(cs.settle_frames, cs.settle_max_frames) if can_retime else cs.settle_frames
+    track = inputs.vertices[:n_out]
+    first_body = inputs.vertices[0].astype(np.float64)
+    axes = geometry.bed_axes(
+        first_body,
+        inputs.cam_R[0],
+        inputs.cam_t[0],
+        reading=st.bed_axes,
+        joints=inputs.joints[0],
+        track=track if st.bed_clearance == "track" else None,
+    )
+    bed_M = geometry.bed_matrix(
+        axes,
+        st.bed_distance_m,
+        st.bed_size_m[2],
+        first_body if st.bed_centre == "body" else None,
+    )
+    n_others = len(inputs.others) if st.other_subjects == "holdout" else 0
+    return ScenePlan(
+        frames=tuple(int(f) for f in inputs.frames[:n_out]),
+        limit_frame=int(inputs.frames[n_out]) if n_out < inputs.n_frames else None,
+        settle_min=cs.settle_frames,
+        settle_cap=settle_cap,
+        color=blanket_color(spec.seed),
+        camera=geometry.blender_camera(
+            inputs.K, inputs.width, inputs.height, spec.profile.resolution_scale
+        ),
+        axes=axes,
+        gravity=geometry.gravity(axes, cs.gravity_m_s2),
+        sun_direction=geometry.sun_direction(axes, st.sun_elevation_deg),
+        sun_strength=st.sun_strength,
+        bed_matrix=bed_M,
+        bed_size_m=st.bed_size_m,
+        blanket_matrix=geometry.blanket_matrix(first_body, axes, st.blanket),
+        blanket=st.blanket,
+        cloth=cs,
+        first_body=first_body,
+        faces=inputs.faces,
+        body_track=track,
+        other_tracks=tuple(inputs.others[i, :n_out] for i in range(n_others)),
+    )

@@ -1,0 +1,82 @@
+"""Every path the farm derives from an output root, spelled once.
+
+The videos themselves follow the design's layout (:mod:`farm.storage.layout`:
+``<out>/<split>/<sequence>/<video>``). Beside them the farm keeps its own folder,
+``<out>/.farm/``::
+
+    <out>/.farm/redis/                          a local run's embedded Redis data
+    <out>/.farm/redis.json                      how to reach the live server, its owner
+    <out>/.farm/operator.lock                   serialises operators that start it
+    <out>/.farm/logs/<run>/<split>/<video>.attempt<N>.log   each attempt's Blender log
+    <out>/.farm/work/<run>/<split>/<video>/<token>/         an attempt's scratch space
+
+Object-store roots keep the logs at the same relative name under their prefix; their
+scratch space is on the worker's own disk (:func:`run_work_root`). The dashboard, the
+operator views, the local run and the worker all ask here rather than joining names
+themselves, so a change of layout is a change of this module.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+from farm.storage.layout import VideoKey, video_dir
+
+FARM_DIR = ".farm"
+LOGS_DIR = "logs"
+WORK_DIR = "work"
+REDIS_DIR = "redis"
+REDIS_INFO = "redis.json"
+OPERATOR_LOCK = "operator.lock"
+
+
+def farm_dir(output_root: Path) -> Path:
+    """The farm's own folder under a path output root."""
+    return Path(output_root) / FARM_DIR
+
+
+def redis_data_dir(output_root: Path) -> Path:
+    """Where a local run's embedded Redis keeps its data."""
+    return farm_dir(output_root) / REDIS_DIR
+
+
+def redis_info_path(output_root: Path) -> Path:
+    """The file that says how to reach a local run's live Redis (and who owns it)."""
+    return farm_dir(output_root) / REDIS_INFO
+
+
+def operator_lock_path(output_root: Path) -> Path:
+    return farm_dir(output_root) / OPERATOR_LOCK
+
+
+def log_rel(run: str, split: str, video: str, attempt: int) -> str:
+    """Where one attempt's Blender log lives, relative to the output root."""
+    return f"{FARM_DIR}/{LOGS_DIR}/{run}/{split}/{video}.attempt{attempt}.log"
+
+
+def attempt_log_path(output_root: Path, run: str, split: str, video: str, attempt: int) -> Path:
+    """One attempt's log under a path output root."""
+    return Path(output_root) / log_rel(run, split, video, attempt)
+
+
+def run_work_root(output_root: Path | str, run: str) -> Path:
+    """Per-attempt scratch space of a run (Blender renders, logs): under a path output
+    root; on this machine's temporary disk for an object store (workers there normally
+    name their own with ``--work-dir``)."""
+    if isinstance(output_root, Path):
+        return output_root / FARM_DIR / WORK_DIR / run
+    return Path(tempfile.gettempdir()) / "blanketgen-farm" / WORK_DIR / run
+
+
+def attempt_work_dir(output_root: Path | str, run: str, split: str, video: str, token: str) -> Path:
+    """The scratch folder of one attempt (where Blender writes its renders)."""
+    return run_work_root(output_root, run) / split / video / token
+
+
+def video_location(output_root: Path | str, split: str, sequence: str, video: str) -> Path | str:
+    """``<out>/<split>/<sequence>/<video>`` (the design's output layout); a URL under an
+    object-store root."""
+    if isinstance(output_root, str):
+        return f"{output_root.rstrip('/')}/{VideoKey(split, sequence, video).rel}"
+    return video_dir(output_root, split, sequence, video)
