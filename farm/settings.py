@@ -80,6 +80,12 @@ class FarmSettings(BaseSettings):
     s3_secret_access_key: SecretStr | None = Field(
         None, description="Secret key (None: botocore's chain)."
     )
+    s3_upload_timeout_s: float = Field(
+        900.0,
+        gt=0,
+        description="Longest one video's (or one log's) upload may take before the attempt"
+        " fails as a storage fault: a store that stops answering is never waited on forever.",
+    )
 
     @model_validator(mode="after")
     def _check_times(self) -> FarmSettings:

@@ -10,7 +10,6 @@ import os
 import pickle
 import shutil
 import signal
-import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -45,27 +44,11 @@ def start_worker(
     """A ``farm worker`` process in a process group of its own, logging to
     ``log_dir/<name>.log``, as local mode starts one; with ``work_root`` its scratch
     (``--work-dir``) is ``work_root/<name>``."""
-    from farm.local.run import LocalWorker, start_local_worker, worker_command
-    from farm.util.child_process import child_preexec
+    from farm.local.run import start_local_worker
 
-    if work_root is None:
-        return start_local_worker(url, name, settings, log_dir)
-    log_dir.mkdir(parents=True, exist_ok=True)
-    log_path = log_dir / f"{name}.log"
-    cmd = worker_command(url, name, device="cpu", gpu=None, threads=0)
-    cmd += ["--work-dir", str(work_root / name)]
-    env = {**os.environ, **settings.as_env(), "PYTHONUNBUFFERED": "1"}
-    env.pop("FARM_REDIS_URL", None)
-    with log_path.open("ab") as log:
-        proc = subprocess.Popen(
-            cmd,
-            stdin=subprocess.DEVNULL,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            env=env,
-            preexec_fn=child_preexec(new_session=True, death_signal=signal.SIGTERM),
-        )
-    return LocalWorker(name, proc, log_path)
+    return start_local_worker(
+        url, name, settings, log_dir, work_dir=None if work_root is None else work_root / name
+    )
 
 
 def kill_worker(w: LocalWorker) -> None:

@@ -282,6 +282,26 @@ def test_promotion_uploads_every_file_before_the_manifest(s3: S3Server, tmp_path
     )
 
 
+def test_uploads_send_their_bodies_without_waiting_for_100_continue(
+    s3: S3Server, tmp_path: Path
+) -> None:
+    """botocore asks for ``Expect: 100-continue`` on every PutObject; with aiohttp,
+    which waits for the go-ahead without a timeout, a server that answers early and
+    then waits for the body (rclone's, when concurrent uploads into a new folder race)
+    hung an upload for good. The farm's client sends no such header."""
+    root = _root(s3, "expect")
+    sent: list[tuple[str, str | None]] = []
+    root.fs.s3.meta.events.register(
+        "before-send.s3",
+        lambda request, **_: sent.append((request.method, request.headers.get("Expect"))),
+    )
+    key = _stage_video(tmp_path / "stage", frames=3, seed=11)
+    assert root.promote(tmp_path / "stage", key) is Promotion.PROMOTED
+    puts = [expect for method, expect in sent if method == "PUT"]
+    assert len(puts) >= 8, sent  # 3 frames, 3 masks, the preview and the manifest
+    assert puts == [None] * len(puts), sent
+
+
 def test_an_attempt_that_lost_its_job_leaves_no_manifest_and_the_next_replaces_its_files(
     s3: S3Server, tmp_path: Path
 ) -> None:

@@ -72,8 +72,17 @@ class LocalWorker:
         return self.proc.pid
 
 
-def worker_command(url: str, name: str, *, device: str, gpu: int | None, threads: int) -> list[str]:
-    """The ``farm worker`` command line for one local worker."""
+def worker_command(
+    url: str,
+    name: str,
+    *,
+    device: str,
+    gpu: int | None,
+    threads: int,
+    work_dir: Path | None = None,
+) -> list[str]:
+    """The ``farm worker`` command line for one local worker (``work_dir``: its own
+    scratch space instead of the run's, as a worker on another machine has)."""
     cmd = [
         sys.executable,
         "-m",
@@ -89,6 +98,8 @@ def worker_command(url: str, name: str, *, device: str, gpu: int | None, threads
     ]
     if gpu is not None:
         cmd += ["--gpu", str(gpu)]
+    if work_dir is not None:
+        cmd += ["--work-dir", str(work_dir)]
     return cmd
 
 
@@ -101,6 +112,7 @@ def start_local_worker(
     device: str = "cpu",
     gpu: int | None = None,
     threads: int = 0,
+    work_dir: Path | None = None,
 ) -> LocalWorker:
     """One ``farm worker`` process in a process group of its own (so it can be stopped,
     or killed as a lost machine would be, as one unit); it dies with its owner."""
@@ -110,7 +122,7 @@ def start_local_worker(
     env.pop("FARM_REDIS_URL", None)  # --redis is the one source
     with log_path.open("ab") as log:
         proc = subprocess.Popen(
-            worker_command(url, name, device=device, gpu=gpu, threads=threads),
+            worker_command(url, name, device=device, gpu=gpu, threads=threads, work_dir=work_dir),
             stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,

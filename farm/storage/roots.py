@@ -418,6 +418,29 @@ def _s3_options(settings: FarmSettings) -> dict[str, Any]:
     return opts
 
 
+def _drop_expect_continue(params: dict[str, Any], **_: object) -> None:
+    """Send request bodies at once instead of waiting for "100 Continue".
+
+    botocore asks for ``Expect: 100-continue`` on every PutObject, and aiohttp then
+    waits for the server's go-ahead with no timeout of its own. A server that answers
+    the request early and then waits for the body (rclone's S3 server does, when a
+    concurrent upload into the same new folder fails) leaves both sides waiting
+    forever: an upload that never ends and a worker that never finishes its job.
+    Frames and masks are small, so waiting for a go-ahead saves nothing.
+    """
+    params["headers"].pop("Expect", None)
+
+
+def _s3_session() -> Any:
+    """An aiobotocore session whose clients never send ``Expect: 100-continue``."""
+    from aiobotocore.session import get_session
+
+    session = get_session()
+    # After botocore's own before-call handler, which adds the header.
+    session.register("before-call.s3", _drop_expect_continue)
+    return session
+
+
 def _storage_errors() -> tuple[type[BaseException], ...]:
     """What a failed read or write of the object store raises."""
     errors: list[type[BaseException]] = [OSError]
@@ -442,7 +465,7 @@ class ObjectRoot(OutputRoot):
                 import s3fs
             except ImportError as exc:  # pragma: no cover - s3fs is a dependency
                 raise SettingsError(f"an {self.scheme}:// output root needs s3fs: {exc}") from None
-            fs = s3fs.S3FileSystem(**_s3_options(settings))
+            fs = s3fs.S3FileSystem(session=_s3_session(), **_s3_options(settings))
         self.fs = fs
         self._errors = _storage_errors()
 
@@ -475,7 +498,7 @@ class ObjectRoot(OutputRoot):
 
     def publish_log(self, local: Path, rel: str) -> str:
         try:
-            self.fs.put_file(str(local), self._key(rel))
+            self.fs.put_file(str(local), self._key(rel), timeout=self.settings.s3_upload_timeout_s)
         except self._errors as exc:
             raise self._fail(f"could not upload the log {local}", exc) from exc
         Path(local).unlink(missing_ok=True)  # the store has it; scratch disks fill up
@@ -495,7 +518,11 @@ class ObjectRoot(OutputRoot):
         base = self._key(key.rel)
         try:
             if files:  # concurrent uploads, one batch
-                self.fs.put([str(p) for p in files], [f"{base}/{r}" for r in rels])
+                self.fs.put(
+                    [str(p) for p in files],
+                    [f"{base}/{r}" for r in rels],
+                    timeout=self.settings.s3_upload_timeout_s,
+                )
             # Remains of an interrupted upload that this video does not have.
             ours = {*rels, MANIFEST}
             stale = [p for p in self._find(base) if p[len(base) + 1 :] not in ours]
