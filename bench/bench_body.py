@@ -1,10 +1,11 @@
-"""``python -m bench.bench_body INPUTS.npz DRIVER N``: cost of driving the body.
+"""``python bench/bench_body.py INPUTS.npz DRIVER N``: cost of driving the body.
 
 Builds only the body (no cloth, no render) for an N-frame track (the inputs' frames
 repeated) with the given driver (``mesh_cache`` or ``shape_keys``), evaluates it at
 up to 50 frames across the track and prints one JSON line: build seconds, evaluation
 milliseconds per frame, peak memory. Run by ``bench/bench_frame_times.py`` in its own
-process, since bpy is imported only under ``blender_jobs``.
+process, since bpy is imported only under ``blender_jobs`` (this script uses it only
+through ``blender_jobs.body`` and ``blender_jobs.scene``).
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import bpy
 import numpy as np
 
 from blender_jobs import body, scene
@@ -40,8 +40,7 @@ def main(argv: list[str]) -> None:
         t0 = time.perf_counter()
         for f in frames:
             sc.frame_set(f)
-            ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
-            _ = ev.data.vertices[0].co
+            _ = scene.evaluated_mesh(obj).vertices[0].co
         per_frame = (time.perf_counter() - t0) / len(frames)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps({"driver": driver, "frames": n, "build_s": build,

@@ -4,7 +4,7 @@ Runs real jobs (``python -m blender_jobs`` through ``farm.worker.execute.execute
 the generated sample at its full size, with the paper's cloth (75 x 75, 24 settle
 frames) and each render profile, and the fast profile with the body driven by shape
 keys instead of PC2 + Mesh Cache. A second table times the body drivers alone
-(``python -m bench.bench_body``) on tracks as long as real 3DPW sequences. The
+(``bench/bench_body.py``) on tracks as long as real 3DPW sequences. The
 job inputs are prepared once up front so the figures are Blender's own.
 
     .venv/bin/python bench/bench_frame_times.py [--frames 3] [--sample DIR] [--scale 1.0]
@@ -160,7 +160,7 @@ def main() -> None:
             drivers.add_column(col, justify="left" if col == "driver" else "right")
         for n in (40, 400, 1200):
             for driver in ("mesh_cache", "shape_keys"):
-                cmd = [sys.executable, "-m", "bench.bench_body",
+                cmd = [sys.executable, str(Path(__file__).with_name("bench_body.py")),
                        str(base.output_dir / INPUTS_FILE), driver, str(n)]  # fmt: skip
                 out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
                 row = json.loads(out.strip().splitlines()[-1])

@@ -10,7 +10,6 @@ renders many scenes, and a crash or a timeout must not take a worker with it).
 - :mod:`blender_jobs.render`  Cycles settings, device choice, per-layer renders
 - :mod:`blender_jobs.job`     applies the scene plan: build the scene, settle, render frames
 - :mod:`blender_jobs.__main__`  reads the spec, writes ``result.json`` whatever happens
-- :mod:`bench.bench_body`  cost of the two body drivers (for bench/)
 
 The numbers (camera, placement, checks) come from :mod:`farm.render.geometry`, gathered for
 one job by :func:`farm.render.scene_plan.build_scene_plan`; this package only copies them

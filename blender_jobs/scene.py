@@ -142,3 +142,8 @@ def set_timeline(scene: bpy.types.Scene, n_frames: int) -> None:
     scene.frame_end = max(1, n_frames)
     scene.render.fps = 30  # 3DPW's video rate
     scene.render.fps_base = 1.0
+
+
+def evaluated_mesh(obj: bpy.types.Object) -> bpy.types.Mesh:
+    """``obj``'s mesh as the current frame evaluates it (modifiers, caches applied)."""
+    return obj.evaluated_get(bpy.context.evaluated_depsgraph_get()).data
