@@ -22,9 +22,9 @@ from farm.contract import SPLITS, DeviceSettings, JobResult, RenderDevice, video
 from farm.errors import FarmError
 from farm.scheduler.plan import make_job
 from farm.storage.layout import promote, staging_dir
+from farm.storage.paths import job_work_dir
 from farm.worker.execute import execute_job
 
-WORK = ".work"
 #: The run name of a one-off job: JobSpec's default, so seeds are ``derive_seed("local",
 #: ...)`` as they always were for ``farm job``.
 JOB_RUN = "local"
@@ -110,7 +110,7 @@ def job(
             WHOLE_SEQUENCE,
             seed=seed,
             device=DeviceSettings(device=device, gpu_index=gpu),
-            output_dir=out / WORK / f"{name}.{token}",
+            output_dir=job_work_dir(out, name, token),
         )
         spec, final = planned.spec, Path(planned.output)
     except (FarmError, ValueError, typer.BadParameter) as exc:

@@ -9,6 +9,7 @@ The videos themselves follow the design's layout (:mod:`farm.storage.layout`:
     <out>/.farm/operator.lock                   serialises operators that start it
     <out>/.farm/logs/<run>/<split>/<video>.attempt<N>.log   each attempt's Blender log
     <out>/.farm/work/<run>/<split>/<video>/<token>/         an attempt's scratch space
+    <out>/.work/<video>.<token>/                a one-off ``farm job``'s scratch space
 
 Object-store roots keep the logs at the same relative name under their prefix; their
 scratch space is on the worker's own disk (:func:`run_work_root`). The dashboard, the
@@ -29,6 +30,8 @@ WORK_DIR = "work"
 REDIS_DIR = "redis"
 REDIS_INFO = "redis.json"
 OPERATOR_LOCK = "operator.lock"
+#: ``farm job``'s scratch folder under its ``--out`` (a one-off job has no run).
+JOB_WORK_DIR = ".work"
 
 
 def farm_dir(output_root: Path) -> Path:
@@ -72,6 +75,11 @@ def run_work_root(output_root: Path | str, run: str) -> Path:
 def attempt_work_dir(output_root: Path | str, run: str, split: str, video: str, token: str) -> Path:
     """The scratch folder of one attempt (where Blender writes its renders)."""
     return run_work_root(output_root, run) / split / video / token
+
+
+def job_work_dir(out: Path, video: str, token: str) -> Path:
+    """The scratch folder of one ``farm job`` (no run, no ledger)."""
+    return Path(out) / JOB_WORK_DIR / f"{video}.{token}"
 
 
 def video_location(output_root: Path | str, split: str, sequence: str, video: str) -> Path | str:
