@@ -331,7 +331,14 @@ def test_summary_lists_and_paging(r: redis.Redis) -> None:
     assert len(led.jobs(everything)) == 50
     evs = led.events("t1", count=10)
     more = led.events("t1", after=evs[-1].id, count=10)
-    assert len(evs) == 10 and evs[-1].id < more[0].id
+    assert len(evs) == 10 and len(more) == 10
+
+    def stream_id(event_id: str) -> tuple[int, int]:  # "ms-seq": compare as numbers
+        ms, seq = event_id.split("-")
+        return int(ms), int(seq)
+
+    assert stream_id(evs[-1].id) < stream_id(more[0].id)
+    assert not {e.id for e in evs} & {e.id for e in more}
 
 
 def test_worker_registry(r: redis.Redis) -> None:
