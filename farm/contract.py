@@ -415,6 +415,34 @@ class StageTimings(_Model):
     total_s: float = 0.0
 
 
+class GroundTruthCheck(_Model):
+    """Does the video's SMPL ground truth match the person in the image?
+
+    3DPW's ``poses2d`` (OpenPose detections) are compared with the subject's projected
+    SMPL joints, frame by frame (:mod:`farm.labels.gt_check`). The paper excluded 172
+    videos by hand because the ground truth was off the person; a video whose frames
+    disagree often enough is flagged ``suspect`` for an operator to review. Nothing
+    is excluded without one.
+    """
+
+    threshold: float = Field(
+        description="Frame error (share of the box size) above which a frame counts as a mismatch."
+    )
+    evidence_frames: int = Field(ge=0, description="Frames with enough confident detections.")
+    missing_frames: int = Field(
+        ge=0,
+        description="Frames without enough confident detections: neither good nor bad"
+        " evidence, left out of the share.",
+    )
+    over_frames: int = Field(ge=0, description="Evidence frames over the threshold.")
+    median_error: float | None = Field(None, description="Median frame error (None: no evidence).")
+    over_share: float | None = Field(None, description="over_frames / evidence_frames.")
+    worst_frames: list[int] = Field(default_factory=list, description="Source frames, worst first.")
+    worst_errors: list[float] = Field(default_factory=list)
+    suspect: bool = False
+    reason: str = ""
+
+
 class JobResult(_Model):
     """What one Blender process did, written as ``result.json`` in the output dir."""
 
@@ -443,6 +471,9 @@ class JobResult(_Model):
     settle_frames: int = Field(0, ge=0, description="Frames simulated before the first output.")
     settle_residual_m_s: float | None = Field(
         None, description="Fastest cloth vertex at the end of settling (m/s)."
+    )
+    ground_truth: GroundTruthCheck | None = Field(
+        None, description="The 2D check of the subject's ground truth (None: not labelled)."
     )
 
     @property

@@ -1,0 +1,149 @@
+"""Is the SMPL ground truth on the person? A 2D check against 3DPW's own detections.
+
+The BlanketGen authors excluded 172 of 1,275 videos (23,691 frames) by hand because
+the SMPL ground truth did not match the person in the image. 3DPW ships, per subject
+and frame, OpenPose detections (``poses2d``: x, y, confidence for 18 keypoints in
+OpenPose order, all zeros where the detector failed). Where the ground truth is
+right, the subject's projected SMPL joints lie on those detections, up to the
+difference between the two skeletons (a few per cent of the body's size); where it is
+off (a wrong translation, a flipped orientation) they do not.
+
+**Frame error.** For the 13 keypoints both skeletons have (:data:`OPENPOSE_TO_SMPL`:
+neck, shoulders, elbows, wrists, hips, knees, ankles; not the face, which SMPL's joints
+do not mark), with confidence at least :data:`MIN_CONFIDENCE`: the pixel distance
+between the detection and the projected SMPL joint, divided by the person's size (the
+longer side of the projected mesh's box), and the median of those over the joints.
+The median keeps one wrong detection (a swapped left and right wrist) from deciding.
+
+**Missing detections.** A frame with fewer than :data:`MIN_JOINTS` confident matched
+keypoints (the detector failed, the person is half out of the image, or the blanket's
+source frame has nobody detected) is no evidence either way: its error is NaN, it is
+counted as *missing*, and it is left out of the share below. A video with fewer than
+:data:`MIN_EVIDENCE_FRAMES` evidence frames is never flagged.
+
+**Suspect.** A frame over :data:`FRAME_THRESHOLD` (a tenth of the person's size: on a
+1.7 m person, joints 17 cm off on the median) is a mismatch; a video is *suspect*
+when at least :data:`MIN_OVER_FRAMES` evidence frames and at least
+:data:`SUSPECT_SHARE` of them are mismatches. The values are measured on the sample
+(tests/test_gt_check.py prints the false-positive rate on its intact subjects) and
+are settings of :func:`check_video`, not hidden constants.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from farm.contract import GroundTruthCheck
+
+#: (OpenPose keypoint, SMPL joint) pairs that mark the same body point.
+OPENPOSE_TO_SMPL: tuple[tuple[int, int], ...] = (
+    (1, 12),  # neck
+    (2, 17),  # right shoulder
+    (3, 19),  # right elbow
+    (4, 21),  # right wrist
+    (5, 16),  # left shoulder
+    (6, 18),  # left elbow
+    (7, 20),  # left wrist
+    (8, 2),  # right hip
+    (9, 5),  # right knee
+    (10, 8),  # right ankle
+    (11, 1),  # left hip
+    (12, 4),  # left knee
+    (13, 7),  # left ankle
+)
+MIN_CONFIDENCE = 0.3
+MIN_JOINTS = 6
+FRAME_THRESHOLD = 0.1
+SUSPECT_SHARE = 0.2
+MIN_OVER_FRAMES = 3
+MIN_EVIDENCE_FRAMES = 5
+#: How many of the worst frames a check names (the review page shows the first).
+WORST_FRAMES = 3
+
+_OP = np.array([op for op, _ in OPENPOSE_TO_SMPL])
+_SMPL = np.array([sm for _, sm in OPENPOSE_TO_SMPL])
+
+
+def frame_errors(
+    detections: np.ndarray,
+    joints_uv: np.ndarray,
+    bbox: np.ndarray,
+    *,
+    min_confidence: float = MIN_CONFIDENCE,
+    min_joints: int = MIN_JOINTS,
+) -> np.ndarray:
+    """Per frame, the median distance between confident detections and the projected
+    SMPL joints, as a share of the person's size; NaN where there is no evidence.
+
+    ``detections`` (F, 18, 3) OpenPose x, y, confidence; ``joints_uv`` (F, 24, 2) the
+    projected SMPL joints in the same pixels; ``bbox`` (F, 4) x, y, w, h of the
+    projected mesh (NaN: not in the image).
+    """
+    det = np.asarray(detections, dtype=np.float64)
+    uv = np.asarray(joints_uv, dtype=np.float64)[..., :2]
+    box = np.asarray(bbox, dtype=np.float64)
+    n = len(det)
+    if det.shape[1:] != (18, 3) or uv.shape[:2] != (n, 24) or box.shape != (n, 4):
+        raise ValueError(
+            f"detections (F, 18, 3), joints (F, 24, 2) and boxes (F, 4) for one F; got"
+            f" {det.shape}, {uv.shape}, {box.shape}"
+        )
+    d = det[:, _OP]  # (F, 13, 3)
+    j = uv[:, _SMPL]  # (F, 13, 2)
+    size = np.nanmax(box[:, 2:4], axis=1) if n else np.zeros(0)
+    dist = np.linalg.norm(d[..., :2] - j, axis=-1)  # (F, 13)
+    ok = (d[..., 2] >= min_confidence) & np.isfinite(dist)
+    out = np.full(n, np.nan)
+    for f in range(n):
+        if ok[f].sum() >= min_joints and np.isfinite(size[f]) and size[f] > 0:
+            out[f] = float(np.median(dist[f, ok[f]])) / float(size[f])
+    return out
+
+
+def check_video(
+    frames: Sequence[int],
+    errors: np.ndarray,
+    *,
+    threshold: float = FRAME_THRESHOLD,
+    suspect_share: float = SUSPECT_SHARE,
+    min_over_frames: int = MIN_OVER_FRAMES,
+    min_evidence_frames: int = MIN_EVIDENCE_FRAMES,
+) -> GroundTruthCheck:
+    """The video's verdict from its frames' errors (:func:`frame_errors`)."""
+    err = np.asarray(errors, dtype=np.float64)
+    if len(err) != len(frames):
+        raise ValueError(f"{len(frames)} frames but {len(err)} errors")
+    evidence = np.isfinite(err)
+    n_ev = int(evidence.sum())
+    over = evidence & (np.nan_to_num(err, nan=0.0) > threshold)
+    n_over = int(over.sum())
+    order = sorted(np.flatnonzero(evidence), key=lambda i: -err[i])[:WORST_FRAMES]
+    share = n_over / n_ev if n_ev else None
+    suspect = (
+        n_ev >= min_evidence_frames
+        and n_over >= min_over_frames
+        and share is not None
+        and share >= suspect_share
+    )
+    reason = ""
+    if suspect:
+        worst = order[0]
+        reason = (
+            f"SMPL joints off the 2D detections in {n_over} of {n_ev} frames"
+            f" (over {threshold:.0%} of the person's size); worst: frame {frames[worst]},"
+            f" {err[worst]:.0%}"
+        )
+    return GroundTruthCheck(
+        threshold=threshold,
+        evidence_frames=n_ev,
+        missing_frames=len(err) - n_ev,
+        over_frames=n_over,
+        median_error=float(np.median(err[evidence])) if n_ev else None,
+        over_share=share,
+        worst_frames=[int(frames[i]) for i in order],
+        worst_errors=[float(err[i]) for i in order],
+        suspect=bool(suspect),
+        reason=reason,
+    )
