@@ -142,6 +142,7 @@ def _labels(seq: str, frames: list[int], user: UserJoints, blanket: np.ndarray) 
                 smpl_pixel=np.array(cols["sp"]), smpl_occluded=np.array(cols["so"]),
                 h36m_pixel=np.array(cols["hp"]), h36m_occluded=np.array(cols["ho"]),
                 coverage=np.zeros(n), silhouette_area=np.full(n, -1),
+                gt_error=np.full(n, np.nan),  # no detections (joint_2d zeros): no evidence
             ),
         ),
     )  # fmt: skip

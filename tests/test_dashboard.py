@@ -1,13 +1,17 @@
 """The dashboard in a real headless Chromium against a finished local run of the sample.
 
-Once per module: the generated sample (plus one unreadable sequence, whose job fails
-as bad input) goes through a real ``farm run`` (embedded Redis, a real worker,
-Blender with tiny settings); then ``farm dashboard --farm-out OUT`` serves the ended
-run's ledger, and Debian's chromium, driven by Playwright, works the pages like a
-reviewer: it reads the overview, excludes a video with the keyboard (the export then
-skips it), includes it again, re-queues the failed job (ledger ``queued`` and a
-message in the Celery queue). Actions without the token and paths outside the output
-root are refused. Screenshots go to ``test-artifacts/screenshots/``.
+Once per module: a generated sample whose one walker has its ground truth displaced on
+purpose (``farm sample --displace-gt``; the other subjects are intact), plus one
+unreadable sequence, whose job fails as bad input, goes through a real ``farm run``
+(embedded Redis, a real worker, Blender with tiny settings; the worker's 2D check
+flags the displaced video as a ground-truth suspect); then ``farm dashboard
+--farm-out OUT`` serves the ended run's ledger, and Debian's chromium, driven by
+Playwright, works the pages like a reviewer: it reads the overview, finds the suspect
+first on the review page with its reason and evidence image, excludes a video with the
+keyboard (the export then skips it), includes it again, re-queues the failed job
+(ledger ``queued`` and a message in the Celery queue). Actions without the token and
+paths outside the output root are refused. Screenshots go to
+``test-artifacts/screenshots/``.
 """
 
 from __future__ import annotations
@@ -24,7 +28,9 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import httpx
+import numpy as np
 import pytest
 from farm_testing import wait_for
 
@@ -50,6 +56,12 @@ SCREENSHOTS = Path(__file__).resolve().parents[1] / "test-artifacts" / "screensh
 RUN = "dash"
 TOKEN = "test-token-" + uuid.uuid4().hex
 BROKEN = "broken_seq_00"
+#: The walker of the one-subject sequence has its stored ground truth shifted 30 cm
+#: sideways over frames 0-19 (the video is frames 0-5): its video is the suspect, the
+#: pair's videos are intact.
+DISPLACED = "outdoors_solo_00"
+DISPLACED_FRAMES = range(0, 20)
+DISPLACE_GT = f"{DISPLACED}:0:{DISPLACED_FRAMES[0]}-{DISPLACED_FRAMES[-1]}:0.3,0,0"
 FARM = [sys.executable, "-c", "from farm.cli import app; app(prog_name='farm')"]
 
 
@@ -60,20 +72,28 @@ def _free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def finished_run(sample_root, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A real local farm run of the sample, finished; returns its output root."""
+def finished_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real local farm run of a sample with one displaced ground truth, finished;
+    returns its output root."""
     base = tmp_path_factory.mktemp("dashrun")
-    dataset = base / "3DPW"
-    shutil.copytree(sample_root.dataset_root, dataset)
+    sample = base / "sample"
+    res = subprocess.run(
+        [*FARM, "sample", str(sample), "--frames", "40", "--width", "180", "--height", "320",
+         "--displace-gt", DISPLACE_GT],  # conftest's sample_root, displaced
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stdout + res.stderr
+    dataset = sample / "3DPW"
     broken = dataset / "sequenceFiles" / "validation" / f"{BROKEN}.pkl"
     broken.parent.mkdir(parents=True, exist_ok=True)
     broken.write_bytes(b"this is not a pickle")
     out = base / "out"
     cmd = [
-        *FARM, "run", str(dataset), "--smpl", str(sample_root.smpl_dir), "--out", str(out),
+        *FARM, "run", str(dataset), "--smpl", str(sample / "smpl"), "--out", str(out),
         "--run", RUN, "--workers", "1", "--profile", "fast", "--grid", "10", "--settle", "2",
-        "--settle-max", "2", "--scale", "0.25", "--samples", "4", "--frames", "3",
+        "--settle-max", "2", "--scale", "0.25", "--samples", "4", "--frames", "6",
     ]  # fmt: skip
+    # Six frames: the check needs five with evidence before it may flag a video.
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     # Exit status 1: the run finished with a failed job (the unreadable sequence).
     assert res.returncode == 1, res.stdout + res.stderr
@@ -214,6 +234,129 @@ def test_job_detail_shows_attempts_timings_log_and_preview(page, served: Served)
     assert "bad_input" in fields and f"{BROKEN}.pkl" in fields
 
 
+def _colour_pixels(jpeg: bytes) -> tuple[tuple[int, int], int, int]:
+    """(height, width), and the counts of the evidence's detection (cyan) and SMPL
+    (magenta) pixels in a decoded JPEG."""
+    img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    assert img is not None, "not a decodable image"
+    b, g, r = (img[..., k].astype(int) for k in range(3))
+    cyan = int(((b > 200) & (g > 200) & (r < 90)).sum())
+    magenta = int(((b > 200) & (g < 90) & (r > 200)).sum())
+    return img.shape[:2], cyan, magenta
+
+
+def test_review_page_lists_the_ground_truth_suspect_first_with_its_evidence(
+    page,
+    served: Served,  # noqa: ANN001
+) -> None:
+    recs = served.ledger.jobs(served.job_ids(JobState.SUCCEEDED))
+    # The worker's check flagged the displaced walker's video and only it; the intact
+    # videos were checked too (a check that passed, not a missing one).
+    (suspect,) = [r for r in recs if r.gt_suspect]
+    assert suspect.sequence == DISPLACED and suspect.subject == 0
+    check = suspect.ground_truth
+    assert check is not None and check.suspect and check.reason
+    assert check.worst_frames and check.worst_frames[0] in DISPLACED_FRAMES
+    intact = [r for r in recs if r.id != suspect.id]
+    assert len(intact) >= 3
+    for r in intact:
+        gt = r.ground_truth
+        assert gt is not None and not gt.suspect and gt.evidence_frames >= 5, r.id
+
+    page.goto(f"{served.url}/runs/{RUN}")
+    assert page.locator("[data-count=gt-suspect]").inner_text() == "1"
+    with page.expect_response(lambda r: "/evidence/" in r.url) as evidence_response:
+        page.goto(f"{served.url}/runs/{RUN}/review")
+    cards = page.locator(".vcard")
+    assert cards.count() == len(recs)
+    first = cards.first
+    assert first.get_attribute("data-job") == suspect.id
+    assert first.get_attribute("data-suspect") == "1"
+    assert page.locator(".vcard[data-suspect]").count() == 1
+    assert "ground-truth suspect" in first.locator("header").inner_text()
+    assert first.locator(".gt-reason").inner_text() == check.reason
+    assert page.locator("#gt-suspects").inner_text().startswith("1 ground-truth suspect")
+    # Its evidence image: the worst frame, answered as a JPEG, loaded by the browser.
+    resp = evidence_response.value
+    assert resp.url.endswith(f"/evidence/{suspect.id}.jpg")
+    assert resp.status == 200 and resp.headers["content-type"] == "image/jpeg"
+    img = first.locator(".gt-evidence img")
+    page.wait_for_function("img => img.complete && img.naturalWidth > 0", arg=img.element_handle())
+    assert f"frame {check.worst_frames[0]}" in first.locator(".gt-evidence").inner_text()
+    # The intact videos have no evidence panel, only the check's summary.
+    assert page.locator(".vcard:not([data-suspect]) .gt-evidence").count() == 0
+    assert "0/6 over" in page.locator(f'.vcard[data-job="{intact[0].id}"] footer').inner_text()
+    _shot(page, "review_suspect")
+    # Detections and projected SMPL joints are drawn on it, in their colours.
+    data = resp.body()
+    assert data[:3] == b"\xff\xd8\xff"
+    shape, cyan, magenta = _colour_pixels(data)
+    assert shape[0] == 480 and cyan > 30 and magenta > 30, (shape, cyan, magenta)
+
+    # The exclusion dialog suggests the ground-truth reason for a suspect; nothing is
+    # excluded until the reviewer confirms (Escape leaves it as it was).
+    page.locator("body").click(position={"x": 5, "y": 300})
+    assert page.locator(".vcard.cur").get_attribute("data-job") == suspect.id
+    page.keyboard.press("x")
+    dialog = page.locator("#exclude-dialog")
+    dialog.wait_for(state="visible")
+    assert dialog.locator("input[name=reason][value=gt_error]").is_checked()
+    page.keyboard.press("Escape")
+    dialog.wait_for(state="hidden")
+    rec = served.ledger.job(suspect.id)
+    assert rec is not None and rec.state is JobState.SUCCEEDED and not rec.excluded
+
+    # The route reads only what the ledger names: an intact video's frame on request,
+    # nothing for a frame outside the video, an unknown job or a path.
+    with httpx.Client(base_url=served.url) as c:
+        frame = intact[0].ground_truth.worst_frames[0]  # type: ignore[union-attr]
+        r = c.get(f"/evidence/{intact[0].id}.jpg", params={"frame": frame})
+        assert r.status_code == 200 and r.headers["content-type"] == "image/jpeg"
+        assert c.get(f"/evidence/{suspect.id}.jpg", params={"frame": 39}).status_code == 404
+        assert c.get(f"/evidence/{suspect.id}.jpg", params={"frame": "x"}).status_code == 422
+        assert c.get(f"/evidence/{RUN}/train/nobody_s0_f00000.jpg").status_code == 404
+    for path in (
+        "/evidence/../../etc/passwd.jpg",
+        f"/evidence/{RUN}/../../../etc/passwd.jpg",
+        f"/evidence/{RUN}/%2e%2e/%2e%2e/etc/passwd.jpg",
+    ):
+        status, body = _raw_get(served.url, path)
+        assert status in (403, 404), (path, status)
+        assert b"root:" not in body
+
+
+def test_evidence_follows_a_frame_composited_at_a_reduced_resolution(served: Served) -> None:
+    """Labels are in full-resolution pixels; a frame composited smaller (a reduced
+    render resolution) gets the marks at the same places of the picture."""
+    from farm.dashboard.evidence import HEIGHT, draw_evidence
+    from farm.labels.labels_file import read_labels
+
+    (suspect,) = [r for r in served.ledger.jobs(served.job_ids(JobState.SUCCEEDED)) if r.gt_suspect]
+    folder = Path(suspect.output)
+    labels = read_labels(folder)
+    assert labels is not None and labels.image_size == (180, 320)
+    frame = suspect.ground_truth.worst_frames[0]  # type: ignore[union-attr]
+    full = cv2.imread(str(folder / f"image_{frame:05d}.jpg"))
+    assert full.shape[:2] == (320, 180)
+    # A plain grey frame: only the marks are cyan, wherever the blanket's colour is.
+    grey = np.full_like(full, 128)
+    small = cv2.resize(grey, (90, 160))
+
+    def marks(image: np.ndarray) -> tuple[tuple[int, ...], np.ndarray]:
+        drawn = draw_evidence(image, labels, suspect.subject, frame)
+        b, g, r = (drawn[..., k].astype(int) for k in range(3))
+        ys, xs = np.nonzero((b > 200) & (g > 200) & (r < 90))
+        assert len(xs) > 30
+        return drawn.shape, np.array([xs.mean(), ys.mean()])
+
+    (shape_full, at_full), (shape_small, at_small) = marks(grey), marks(small)
+    assert shape_full[0] == shape_small[0] == HEIGHT
+    # The same picture, up to the crop's rounding to whole pixels of the smaller frame
+    # (a few pixels at this zoom); points left unscaled land about a hundred pixels off.
+    assert abs(shape_full[1] - shape_small[1]) <= 6
+    assert np.abs(at_full - at_small).max() < 10, (at_full, at_small)
+
+
 def test_exclude_from_the_review_page_changes_the_ledger_and_the_export(
     page,
     served: Served,
@@ -226,7 +369,7 @@ def test_exclude_from_the_review_page_changes_the_ledger_and_the_export(
     assert sorted(ids) == sorted(served.job_ids(JobState.SUCCEEDED))  # type: ignore[type-var]
     # Every finished video with frames shows its contact sheet.
     for job_id in _videos_with_frames(served):
-        img = page.locator(f'.vcard[data-job="{job_id}"] img')
+        img = page.locator(f'.vcard[data-job="{job_id}"] .pic img')
         assert "preview.jpg" in (img.get_attribute("src") or "")
     target = _videos_with_frames(served)[0]
     page.locator("body").click(position={"x": 5, "y": 300})  # focus the page, not the input

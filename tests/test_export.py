@@ -363,6 +363,46 @@ def test_changed_manifest_rebuilds_only_that_video(farm_run, tmp_path) -> None:
     assert report.written == [f"test/{meta.parent.name}"] and report.unchanged == 2
 
 
+def test_a_ground_truth_suspect_is_counted_kept_and_left_out_on_request(farm_run, tmp_path) -> None:
+    """A real video whose manifest carries a suspect verdict (issue 15): counted in
+    stats.json, exported by default, left out with ``exclude_suspects`` and back
+    without it (tests/test_export_suspects.py covers the command and the index)."""
+    from farm.labels.gt_check import FRAME_THRESHOLD, check_video
+
+    farm = tmp_path / "farm"
+    shutil.copytree(farm_run.root, farm, symlinks=True, ignore=shutil.ignore_patterns(".farm"))
+    copy = FarmRun(farm, farm_run.sample, farm_run.run, farm_run.jobs, {})
+    meta = next(farm.glob(f"test/{PAIR}/*/meta.json"))
+    key = f"test/{meta.parent.name}"
+    doc = json.loads(meta.read_text())
+    frames = doc["result"]["frames_written"]
+    check = check_video(
+        frames, np.full(len(frames), 3 * FRAME_THRESHOLD), min_evidence_frames=len(frames)
+    )
+    assert check.suspect, check
+    doc["result"]["ground_truth"] = check.model_dump(mode="json")
+    meta.write_text(json.dumps(doc, indent=2))
+    flagged = {"videos": 1, "frames": len(frames)}
+
+    out = tmp_path / "out"
+    kept = _export(copy, out)
+    assert key in kept.written and len(kept.written) == 3
+    test = json.loads((out / "stats.json").read_text())["splits"]["test"]
+    assert test["gt_suspect"] == test["gt_suspect_exported"] == flagged
+
+    left = _export(copy, out, options=ExportOptions(exclude_suspects=True))
+    assert left.removed == [key] and left.written == []
+    (skip,) = [s for s in left.skipped if s.key == key]
+    assert (skip.category, skip.reason) == ("gt_suspect", f"gt_suspect: {check.reason}")
+    assert all(i["video"] != meta.parent.name for i in _load(out)["images"])
+    test = json.loads((out / "stats.json").read_text())["splits"]["test"]
+    assert test["gt_suspect"] == flagged and test["gt_suspect_exported"]["videos"] == 0
+
+    back = _export(copy, out)
+    assert back.written == [key] and back.unchanged == 2
+    assert any(i["video"] == meta.parent.name for i in _load(out)["images"])
+
+
 def test_ledger_exclusions(farm_run, tmp_path) -> None:
     from farm.scheduler.ledger import Ledger
     from farm.settings import FarmSettings
@@ -697,7 +737,7 @@ def test_bad_labels_file_names_the_field(farm_run, tmp_path) -> None:
 
     broken(subjects=good["subjects"][:, :-1])
     with pytest.raises(
-        DataError, match=r"labels\.npz.*'subjects'.*shape \(2, 3, 342\).*got \(2, 2, 342\)"
+        DataError, match=r"labels\.npz.*'subjects'.*shape \(2, 3, 343\).*got \(2, 2, 343\)"
     ):
         read_labels(folder)
     broken(subjects=np.array([{"code": "no"}], dtype=object))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 import uuid
@@ -339,6 +340,80 @@ def test_summary_lists_and_paging(r: redis.Redis) -> None:
 
     assert stream_id(evs[-1].id) < stream_id(more[0].id)
     assert not {e.id for e in evs} & {e.id for e in more}
+
+
+def _check(suspect: bool) -> str:
+    """A result's JSON with a ground-truth check (the ledger stores it as ``result``)."""
+    check = {
+        "threshold": 0.1, "evidence_frames": 20, "missing_frames": 2,
+        "over_frames": 9 if suspect else 0, "median_error": 0.3 if suspect else 0.01,
+        "over_share": 0.45 if suspect else 0.0, "worst_frames": [12, 13, 11],
+        "worst_errors": [0.9, 0.8, 0.7] if suspect else [0.02, 0.02, 0.01],
+        "suspect": suspect, "reason": "off the detections" if suspect else "",
+    }  # fmt: skip
+    return json.dumps({"video": "v", "ground_truth": check})
+
+
+def test_gt_suspects_are_counted_while_succeeded_and_the_last_completion_decides(
+    r: redis.Redis,
+) -> None:
+    """A completion with gt_suspect "1" counts in the run's summary and index; leaving
+    succeeded (exclusion) stops it, an inclusion restores it, and a re-run (excluded,
+    re-queued, completed again) counts by its new verdict alone."""
+    led = _ledger(r)
+    led.create_run(RUN)
+    jobs = _jobs(4)
+    ids = [j.job_id for j in jobs]
+    led.add_jobs(jobs, enqueue=True)
+
+    def complete(jid: str, fields: dict) -> None:
+        assert led.complete(jid, _running(led, jid), {"frames_done": 10, **fields})[0]
+
+    complete(ids[0], {"gt_suspect": True, "result": _check(True)})
+    complete(ids[1], {"gt_suspect": True, "result": _check(True)})
+    complete(ids[2], {"gt_suspect": False, "result": _check(False)})
+    tok = _running(led, ids[3])  # a failed attempt records gt_suspect "0": not counted
+    led.fail(ids[3], tok, FailureClass.RENDER, "boom", fields={"gt_suspect": False}, final=True)
+    s = led.summary("t1")
+    assert s.gt_suspect == 2 and s.by_state["succeeded"] == 3
+    assert led.gt_suspects("t1") == ids[:2]  # in the order they succeeded
+    assert led.gt_suspects("t1", offset=1, limit=1) == ids[1:2]
+    rec = led.job(ids[0])
+    assert rec and rec.gt_suspect and rec.raw["gt_suspect"] == "1"
+    gt = rec.ground_truth
+    assert gt is not None and gt.suspect and gt.worst_frames == [12, 13, 11]
+    ok = led.job(ids[2])
+    assert ok and not ok.gt_suspect and ok.ground_truth is not None
+    assert not ok.ground_truth.suspect
+    failed = led.job(ids[3])
+    assert failed and not failed.gt_suspect and failed.ground_truth is None
+    (ev,) = [e for e in led.job_events("t1", ids[0]) if e.type == "succeeded"]
+    assert ev.fields["gt_suspect"] == "1"
+    # An operator excludes a suspect: no longer a succeeded suspect; included back: again.
+    assert led.exclude(ids[0], "gt_error", who="ana") == "succeeded"
+    assert led.summary("t1").gt_suspect == 1 and led.gt_suspects("t1") == ids[1:2]
+    assert led.include(ids[0], who="ana") == "succeeded"
+    assert led.summary("t1").gt_suspect == 2
+    # Re-run: excluded, re-queued (queued: not counted), completed again, not suspect.
+    led.exclude(ids[0], "other", who="ana")
+    assert led.requeue([ids[0]]) == [ids[0]]
+    assert led.summary("t1").gt_suspect == 1
+    complete(ids[0], {"gt_suspect": False, "result": _check(False)})
+    assert led.summary("t1").gt_suspect == 1 and led.gt_suspects("t1") == ids[1:2]
+    rec = led.job(ids[0])
+    assert rec and not rec.gt_suspect and rec.ground_truth and not rec.ground_truth.suspect
+    # A re-run that is suspect again counts again; one whose result has no verdict
+    # (no gt_suspect field) does not inherit the previous one.
+    led.exclude(ids[1], "other")
+    led.requeue([ids[1]])
+    complete(ids[1], {"result": json.dumps({"video": "v"})})
+    assert led.summary("t1").gt_suspect == 0 and led.gt_suspects("t1") == []
+    rec = led.job(ids[1])
+    assert rec and not rec.gt_suspect and rec.ground_truth is None
+    led.exclude(ids[1], "other")
+    led.requeue([ids[1]])
+    complete(ids[1], {"gt_suspect": True, "result": _check(True)})
+    assert led.summary("t1").gt_suspect == 1 and led.gt_suspects("t1") == [ids[1]]
 
 
 def test_worker_registry(r: redis.Redis) -> None:

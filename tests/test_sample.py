@@ -3,18 +3,21 @@
 from __future__ import annotations
 
 import io
+import json
 import pickle
+import re
 import struct
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from farm.dataset.body import BodyModel
 from farm.dataset.threedpw import image_path, load_sequence
-from farm.sample import images
-from farm.sample.sequence import PER_SUBJECT_KEYS
+from farm.sample import DisplacementError, GtDisplacement, images, write_sample
+from farm.sample.sequence import DISPLACEMENTS_FILE, PER_SUBJECT_KEYS
 
 PAIR = "courtyard_pair_00"
 SOLO = "outdoors_solo_00"
@@ -268,3 +271,121 @@ def test_sample_command(tmp_path: Path) -> None:
     assert (seq.n_frames, seq.width, seq.height) == (8, 96, 128)
     bad = CliRunner().invoke(app, ["sample", str(tmp_path / "t"), "--frames", "3"])
     assert bad.exit_code != 0
+
+
+# --- ground truth displaced on purpose (farm sample --displace-gt) ---------------------
+
+#: Subject 1 of the pair, turned and shifted over ten frames.
+DISPLACED = GtDisplacement(
+    sequence=PAIR, subject=1, first=10, last=19, shift_m=(0.2, 0.0, -0.1), rotate_deg=30.0
+)
+
+
+@pytest.fixture(scope="module")
+def displaced_sample(sample_root, tmp_path_factory: pytest.TempPathFactory):
+    """The session's sample again, with DISPLACED: everything else must be the same."""
+    return write_sample(
+        tmp_path_factory.mktemp("displaced"),
+        n_frames=sample_root.n_frames,
+        width=sample_root.width,
+        height=sample_root.height,
+        seed=sample_root.seed,
+        displace=[DISPLACED],
+    )
+
+
+def test_displacement_leaves_images_and_detections(sample_root, displaced_sample) -> None:
+    """The images and poses2d show the true person: byte for byte the intact sample's."""
+    assert displaced_sample.displaced == (DISPLACED,) and sample_root.displaced == ()
+    for seq in sample_root.sequences:
+        for k in range(sample_root.n_frames):
+            a = image_path(sample_root.dataset_root, seq.name, k).read_bytes()
+            b = image_path(displaced_sample.dataset_root, seq.name, k).read_bytes()
+            assert a == b, (seq.name, k)
+        intact, moved = _raw(seq.path), _raw(displaced_sample.sequence(seq.name).path)
+        for key in ("img_frame_ids", "cam_intrinsics", "cam_poses"):
+            np.testing.assert_array_equal(intact[key], moved[key])
+        for key in ("poses2d", "betas", "campose_valid", "v_template_clothed", "texture_maps"):
+            for i in range(seq.n_subjects):
+                np.testing.assert_array_equal(intact[key][i], moved[key][i])
+
+
+def test_displacement_moves_the_stored_truth_of_its_frames_only(
+    sample_root, displaced_sample
+) -> None:
+    n = sample_root.n_frames
+    k = np.arange(DISPLACED.first, DISPLACED.last + 1)
+    rest = np.setdiff1d(np.arange(n), k)
+    intact = _raw(sample_root.sequence(PAIR).path)
+    moved = _raw(displaced_sample.sequence(PAIR).path)
+    ids = intact["img_frame_ids"]
+    rows = np.arange(ids[DISPLACED.first], ids[DISPLACED.last] + 1)
+    other_rows = np.setdiff1d(np.arange(len(intact["poses_60Hz"][1])), rows)
+    keys = ("poses", "trans", "jointPositions", "poses_60Hz", "trans_60Hz")
+    for key in keys:  # the other subject: untouched
+        np.testing.assert_array_equal(intact[key][0], moved[key][0])
+    for key in keys:  # subject 1: only the stretch (its frames, its 60 Hz rows) moved
+        inside, outside = (rows, other_rows) if key.endswith("60Hz") else (k, rest)
+        np.testing.assert_array_equal(intact[key][1][outside], moved[key][1][outside])
+        changed = np.abs(intact[key][1][inside] - moved[key][1][inside]).max(axis=1)
+        assert (changed > 1e-3).all(), key
+    # Only the global orientation of the pose changes; the body pose is the same.
+    np.testing.assert_array_equal(intact["poses"][1][:, 3:], moved["poses"][1][:, 3:])
+    np.testing.assert_array_equal(intact["poses_60Hz"][1][:, 3:], moved["poses_60Hz"][1][:, 3:])
+    shift = np.asarray(DISPLACED.shift_m)
+    np.testing.assert_allclose(moved["trans"][1][k], intact["trans"][1][k] + shift, atol=1e-12)
+    np.testing.assert_allclose(
+        moved["trans_60Hz"][1][rows], intact["trans_60Hz"][1][rows] + shift, atol=1e-12
+    )
+    # The file stays self-consistent: the 60 Hz rows of the frames are the frames' values.
+    np.testing.assert_allclose(moved["trans_60Hz"][1][ids], moved["trans"][1], atol=1e-9)
+    np.testing.assert_allclose(moved["poses_60Hz"][1][ids], moved["poses"][1], atol=1e-9)
+
+    # The body the file now describes: the true one turned about the vertical through
+    # its pelvis, then shifted; jointPositions are that body's joints.
+    seq_a = load_sequence(sample_root.sequence(PAIR).path)
+    seq_b = load_sequence(displaced_sample.sequence(PAIR).path)
+    a, b = seq_a.subjects[1], seq_b.subjects[1]
+    model = BodyModel.from_dir(sample_root.smpl_dir, a.gender)
+    true = model.forward(a.poses[k], a.betas, a.trans[k])
+    now = model.forward(b.poses[k], b.betas, b.trans[k])
+    turn = Rotation.from_euler("y", DISPLACED.rotate_deg, degrees=True).as_matrix()
+    pelvis = true.joints[:, :1].astype(np.float64)
+    expected = (true.vertices - pelvis) @ turn.T + pelvis + shift
+    np.testing.assert_allclose(now.vertices, expected, atol=1e-4)
+    np.testing.assert_allclose(b.joint_positions[k].reshape(-1, 24, 3), now.joints, atol=1e-4)
+    # Turned about the vertical: the heights do not change, the pelvis only by the shift.
+    np.testing.assert_allclose(now.vertices[..., 1], true.vertices[..., 1], atol=1e-4)
+    np.testing.assert_allclose(now.joints[:, 0], true.joints[:, 0] + shift, atol=1e-4)
+
+
+def test_displacements_are_recorded(displaced_sample) -> None:
+    seq = displaced_sample.sequence(PAIR)
+    assert seq.displaced == (DISPLACED,)
+    assert seq.displaced_frames(1) == tuple(range(10, 20)) and seq.displaced_frames(0) == ()
+    assert displaced_sample.sequence(SOLO).displaced == ()
+    record = json.loads((displaced_sample.root / DISPLACEMENTS_FILE).read_text())
+    assert [GtDisplacement.model_validate(d) for d in record["displaced"]] == [DISPLACED]
+
+
+@pytest.mark.parametrize(
+    ("displacement", "why"),
+    [
+        (DISPLACED.model_copy(update={"sequence": "nowhere_00"}), "no sequence 'nowhere_00'"),
+        (DISPLACED.model_copy(update={"subject": 2}), "courtyard_pair_00 has subjects 0..1"),
+        (DISPLACED.model_copy(update={"last": 40}), "the sequences have frames 0..39"),
+    ],
+)
+def test_a_displacement_the_sample_lacks_is_refused_before_writing(
+    tmp_path: Path, displacement: GtDisplacement, why: str
+) -> None:
+    with pytest.raises(DisplacementError, match=re.escape(why)):
+        write_sample(tmp_path / "s", n_frames=40, displace=[displacement])
+    assert not (tmp_path / "s").exists()
+
+
+def test_a_displacement_that_moves_nothing_or_ends_first_is_invalid() -> None:
+    with pytest.raises(ValueError, match="moves nothing"):
+        GtDisplacement(sequence=PAIR, subject=0, first=1, last=2)
+    with pytest.raises(ValueError, match="ends before it starts"):
+        GtDisplacement(sequence=PAIR, subject=0, first=3, last=2, rotate_deg=5)

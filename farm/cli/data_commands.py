@@ -14,6 +14,10 @@ from farm.sample.defaults import DEFAULT_FRAMES, DEFAULT_HEIGHT, DEFAULT_WIDTH
 
 console = Console()
 
+#: ``--displace-gt``'s form (farm.sample.displace.DISPLACE_FORM, repeated here so that
+#: ``farm --help`` imports neither scipy nor the generator).
+DISPLACE_METAVAR = "SEQUENCE:SUBJECT:FIRST-LAST:DX,DY,DZ[:DEG]"
+
 
 @app.command("sample")
 def sample_command(
@@ -32,15 +36,43 @@ def sample_command(
             " subject square to the camera and one sideways), calm (only those two).",
         ),
     ] = "default",
+    displace_gt: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--displace-gt",
+            metavar=DISPLACE_METAVAR,
+            help="Move a subject's stored ground truth (trans, global orientation,"
+            " jointPositions, the 60 Hz arrays) over frames FIRST-LAST (inclusive) by a"
+            " world shift in metres (y up) and optionally DEG degrees about the vertical"
+            " through the pelvis; the images and poses2d keep the true person, so the"
+            " ground-truth check has an error to find. Repeatable. Example:"
+            " courtyard_pair_00:1:50-69:0.3,0,0:20",
+        ),
+    ] = None,
 ) -> None:
     """Generate sample sequences, frames and SMPL models (no licensed data needed)."""
+    from farm.sample.displace import DisplacementError, GtDisplacement
+
+    try:
+        displace = [GtDisplacement.parse(text) for text in displace_gt or ()]
+    except DisplacementError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--displace-gt") from exc
+
     from farm.sample import write_sample
 
     started = time.perf_counter()
     try:
         info = write_sample(
-            out, n_frames=frames, width=width, height=height, seed=seed, scenes=scenes
+            out,
+            n_frames=frames,
+            width=width,
+            height=height,
+            seed=seed,
+            scenes=scenes,
+            displace=displace,
         )
+    except DisplacementError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--displace-gt") from exc
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--scenes") from exc
     elapsed = time.perf_counter() - started
@@ -56,6 +88,10 @@ def sample_command(
             f" invalid camera poses: {invalid or 'none'}",
             soft_wrap=True,
         )
+    for d in info.displaced:
+        console.print(f"  ground truth displaced: {d.describe()}", soft_wrap=True)
+    if info.displaced:
+        console.print(f"  (recorded in {info.root / 'displaced_ground_truth.json'})")
     console.print(f"3DPW root: {info.dataset_root}")
     console.print(f"  sequence files: {info.dataset_root / 'sequenceFiles'}/<split>/<sequence>.pkl")
     console.print(f"  frames: {info.dataset_root / 'imageFiles'}/<sequence>/image_XXXXX.jpg")

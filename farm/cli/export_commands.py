@@ -129,6 +129,14 @@ def export_command(
         int | None,
         typer.Option("--jobs", min=1, help="Processes building videos (default: one per core)."),
     ] = None,
+    exclude_suspects: Annotated[
+        bool,
+        typer.Option(
+            "--exclude-suspects",
+            help="Leave out the videos the ground-truth check flagged (gt_suspect in their"
+            " manifest). Never by default: the check only points at videos to review.",
+        ),
+    ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the statistics as JSON.")] = False,
 ) -> None:
     """Write the augmented dataset as a drop-in replacement for 3DPW in HybrIK."""
@@ -159,6 +167,7 @@ def export_command(
                 link="copy" if copy else "hardlink",
                 masks=masks,
                 jobs=jobs,
+                exclude_suspects=exclude_suspects,
             )
             report = export(root, out, source, exclusions=excl, options=options)  # type: ignore[arg-type]
     except (FarmError, OSError) as exc:

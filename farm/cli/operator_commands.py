@@ -110,12 +110,14 @@ def _group_table(title: str, groups: list, label: str) -> Table:
     for s in JobState:
         t.add_column(s.value, justify="right", style=STATE_STYLE[s.value])
     t.add_column("frames", justify="right")
+    t.add_column("gt suspect", justify="right", style="bold red")
     for g in groups:
         t.add_row(
             g.name,
             f"{g.finished}/{g.total}",
             *_state_cells(g.jobs),
             f"{g.frames_done}/{g.frames_expected}",
+            str(g.gt_suspect or ""),
         )
     return t
 
@@ -136,6 +138,14 @@ def _headline(ov: RunOverview) -> Text:
     text.append(f"run {ov.run}", style="bold")
     text.append(f": {ov.total} jobs  {states}\n")
     text.append(f"frames {ov.frames_done}/{ov.frames_expected}  {rate}  {eta}")
+    # Suspects are for a person to review (the dashboard's review page); nothing is
+    # excluded without one.
+    text.append(f"\ngt suspect {ov.gt_suspect}", style="bold red" if ov.gt_suspect else "")
+    if ov.gt_suspect:
+        text.append(
+            ": succeeded videos whose ground truth is off the 2D detections; review them"
+            " (farm exclude VIDEO --reason gt_error)"
+        )
     return text
 
 
@@ -225,7 +235,8 @@ def status_command(
     ] = True,
     as_json: JsonOpt = False,
 ) -> None:
-    """Jobs by state per split and sequence, frames, throughput, ETA, workers, failures."""
+    """Jobs by state per split and sequence, frames, throughput, ETA, workers, failures,
+    and the succeeded videos whose ground truth the 2D check flagged (gt_suspect)."""
     with _ledger(redis_url, farm_out) as conn:
         tracker = RunTracker(conn.ledger, pick_run(conn.ledger, run))
         ov = overview(tracker, failures=failures)

@@ -2,10 +2,10 @@
 error page for a person.
 
 A refused or unknown thing (:class:`HTTPException`) is answered in the form its caller
-reads: ``/api/`` and ``/files/`` get ``{"error": ...}``, a page gets ``error.html``. A
-lost ledger connection (a local run's Redis stops when the run ends) is not an error
-the operator should see: the dashboard finds the ledger again and has the browser
-repeat a GET; an action is answered 503, to be retried.
+reads: ``/api/``, ``/files/`` and ``/evidence/`` get ``{"error": ...}``, a page gets
+``error.html``. A lost ledger connection (a local run's Redis stops when the run ends)
+is not an error the operator should see: the dashboard finds the ledger again and has
+the browser repeat a GET; an action is answered 503, to be retried.
 """
 
 from __future__ import annotations
@@ -21,9 +21,12 @@ from farm.dashboard.state import dashboard_of
 from farm.dashboard.templating import error_page
 from farm.errors import FarmError
 
+#: Paths a program (a fetch, an <img>) reads: their errors are JSON, not a page.
+JSON_PATHS = ("/api/", "/files/", "/evidence/")
+
 
 async def _http_error(request: Request, exc: HTTPException) -> Any:
-    if request.url.path.startswith(("/api/", "/files/")):
+    if request.url.path.startswith(JSON_PATHS):
         return JSONResponse({"error": exc.detail}, status_code=exc.status_code)
     return error_page(request, exc.status_code, exc.detail)
 
@@ -42,7 +45,7 @@ async def _ledger_gone(request: Request, exc: Exception) -> Any:
     )
     if ok and request.method == "GET" and not request.url.path.startswith("/api/"):
         return RedirectResponse(str(request.url), status_code=307)
-    if request.url.path.startswith(("/api/", "/files/")) or "partial" in request.url.path:
+    if request.url.path.startswith(JSON_PATHS) or "partial" in request.url.path:
         return JSONResponse({"error": detail}, status_code=503)
     return error_page(request, 503, detail)
 

@@ -53,6 +53,19 @@ def resolve_inside(root: Path, rel: str) -> Path:
     return full
 
 
+def inside_root(root: Path, path: Path) -> Path:
+    """``path`` with every symlink resolved, if it is a file inside ``root``; else
+    Forbidden (outside) or FileNotFoundError. For files the server reads itself rather
+    than serves by name (a video's ``labels.npz``, read to draw the evidence image)."""
+    base = Path(root).resolve(strict=True)
+    full = Path(path).resolve(strict=True)
+    if not full.is_relative_to(base):
+        raise Forbidden("path leaves the output root")
+    if not full.is_file():
+        raise FileNotFoundError(path)
+    return full
+
+
 def relative_url_path(root: Path, path: Path) -> str | None:
     """``path`` relative to ``root`` (POSIX), or None when it is not inside it."""
     try:

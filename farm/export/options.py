@@ -14,7 +14,15 @@ class ExportOptions:
     masks: bool = True
     #: Worker processes that build the changed videos (None: one per CPU core).
     jobs: int | None = None
+    #: Leave out the videos whose ground-truth check flagged them (``gt_suspect`` in
+    #: their manifest). Off by default: the check only points an operator at videos
+    #: to review, it excludes nothing by itself.
+    exclude_suspects: bool = False
 
     def key(self) -> str:
-        """The options that change a video's output (so a change rebuilds it)."""
+        """The options that change a video's output (so a change rebuilds it).
+
+        Selection options (``min_frames``, ``exclude_suspects``) are not among them:
+        they decide which videos are exported, not what an exported video holds, and
+        the writer removes a video they leave out and builds one they let back in."""
         return f"masks={self.masks}"

@@ -8,6 +8,14 @@ truth", leaving 1037 videos (96399 frames). Here the same counts come per split:
 export skipped for other reasons (too short, failed, incomplete), and *exported*
 (with the number of annotations of occluded and unoccluded subjects). Jobs that
 failed without producing a video are counted apart: they have no frames.
+
+The paper's 172 ground-truth exclusions were found by watching every video; the
+farm's ground-truth check (``result.ground_truth`` of each manifest) flags candidates
+instead. Per split: *gt_checked* (generated videos that carry a check; those made
+before it have none), *gt_suspect* (generated videos it flagged) and
+*gt_suspect_exported* (flagged videos that are in the export: all of them, unless
+an operator excluded them or the export ran with ``--exclude-suspects``). Frames are
+the videos' frames, as for the other counts.
 """
 
 from __future__ import annotations
@@ -44,6 +52,9 @@ class SplitStats:
     annotations: int = 0
     occluded_annotations: int = 0
     failed_jobs: int = 0  # failed in the ledger without a video
+    gt_checked: Count = field(default_factory=Count)
+    gt_suspect: Count = field(default_factory=Count)
+    gt_suspect_exported: Count = field(default_factory=Count)
 
     def to_dict(self) -> dict:
         return {
@@ -58,7 +69,14 @@ class SplitStats:
             "occluded_annotations": self.occluded_annotations,
             "unoccluded_annotations": self.annotations - self.occluded_annotations,
             "failed_jobs_without_video": self.failed_jobs,
+            "gt_checked": self.gt_checked.to_dict(),
+            "gt_suspect": self.gt_suspect.to_dict(),
+            "gt_suspect_exported": self.gt_suspect_exported.to_dict(),
         }
+
+
+#: The :class:`Count` fields of :class:`SplitStats`, summed into the total.
+_COUNTS = ("generated", "excluded", "exported", "gt_checked", "gt_suspect", "gt_suspect_exported")
 
 
 @dataclass
@@ -68,7 +86,7 @@ class DatasetStats:
     def total(self) -> SplitStats:
         t = SplitStats()
         for s in self.splits.values():
-            for name in ("generated", "excluded", "exported"):
+            for name in _COUNTS:
                 getattr(t, name).videos += getattr(s, name).videos
                 getattr(t, name).frames += getattr(s, name).frames
             for reason, c in s.excluded_by_reason.items():
@@ -94,7 +112,8 @@ def _cell(c: Count) -> str:
 
 
 def stats_table(stats: DatasetStats) -> Table:
-    """Videos (frames) per split: generated, excluded by reason, skipped, exported."""
+    """Videos (frames) per split: generated, excluded by reason, skipped, exported, and
+    the ground-truth check's suspects (flagged, and how many of them were exported)."""
     table = Table(title="BlanketGen-3DPW statistics: videos (frames)")
     table.add_column("", style="cyan")
     cols = [*SPLITS, "total"]
@@ -112,6 +131,15 @@ def stats_table(stats: DatasetStats) -> Table:
     if any(s.failed_jobs for s in per):
         table.add_row("failed jobs (no video)", *(str(s.failed_jobs or "–") for s in per))
     table.add_row("[bold]exported[/bold]", *(_cell(s.exported) for s in per), end_section=True)
+    # Shown only once a video carries the check: before, "–" would read as "none suspect".
+    if any(s.gt_checked.videos for s in per):
+        table.add_row("ground truth checked", *(_cell(s.gt_checked) for s in per))
+        table.add_row("gt_suspect", *(_cell(s.gt_suspect) for s in per))
+        table.add_row(
+            "  gt_suspect exported",
+            *(_cell(s.gt_suspect_exported) for s in per),
+            end_section=True,
+        )
     table.add_row(
         "annotations (occluded / other)",
         *(
@@ -143,3 +171,9 @@ def print_export_report(report, console: Console) -> None:  # noqa: ANN001 - Exp
         console.print(f"ground truth and labels: {counts}")
     if report.frames_without_annotation:
         console.print(f"{report.frames_without_annotation} frames have no annotation")
+    kept = report.stats.total().gt_suspect_exported.videos
+    if kept:  # the check excludes nothing itself: say what is waiting for a review
+        console.print(
+            f"{kept} exported videos are flagged gt_suspect: review them (farm exclude VIDEO"
+            " --reason gt_error), or leave them out with --exclude-suspects"
+        )

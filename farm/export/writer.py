@@ -20,10 +20,14 @@ The names themselves are :mod:`farm.export.layout`'s.
 Incremental: every exported video has a digest of its manifest (bytes), its
 annotation source's inputs (file sizes and times) and the export options. A
 re-export rebuilds only videos whose digest changed, deletes videos that left the
-export (excluded, failed, gone), and rewrites a split's JSON only when its set of
-video digests changed, by splicing the cached per-video records (no re-encoding).
+export (excluded, failed, gone, ground-truth suspects under ``--exclude-suspects``),
+and rewrites a split's JSON only when its set of video digests changed, by splicing
+the cached per-video records (no re-encoding).
 Ids are stable (:mod:`farm.export.annotations`), so predictions made on an earlier
-export stay valid for the videos that did not change.
+export stay valid for the videos that did not change. Options that only select
+videos (``min_frames``, ``exclude_suspects``) are not in the digest: a video they
+leave out is removed with its index entry, and one they let back in has none, so it is
+built again; the videos they do not touch stay as they are.
 
 Fast at first export too: the videos to build go to worker processes
 (:mod:`farm.export.builder`), their ground truth comes from the ``labels.npz`` the
@@ -82,7 +86,7 @@ INDEX_FORMAT = "blanketgen-export-index"
 _CATEGORIES = b'[{"id":1,"name":"person","supercategory":"person"}]'
 _INFO = b'{"description":"BlanketGen-3DPW: 3DPW with simulated blanket occlusions","version":"1.0"}'
 
-SkipCategory = Literal["excluded", "failed", "too_short", "incomplete", "unreadable"]
+SkipCategory = Literal["excluded", "failed", "gt_suspect", "too_short", "incomplete", "unreadable"]
 
 
 @dataclass(frozen=True)
@@ -142,8 +146,9 @@ class _Index:
             self.videos = doc.get("videos", {})
             self.splits = doc.get("splits", {})
             for e in doc.get("manifests", []):
-                entry = VideoEntry.from_json(e)
-                self.manifests[entry.manifest_sha256] = entry
+                entry = VideoEntry.from_cache(e)
+                if entry is not None:  # else its manifest is read again
+                    self.manifests[entry.manifest_sha256] = entry
 
     def slot(self, key: str) -> int:
         if key not in self.slots:
@@ -283,15 +288,20 @@ def _record_skip(report: ExportReport, skip: Skipped) -> None:
     report.skipped.append(skip)
 
 
-def _why_skipped(e: VideoEntry, verdict: Verdict | None, min_frames: int) -> Skipped | None:
+def _why_skipped(e: VideoEntry, verdict: Verdict | None, options: ExportOptions) -> Skipped | None:
     """Why a finished video stays out of the export, or None when it goes in. An
-    exclusion wins over a failure, which wins over being too short."""
+    exclusion wins over a failure, which wins over a ground-truth suspect left out on
+    request (``exclude_suspects``; never by default), which wins over being too short."""
     n = len(e.frames)
+    min_frames = options.min_frames
     if verdict is not None and verdict.state == "excluded":
         return Skipped(e.key, e.split, n, "excluded", verdict.reason, verdict.note)
     if not e.ok or (verdict is not None and verdict.state == "failed"):
         reason = verdict.reason if verdict else (e.failure_class or e.stop_reason)
         return Skipped(e.key, e.split, n, "failed", reason, e.message)
+    if options.exclude_suspects and e.gt_suspect:
+        reason = f"gt_suspect: {e.gt_reason}" if e.gt_reason else "gt_suspect"
+        return Skipped(e.key, e.split, n, "gt_suspect", reason)
     if n < min_frames:
         return Skipped(e.key, e.split, n, "too_short", f"{n} < {min_frames} frames")
     return None
@@ -305,9 +315,10 @@ def _select(
     options: ExportOptions,
     report: ExportReport,
 ) -> list[VideoEntry]:
-    """Step 1: the videos to export. Every finished video counts as generated; the
-    unreadable, excluded, failed and too short ones are reported and counted, and so
-    are the ledger's failed jobs that left no video."""
+    """Step 1: the videos to export. Every finished video counts as generated (and as
+    checked / suspect by its ground-truth check); the unreadable, excluded, failed,
+    suspect (``exclude_suspects`` only) and too short ones are reported and counted, and
+    so are the ledger's failed jobs that left no video."""
     stats = report.stats
     for path, why in unreadable:
         split = path.parent.parent.parent.name
@@ -319,8 +330,13 @@ def _select(
     seen: set[str] = set()
     for e in entries:
         seen.add(e.key)
-        stats.splits[e.split].generated.add(len(e.frames))
-        skip = _why_skipped(e, verdicts.get(e.key), options.min_frames)
+        st = stats.splits[e.split]
+        st.generated.add(len(e.frames))
+        if e.gt_checked:
+            st.gt_checked.add(len(e.frames))
+        if e.gt_suspect:
+            st.gt_suspect.add(len(e.frames))
+        skip = _why_skipped(e, verdicts.get(e.key), options)
         if skip is None:
             exportable.append(e)
         else:
@@ -413,6 +429,8 @@ def _build(
         st.exported.add(info["frames"])
         st.annotations += info["annotations"]
         st.occluded_annotations += info["occluded"]
+        if e.gt_suspect:
+            st.gt_suspect_exported.add(info["frames"])
         report.frames_without_annotation += info.get("frames_without_annotation", 0)
     return keep
 
@@ -543,6 +561,7 @@ def export(
         "annotation_source": source.description,
         "exclusions": exclusions.description,
         "min_frames": options.min_frames,
+        "exclude_suspects": options.exclude_suspects,
         "run": options.run,
         "farm_out": str(local) if root.is_local else shown,
     }

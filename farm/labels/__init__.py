@@ -6,6 +6,7 @@
   regressor) and the camera-frame bodies evaluated from them;
 - :mod:`~farm.labels.camera`: camera-frame SMPL parameters and pinhole projection;
 - :mod:`~farm.labels.occlusion`: occlusion labels from the blanket mask;
+- :mod:`~farm.labels.gt_check`: is the ground truth on the person (3DPW's 2D detections);
 - :mod:`~farm.labels.compute`: all of it for one video, or read back;
 - :mod:`~farm.labels.labels_file`: the ``labels.npz`` format.
 """

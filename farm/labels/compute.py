@@ -19,9 +19,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from farm.errors import DataError
-from farm.labels import camera
+from farm.labels import camera, gt_check
 from farm.labels.ground_truth import GroundTruthInputs, SubjectFrames, frame_indices, subject_frames
-from farm.labels.labels_file import N_H36M, N_SMPL, SubjectLabels, VideoLabels, read_labels
+from farm.labels.labels_file import (
+    N_H36M,
+    N_SMPL,
+    StaleLabels,
+    SubjectLabels,
+    VideoLabels,
+    read_labels,
+)
 from farm.labels.occlusion import (
     OcclusionLabels,
     blanket_coverage,
@@ -41,7 +48,10 @@ def compute_video_labels(dataset: GroundTruthInputs, entry: LabelledVideo) -> Vi
     (what the worker writes as ``labels.npz``).
 
     A subject whose body is not finite in a frame is not labelled there and has no
-    bounding box (the export writes no annotation for it).
+    bounding box (the export writes no annotation for it). Every subject's
+    ``gt_error`` is the 2D check of its ground truth against 3DPW's detections
+    (:func:`farm.labels.gt_check.frame_errors`) on the same projected joints as the
+    labels; NaN where the frame is not labelled or is no evidence.
     """
     seq = dataset.sequence(entry)
     idx = frame_indices(seq, entry)
@@ -64,6 +74,9 @@ def compute_video_labels(dataset: GroundTruthInputs, entry: LabelledVideo) -> Vi
         }
         for s in subjects
     }
+    # Projected SMPL joints per subject for the 2D check (NaN: not labelled, or a joint
+    # behind the camera, whose pixel means nothing).
+    joints_uv = {s.person: np.full((n, N_SMPL, 2), np.nan) for s in subjects}
     mask_shape: tuple[int, int] | None = None
     for row in range(n):
         path = entry.path / entry.masks[row]
@@ -88,6 +101,7 @@ def compute_video_labels(dataset: GroundTruthInputs, entry: LabelledVideo) -> Vi
             if bbox is not None:
                 c["bbox"][row] = bbox
             j_img = camera.cam_to_pixels(s.joints_cam[row], focal, princpt)
+            joints_uv[s.person][row] = np.where(j_img[:, 2:3] > 0, j_img[:, :2], np.nan)
             h_img = camera.cam_to_pixels(s.h36m_cam[row], focal, princpt)
             sp = joint_pixels(j_img[:, :2], j_img[:, 2], blanket.shape, size)
             hp = joint_pixels(h_img[:, :2], h_img[:, 2], blanket.shape, size)
@@ -118,11 +132,20 @@ def compute_video_labels(dataset: GroundTruthInputs, entry: LabelledVideo) -> Vi
                 joints_cam=s.joints_cam,
                 h36m_cam=s.h36m_cam,
                 joint_2d=np.asarray(s.joint_2d, dtype=np.float64),
+                gt_error=_gt_error(s.joint_2d, joints_uv[s.person], cols[s.person]),
                 **cols[s.person],
             )
             for s in subjects
         ),
     )
+
+
+def _gt_error(
+    joint_2d: np.ndarray, joints_uv: np.ndarray, cols: dict[str, np.ndarray]
+) -> np.ndarray:
+    """One subject's per-frame 2D check error, NaN wherever it is not labelled."""
+    err = gt_check.frame_errors(joint_2d, joints_uv, cols["bbox"])
+    return np.where(cols["labelled"], err, np.nan)
 
 
 @dataclass(frozen=True)
@@ -145,7 +168,12 @@ def reference_labels(
     computed now (smplx and the masks); else, when the sequence files or models cannot
     be read here, the file for its joint bits alone, or nothing (``strict``: raise the
     DataError instead)."""
-    stored = read_labels(entry.path) if use_file else None
+    try:
+        stored = read_labels(entry.path) if use_file else None
+    except StaleLabels:
+        # Written by an older worker (another column layout, e.g. before gt_error):
+        # not damage, so the video is not failed for it; compute its labels afresh.
+        stored = None
     if stored is not None and stored.frames != tuple(entry.frames):
         stored = None  # not this video's frames: ignore it
     if stored is not None and stored.source_frames != stored.frames:

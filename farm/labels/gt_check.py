@@ -92,7 +92,7 @@ def frame_errors(
         )
     d = det[:, _OP]  # (F, 13, 3)
     j = uv[:, _SMPL]  # (F, 13, 2)
-    size = np.nanmax(box[:, 2:4], axis=1) if n else np.zeros(0)
+    size = np.fmax(box[:, 2], box[:, 3])  # NaN only where there is no box
     dist = np.linalg.norm(d[..., :2] - j, axis=-1)  # (F, 13)
     ok = (d[..., 2] >= min_confidence) & np.isfinite(dist)
     out = np.full(n, np.nan)

@@ -43,7 +43,9 @@ from farm.storage.atomic import atomic_write
 
 LABELS_FILE = "labels.npz"
 LABELS_FORMAT = "blanketgen-labels"
-LABELS_VERSION = 2
+#: 3: the per-frame ``gt_error`` column (:mod:`farm.labels.gt_check`). A file of another
+#: version is read as stale (:class:`StaleLabels`): the export computes the labels afresh.
+LABELS_VERSION = 3
 N_SMPL = 24
 N_H36M = 17
 N_OPENPOSE = 18
@@ -70,6 +72,11 @@ class SubjectLabels:
     h36m_occluded: np.ndarray  # (F, 17) bool
     coverage: np.ndarray  # (F,) fraction of the silhouette under the blanket; NaN: none
     silhouette_area: np.ndarray  # (F,) int64 pixels; -1: not rasterized (coverage 0)
+    #: (F,) the 2D check's frame error (:func:`farm.labels.gt_check.frame_errors`): the
+    #: projected SMPL joints' distance from 3DPW's detections as a share of the box
+    #: size; NaN where the frame is no evidence (not labelled, too few confident
+    #: detections, no box).
+    gt_error: np.ndarray
 
     def coverage_at(self, row: int) -> float | None:
         c = float(self.coverage[row])
@@ -100,6 +107,7 @@ COLUMNS: tuple[tuple[str, tuple[int, ...], type], ...] = (
     ("h36m_occluded", (N_H36M,), np.bool_),
     ("coverage", (), np.float64),
     ("silhouette_area", (), np.int64),
+    ("gt_error", (), np.float64),
 )
 
 
@@ -182,6 +190,13 @@ class VideoLabels:
         return buf.getvalue()
 
 
+class StaleLabels(DataError):
+    """A ``labels.npz`` of another version: written by an older worker (before the
+    ``gt_error`` column, say), well-formed for it but not readable as this version.
+    Not damage: the export computes the video's labels afresh
+    (:func:`farm.labels.compute.reference_labels`) instead of failing the video."""
+
+
 def write_labels(folder: Path, labels: VideoLabels) -> Path:
     return atomic_write(Path(folder) / LABELS_FILE, labels.to_bytes())
 
@@ -200,7 +215,9 @@ def _array(path: Path, npz: np.lib.npyio.NpzFile, key: str, kind: str) -> np.nda
 
 
 def read_labels(folder: Path) -> VideoLabels | None:
-    """The video's ``labels.npz``, None when it has none (an older video)."""
+    """The video's ``labels.npz``, None when it has none (an older video); a file of
+    another :data:`LABELS_VERSION` raises :class:`StaleLabels`, any other damage a
+    :class:`DataError` that names the field."""
     path = Path(folder) / LABELS_FILE
     try:
         npz = np.load(path, allow_pickle=False)
@@ -217,7 +234,7 @@ def read_labels(folder: Path) -> VideoLabels | None:
     if not isinstance(header, dict) or header.get("format") != LABELS_FORMAT:
         raise DataError(path, "header.format", repr(LABELS_FORMAT))
     if header.get("version") != LABELS_VERSION:
-        raise DataError(path, "header.version", str(LABELS_VERSION), repr(header.get("version")))
+        raise StaleLabels(path, "header.version", str(LABELS_VERSION), repr(header.get("version")))
     if header.get("columns") != _LAYOUT:
         raise DataError(
             path, "header.columns", f"the columns {_LAYOUT}", repr(header.get("columns"))

@@ -28,7 +28,14 @@ from farm.scheduler.ledger import TERMINAL_STATES, Event, JobState, Ledger
 
 #: Fields read per job (HMGET, never the spec). Split, sequence, subject and start come
 #: from the job id itself (``<run>/<split>/<sequence>_s<subject>_f<start>``).
-ROW_FIELDS = ("state", "frames_done", "frames_expected", "failure_class", "exclude_reason")
+ROW_FIELDS = (
+    "state",
+    "frames_done",
+    "frames_expected",
+    "failure_class",
+    "exclude_reason",
+    "gt_suspect",
+)
 #: Read as well for the rare id that does not parse.
 ID_FIELDS = ("split", "sequence", "subject", "start_frame", "video")
 _VIDEO = re.compile(r"^(?P<sequence>.+)_s(?P<subject>\d+)_f(?P<start>\d+)$")
@@ -62,6 +69,8 @@ class JobRow:
     frames_expected: int = 0
     failure_class: str | None = None
     exclude_reason: str | None = None
+    #: The last completion's 2D check flagged the ground truth (counted while succeeded).
+    gt_suspect: bool = False
 
     @property
     def group(self) -> str:
@@ -86,6 +95,8 @@ class GroupProgress(BaseModel):
     total: int
     frames_done: int = 0
     frames_expected: int = 0
+    #: Succeeded videos whose ground truth the 2D check flagged, for review.
+    gt_suspect: int = 0
 
     @property
     def finished(self) -> int:
@@ -135,6 +146,10 @@ class RunOverview(BaseModel):
     sequences: list[GroupProgress]
     throughput: Throughput
     eta_s: float | None
+    #: Succeeded videos of the run whose ground truth the 2D check flagged (the
+    #: ledger's count, :attr:`RunSummary.gt_suspect`): for review, never excluded
+    #: without an operator.
+    gt_suspect: int
     failed_by_class: dict[str, int]
     excluded_by_reason: dict[str, int]
     recent_failures: list[FailureItem]
@@ -277,6 +292,7 @@ class RunTracker:
                     frames_expected=_int(f["frames_expected"]),
                     failure_class=f["failure_class"] or None,
                     exclude_reason=f["exclude_reason"] or None,
+                    gt_suspect=f["gt_suspect"] == "1",
                 )
 
     def _identity(self, job_id: str, old: JobRow | None) -> tuple[str, str, int, int, str]:
@@ -314,6 +330,8 @@ def _groups(rows: Iterable[JobRow], key: str) -> list[GroupProgress]:
         done, expected = row.frames_counted
         g.frames_done += done
         g.frames_expected += expected
+        if row.state is JobState.SUCCEEDED and row.gt_suspect:
+            g.gt_suspect += 1
     return [acc[k] for k in sorted(acc)]
 
 
@@ -411,6 +429,7 @@ def overview(tracker: RunTracker, *, failures: int = 10) -> RunOverview:
             frames_per_min=frames_per_min,
         ),
         eta_s=eta,
+        gt_suspect=summary.gt_suspect,
         failed_by_class=dict(failed_by_class.most_common()),
         excluded_by_reason=dict(excluded_by_reason.most_common()),
         recent_failures=_failure_items(tracker.recent_failures(failures)),

@@ -20,12 +20,17 @@ per-subject lists ``genders``, ``poses``, ``trans``, ``betas``, ``campose_valid`
 ``full`` scene set, :data:`SCENE_SETS`), the camera moves and pans, and the two-subject
 sequence has a stretch of invalid camera poses for subject 0 in
 the middle. The frames are rendered from the same poses, betas, translations and
-cameras through the generated models, so the people are where the file says.
+cameras through the generated models, so the people are where the file says -- unless
+``displace`` moves a subject's stored ground truth over a stretch of frames on purpose
+(:mod:`farm.sample.displace`; the images and ``poses2d`` still show the true person),
+recorded in :attr:`SampleInfo.displaced` and ``displaced_ground_truth.json``.
 """
 
 from __future__ import annotations
 
+import json
 import pickle
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,9 +43,12 @@ from farm.sample import images, motion
 from farm.sample.body_mesh import vertex_normals
 from farm.sample.body_model import write_smpl_models
 from farm.sample.defaults import DEFAULT_FRAMES, DEFAULT_HEIGHT, DEFAULT_WIDTH
+from farm.sample.displace import GtDisplacement, apply_displacement, check_displacements
 
 INVALID_STRETCH = 6
 JPEG_QUALITY = 92
+#: Written in the sample's root when ground truth was displaced: what was changed.
+DISPLACEMENTS_FILE = "displaced_ground_truth.json"
 
 #: The per-subject keys of a real 3DPW sequence file, each a list over subjects.
 PER_SUBJECT_KEYS: tuple[str, ...] = (
@@ -169,10 +177,17 @@ class SampleSequence:
     path: Path
     genders: tuple[str, ...]  # 3DPW codes, per subject
     invalid_frames: tuple[tuple[int, ...], ...]  # per subject: frames with campose_valid False
+    #: Ground truth moved on purpose in this sequence (in the order given).
+    displaced: tuple[GtDisplacement, ...] = ()
 
     @property
     def n_subjects(self) -> int:
         return len(self.genders)
+
+    def displaced_frames(self, subject: int) -> tuple[int, ...]:
+        """Frames of ``subject`` whose stored ground truth is displaced, sorted."""
+        frames = {f for d in self.displaced if d.subject == subject for f in d.frames}
+        return tuple(sorted(frames))
 
 
 @dataclass(frozen=True)
@@ -188,6 +203,9 @@ class SampleInfo:
     seed: int
     sequences: tuple[SampleSequence, ...]
     smpl_files: dict[str, Path]
+    #: Ground truth moved on purpose (``write_sample(displace=...)``), in the order given;
+    #: also written to ``root / DISPLACEMENTS_FILE`` when there are any.
+    displaced: tuple[GtDisplacement, ...] = ()
 
     def sequence(self, name: str) -> SampleSequence:
         for s in self.sequences:
@@ -210,13 +228,19 @@ def write_sample(
     height: int = DEFAULT_HEIGHT,
     seed: int = 0,
     scenes: str = "default",
+    displace: Iterable[GtDisplacement] = (),
 ) -> SampleInfo:
     """Write the sample dataset and SMPL models under ``out`` (see the module doc);
-    ``scenes`` names a set of :data:`SCENE_SETS`."""
+    ``scenes`` names a set of :data:`SCENE_SETS`; ``displace`` moves subjects' stored
+    ground truth over stretches of frames (:mod:`farm.sample.displace`), checked
+    against the scenes before anything is written (:class:`DisplacementError`)."""
     if n_frames < 8:
         raise ValueError(f"n_frames must be at least 8, got {n_frames}")
     if width < 64 or height < 64:
         raise ValueError(f"image size must be at least 64x64, got {width}x{height}")
+    selected = _selected_scenes(scenes)
+    displaced = tuple(displace)
+    check_displacements(displaced, {s.name: len(s.subjects) for s in selected}, n_frames)
     out = Path(out)
     dataset_root = out / "3DPW"
     smpl_dir = out / "smpl"
@@ -224,8 +248,12 @@ def write_sample(
     rng = np.random.default_rng(seed)
     models = {code: BodyModel.from_dir(smpl_dir, code) for code in ("m", "f")}
     written = []
-    for scene in _selected_scenes(scenes):
-        written.append(_write_scene(scene, dataset_root, models, n_frames, width, height, rng))
+    for scene in selected:
+        mine = tuple(d for d in displaced if d.sequence == scene.name)
+        written.append(
+            _write_scene(scene, dataset_root, models, n_frames, width, height, rng, mine)
+        )
+    _record_displacements(out, displaced)
     return SampleInfo(
         root=out,
         dataset_root=dataset_root,
@@ -236,7 +264,25 @@ def write_sample(
         seed=seed,
         sequences=tuple(written),
         smpl_files=smpl_files,
+        displaced=displaced,
     )
+
+
+def _record_displacements(out: Path, displaced: tuple[GtDisplacement, ...]) -> None:
+    """What was changed, for a person or a test reading the sample later; a sample
+    written again without displacements into the same folder drops the old record."""
+    path = out / DISPLACEMENTS_FILE
+    if not displaced:
+        path.unlink(missing_ok=True)
+        return
+    record = {
+        "about": "stored ground truth (poses' global orientation, trans, jointPositions,"
+        " poses_60Hz, trans_60Hz) moved on purpose; images and poses2d show the true person",
+        "displaced": [d.model_dump(mode="json") for d in displaced],
+    }
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(record, indent=2) + "\n")
+    tmp.replace(path)
 
 
 def _ground(frames: BodyFrames) -> np.ndarray:
@@ -252,6 +298,7 @@ def _write_scene(
     width: int,
     height: int,
     rng: np.random.Generator,
+    displaced: tuple[GtDisplacement, ...] = (),
 ) -> SampleSequence:
     times = np.arange(n) / motion.FPS
     # img_frame_ids as in 3DPW: frame k's row in the 60 Hz arrays, about 2 k (from a
@@ -326,6 +373,10 @@ def _write_scene(
         per_subject["betas_clothed"].append(betas + rng.normal(0.0, 0.05, 10))
         per_subject["v_template_clothed"].append(clothed)
         per_subject["texture_maps"].append(_texture(plan.palette, rng))
+    # After the images and poses2d: those keep showing the true person.
+    for d in displaced:
+        keys = ("poses", "trans", "jointPositions", "poses_60Hz", "trans_60Hz")
+        apply_displacement(d, {k: per_subject[k][d.subject] for k in keys}, frame_ids)
 
     data: dict[str, object] = {
         "sequence": scene.name,
@@ -347,6 +398,7 @@ def _write_scene(
         path=path,
         genders=tuple(p.gender_code for p in scene.subjects),
         invalid_frames=tuple(invalid_frames),
+        displaced=displaced,
     )
 
 

@@ -10,7 +10,12 @@ against every other worker, reaper and operator, and it keeps three things in st
   counts and paged lists stay fast at 100,000 jobs;
 - a counter hash per run (by state, and by ``split/sequence`` and state), so a run
   summary is one HGETALL;
-- the run's event stream (XADD), the history an operator reads back.
+- the run's event stream (XADD), the history an operator reads back;
+- the run's index of ground-truth suspects: a succeeded job whose hash says
+  ``gt_suspect = "1"`` (the worker's 2D check, :mod:`farm.labels.gt_check`) is in it
+  exactly while it is succeeded. It is kept where every state change happens (the
+  scripts' shared ``move``), so an exclusion, a re-queue and a re-run that is no longer
+  suspect all take the job out, and an inclusion back to ``succeeded`` puts it back.
 
 Ownership is a lease with a fencing token: :meth:`Ledger.claim` hands out a token,
 :meth:`Ledger.heartbeat` renews the lease only for that token, and
@@ -27,6 +32,8 @@ Key layout (prefix ``bg`` by default)::
     bg:run:<run>:st:<state>         zset: job id -> ms when it entered <state>
     bg:run:<run>:counts             hash: <state>, <split>/<sequence>|<state>, total
     bg:run:<run>:events             stream of state changes
+    bg:run:<run>:gt_suspect         zset: succeeded job id whose ground truth the worker's
+                                    2D check flagged (gt_suspect "1") -> ms it succeeded
     bg:job:<id>                     hash: the job
     bg:job:<id>:attempts            list of JSON attempt records
     bg:leases                       zset: running job id -> lease deadline (ms)
@@ -46,7 +53,7 @@ from typing import Any
 
 import redis
 
-from farm.contract import INFRASTRUCTURE_FAILURES, FailureClass, JobSpec
+from farm.contract import INFRASTRUCTURE_FAILURES, FailureClass, GroundTruthCheck, JobSpec
 from farm.errors import FarmError
 from farm.scheduler.plan import PlannedJob, RunSettings
 from farm.settings import FarmSettings
@@ -147,11 +154,25 @@ class JobRecord:
     exclude_note: str | None = None
     excluded_by: str | None = None
     excluded_at: float | None = None
+    #: The last completion's 2D check flagged the ground truth (the hash's gt_suspect).
+    gt_suspect: bool = False
     raw: dict[str, str] = field(default_factory=dict, repr=False)
 
     @property
     def spec(self) -> JobSpec:
         return JobSpec.model_validate_json(self.spec_json)
+
+    @property
+    def ground_truth(self) -> GroundTruthCheck | None:
+        """The 2D check of the last recorded result (None: no result, or one without a
+        check, e.g. a failed attempt or a result written before the check existed)."""
+        if not self.result_json:
+            return None
+        try:
+            raw = json.loads(self.result_json).get("ground_truth")
+            return GroundTruthCheck.model_validate(raw) if raw is not None else None
+        except (ValueError, AttributeError):  # not a result object: nothing to show
+            return None
 
     @property
     def terminal(self) -> bool:
@@ -213,6 +234,7 @@ class JobRecord:
             exclude_note=_str("exclude_note"),
             excluded_by=_str("excluded_by"),
             excluded_at=_ts("excluded_at"),
+            gt_suspect=h.get("gt_suspect") == "1",
             raw=dict(h),
         )
 
@@ -226,6 +248,9 @@ class RunSummary:
     by_state: dict[str, int]
     by_split: dict[str, dict[str, int]]
     by_sequence: dict[str, dict[str, int]]
+    #: Succeeded jobs whose ground truth the 2D check flagged (for an operator to review:
+    #: nothing is excluded automatically).
+    gt_suspect: int = 0
 
     @property
     def terminal(self) -> int:
@@ -566,7 +591,11 @@ class Ledger:
         return {s.value: n for s, n in zip(JobState, pipe.execute(), strict=True)}
 
     def summary(self, run: str) -> RunSummary:
-        raw = {k: int(v) for k, v in self.r.hgetall(self._run_key(run, "counts")).items()}
+        pipe = self.r.pipeline(transaction=False)
+        pipe.hgetall(self._run_key(run, "counts"))
+        pipe.zcard(self._run_key(run, "gt_suspect"))
+        counts, suspects = pipe.execute()
+        raw = {k: int(v) for k, v in counts.items()}
         by_state = {s.value: raw.get(s.value, 0) for s in JobState}
         by_sequence: dict[str, dict[str, int]] = {}
         by_split: dict[str, dict[str, int]] = {}
@@ -584,7 +613,14 @@ class Ledger:
             by_state=by_state,
             by_split=by_split,
             by_sequence=by_sequence,
+            gt_suspect=int(suspects),
         )
+
+    def gt_suspects(self, run: str, *, offset: int = 0, limit: int | None = None) -> list[str]:
+        """Succeeded job ids of a run whose ground truth the 2D check flagged, in the
+        order they succeeded (one page with ``limit``): what a review starts from."""
+        stop = -1 if limit is None else offset + limit - 1
+        return self.r.zrange(self._run_key(run, "gt_suspect"), offset, stop)
 
     def list_jobs(
         self, run: str, state: JobState | None = None, *, offset: int = 0, limit: int = 100

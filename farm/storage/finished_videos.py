@@ -39,6 +39,12 @@ class VideoEntry:
     stop_reason: str
     failure_class: str | None
     message: str
+    #: The ground-truth check's verdict (``result.ground_truth`` of the manifest): the
+    #: export counts the flagged videos and leaves them out when asked
+    #: (``--exclude-suspects``). Videos made before the check have none (checked False).
+    gt_checked: bool = False
+    gt_suspect: bool = False
+    gt_reason: str = ""
 
     @property
     def key(self) -> str:
@@ -67,6 +73,23 @@ class VideoEntry:
             }
         )
 
+    @classmethod
+    def from_cache(cls, d: dict) -> VideoEntry | None:
+        """An entry cached by an earlier export, or None when it was written with other
+        fields (an older or newer farm): its manifest is then read again. Filling the
+        missing fields with their defaults instead would pass an unchanged manifest's
+        stale entry on, e.g. a suspect video cached before the ground-truth check's
+        fields existed would count as unchecked for good."""
+        if set(d) != _ENTRY_FIELDS:
+            return None
+        try:
+            return cls.from_json(d)
+        except (KeyError, TypeError):
+            return None
+
+
+_ENTRY_FIELDS = frozenset(f.name for f in fields(VideoEntry))
+
 
 def manifest_paths(farm_out: Path) -> list[Path]:
     """Every ``<split>/<sequence>/<video>/meta.json`` under a farm output root, sorted."""
@@ -91,6 +114,7 @@ def entry_from_manifest(path: Path, digest: str) -> VideoEntry:
             f"{m.split}/{m.sequence}/{m.video}",
         )
     frames = tuple(f.frame for f in m.frames)
+    gt = m.result.ground_truth
     if list(frames) != list(m.result.frames_written):
         raise DataError(
             path, "frames", "one entry per frame in result.frames_written", f"{len(frames)}"
@@ -113,6 +137,9 @@ def entry_from_manifest(path: Path, digest: str) -> VideoEntry:
         stop_reason=str(m.result.stop_reason),
         failure_class=str(m.result.failure_class) if m.result.failure_class else None,
         message=m.result.message,
+        gt_checked=gt is not None,
+        gt_suspect=gt is not None and gt.suspect,
+        gt_reason=gt.reason if gt is not None else "",
     )
 
 

@@ -20,7 +20,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import cv2
 
@@ -39,6 +39,10 @@ from farm.render import compositing
 from farm.render.job_inputs import INPUTS_FILE, JobInputs
 from farm.storage.layout import ManifestFrame, write_manifest
 from farm.util.child_process import child_preexec
+
+if TYPE_CHECKING:
+    from farm.contract import GroundTruthCheck
+    from farm.labels.labels_file import VideoLabels
 
 #: Seconds between SIGTERM and SIGKILL of the Blender process group.
 KILL_GRACE_S = 10.0
@@ -239,7 +243,10 @@ def execute_job(
         }
     )
     result = result.model_copy(update={"timings": timings})
-    write_frame_labels(spec, staging, frames)
+    labels = write_frame_labels(spec, staging, frames)
+    # The 2D check of the subject's ground truth goes into the result before the
+    # manifest is written, so meta.json and the ledger (complete's gt_suspect) carry it.
+    result = result.model_copy(update={"ground_truth": ground_truth_check(labels, spec.subject)})
     try:
         write_manifest(staging, spec, result, frames, extra_versions={"opencv": cv2.__version__})
     except OSError as exc:
@@ -253,13 +260,15 @@ def execute_job(
     return result
 
 
-def write_frame_labels(spec: JobSpec, staging: Path, frames: list[ManifestFrame]) -> bool:
+def write_frame_labels(
+    spec: JobSpec, staging: Path, frames: list[ManifestFrame]
+) -> VideoLabels | None:
     """Write the video's ``labels.npz`` (:mod:`farm.labels`) so the export need not decode
     its masks; written before the manifest, so it is checksummed and promoted
     with the video. Best effort: the labels are an export speed-up, not part of the
     render, so a video whose sequence files cannot be labelled here (e.g. no H36M
     regressor next to the models) is still a finished video and the export computes
-    its labels from the masks. Returns whether the file was written."""
+    its labels from the masks. Returns the labels written, None when there are none."""
     # Imported here: the labels pull in torch and smplx, which every `farm` command
     # would otherwise load through the CLI's import of this module.
     from farm.labels.compute import compute_video_labels
@@ -278,10 +287,24 @@ def write_frame_labels(spec: JobSpec, staging: Path, frames: list[ManifestFrame]
         smpl_dir=str(spec.smpl_dir),
     )
     try:
-        write_labels(staging, compute_video_labels(GroundTruthInputs(), video))
+        labels = compute_video_labels(GroundTruthInputs(), video)
+        write_labels(staging, labels)
     except (DataError, OSError):
-        return False
-    return True
+        return None
+    return labels
+
+
+def ground_truth_check(labels: VideoLabels | None, subject: int) -> GroundTruthCheck | None:
+    """The video's verdict on its subject's ground truth (:func:`farm.labels.gt_check.
+    check_video` over the video's frames and the labels' ``gt_error``); None when the
+    video has no labels or they lack the subject (nothing was checked, which is not
+    the same as a check that passed)."""
+    from farm.labels.gt_check import check_video
+
+    sub = labels.subject(subject) if labels is not None else None
+    if labels is None or sub is None:
+        return None
+    return check_video(labels.frames, sub.gt_error)
 
 
 def composite_result(spec: JobSpec, result: JobResult, staging: Path) -> list[ManifestFrame]:

@@ -211,7 +211,13 @@ def _rmtree(path: Path) -> None:
 
 
 def _result_fields(result: JobResult, *, output: str, log_path: str | None) -> dict[str, Any]:
+    """The job hash's fields from a result. ``gt_suspect`` ("1"/"0") is the 2D check's
+    verdict (:attr:`JobResult.ground_truth`), a field of its own so that the ledger's
+    scripts can index the run's suspects without parsing the result's JSON; a result
+    without a check (a failure, or a video that could not be labelled) is not suspect."""
+    gt = result.ground_truth
     return {
+        "gt_suspect": gt is not None and gt.suspect,
         "stop_reason": result.stop_reason.value,
         "stop_frame": result.stop_frame,
         "frames_done": len(result.frames_written),

@@ -1,6 +1,12 @@
 """The review page: a grid of the run's videos (contact sheet once promoted, newest
 frame while running) to go through with the keyboard and exclude the bad ones.
 
+Ground-truth suspects (the 2D check of :mod:`farm.labels.gt_check` flagged them, the
+ledger's ``gt_suspect``) come first in every view, each with the check's reason and
+its evidence: the worst frame with the detections and the projected body drawn over
+it (``/evidence/<job>.jpg``). The page only orders and shows them; excluding one is
+the reviewer's decision, as for any other video.
+
 Views pick jobs by state (:data:`REVIEW_VIEWS`); the page is cut in pages of
 :data:`REVIEW_PAGE_SIZE` cards so that only the shown jobs' full records and pictures
 are looked up, whatever the size of the run.
@@ -10,6 +16,7 @@ from __future__ import annotations
 
 import math
 from typing import Any
+from urllib.parse import quote
 
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import HTMLResponse
@@ -20,6 +27,9 @@ from farm.operator.views import filter_rows
 from farm.scheduler.ledger import JobState
 
 REVIEW_PAGE_SIZE = 48
+#: States in which a video's ground-truth flag is about the video shown: a job queued or
+#: running again is replacing the video its last check was about.
+SUSPECT_STATES = frozenset({JobState.SUCCEEDED, JobState.EXCLUDED})
 #: The review page's views: which jobs each one lists.
 REVIEW_VIEWS: dict[str, tuple[JobState, ...]] = {
     "review": (JobState.SUCCEEDED,),
@@ -48,6 +58,8 @@ def review_page(
     matched = [
         r for r in filter_rows(rows.values(), sequence=sequence or None) if r.state in wanted
     ]
+    suspects = {r.id for r in rows.values() if r.gt_suspect and r.state in SUSPECT_STATES}
+    matched.sort(key=lambda r: r.id not in suspects)  # stable: suspects first, else as before
     pages = max(1, math.ceil(len(matched) / REVIEW_PAGE_SIZE))
     page_no = min(max(page_no, 1), pages)
     shown = matched[(page_no - 1) * REVIEW_PAGE_SIZE : page_no * REVIEW_PAGE_SIZE]
@@ -55,7 +67,22 @@ def review_page(
     cards = []
     for rec in records:
         url, kind = dash.thumbnail(rec)
-        cards.append({"job": rec, "thumb": url, "thumb_kind": kind})
+        check = rec.ground_truth
+        evidence = (
+            f"/evidence/{quote(rec.id)}.jpg"
+            if rec.id in suspects and check is not None and check.worst_frames
+            else None
+        )
+        cards.append(
+            {
+                "job": rec,
+                "thumb": url,
+                "thumb_kind": kind,
+                "suspect": rec.id in suspects,
+                "gt": check,
+                "evidence": evidence,
+            }
+        )
     counts = {
         name: sum(1 for r in rows.values() if r.state in states)
         for name, states in REVIEW_VIEWS.items()
@@ -74,6 +101,7 @@ def review_page(
             "page_no": page_no,
             "pages": pages,
             "matched": len(matched),
+            "suspects": sum(1 for r in matched if r.id in suspects),
             "params": {"show": show, "sequence": sequence},
         },
     )

@@ -139,6 +139,9 @@
     if (!token) { toast("read-only: open the login link that `farm dashboard` printed", true); return; }
     dlgItem = item;
     $("#exclude-form").reset();
+    // A ground-truth suspect most likely goes for that reason; the reviewer still decides.
+    const gt = item.dataset.suspect && $('input[name="reason"][value="gt_error"]', dlg);
+    if (gt) gt.checked = true;
     $("#exclude-video").textContent = item.dataset.video || item.dataset.job;
     dlg.showModal();
     $('input[name="reason"]:checked', dlg).focus();

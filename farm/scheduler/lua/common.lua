@@ -25,6 +25,10 @@ end
 
 -- Change a job's state and keep the per-state indexes and counters in step.
 -- ``group`` is "<split>/<sequence>", for per-sequence counts.
+-- The run's gt_suspect index holds the succeeded jobs whose hash says gt_suspect '1'
+-- (set by complete before it moves the job): kept here, where every transition
+-- passes, so leaving 'succeeded' (exclusion; then a re-queue and a new completion)
+-- always takes a job out and only its latest completion decides.
 local function move(id, run, group, from, to)
   local counts = rkey(run, 'counts')
   redis.call('HSET', jkey(id), 'state', to, 'updated_at', NOW)
@@ -36,6 +40,10 @@ local function move(id, run, group, from, to)
   redis.call('ZADD', rkey(run, 'st:' .. to), NOW, id)
   redis.call('HINCRBY', counts, to, 1)
   redis.call('HINCRBY', counts, group .. '|' .. to, 1)
+  if from == 'succeeded' then redis.call('ZREM', rkey(run, 'gt_suspect'), id) end
+  if to == 'succeeded' and redis.call('HGET', jkey(id), 'gt_suspect') == '1' then
+    redis.call('ZADD', rkey(run, 'gt_suspect'), NOW, id)
+  end
 end
 
 -- Close the current attempt record (the last entry of the job's attempt list).

@@ -2,7 +2,9 @@
 -- outcome label for the attempt; then optionally (follow-up id, follow-up fields JSON).
 -- The follow-up is created in the same step, so a worker dying after completion
 -- cannot lose the subject's next video. Returns {'ok', follow-up id or ''} or
--- {'stale', state} when the token no longer owns the job.
+-- {'stale', state} when the token no longer owns the job. The result fields carry
+-- gt_suspect ('1'/'0', the 2D check of the ground truth); they are set before the
+-- move, which indexes a suspect in the run's gt_suspect set (common.lua).
 local id, token = ARGV[3], ARGV[4]
 local k = jkey(id)
 local j = redis.call('HMGET', k, 'state', 'run', 'group', 'token', 'last_token', 'follow_up')
@@ -10,12 +12,15 @@ if j[1] == 'succeeded' and j[5] == token then return {'ok', j[6] or ''} end
 if j[1] ~= 'running' or j[4] ~= token then return {'stale', j[1] or 'missing'} end
 local f = cjson.decode(ARGV[5])
 set_fields(k, f)
+-- Only this completion's verdict counts: a result without one is not suspect.
+if f['gt_suspect'] == nil then redis.call('HDEL', k, 'gt_suspect') end
 redis.call('HSET', k, 'finished_at', NOW)
 finish_attempt(id, {outcome = ARGV[6], frames_done = f['frames_done']})
 end_ownership(id)
 move(id, j[2], j[3], 'running', 'succeeded')
 event(j[2], id, 'succeeded', {'from', 'running', 'to', 'succeeded', 'outcome', ARGV[6],
-  'stop_reason', f['stop_reason'] or '', 'stop_frame', f['stop_frame'] or ''})
+  'stop_reason', f['stop_reason'] or '', 'stop_frame', f['stop_frame'] or '',
+  'gt_suspect', f['gt_suspect'] or '0'})
 local follow = ''
 if ARGV[7] and ARGV[7] ~= '' then
   redis.call('HSET', k, 'follow_up', ARGV[7])
