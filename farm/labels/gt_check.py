@@ -36,6 +36,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from farm.contract import GroundTruthCheck
+from farm.labels.labels_file import VideoLabels
 
 #: (OpenPose keypoint, SMPL joint) pairs that mark the same body point.
 OPENPOSE_TO_SMPL: tuple[tuple[int, int], ...] = (
@@ -147,3 +148,13 @@ def check_video(
         suspect=bool(suspect),
         reason=reason,
     )
+
+
+def check_labels(labels: VideoLabels | None, subject: int) -> GroundTruthCheck | None:
+    """The verdict on ``subject``'s ground truth from a video's labels (its frames and
+    ``gt_error``); None when the video has no labels or they lack the subject: nothing
+    was checked, which is not the same as a check that passed."""
+    sub = labels.subject(subject) if labels is not None else None
+    if labels is None or sub is None:
+        return None
+    return check_video(labels.frames, sub.gt_error)

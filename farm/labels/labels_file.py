@@ -220,9 +220,19 @@ def read_labels(folder: Path) -> VideoLabels | None:
     :class:`DataError` that names the field."""
     path = Path(folder) / LABELS_FILE
     try:
-        npz = np.load(path, allow_pickle=False)
+        data = path.read_bytes()
     except FileNotFoundError:
         return None
+    except OSError as exc:
+        raise DataError(path, None, "a video's label file (.npz)", str(exc)) from None
+    return parse_labels(data, path)
+
+
+def parse_labels(data: bytes, path: Path) -> VideoLabels:
+    """A ``labels.npz`` from its bytes (read from a folder or an object store);
+    ``path`` names it in errors."""
+    try:
+        npz = np.load(io.BytesIO(data), allow_pickle=False)
     except (OSError, ValueError, zipfile.BadZipFile) as exc:
         raise DataError(path, None, "a video's label file (.npz)", str(exc)) from None
     with npz:

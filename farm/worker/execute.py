@@ -35,13 +35,13 @@ from farm.contract import (
     StopReason,
 )
 from farm.errors import DataError, StorageError
+from farm.labels.gt_check import check_labels
 from farm.render import compositing
 from farm.render.job_inputs import INPUTS_FILE, JobInputs
 from farm.storage.layout import ManifestFrame, write_manifest
 from farm.util.child_process import child_preexec
 
 if TYPE_CHECKING:
-    from farm.contract import GroundTruthCheck
     from farm.labels.labels_file import VideoLabels
 
 #: Seconds between SIGTERM and SIGKILL of the Blender process group.
@@ -246,7 +246,7 @@ def execute_job(
     labels = write_frame_labels(spec, staging, frames)
     # The 2D check of the subject's ground truth goes into the result before the
     # manifest is written, so meta.json and the ledger (complete's gt_suspect) carry it.
-    result = result.model_copy(update={"ground_truth": ground_truth_check(labels, spec.subject)})
+    result = result.model_copy(update={"ground_truth": check_labels(labels, spec.subject)})
     try:
         write_manifest(staging, spec, result, frames, extra_versions={"opencv": cv2.__version__})
     except OSError as exc:
@@ -292,19 +292,6 @@ def write_frame_labels(
     except (DataError, OSError):
         return None
     return labels
-
-
-def ground_truth_check(labels: VideoLabels | None, subject: int) -> GroundTruthCheck | None:
-    """The video's verdict on its subject's ground truth (:func:`farm.labels.gt_check.
-    check_video` over the video's frames and the labels' ``gt_error``); None when the
-    video has no labels or they lack the subject (nothing was checked, which is not
-    the same as a check that passed)."""
-    from farm.labels.gt_check import check_video
-
-    sub = labels.subject(subject) if labels is not None else None
-    if labels is None or sub is None:
-        return None
-    return check_video(labels.frames, sub.gt_error)
 
 
 def composite_result(spec: JobSpec, result: JobResult, staging: Path) -> list[ManifestFrame]:

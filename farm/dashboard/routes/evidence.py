@@ -11,7 +11,6 @@ published files are read (as ``/files/`` does).
 
 from __future__ import annotations
 
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +23,7 @@ from farm.dashboard.evidence import NoEvidence, draw_evidence, encode_jpeg
 from farm.dashboard.files import Forbidden, inside_root
 from farm.dashboard.state import Dashboard, DashboardDep
 from farm.errors import DataError
-from farm.labels.labels_file import LABELS_FILE, VideoLabels, read_labels
+from farm.labels.labels_file import LABELS_FILE, VideoLabels, parse_labels, read_labels
 from farm.render.compositing import FRAME_NAME
 from farm.scheduler.ledger import JobRecord
 from farm.storage.layout import VideoKey
@@ -58,12 +57,8 @@ def _from_folder(dash: Dashboard, rec: JobRecord) -> tuple[VideoLabels, Any]:
 def _from_store(store: OutputRoot, rec: JobRecord) -> tuple[VideoLabels, Any]:
     """The same from an object store: only files the video's manifest lists."""
     key = VideoKey(rec.split, rec.sequence, rec.video)
-    data = store.read_published(f"{key.rel}/{LABELS_FILE}")
-    with tempfile.TemporaryDirectory(prefix="farm-evidence-") as tmp:
-        (Path(tmp) / LABELS_FILE).write_bytes(data)
-        labels = read_labels(Path(tmp))
-    if labels is None:  # pragma: no cover - just written
-        raise FileNotFoundError(LABELS_FILE)
+    rel = f"{key.rel}/{LABELS_FILE}"
+    labels = parse_labels(store.read_published(rel), Path(rel))
 
     def frame(name: str) -> np.ndarray:
         return _decode(store.read_published(f"{key.rel}/{name}"), name)
