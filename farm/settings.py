@@ -61,6 +61,47 @@ class FarmSettings(BaseSettings):
         description="How long a stopping worker may take to hand its job back before it is"
         " killed (keep the orchestrator's grace period longer).",
     )
+    retry_backoff_s: float = Field(
+        15.0,
+        ge=0,
+        description="Back-off before a failed job's first retry; doubled each retry, with"
+        " jitter (0: retry at once). A fault that fails every job fast (a full disk, a broken"
+        " store) then spreads its retries out instead of burning through the attempts.",
+    )
+    retry_backoff_max_s: float = Field(
+        600.0, ge=0, description="The longest back-off between two attempts of one job."
+    )
+    min_free_mb: float = Field(
+        256.0,
+        ge=0,
+        description="A worker whose work dir or local output root has less free space than"
+        " this (or is read-only) pauses: it claims no job until space is back.",
+    )
+    disk_check_interval_s: float = Field(
+        10.0, gt=0, description="How often a paused worker looks at its disks again."
+    )
+    device_failures_to_quarantine: int = Field(
+        3,
+        ge=1,
+        description="Device failures in a row after which a worker quarantines itself: it"
+        " claims nothing more and hands jobs back without using up their caps.",
+    )
+    device_probe: bool = Field(
+        True,
+        description="Probe the render device with a tiny Cycles render when a worker starts"
+        " (a worker whose device fails it exits with the reason).",
+    )
+    worker_expire_s: float = Field(
+        120.0,
+        gt=0,
+        description="A worker not heard from for this long leaves the registry (killed).",
+    )
+    consumer_stuck_s: float = Field(
+        90.0,
+        gt=0,
+        description="An idle worker that has taken no message for this long while the queue"
+        " holds some has a stuck consumer: its Celery process is restarted.",
+    )
     heartbeat_file: str | None = Field(
         None, description="Touched by `farm worker` on each registry heartbeat (liveness probes)."
     )

@@ -30,6 +30,11 @@ FAST = FarmSettings(
     reaper_interval_s=1.0,
     reconcile_interval_s=3.0,
     reconcile_grace_s=2.0,
+    # Retries after a short back-off (its own tests use longer ones), and the sample's
+    # tiny jobs need little room on a disk.
+    retry_backoff_s=0.5,
+    retry_backoff_max_s=2.0,
+    min_free_mb=1.0,
 )
 
 

@@ -151,10 +151,12 @@ def _headline(ov: RunOverview) -> Text:
 
 def _workers_table(ov: RunOverview) -> Table:
     t = Table(title="workers", title_justify="left")
-    for col in ("worker", "host", "device", "current job", "heartbeat", "alive"):
+    for col in ("worker", "host", "device", "current job", "heartbeat", "alive", "state"):
         t.add_column(col)
+    styles = {"paused": "yellow", "quarantined": "red", "silent": "red", "working": "green"}
     for w in ov.workers:
         device = w.device + (f":{w.gpu}" if w.gpu != "" else "")
+        state = w.state + (f": {w.state_reason}" if w.state_reason else "")
         t.add_row(
             w.name,
             w.host,
@@ -162,9 +164,10 @@ def _workers_table(ov: RunOverview) -> Table:
             w.current_job or "-",
             f"{format_duration(w.heartbeat_age_s)} ago",
             Text("yes", style="green") if w.alive else Text("no", style="red"),
+            Text(state, style=styles.get(w.state, "")),
         )
     if not ov.workers:
-        t.add_row("(none registered)", "", "", "", "", "")
+        t.add_row("(none registered)", "", "", "", "", "", "")
     return t
 
 

@@ -73,7 +73,6 @@ class LocalWorker:
 
 
 def worker_command(
-    url: str,
     name: str,
     *,
     device: str,
@@ -82,13 +81,13 @@ def worker_command(
     work_dir: Path | None = None,
 ) -> list[str]:
     """The ``farm worker`` command line for one local worker (``work_dir``: its own
-    scratch space instead of the run's, as a worker on another machine has)."""
+    scratch space instead of the run's, as a worker on another machine has). The Redis
+    URL is not on it: it may hold a password, and every user can read a process's argv
+    (``/proc/PID/cmdline``), so it travels in the environment (``FARM_REDIS_URL``)."""
     cmd = [
         sys.executable,
         "-m",
         "farm.worker",  # = `farm worker`, without importing the whole CLI
-        "--redis",
-        url,
         "--name",
         name,
         "--device",
@@ -118,11 +117,10 @@ def start_local_worker(
     or killed as a lost machine would be, as one unit); it dies with its owner."""
     log_dir.mkdir(parents=True, exist_ok=True)
     log_path = log_dir / f"{name}.log"
-    env = {**os.environ, **settings.as_env(), "PYTHONUNBUFFERED": "1"}
-    env.pop("FARM_REDIS_URL", None)  # --redis is the one source
+    env = {**os.environ, **settings.as_env(), "PYTHONUNBUFFERED": "1", "FARM_REDIS_URL": url}
     with log_path.open("ab") as log:
         proc = subprocess.Popen(
-            worker_command(url, name, device=device, gpu=gpu, threads=threads, work_dir=work_dir),
+            worker_command(name, device=device, gpu=gpu, threads=threads, work_dir=work_dir),
             stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,

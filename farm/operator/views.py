@@ -129,6 +129,10 @@ class WorkerRow(BaseModel):
     heartbeat_age_s: float
     alive: bool
     started_at: float | None = None
+    #: "working", "idle", "paused" (a full or read-only disk), "quarantined" (its render
+    #: device failed job after job) or "silent" (no heartbeat for a lease).
+    state: str = "idle"
+    state_reason: str = ""
     fields: dict[str, str] = {}
 
 
@@ -348,6 +352,10 @@ def worker_rows(ledger: Ledger, *, now: float | None = None) -> list[WorkerRow]:
         age = max(0.0, now - w.heartbeat_at)
         gpu = f.get("gpu") or f.get("gpu_index") or ""
         started = f.get("started_at")
+        alive = age <= ledger.settings.lease_s
+        state = f.get("state") or ("working" if w.current_job else "idle")
+        if not alive:
+            state = "silent"
         out.append(
             WorkerRow(
                 name=w.name,
@@ -356,8 +364,10 @@ def worker_rows(ledger: Ledger, *, now: float | None = None) -> list[WorkerRow]:
                 gpu=gpu,
                 current_job=w.current_job,
                 heartbeat_age_s=round(age, 1),
-                alive=age <= ledger.settings.lease_s,
+                alive=alive,
                 started_at=int(started) / 1000.0 if started and started.isdigit() else None,
+                state=state,
+                state_reason=f.get("state_reason", "") if f.get("state") else "",
                 fields=dict(f),
             )
         )

@@ -314,6 +314,7 @@ class Ledger:
         self.r = client
         self.settings = settings or FarmSettings()
         self.p = self.settings.key_prefix
+        self.reap_held_until: float | None = None
         common = _lua("common.lua")
         self._scripts = {
             name: client.register_script(common + "\n" + _lua(f"{name}.lua"))
@@ -328,6 +329,7 @@ class Ledger:
                 "reap",
                 "exclude",
                 "include",
+                "due_retries",
             )
         }
 
@@ -369,6 +371,7 @@ class Ledger:
         if existing.comparable() != run.comparable():
             raise LedgerError(
                 f"run {run.name!r} already exists with other settings; use another --run name"
+                " (and another --out if it renders the same videos: runs never share them)"
                 f" (existing: {existing.comparable()}, new: {run.comparable()})"
             )
         return False
@@ -492,12 +495,16 @@ class Ledger:
         *,
         fields: dict[str, Any] | None = None,
         final: bool = False,
+        backoff_s: float = 0.0,
     ) -> JobState | None:
         """Record a failed attempt; returns the job's new state, or None if refused.
 
         ``bad_input`` (and ``final=True``) fails the job at once; other content
         failures are retried until the attempt cap; infrastructure failures are
-        retried until the lost cap. A returned ``queued`` must be published again.
+        retried until the lost cap. A returned ``queued`` must be published again,
+        unless ``backoff_s`` > 0: then the job waits that long in the ledger's back-off
+        index (a claim before then is refused) and :meth:`due_retries` hands it to the
+        maintenance for publishing when it is due.
         """
         failure_class = FailureClass(failure_class)
         if final or failure_class is FailureClass.BAD_INPUT:
@@ -516,6 +523,7 @@ class Ledger:
             self.settings.attempt_cap,
             self.settings.lost_cap,
             json.dumps(_flat(fields or {})),
+            int(max(backoff_s, 0.0) * 1000),
         )
         if res[0] == "stale":
             return None
@@ -526,15 +534,48 @@ class Ledger:
         return self._call("release", job_id, token, reason)[0] == "queued"
 
     def reap(self, *, limit: int = 1000) -> tuple[list[str], list[str]]:
-        """Requeue every job whose lease expired; returns (requeued, failed) ids."""
+        """Requeue every job whose lease expired; returns (requeued, failed) ids.
+
+        After a gap in reaping longer than :meth:`outage_gap_s` (the ledger was
+        unreachable, or no worker ran) nothing is reaped for one lease, so owners whose
+        heartbeats could not reach the ledger either renew before their jobs are taken
+        (reap.lua); :attr:`reap_held_until` then says until when (seconds, or None)."""
         requeued: list[str] = []
         failed: list[str] = []
+        gap_ms = int(self.outage_gap_s() * 1000)
         while True:
-            rq, fl = self._call("reap", self.settings.lost_cap, limit)
+            rq, fl, held = self._call(
+                "reap", self.settings.lost_cap, limit, gap_ms, self._lease_ms()
+            )
+            self.reap_held_until = int(held) / 1000.0 if held else None
             requeued += rq
             failed += fl
             if len(rq) + len(fl) < limit:
                 return requeued, failed
+
+    def outage_gap_s(self) -> float:
+        """A pause in reaping this long counts as an outage of the ledger: owners'
+        heartbeats are due every heartbeat interval, and reapers pass every reaper
+        interval, so a longer silence means neither reached it."""
+        s = self.settings
+        return max(3 * s.reaper_interval_s, s.heartbeat_interval_s)
+
+    def due_retries(self, *, limit: int = 1000) -> list[str]:
+        """Queued jobs whose retry back-off is over (taken off the back-off index; the
+        caller publishes them)."""
+        due: list[str] = []
+        while True:
+            ids = self._call("due_retries", limit)
+            due += ids
+            if len(ids) < limit:
+                return due
+
+    def waiting_retries(self, ids: Sequence[str]) -> set[str]:
+        """Those of ``ids`` that wait out a back-off (published when due, not before)."""
+        if not ids:
+            return set()
+        scores = self.r.zmscore(f"{self.p}:retries", list(ids))
+        return {i for i, sc in zip(ids, scores, strict=True) if sc is not None}
 
     def note(self, run: str, job_id: str, kind: str, **fields: Any) -> None:
         """Append a non-state event to the run's history (e.g. a dropped duplicate)."""
@@ -724,6 +765,35 @@ class Ledger:
 
     def set_worker_job(self, name: str, job_id: str | None) -> None:
         self.r.hset(f"{self.p}:worker:{name}", "current_job", job_id or "")
+
+    def expire_workers(self, older_than_s: float) -> list[str]:
+        """Take workers not seen for ``older_than_s`` off the registry (a SIGKILLed or
+        lost machine never unregisters); their entries are kept an hour for operators
+        who look for them, marked expired. Returns their names."""
+        cutoff = int((time.time() - older_than_s) * 1000)
+        names = self.r.zrangebyscore(f"{self.p}:workers", "-inf", cutoff)
+        if names:
+            pipe = self.r.pipeline()
+            for name in names:
+                pipe.zrem(f"{self.p}:workers", name)
+                pipe.hset(
+                    f"{self.p}:worker:{name}",
+                    mapping={"expired_at": int(time.time() * 1000), "current_job": ""},
+                )
+                pipe.expire(f"{self.p}:worker:{name}", 3600)
+            pipe.execute()
+        return list(names)
+
+    def worker_fields(self, name: str) -> dict[str, str]:
+        return self.r.hgetall(f"{self.p}:worker:{name}")
+
+    def worker_took_task(self, name: str) -> None:
+        """Count a message this worker's pool took (the consumer watch reads it)."""
+        self.r.hincrby(f"{self.p}:worker:{name}", "tasks_seen", 1)
+
+    def set_worker_fields(self, name: str, **fields: Any) -> None:
+        """Fields of a worker's registry entry (its state: paused, quarantined, ...)."""
+        self.r.hset(f"{self.p}:worker:{name}", mapping={k: str(v) for k, v in fields.items()})
 
     def unregister_worker(self, name: str) -> None:
         pipe = self.r.pipeline()

@@ -15,6 +15,13 @@ operations are atomic, so several running at once is harmless):
   (the server's run id changed), whenever the ledger has more queued jobs than the
   broker has messages, and in full every few intervals. A duplicate it might create is
   harmless: a worker drops a message for a job that is not queued.
+
+Two more chores ride along: jobs whose retry back-off is over are published
+(:meth:`publish_due_retries`; a failed job waits in the ledger, not in the broker, so
+no worker holds a message it may not start yet), and workers that stopped heartbeating
+(SIGKILL, a lost machine) leave the registry. Reaping pauses for one lease after the
+ledger has been unreachable (:meth:`Ledger.reap`), so that a Redis outage longer than
+the lease does not take every running render away from owners that are still there.
 """
 
 from __future__ import annotations
@@ -58,12 +65,21 @@ class Maintenance:
         self._last_reap = 0.0
         self._last_reconcile = 0.0
         self._reconciles = 0
+        self._held_logged: float | None = None
 
     # -- the two repairs -----------------------------------------------------------
 
     def reap(self) -> list[str]:
         """Requeue and re-publish jobs whose lease expired; returns their ids."""
         requeued, failed = self.ledger.reap()
+        held = self.ledger.reap_held_until
+        if held is not None and held != self._held_logged:
+            self._held_logged = held
+            log.warning(
+                "the ledger was unreachable for a while: no lease is reaped for %.0f s, so"
+                " owners can renew theirs",
+                held - self.ledger.server_time(),
+            )
         if requeued:
             log.warning("lease expired, requeued: %s", ", ".join(requeued))
             self.publish(requeued)
@@ -87,12 +103,14 @@ class Maintenance:
                 return []
             present = broker_job_ids(self.broker, self.settings.queue)
             cutoff = self.ledger.server_time() - self.settings.reconcile_grace_s
-            missing = [
+            candidates = [
                 job_id
                 for run in runs
                 for job_id in self.ledger.queued_before(run, cutoff)
                 if job_id not in present
             ]
+            waiting = self.ledger.waiting_retries(candidates)  # published when due
+            missing = [job_id for job_id in candidates if job_id not in waiting]
             if missing:
                 log.warning("re-publishing %d queued jobs missing from the broker", len(missing))
                 self.publish(missing)
@@ -118,10 +136,20 @@ class Maintenance:
         if now - self._last_reap >= self.settings.reaper_interval_s:
             self._last_reap = now
             self.reap()
+            self.ledger.expire_workers(self.settings.worker_expire_s)
+        self.publish_due_retries()
         if restarted or now - self._last_reconcile >= self.settings.reconcile_interval_s:
             self._last_reconcile = now
             self._reconciles += 1
             self.reconcile(force=restarted or self._reconciles % FULL_RECONCILE_EVERY == 0)
+
+    def publish_due_retries(self) -> list[str]:
+        """Publish the failed jobs whose back-off is over; returns their ids."""
+        due = self.ledger.due_retries()
+        if due:
+            log.info("back-off over, publishing: %s", ", ".join(due))
+            self.publish(due)
+        return due
 
     def start(self) -> None:
         """The start-up pass: reap, then reconcile in full."""

@@ -4,14 +4,21 @@ The order matters for crashes: the ledger learns about a job (state ``queued``) 
 its message is published. A publisher that dies in between leaves queued jobs without
 messages, which the reconciliation of any worker re-publishes; the other order could
 leave messages for jobs the ledger has never heard of.
+
+Runs never share videos. Two runs in one output root that render the same subject of
+the same sequence would write the same folder names (``<split>/<sequence>/<video>``),
+so the second is refused here, naming the first: resume that run by its name, or give
+the new one an output root of its own.
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
-from farm.scheduler.ledger import Ledger
+from farm.scheduler.ledger import Ledger, LedgerError
 from farm.scheduler.plan import Plan, RunSettings, plan_run
 
 
@@ -41,6 +48,7 @@ def submit_run(
     """
     if plan is None:
         plan = plan_run(run)
+    refuse_shared_videos(ledger, run, plan)
     new_run = ledger.create_run(run)
     added: list[str] = []
     for i in range(0, len(plan.jobs), batch):
@@ -57,3 +65,46 @@ def submit_run(
         sequences=plan.sequences,
         bad_sequences=list(plan.bad_sequences),
     )
+
+
+_START = re.compile(r"_f\d+$")
+
+
+def _same_root(a: Path | str, b: Path | str) -> bool:
+    if isinstance(a, Path) and isinstance(b, Path):
+        return a.resolve() == b.resolve()
+    return str(a).rstrip("/") == str(b).rstrip("/")
+
+
+def _tracks_of_ids(ids: list[str], run: str) -> set[tuple[str, str]]:
+    """``(split, <sequence>_s<subject>)`` of job ids ``<run>/<split>/<video>``."""
+    out = set()
+    for job_id in ids:
+        split, _, video = job_id[len(run) + 1 :].partition("/")
+        out.add((split, _START.sub("", video)))
+    return out
+
+
+def refuse_shared_videos(ledger: Ledger, run: RunSettings, plan: Plan) -> None:
+    """Raise :class:`LedgerError` if another run in the ledger writes into the same
+    output root and renders any subject track this plan renders (its videos, the
+    follow-ups included, would have the same names as this run's)."""
+    mine = {(j.spec.split, _START.sub("", j.spec.video_name)) for j in plan.jobs}
+    if not mine:
+        return
+    for other in ledger.runs():
+        if other == run.name:
+            continue
+        settings = ledger.get_run(other)
+        if settings is None or not _same_root(settings.output_root, run.output_root):
+            continue
+        shared = sorted(mine & _tracks_of_ids(list(ledger.iter_jobs(other)), other))
+        if shared:
+            split, track = shared[0]
+            more = f" and {len(shared) - 1} more subject tracks" if len(shared) > 1 else ""
+            raise LedgerError(
+                f"output root {run.output_root} already holds run {other!r}, which renders"
+                f" the same videos ({split}/{track}_f*{more}); two runs there would write"
+                f" the same folders. Resume it with --run {other}, or give run"
+                f" {run.name!r} another output root (--out)"
+            )

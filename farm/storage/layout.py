@@ -8,10 +8,13 @@ Layout (paper, section Format; design.md)::
     <out>/<split>/<sequence>/<video>/meta.json         spec, result, settings, versions, checksums
     <out>/<split>/<sequence>/<video>/preview.jpg       contact sheet for review
 
-A video is written under ``<out>/.staging/<video>.<token>`` (one token per attempt)
-and promoted with one ``os.rename`` of the directory, atomic on one filesystem, so a
-reader sees either no video or all of it. Promotion never replaces a video that is
-already there: the first complete attempt wins.
+A video is written under ``<out>/.staging/<run>/<video>.<attempt>.<token>`` (one folder
+per run and attempt, so runs sharing an output root and attempts of one job never touch
+each other's) and promoted with one ``os.rename`` of the directory, atomic on one
+filesystem, so a reader sees either no video or all of it. Promotion never replaces a
+video that is already there: the first complete attempt wins, and only a complete one
+is promoted (:func:`check_complete`: every frame the render says it wrote, present
+with the checksum its manifest records).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import errno
 import hashlib
 import os
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -28,7 +32,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from farm.contract import SPLITS, JobResult, JobSpec
-from farm.errors import DataError
+from farm.errors import DataError, StorageError
 
 MANIFEST = "meta.json"
 STAGING = ".staging"
@@ -49,9 +53,63 @@ def video_dir(out: Path, split: str, sequence: str, video: str) -> Path:
     return Path(out) / split / _check_name("sequence", sequence) / _check_name("video", video)
 
 
-def staging_dir(out: Path, video: str, token: str) -> Path:
-    """The per-attempt folder a video is written into before promotion."""
-    return Path(out) / STAGING / f"{_check_name('video', video)}.{_check_name('token', token)}"
+def staging_dir(out: Path, video: str, token: str, *, run: str | None = None) -> Path:
+    """The per-attempt folder a video is written into before promotion: under the run's
+    own folder when there is a run (a farm job), so that a run removing what its own
+    dead attempts left behind can never reach another run's staging folders."""
+    base = Path(out) / STAGING
+    if run is not None:
+        base = base / _check_name("run", run)
+    return base / f"{_check_name('video', video)}.{_check_name('token', token)}"
+
+
+class IncompleteVideo(StorageError):
+    """A staging folder that is not the whole video its render wrote: a frame missing
+    from its manifest, or a file missing or changed since the manifest was written
+    (something removed or overwrote part of it). Never promoted; an infrastructure
+    fault, so the job is rendered again."""
+
+
+def check_complete(staging: Path, frames: Sequence[int]) -> VideoManifest:
+    """Refuse a staging folder that is not a complete video of ``frames``.
+
+    Every frame must be in the manifest, and every frame's image and mask (and every
+    other file the manifest lists) must be there with the checksum it records. Returns
+    the manifest. Raises :class:`IncompleteVideo` naming what is missing.
+    """
+    staging = Path(staging)
+    try:
+        manifest = read_manifest(staging)
+    except DataError as exc:
+        raise IncompleteVideo(f"{staging}: no readable {MANIFEST}: {exc}") from exc
+    listed = {f.frame: f for f in manifest.frames}
+    problems: list[str] = []
+    missing = [int(f) for f in frames if int(f) not in listed]
+    if missing:
+        problems.append(f"frames {missing} are not in {MANIFEST}")
+    needed = {rel for f in manifest.frames for rel in (f.image, f.mask)}
+    unlisted = sorted(needed - manifest.checksums.keys())
+    if unlisted:
+        problems.append(f"no checksum for {_first(unlisted)}")
+    absent, changed = [], []
+    for rel, digest in sorted(manifest.checksums.items()):
+        path = staging / rel
+        if not path.is_file():
+            absent.append(rel)
+        elif sha256_file(path) != digest:
+            changed.append(rel)
+    if absent:
+        problems.append(f"missing {_first(absent)}")
+    if changed:
+        problems.append(f"checksum mismatch for {_first(changed)}")
+    if problems:
+        raise IncompleteVideo(f"{staging} is not a complete video: " + "; ".join(problems))
+    return manifest
+
+
+def _first(names: list[str], n: int = 3) -> str:
+    more = f" and {len(names) - n} more" if len(names) > n else ""
+    return ", ".join(names[:n]) + more
 
 
 def sha256_file(path: Path) -> str:

@@ -33,7 +33,7 @@ import os
 import re
 import shutil
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from enum import StrEnum
 from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING, Annotated, Any
@@ -47,6 +47,7 @@ from farm.storage.layout import (
     STAGING,
     VideoKey,
     VideoManifest,
+    check_complete,
     sha256_file,
     staging_dir,
     video_dir,
@@ -207,13 +208,21 @@ class OutputRoot(ABC):
 
     @abstractmethod
     def promote(
-        self, staging: Path, key: VideoKey, *, still_owner: Callable[[], bool] | None = None
+        self,
+        staging: Path,
+        key: VideoKey,
+        *,
+        still_owner: Callable[[], bool] | None = None,
+        frames: Sequence[int] | None = None,
     ) -> Promotion:
         """Put a complete staged video (with its ``meta.json``) in place at ``key``.
 
         Never replaces a complete video that is already there (EXISTS). ``still_owner``
         is asked right before the video becomes visible; False there gives LOST and
-        leaves no manifest.
+        leaves no manifest. ``frames`` (the frames the render says it wrote) are
+        checked first (:func:`~farm.storage.layout.check_complete`): a staging folder
+        that lacks one of them, or any file its manifest lists, raises
+        :class:`~farm.storage.layout.IncompleteVideo` and nothing is promoted.
         """
 
     @abstractmethod
@@ -329,8 +338,9 @@ class LocalRoot(OutputRoot):
         return video_dir(self.path, key.split, key.sequence, key.video)
 
     def staging_dir(self, scratch: Path, run: str, video: str, token: str) -> Path:
-        # Under the root, not the work root: the rename must not cross filesystems.
-        return staging_dir(self.path, video, token)
+        # Under the root, not the work root: the rename must not cross filesystems; in
+        # the run's own folder, as two runs may share the root.
+        return staging_dir(self.path, video, token, run=run)
 
     def local_log_path(self, work_root: Path, rel: str) -> Path:
         return self.path / check_rel(rel)  # written in place
@@ -343,8 +353,15 @@ class LocalRoot(OutputRoot):
         return str(target)
 
     def promote(
-        self, staging: Path, key: VideoKey, *, still_owner: Callable[[], bool] | None = None
+        self,
+        staging: Path,
+        key: VideoKey,
+        *,
+        still_owner: Callable[[], bool] | None = None,
+        frames: Sequence[int] | None = None,
     ) -> Promotion:
+        if frames is not None:
+            check_complete(staging, frames)
         if still_owner is not None and not still_owner():
             return Promotion.LOST
         try:
@@ -505,12 +522,19 @@ class ObjectRoot(OutputRoot):
         return self.location_of(rel)
 
     def promote(
-        self, staging: Path, key: VideoKey, *, still_owner: Callable[[], bool] | None = None
+        self,
+        staging: Path,
+        key: VideoKey,
+        *,
+        still_owner: Callable[[], bool] | None = None,
+        frames: Sequence[int] | None = None,
     ) -> Promotion:
         staging = Path(staging)
         manifest_file = staging / MANIFEST
         if not manifest_file.is_file():
             raise ValueError(f"{staging} has no {MANIFEST}: only complete videos are promoted")
+        if frames is not None:
+            check_complete(staging, frames)
         if self.occupied(key):
             return Promotion.EXISTS
         files = sorted(p for p in staging.rglob("*") if p.is_file() and p != manifest_file)

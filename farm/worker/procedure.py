@@ -18,6 +18,17 @@ The output root is a path or an object store (:mod:`farm.storage.roots`): promot
 rename there, or an upload whose manifest goes last; a failed upload is an
 infrastructure failure (``storage``) and the job is retried.
 
+Failures are retried after a back-off (:mod:`farm.scheduler.backoff`): the ledger holds
+the job and the maintenance publishes it when due. Every OSError of the worker's own
+disks is a ``storage`` failure (infrastructure: it never counts toward the content
+cap). Before each claim the worker checks its disks (:mod:`farm.worker.disk_guard`): a
+full or read-only scratch disk or output root pauses it (the message goes back to the
+queue for others, the registry says ``paused`` and why) until there is room again.
+A worker whose render device fails ``device_failures_to_quarantine`` jobs in a row
+quarantines itself: each of those jobs is handed back without using up its caps, and
+from then on it claims nothing (the registry says ``quarantined``) until it is
+restarted.
+
 SIGTERM (the worker is being stopped) is caught from before the claim until the
 attempt's outcome is in the ledger. While Blender runs, or before it starts, it kills
 Blender's process group, removes the staging folder and hands the job back
@@ -35,6 +46,7 @@ import shutil
 import signal
 import socket
 import threading
+import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -45,12 +57,14 @@ from typing import Any
 
 from farm.contract import DeviceSettings, FailureClass, JobResult, JobSpec, RenderDevice
 from farm.errors import DataError
+from farm.scheduler.backoff import retry_backoff_s
 from farm.scheduler.ledger import JobRecord, JobState, Ledger
 from farm.scheduler.plan import RunSettings, follow_up_job
 from farm.settings import FarmSettings
 from farm.storage.layout import VideoKey
 from farm.storage.paths import log_rel
-from farm.storage.roots import OutputRoot, Promotion, StorageError
+from farm.storage.roots import LocalRoot, OutputRoot, Promotion, StorageError, check_rel
+from farm.worker.disk_guard import DiskGuard
 
 log = logging.getLogger("farm.worker")
 
@@ -111,6 +125,7 @@ class _OwnedJob:
 
     rec: JobRecord
     token: str
+    attempt: int
     run: RunSettings
     root: OutputRoot
     key: VideoKey
@@ -206,6 +221,13 @@ class _Heartbeat(threading.Thread):
             self.join(timeout=10)
 
 
+def _describe_os_error(exc: OSError) -> str:
+    """An OSError of a local disk as a storage failure's message: what, where, why."""
+    where = f" {exc.filename}" if exc.filename else ""
+    why = exc.strerror or str(exc)
+    return f"local disk error{where}: {why} (errno {exc.errno})"
+
+
 def _rmtree(path: Path) -> None:
     shutil.rmtree(path, ignore_errors=True)
 
@@ -253,6 +275,9 @@ class JobProcessor:
         self.execute = execute
         self._runs: dict[str, RunSettings] = {}
         self._roots: dict[str, OutputRoot] = {}
+        self.disks = DiskGuard(self.settings.min_free_mb)
+        self.device_failures = 0  # in a row; reset by any job that got past its device
+        self.quarantined: str | None = None  # why, once quarantined
 
     def _run(self, name: str) -> RunSettings:
         if name not in self._runs:
@@ -276,6 +301,8 @@ class JobProcessor:
 
     def _process(self, job_id: str, cancel: threading.Event, shutdown: _Shutdown) -> JobOutcome:
         led = self.ledger
+        with contextlib.suppress(Exception):  # the consumer watch's evidence of life
+            led.worker_took_task(self.identity.name)
         rec = led.job(job_id)
         if rec is None:
             log.warning("dropping a message for unknown job %s", job_id)
@@ -289,6 +316,11 @@ class JobProcessor:
                 worker=self.identity.name,
             )
             return JobOutcome(job_id, Outcome.DROPPED, rec.state.value)
+        if self.quarantined is not None:
+            return self._stay_quarantined(job_id, cancel)
+        paused = self._pause_while_disks_are_full(rec, cancel, shutdown)
+        if paused is not None:
+            return paused
         token = uuid.uuid4().hex
         owner = self.identity.owner()
         claim = led.claim(job_id, owner, token)
@@ -309,10 +341,10 @@ class JobProcessor:
         try:
             current = led.job(job_id) or rec
             return self._run_while_owned(current, token, claim.attempt, cancel, shutdown)
-        except StorageError as exc:  # the output root is unreachable: retry elsewhere
+        except (StorageError, OSError) as exc:  # a disk or the store: retry later
             log.warning("job %s: storage failure: %s", job_id, exc)
-            state = led.fail(job_id, token, FailureClass.STORAGE, str(exc))
-            return self._failed_outcome(job_id, state, f"storage: {exc}")
+            message = str(exc) if isinstance(exc, StorageError) else _describe_os_error(exc)
+            return self._fail(job_id, token, claim.attempt, FailureClass.STORAGE, message)
         finally:
             with contextlib.suppress(Exception):
                 led.set_worker_job(self.identity.name, None)
@@ -325,14 +357,110 @@ class JobProcessor:
             self.publish([job_id])
         return JobOutcome(job_id, Outcome.RELEASED)
 
-    def _failed_outcome(self, job_id: str, state: JobState | None, detail: str) -> JobOutcome:
-        """What a failure the ledger has recorded means for this message: a job it queued
-        again is re-published (``retry``); a refusal (no state) means this attempt had
-        already lost the job."""
+    def _fail(
+        self,
+        job_id: str,
+        token: str,
+        attempt: int,
+        cls: FailureClass,
+        message: str,
+        *,
+        fields: dict[str, Any] | None = None,
+        final: bool = False,
+    ) -> JobOutcome:
+        """Record a failed attempt. A job the ledger queues again waits out its back-off
+        there (published by the maintenance when due; at once when the back-off is 0):
+        ``retry``. A refusal (no state) means this attempt had already lost the job."""
+        retryable = not final and cls is not FailureClass.BAD_INPUT
+        backoff = retry_backoff_s(self.settings, attempt) if retryable else 0.0
+        state = self.ledger.fail(
+            job_id, token, cls, message, fields=fields, final=final, backoff_s=backoff
+        )
+        detail = f"{cls.value}: {message}"
         if state is JobState.QUEUED:
-            self.publish([job_id])
+            if backoff <= 0:
+                self.publish([job_id])
+            else:
+                detail += f" (retry in {backoff:.0f} s)"
             return JobOutcome(job_id, Outcome.RETRY, detail)
         return JobOutcome(job_id, Outcome.FAILED if state else Outcome.LOST, detail)
+
+    # -- pausing and quarantine --------------------------------------------------------
+
+    def _set_worker_state(self, state: str, reason: str = "") -> None:
+        """The worker's state in the registry (``paused``, ``quarantined``, or "")."""
+        with contextlib.suppress(Exception):  # the registry is informational
+            self.ledger.set_worker_fields(
+                self.identity.name,
+                state=state,
+                state_reason=reason,
+                state_since=int(time.time() * 1000) if state else "",
+            )
+
+    def _work_folders(self, run: RunSettings) -> list[Path]:
+        """The local folders a job of ``run`` writes into on this worker."""
+        root = self._root(run)
+        folders = [self.identity.work_root or run.work_root()]
+        if isinstance(root, LocalRoot):
+            folders.append(root.path)
+        return folders
+
+    def _pause_while_disks_are_full(
+        self, rec: JobRecord, cancel: threading.Event, shutdown: _Shutdown
+    ) -> JobOutcome | None:
+        """Claim nothing while a disk this job would write to is full or read-only: the
+        message goes back to the queue (another worker may have room), and this pool
+        process waits, holding no message, until the disk can take a job again or the
+        worker is stopped. None: the disks are fine, go on."""
+        try:
+            folders = self._work_folders(self._run(rec.run))
+        except (LookupError, StorageError):
+            return None  # the claim path reports these
+        problem = self.disks.problem(folders)
+        if problem is None:
+            return None
+        log.error("%s: pausing, %s", self.identity.name, problem)
+        self.publish([rec.id])
+        self.ledger.note(
+            rec.run,
+            rec.id,
+            "dropped",
+            reason=f"worker paused: {problem}",
+            worker=self.identity.name,
+        )
+        self._set_worker_state("paused", problem)
+        while problem is not None and not shutdown.requested:
+            cancel.wait(self.settings.disk_check_interval_s)
+            problem = self.disks.problem(folders)
+        self._set_worker_state("")
+        if problem is None:
+            log.warning("%s: disks have room again, resuming", self.identity.name)
+        return JobOutcome(rec.id, Outcome.DROPPED, "paused: disks full")
+
+    def _stay_quarantined(self, job_id: str, cancel: threading.Event) -> JobOutcome:
+        """A quarantined worker takes no job: the message goes back to the queue, and
+        this pool process waits for the worker to be stopped (an operator looks at the
+        device, then restarts it), so it does not take the next message either."""
+        self.publish([job_id])
+        cancel.wait()  # set by SIGTERM
+        return JobOutcome(job_id, Outcome.DROPPED, f"quarantined: {self.quarantined}")
+
+    def _device_failed(self, job: _OwnedJob, result: JobResult) -> JobOutcome:
+        """The render device failed (not the job): hand the job back without using up
+        its caps, and quarantine this worker after enough such failures in a row."""
+        self.device_failures += 1
+        reason = result.message or "render device failure"
+        n, cap = self.device_failures, self.settings.device_failures_to_quarantine
+        log.error("%s: device failure %d of %d in a row: %s", self.identity.name, n, cap, reason)
+        if n >= cap:
+            self.quarantined = f"{n} device failures in a row; last: {reason}"
+            self._set_worker_state("quarantined", self.quarantined)
+        handed_back = self.ledger.release(
+            job.job_id, job.token, f"device failure on {self.identity.name}: {reason}"
+        )
+        if handed_back:
+            self.publish([job.job_id])
+        return JobOutcome(job.job_id, Outcome.RELEASED, f"device: {reason}")
 
     def _run_while_owned(
         self,
@@ -350,7 +478,7 @@ class JobProcessor:
         if rec.plan_error:
             state = self.ledger.fail(rec.id, token, FailureClass.BAD_INPUT, rec.plan_error)
             return JobOutcome(rec.id, Outcome.FAILED, rec.plan_error if state else "stale")
-        job = self._owned_job(rec, token)
+        job = self._owned_job(rec, token, attempt)
         settled = self._settle_unrendered(job)
         if settled is not None:
             return settled
@@ -360,7 +488,7 @@ class JobProcessor:
         hb = _Heartbeat(self.ledger, job.job_id, token, self.settings.heartbeat_interval_s, cancel)
         try:
             return self._render_and_record(job, ws, hb, cancel, shutdown)
-        except StorageError:
+        except (StorageError, OSError):
             _rmtree(ws.stage)
             raise
         except Exception as exc:
@@ -370,11 +498,11 @@ class JobProcessor:
             if not self.settings.keep_work_dirs:
                 self._remove_work_dir(ws.work)
 
-    def _owned_job(self, rec: JobRecord, token: str) -> _OwnedJob:
+    def _owned_job(self, rec: JobRecord, token: str, attempt: int) -> _OwnedJob:
         run = self._run(rec.run)
         root = self._root(run)
         key = VideoKey(rec.split, rec.sequence, rec.video)
-        return _OwnedJob(rec, token, run, root, key, root.video_location(key), rec.spec)
+        return _OwnedJob(rec, token, attempt, run, root, key, root.video_location(key), rec.spec)
 
     def _settle_unrendered(self, job: _OwnedJob) -> JobOutcome | None:
         """Complete or fail a job whose place in the output root is already taken, so that
@@ -396,10 +524,16 @@ class JobProcessor:
         """This attempt's work dir, staging folder, log and spec, after removing what
         earlier attempts of the job left behind (a killed worker cannot clean up)."""
         rec = job.rec
-        work_root = self.identity.work_root or job.run.work_root()
-        work = work_root / rec.split / rec.video / job.token
-        stage = job.root.staging_dir(work_root, rec.run, rec.video, job.token)
-        self._remove_stale_staging(stage)
+        # Scoped by run, then by attempt: the stale-folder clean-ups below remove only
+        # what dead attempts of this same job left, never another run's folders.
+        if self.identity.work_root is not None:
+            work_root = self.identity.work_root / check_rel(rec.run)
+        else:
+            work_root = job.run.work_root()
+        attempt_dir = f"attempt{attempt}.{job.token}"
+        work = work_root / rec.split / rec.video / attempt_dir
+        stage = job.root.staging_dir(work_root, rec.run, rec.video, attempt_dir)
+        self._remove_stale_staging(stage, rec.video)
         self._remove_stale_work(work)
         rel_log = log_rel(rec.run, rec.split, rec.video, attempt)
         log_path = job.root.local_log_path(work_root, rel_log)
@@ -428,7 +562,11 @@ class JobProcessor:
             return JobOutcome(job.job_id, Outcome.LOST, "lease lost during the job")
         if not result.ok:
             _rmtree(ws.stage)
+            if result.failure_class is FailureClass.DEVICE:
+                return self._device_failed(job, result)
+            self.device_failures = 0
             return self._record_render_failure(job, result, published_log)
+        self.device_failures = 0
         return self._promote_and_complete(job, ws.stage, result, published_log)
 
     def _execute(self, ws: _Workspace, hb: _Heartbeat, cancel: threading.Event) -> JobResult:
@@ -460,8 +598,7 @@ class JobProcessor:
         fields = _result_fields(result, output=job.final, log_path=published_log)
         fields.pop("output")  # no video came of it
         message = result.message or "failed"
-        state = self.ledger.fail(job.job_id, job.token, cls, message, fields=fields)
-        return self._failed_outcome(job.job_id, state, f"{cls.value}: {result.message}")
+        return self._fail(job.job_id, job.token, job.attempt, cls, message, fields=fields)
 
     def _promote_and_complete(
         self, job: _OwnedJob, stage: Path, result: JobResult, published_log: str | None
@@ -471,10 +608,17 @@ class JobProcessor:
         says it is this job's video (see :meth:`_already_promoted`)."""
         # Promote only while still the owner (asked again right before the video
         # becomes visible).
-        promoted = job.root.promote(
-            stage, job.key, still_owner=lambda: self.ledger.owns(job.job_id, job.token)
-        )
-        _rmtree(stage)  # what is left of it (an object store's upload source)
+        try:
+            promoted = job.root.promote(
+                stage,
+                job.key,
+                still_owner=lambda: self.ledger.owns(job.job_id, job.token),
+                frames=result.frames_written,  # a folder short of a frame is not promoted
+            )
+        finally:
+            _rmtree(stage)  # what is left of it (an object store's upload source)
+            with contextlib.suppress(OSError):
+                stage.parent.rmdir()  # the run's staging folder, once empty
         if promoted is Promotion.LOST:
             return JobOutcome(job.job_id, Outcome.LOST, "lease lost before promotion")
         if promoted is Promotion.EXISTS:
@@ -493,10 +637,12 @@ class JobProcessor:
         The outcome says ``failed`` even when the ledger has queued the job again."""
         log.exception("job %s failed inside the worker", job.job_id)
         message = f"worker error: {type(exc).__name__}: {exc}"
-        state = self.ledger.fail(job.job_id, job.token, FailureClass.INTERNAL, message)
-        if state is JobState.QUEUED:
-            self.publish([job.job_id])
-        return JobOutcome(job.job_id, Outcome.FAILED, str(exc))
+        out = self._fail(job.job_id, job.token, job.attempt, FailureClass.INTERNAL, message)
+        return (
+            JobOutcome(job.job_id, Outcome.FAILED, str(exc))
+            if out.outcome is not Outcome.LOST
+            else out
+        )
 
     def _complete(
         self,
@@ -572,13 +718,13 @@ class JobProcessor:
                     _rmtree(p)
 
     @staticmethod
-    def _remove_stale_staging(keep: Path) -> None:
+    def _remove_stale_staging(keep: Path, video: str) -> None:
         """Earlier attempts of this job that died mid-way left their staging folders
-        (``<video>.<token>`` beside this attempt's)."""
+        (``<video>.attempt<N>.<token>`` beside this attempt's, in the run's own folder:
+        nothing of another run is ever in reach)."""
         parent = keep.parent
         if not parent.is_dir():
             return
-        video = keep.name.rsplit(".", 1)[0]
-        for p in parent.glob(f"{video}.*"):
+        for p in parent.glob(f"{video}.attempt*"):
             if p != keep and p.is_dir():
                 _rmtree(p)

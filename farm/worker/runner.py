@@ -16,6 +16,17 @@ a lost machine would (Blender follows through its parent-death signal).
 SIGTERM or SIGINT to ``farm worker`` is passed to Celery's main process (warm shutdown:
 no new messages) and to the pool children, whose task then kills Blender, removes the
 staging folder and hands the job back to the queue, so another worker starts it at once.
+
+Before anything is registered the render device is probed (a tiny Cycles render on
+it, :mod:`farm.worker.device_probe`): a worker whose GPU, driver or OptiX is broken
+exits with the probe's error instead of failing every job it takes.
+
+A worker must never look healthy while it takes no work. The parent watches its
+Celery consumer: when the queue has held messages for ``consumer_stuck_s`` while this
+worker was idle and took none (seen after an acknowledgement failed on a connection
+whose password changed: kombu's consumer never asks for another message), Celery is
+restarted, the health file stops being touched until the new consumer is up, and the
+registry counts the restart.
 """
 
 from __future__ import annotations
@@ -28,6 +39,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
 
@@ -36,12 +48,14 @@ import redis
 from redis.backoff import NoBackoff
 from redis.retry import Retry
 
+from farm.broker.celery_app import broker_message_count
 from farm.broker.connection import RedisTarget
 from farm.scheduler.connection import LedgerConnection
 from farm.scheduler.ledger import Ledger
 from farm.scheduler.maintenance import Maintenance
 from farm.settings import FarmSettings, WorkerSettings
 from farm.util.child_process import child_preexec
+from farm.worker.device_probe import DeviceProbeFailed, ProbeResult, probe_device
 
 log = logging.getLogger("farm.worker")
 
@@ -92,24 +106,44 @@ def run_worker(
     settings = settings.model_copy(update={"redis_url": url})
     conn = LedgerConnection.for_service(url, settings, "--redis")
     conn.check()
+    probe = _probe(worker, settings)
     ledger = conn.ledger
     maint = Maintenance(ledger, conn.publisher, settings)
-    _register(ledger, worker, settings, concurrency)
+    _register(ledger, worker, settings, concurrency, probe)
     maint.start()
-    proc = _start_celery(url, worker, settings, concurrency, loglevel)
-    supervisor = _Supervisor(proc, worker, settings, ledger, maint)
+
+    def start() -> subprocess.Popen[bytes]:
+        return _start_celery(url, worker, settings, concurrency, loglevel)
+
+    supervisor = _Supervisor(start, worker, settings, ledger, maint)
     signal.signal(signal.SIGTERM, supervisor.on_signal)
     signal.signal(signal.SIGINT, supervisor.on_signal)
     try:
         supervisor.run()
     finally:
-        _stop_celery(proc, settings.shutdown_grace_s)
+        _stop_celery(supervisor.proc, settings.shutdown_grace_s)
         _unregister(conn.target, settings, worker.name)
-    return proc.returncode
+    return supervisor.proc.returncode
+
+
+def _probe(worker: WorkerSettings, settings: FarmSettings) -> ProbeResult | None:
+    """Render a tiny frame on the worker's device; raise if it cannot (the worker then
+    exits with the reason). None when probing is turned off (FARM_DEVICE_PROBE=0)."""
+    if not settings.device_probe:
+        return None
+    result = probe_device(worker.device, worker.gpu, worker.threads)
+    if not result.ok:
+        raise DeviceProbeFailed(result)
+    log.info("%s: device probe passed: %s in %.1f s", worker.name, result.device, result.seconds)
+    return result
 
 
 def _register(
-    ledger: Ledger, worker: WorkerSettings, settings: FarmSettings, concurrency: int
+    ledger: Ledger,
+    worker: WorkerSettings,
+    settings: FarmSettings,
+    concurrency: int,
+    probe: ProbeResult | None = None,
 ) -> None:
     """The worker's entry in the ledger's registry: where it runs and what it renders on,
     for operators (the registry is informational; leases decide who owns a job)."""
@@ -123,6 +157,9 @@ def _register(
             "concurrency": concurrency,
             "queue": settings.queue,
             "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES", ""),
+            "probe": "" if probe is None else f"{probe.device} ({probe.seconds:.1f} s)",
+            "tasks_seen": 0,
+            "consumer_restarts": 0,
         },
     )
 
@@ -185,13 +222,14 @@ class _Supervisor:
 
     def __init__(
         self,
-        proc: subprocess.Popen[bytes],
+        start: Callable[[], subprocess.Popen[bytes]],
         worker: WorkerSettings,
         settings: FarmSettings,
         ledger: Ledger,
         maint: Maintenance,
     ):
-        self.proc = proc
+        self.start = start
+        self.proc = start()
         self.worker = worker
         self.settings = settings
         self.ledger = ledger
@@ -200,6 +238,8 @@ class _Supervisor:
         self.stopping_since: float | None = None
         self.last_beat = 0.0
         self.escalated = 0  # 0: warm shutdown asked; 1: cold shutdown; 2: killed
+        self.watch = ConsumerWatch(settings.consumer_stuck_s)
+        self.restarts = 0
 
     def on_signal(self, signum: int, frame: FrameType | None) -> None:
         if self.stopping_since is not None:
@@ -230,12 +270,41 @@ class _Supervisor:
             self.maint.tick()
             now = time.monotonic()
             if now - self.last_beat >= _REGISTRY_BEAT_S:
-                self.ledger.worker_heartbeat(self.worker.name, celery_pid=self.proc.pid)
                 self.last_beat = now
+                if self._consumer_stuck():
+                    self._restart_consumer()
+                    return  # healthy again only once the new consumer takes work
+                self.ledger.worker_heartbeat(self.worker.name, celery_pid=self.proc.pid)
                 if self.heartbeat_file is not None:
                     self.heartbeat_file.touch()
         except redis.RedisError as exc:
             log.warning("%s: Redis unavailable (%s); still trying", self.worker.name, exc)
+
+    def _consumer_stuck(self) -> bool:
+        """Has this worker taken no message for too long while the queue holds some?"""
+        fields = self.ledger.worker_fields(self.worker.name)
+        busy = bool(fields.get("current_job")) or fields.get("state") in ("paused", "quarantined")
+        waiting = broker_message_count(self.ledger.r, self.settings.queue) > 0
+        return self.watch.update(
+            busy=busy, queue_has_work=waiting, tasks_seen=fields.get("tasks_seen", "")
+        )
+
+    def _restart_consumer(self) -> None:
+        """Replace Celery's main process (and its pool) with a fresh one."""
+        self.restarts += 1
+        log.error(
+            "%s: the queue has had work for %.0f s and this idle worker took none: its"
+            " Celery consumer is stuck; restarting it (restart %d)",
+            self.worker.name,
+            self.settings.consumer_stuck_s,
+            self.restarts,
+        )
+        _stop_celery(self.proc, min(self.settings.shutdown_grace_s, 30.0))
+        self.proc = self.start()
+        self.watch.reset()
+        self.ledger.set_worker_fields(
+            self.worker.name, consumer_restarts=self.restarts, celery_pid=self.proc.pid
+        )
 
     def _escalate(self, waited: float) -> None:
         """Cold shutdown once the grace period is over, SIGKILL if even that hangs."""
@@ -265,3 +334,28 @@ def _unregister(target: RedisTarget, settings: FarmSettings, name: str) -> None:
     quick = Ledger(target.client(retry=Retry(NoBackoff(), 0), socket_timeout=5), settings)
     with contextlib.suppress(redis.RedisError):
         quick.unregister_worker(name)
+
+
+class ConsumerWatch:
+    """Decides that a consumer is stuck: idle (no current job, not paused), the queue
+    not empty, and no new message taken (the pool's ``tasks_seen`` counter unchanged),
+    all of it continuously for ``stuck_after_s``. Anything else starts the clock over."""
+
+    def __init__(self, stuck_after_s: float, clock: Callable[[], float] = time.monotonic):
+        self.stuck_after_s = stuck_after_s
+        self.clock = clock
+        self.since: float | None = None
+        self.tasks_seen: str | None = None
+
+    def reset(self) -> None:
+        self.since = None
+        self.tasks_seen = None
+
+    def update(self, *, busy: bool, queue_has_work: bool, tasks_seen: str) -> bool:
+        if busy or not queue_has_work or tasks_seen != self.tasks_seen:
+            self.tasks_seen = tasks_seen
+            self.since = None if busy or not queue_has_work else self.clock()
+            return False
+        if self.since is None:
+            self.since = self.clock()
+        return self.clock() - self.since >= self.stuck_after_s

@@ -13,6 +13,16 @@ local NOW = tonumber(T[1]) * 1000 + math.floor(tonumber(T[2]) / 1000)
 local function jkey(id) return P .. ':job:' .. id end
 local function rkey(run, suffix) return P .. ':run:' .. run .. ':' .. suffix end
 local LEASES = P .. ':leases'
+-- Queued jobs waiting out a retry back-off, scored by when they may run again.
+local RETRIES = P .. ':retries'
+-- Until when expired leases are not taken away (set after an outage of the ledger).
+local REAP_HOLD = P .. ':reap_hold_until'
+
+-- True while the reaping of expired leases is held back after an outage: owners whose
+-- heartbeats failed while the ledger was unreachable get one lease to renew.
+local function reap_held()
+  return tonumber(redis.call('GET', REAP_HOLD) or '0') > NOW
+end
 
 -- Append one entry to the run's event history. Extra fields come as name, value pairs.
 local function event(run, id, kind, extra)
@@ -41,6 +51,10 @@ local function move(id, run, group, from, to)
   redis.call('HINCRBY', counts, to, 1)
   redis.call('HINCRBY', counts, group .. '|' .. to, 1)
   if from == 'succeeded' then redis.call('ZREM', rkey(run, 'gt_suspect'), id) end
+  if to ~= 'queued' then
+    redis.call('ZREM', RETRIES, id)
+    redis.call('HDEL', jkey(id), 'retry_at')
+  end
   if to == 'succeeded' and redis.call('HGET', jkey(id), 'gt_suspect') == '1' then
     redis.call('ZADD', rkey(run, 'gt_suspect'), NOW, id)
   end

@@ -15,6 +15,8 @@ set_fields(k, f)
 -- Only this completion's verdict counts: a result without one is not suspect.
 if f['gt_suspect'] == nil then redis.call('HDEL', k, 'gt_suspect') end
 redis.call('HSET', k, 'finished_at', NOW)
+-- An earlier attempt's failure no longer describes the job.
+redis.call('HDEL', k, 'failure_class', 'message', 'flag')
 finish_attempt(id, {outcome = ARGV[6], frames_done = f['frames_done']})
 end_ownership(id)
 move(id, j[2], j[3], 'running', 'succeeded')

@@ -19,6 +19,8 @@ for i = 5, #ARGV do
       redis.call('HSET', k, 'excluded', '0')
     end
     redis.call('HSET', k, 'queued_at', NOW)
+    redis.call('HDEL', k, 'retry_at') -- a person's requeue does not wait for a back-off
+    redis.call('ZREM', RETRIES, id)
     move(id, j[2], j[3], j[1], 'queued')
     event(j[2], id, 'queued', {'from', j[1], 'to', 'queued', 'reset', reset and '1' or '0'})
     moved[#moved + 1] = id
