@@ -8,6 +8,7 @@ profile's 10 s limit makes the sample count, and so the noise, time dependent.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import bpy
@@ -56,11 +57,42 @@ def configure_cycles(scene: bpy.types.Scene, profile: RenderProfile, seed: int) 
     scene.display_settings.display_device = "sRGB"
 
 
+#: Drill and test hook: while the file this variable names exists, every
+#: :func:`select_device` raises :class:`DeviceUnavailable`. See :func:`injected_device_fault`.
+INJECT_DEVICE_FAULT_ENV = "FARM_INJECT_DEVICE_FAULT"
+
+
+def injected_device_fault() -> str | None:
+    """The message of an injected device fault, or None (the normal case).
+
+    A drill and test hook, not a feature: set ``FARM_INJECT_DEVICE_FAULT=/some/path`` in
+    a worker's environment and, while that file exists, every job's device selection
+    (and the start-up probe, :mod:`blender_jobs.probe`, which selects its device the same
+    way) fails with :class:`DeviceUnavailable`, so the job ends with failure class
+    ``device`` through the real code path. It is a file, read at each job, rather than
+    the variable itself, so that a test or an operator can make a worker that has
+    started and passed its probe go sick (create the file) and well again (remove it)
+    without restarting it. Unset, or naming a missing file: no effect.
+    """
+    path = os.environ.get(INJECT_DEVICE_FAULT_ENV)
+    if path and os.path.exists(path):
+        return f"injected device fault ({path} exists)"
+    return None
+
+
 def select_device(scene: bpy.types.Scene, device: DeviceSettings) -> str:
     """Enable exactly the requested device; a missing GPU is an error, not a fallback.
 
     Returns a description of the device used (recorded in the result's versions).
+    ``gpu_index`` counts the GPUs of the requested type that Cycles sees, which are
+    those ``CUDA_VISIBLE_DEVICES`` leaves visible (the driver hides the others), so
+    under a scheduler that sets it (Slurm, a container runtime) index 0 is the first
+    GPU given to this worker, not the machine's first. An injected fault
+    (:func:`injected_device_fault`) is checked first, at every call.
     """
+    injected = injected_device_fault()
+    if injected is not None:
+        raise DeviceUnavailable(injected)
     if device.threads:
         scene.render.threads_mode = "FIXED"
         scene.render.threads = device.threads
@@ -84,7 +116,10 @@ def select_device(scene: bpy.types.Scene, device: DeviceSettings) -> str:
     prefs.refresh_devices()
     gpus = [d for d in prefs.devices if d.type == kind]
     if not gpus:
-        raise DeviceUnavailable(f"render device {kind} requested but no {kind} GPU was found")
+        # A GPU hidden by CUDA_VISIBLE_DEVICES looks exactly like a missing one: say so.
+        visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+        hint = "" if visible is None else f" (CUDA_VISIBLE_DEVICES={visible!r})"
+        raise DeviceUnavailable(f"render device {kind} requested but no {kind} GPU was found{hint}")
     if device.gpu_index is not None and device.gpu_index >= len(gpus):
         listing = ", ".join(f"{i}: {d.name}" for i, d in enumerate(gpus))
         raise DeviceUnavailable(
