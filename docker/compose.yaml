@@ -10,9 +10,12 @@
 # worker opens them as they are.
 name: blanketgen-farm
 
+# Tagged with the project's version (pyproject.toml), not `latest`: the images that
+# `docker compose build` makes are the ones deploy/k8s and Apptainer name, and boxes
+# that pull from a registry all run the same farm.
 x-images:
-  worker-image: &worker-image ${FARM_IMAGE_PREFIX:-blanketgen-farm}/worker:${FARM_IMAGE_TAG:-latest}
-  control-image: &control-image ${FARM_IMAGE_PREFIX:-blanketgen-farm}/control:${FARM_IMAGE_TAG:-latest}
+  worker-image: &worker-image ${FARM_IMAGE_PREFIX:-blanketgen-farm}/worker:${FARM_IMAGE_TAG:-0.1.0}
+  control-image: &control-image ${FARM_IMAGE_PREFIX:-blanketgen-farm}/control:${FARM_IMAGE_TAG:-0.1.0}
 
 # Settings every farm process shares. The password travels as a secret file; the
 # entry point (docker/farm-entrypoint.sh) builds FARM_REDIS_URL from it.
@@ -47,7 +50,9 @@ x-data-volumes:
 
 services:
   redis:
-    image: redis:7.4-bookworm
+    # An exact release, not a moving tag: the ledger's on-disk format (AOF, RDB) must
+    # not change under a restart. The same tag as deploy/k8s/redis.yaml.
+    image: redis:7.4.2-bookworm
     # The official entry point drops to the redis user; the password is appended to
     # the static config from the secret so it never appears in this file.
     entrypoint:

@@ -3,8 +3,9 @@
 # Control image: the scheduler (`farm submit`), the operator CLI (`farm status`,
 # `farm requeue`, `farm export`, ...) and the web dashboard (`farm dashboard`).
 #
-# Build from the repository root:
-#   docker build -f docker/control.Dockerfile -t blanketgen-farm/control .
+# Build from the repository root, tagged with the version in pyproject.toml (the tag
+# that docker/compose.yaml and deploy/k8s name):
+#   docker build -f docker/control.Dockerfile -t blanketgen-farm/control:0.1.0 .
 #
 # No GPU and no Blender: bpy is imported only in the per-job Blender process of a
 # worker, so this image installs every runtime dependency of the project except the

@@ -9,7 +9,11 @@
 #      inspect` output or a pod spec.
 #   2. The Redis URL is assembled from host, port, database and password when
 #      FARM_REDIS_URL is not given, percent-encoding the password so any generated
-#      password works.
+#      password works. The URL (password included) reaches `farm` only through the
+#      environment variable FARM_REDIS_URL, never as `--redis URL`: a process's argv is
+#      readable by every user of the host (/proc/PID/cmdline, `ps`), its environment
+#      only by its own user. `farm worker` and `farm submit` read --redis from
+#      FARM_REDIS_URL, and `farm dashboard`, `farm status` & co. fall back to it.
 #   3. On a multi-GPU box, `docker compose up --scale worker=N` gives every replica
 #      the same device request; Docker does not spread replicas over GPUs. With
 #      FARM_GPU=auto each worker claims one GPU by an exclusive lock on a file in a
@@ -54,6 +58,8 @@ unset FARM_REDIS_PASSWORD
 need_redis() {
     [ -n "${FARM_REDIS_URL:-}" ] ||
         die "no Redis: set FARM_REDIS_URL (or FARM_REDIS_URL_FILE), or FARM_REDIS_HOST with FARM_REDIS_PASSWORD_FILE"
+    # farm reads it from the environment (see 2. above), so it must be exported.
+    export FARM_REDIS_URL
 }
 
 # --- 3. one GPU per worker ----------------------------------------------------------
@@ -100,12 +106,14 @@ worker)
     # not under the output root, which may be a network share or an object store.
     work_dir=${FARM_WORK_DIR:-/tmp/farm-work}
     echo "farm-entrypoint: worker on device ${FARM_DEVICE:-optix}, gpu $gpu (CUDA_VISIBLE_DEVICES=${CUDA_VISIBLE_DEVICES:-all}), work dir $work_dir" >&2
-    exec farm worker --redis "$FARM_REDIS_URL" --device "${FARM_DEVICE:-optix}" --gpu "$gpu" --work-dir "$work_dir" "$@"
+    # No --redis: farm reads FARM_REDIS_URL (exported above) from the environment.
+    exec farm worker --device "${FARM_DEVICE:-optix}" --gpu "$gpu" --work-dir "$work_dir" "$@"
     ;;
 dashboard)
     shift
     need_redis
-    exec farm dashboard --redis "$FARM_REDIS_URL" --host "${FARM_DASHBOARD_HOST:-0.0.0.0}" --port "${FARM_DASHBOARD_PORT:-8080}" "$@"
+    # No --redis, as for the worker: the ledger comes from FARM_REDIS_URL.
+    exec farm dashboard --host "${FARM_DASHBOARD_HOST:-0.0.0.0}" --port "${FARM_DASHBOARD_PORT:-8080}" "$@"
     ;;
 '')
     exec farm --help

@@ -3,8 +3,9 @@
 # GPU render worker: `farm worker` on one NVIDIA GPU, rendering with Blender's
 # Cycles (bpy) through OptiX or CUDA.
 #
-# Build from the repository root:
-#   docker build -f docker/worker.Dockerfile -t blanketgen-farm/worker .
+# Build from the repository root, tagged with the version in pyproject.toml (the tag
+# that docker/compose.yaml and deploy/k8s name):
+#   docker build -f docker/worker.Dockerfile -t blanketgen-farm/worker:0.1.0 .
 #
 # The CUDA runtime base brings a CUDA user space that matches the driver the NVIDIA
 # Container Toolkit mounts in; Cycles itself loads the driver's libcuda and (for

@@ -3,7 +3,9 @@
 # 8080:8080`, or put their own authenticated Ingress in front. State-changing
 # actions need the token from the Secret farm-dashboard (key: token):
 #   kubectl -n blanketgen-farm create secret generic farm-dashboard \
-#     --from-literal=token="$(openssl rand -hex 24)"
+#     --from-file=token=<(openssl rand -hex 24 | tr -d '\n')
+# (--from-file, not --from-literal: a literal would sit in kubectl's argv, which every
+# user of the machine can read.) networkpolicy.yaml says who may connect to it.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -26,12 +28,21 @@ spec:
         runAsNonRoot: true
         runAsUser: 1000
         runAsGroup: 1000
+        # The container runtime's default syscall filter; a web app needs nothing more.
+        seccompProfile:
+          type: RuntimeDefault
       containers:
         - name: dashboard
-          image: blanketgen-farm/control:latest
+          # Pinned to the project's version (pyproject.toml), never `latest`.
+          image: blanketgen-farm/control:0.1.0
           # The image's entry point (docker/farm-entrypoint.sh) runs
-          # `farm dashboard --redis ... --host 0.0.0.0 --port 8080`.
+          # `farm dashboard --host 0.0.0.0 --port 8080`, with the Redis URL in
+          # FARM_REDIS_URL, not on the command line.
           args: ["dashboard"]
+          # FARM_OUTPUT_ROOT, FARM_S3_ENDPOINT, ... (deploy/k8s/settings.yaml).
+          envFrom:
+            - configMapRef:
+                name: farm-settings
           env:
             - name: FARM_REDIS_HOST
               value: farm-redis
@@ -43,16 +54,6 @@ spec:
               value: 0.0.0.0
             - name: FARM_DASHBOARD_PORT
               value: "8080"
-            - name: FARM_OUTPUT_ROOT
-              valueFrom:
-                configMapKeyRef:
-                  name: farm-settings
-                  key: output_root
-            - name: FARM_S3_ENDPOINT
-              valueFrom:
-                configMapKeyRef:
-                  name: farm-settings
-                  key: s3_endpoint
             - name: AWS_SHARED_CREDENTIALS_FILE
               value: /run/secrets/farm-s3/credentials
           ports:
@@ -73,6 +74,7 @@ spec:
               memory: 512Mi
             limits:
               memory: 2Gi
+          # No setuid gain (no_new_privs) and no capabilities: the dashboard needs none.
           securityContext:
             allowPrivilegeEscalation: false
             capabilities:

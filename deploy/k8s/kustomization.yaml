@@ -1,5 +1,8 @@
 # kubectl apply -k deploy/k8s
-# Point the images at your registry first, for example:
+# The manifests pin the farm images to the project's version (pyproject.toml) and
+# Redis to an exact release; never `latest`, so that every pod runs the same code and
+# an upgrade is a change in this folder. Point the images at your registry first, for
+# example:
 #   cd deploy/k8s && kustomize edit set image \
 #     blanketgen-farm/worker=registry.example.org/blanketgen-farm/worker:0.1.0 \
 #     blanketgen-farm/control=registry.example.org/blanketgen-farm/control:0.1.0
@@ -15,3 +18,4 @@ resources:
   - redis.yaml
   - dashboard.yaml
   - workers.yaml
+  - networkpolicy.yaml

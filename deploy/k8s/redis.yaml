@@ -3,7 +3,10 @@
 # docker/redis.conf). The password comes from the Secret farm-redis (key: password),
 # created by the operator, never stored here:
 #   kubectl -n blanketgen-farm create secret generic farm-redis \
-#     --from-literal=password="$(openssl rand -hex 32)"
+#     --from-file=password=<(openssl rand -hex 32 | tr -d '\n')
+# (--from-file, not --from-literal: a literal would sit in kubectl's argv, which every
+# user of the machine can read.) Only the farm's own pods may connect to it
+# (networkpolicy.yaml).
 apiVersion: v1
 kind: ConfigMap
 metadata:
@@ -21,7 +24,15 @@ data:
 
     # Reachable on the container network; the password guards it, and the published
     # host port is bound to loopback unless the operator says otherwise.
-    bind * -::*
+    #
+    # No `bind` line, on purpose: without one, Redis listens on every IPv4 and IPv6
+    # address and carries on with IPv4 alone where the kernel has no IPv6, in every
+    # version. Redis 6.2 and newer spell that default `bind * -::*`, but Redis 6.0 (Debian
+    # 11, Ubuntu 22.04) does not know `*` or the `-` prefix and fails to start with it;
+    # `bind 0.0.0.0` would work there but drop IPv6 (IPv6-only or dual-stack clusters).
+    # To listen on fewer addresses (a Slurm service host with a public interface), add a
+    # `bind <private address>` line after the `include` of this file.
+    # tests/test_deploy_files.py checks that every directive here is one Redis 6.0 knows.
     port 6379
     protected-mode yes
 
@@ -99,9 +110,14 @@ spec:
         runAsUser: 999
         runAsGroup: 999
         fsGroup: 999
+        # The container runtime's default syscall filter; Redis needs nothing more.
+        seccompProfile:
+          type: RuntimeDefault
       containers:
         - name: redis
-          image: redis:7.4-bookworm
+          # An exact release, not a moving tag: the ledger's on-disk format (AOF,
+          # RDB) must not change under a restart. The same tag as docker/compose.yaml.
+          image: redis:7.4.2-bookworm
           # The static config is included, then a memory cap under the container's
           # limit (a full Redis refuses writes instead of being OOM-killed) and the
           # password from the Secret, in a file only this container can read. `$$` is
@@ -136,6 +152,7 @@ spec:
               memory: 1Gi
             limits:
               memory: 4Gi
+          # No setuid gain (no_new_privs) and no capabilities: Redis needs none here.
           securityContext:
             allowPrivilegeEscalation: false
             capabilities:

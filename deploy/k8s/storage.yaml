@@ -3,13 +3,29 @@
 #
 # Both claims need a storage class that serves many nodes at once (NFS, CephFS,
 # Amazon EFS, Google Filestore, Azure Files ...): set storageClassName to yours, or
-# bind them to PersistentVolumes you created for an existing export. Most clusters'
-# default class is ReadWriteOnce only and will leave these claims Pending.
+# bind them to PersistentVolumes you created for an existing export (below). Most
+# clusters' default class is ReadWriteOnce only and will leave these claims Pending.
 #
-# farm-data holds the dataset and the SMPL models, read-only for the farm:
+# farm-data holds the dataset and the SMPL models:
 #   <volume>/3dpw/{sequenceFiles,imageFiles}   <volume>/smpl/SMPL_*.pkl
-# Fill it once (for example from a pod that mounts it read-write, or on the NFS
-# server), then the farm only reads it.
+# It is ReadWriteMany, not ReadOnlyMany, on purpose: a dynamically provisioned volume
+# starts empty, and a ReadOnlyMany one could never be filled. The farm still only
+# reads it: every farm pod mounts it with `readOnly: true` (the claim in the pod's
+# volumes and each volumeMount). Fill it once with deploy/k8s/examples/data-loader.yaml
+# (the one pod that mounts it read-write), or on the file server itself.
+#
+# For a dataset that already sits on an NFS export, bind the claim to a static volume
+# instead (then ReadOnlyMany is right, as the data is already there): create
+#   apiVersion: v1
+#   kind: PersistentVolume
+#   metadata: {name: farm-data-nfs}
+#   spec:
+#     capacity: {storage: 100Gi}
+#     accessModes: ["ReadOnlyMany"]
+#     persistentVolumeReclaimPolicy: Retain
+#     nfs: {server: nfs.example.org, path: /export/blanketgen-data, readOnly: true}
+# and give this claim `storageClassName: ""`, `volumeName: farm-data-nfs` and
+# `accessModes: ["ReadOnlyMany"]`.
 apiVersion: v1
 kind: PersistentVolumeClaim
 metadata:
@@ -17,7 +33,7 @@ metadata:
   labels:
     app.kubernetes.io/part-of: blanketgen-farm
 spec:
-  accessModes: ["ReadOnlyMany"]
+  accessModes: ["ReadWriteMany"]
   resources:
     requests:
       storage: 100Gi

@@ -38,6 +38,10 @@ spec:
         runAsUser: 1000
         runAsGroup: 1000
         fsGroup: 1000
+        # The container runtime's default syscall filter: a worker runs Blender on
+        # scene data, and nothing it does needs the syscalls the filter blocks.
+        seccompProfile:
+          type: RuntimeDefault
       # GPU node pools are commonly tainted so that only GPU pods land there.
       tolerations:
         - key: nvidia.com/gpu
@@ -45,35 +49,27 @@ spec:
           effect: NoSchedule
       containers:
         - name: worker
-          image: blanketgen-farm/worker:latest
+          # Pinned to the project's version (pyproject.toml), never `latest`: every
+          # replica must run the same farm, and a rollout must be a visible change.
+          image: blanketgen-farm/worker:0.1.0
           # The image's entry point (docker/farm-entrypoint.sh) runs
-          # `farm worker --redis ... --device $FARM_DEVICE --gpu $FARM_GPU`.
+          # `farm worker --device $FARM_DEVICE --gpu $FARM_GPU`, with the Redis URL
+          # (built from the password file) in FARM_REDIS_URL, not on the command line.
           args: ["worker"]
+          # FARM_OUTPUT_ROOT, FARM_S3_ENDPOINT, FARM_DEVICE (deploy/k8s/settings.yaml).
+          envFrom:
+            - configMapRef:
+                name: farm-settings
           env:
             - name: FARM_REDIS_HOST
               value: farm-redis
             - name: FARM_REDIS_PASSWORD_FILE
               value: /run/secrets/farm-redis/password
-            - name: FARM_DEVICE
-              valueFrom:
-                configMapKeyRef:
-                  name: farm-settings
-                  key: device
             # The device plugin exposes exactly the allotted GPU, as index 0.
             - name: FARM_GPU
               value: "0"
             - name: FARM_HEARTBEAT_FILE
               value: /tmp/farm-heartbeat
-            - name: FARM_OUTPUT_ROOT
-              valueFrom:
-                configMapKeyRef:
-                  name: farm-settings
-                  key: output_root
-            - name: FARM_S3_ENDPOINT
-              valueFrom:
-                configMapKeyRef:
-                  name: farm-settings
-                  key: s3_endpoint
             - name: AWS_SHARED_CREDENTIALS_FILE
               value: /run/secrets/farm-s3/credentials
           resources:
@@ -103,11 +99,13 @@ spec:
                   - /bin/sh
                   - -c
                   - kill -TERM 1; while kill -0 1 2>/dev/null; do sleep 1; done
+          # No setuid gain (no_new_privs) and no capabilities: the worker needs none.
           securityContext:
             allowPrivilegeEscalation: false
             capabilities:
               drop: ["ALL"]
           volumeMounts:
+            # The dataset is read-only for the farm (see storage.yaml).
             - name: data
               mountPath: /data/3dpw
               subPath: 3dpw

@@ -8,7 +8,8 @@
 # Settings (environment variables; sbatch passes the submitting shell's along):
 #   FARM_HOME        the project checkout on the shared filesystem (default: the
 #                    directory sbatch was run from)
-#   FARM_VENV        its virtual environment (default: $FARM_HOME/.venv)
+#   FARM_VENV        its virtual environment (default: $FARM_HOME/.venv), made by
+#                    deploy/slurm/install.sh
 #   FARM_SIF         optional: an Apptainer image of docker/worker.Dockerfile; when
 #                    set, the worker runs inside it (`apptainer exec --nv`)
 #   FARM_BIND        with FARM_SIF: the shared paths to bind (dataset, SMPL, output)
@@ -58,6 +59,10 @@ if [ -z "${FARM_REDIS_URL:-}" ]; then
     unset FARM_REDIS_PASSWORD
     FARM_REDIS_URL="${FARM_REDIS_SCHEME:-redis}://:${encoded}@${FARM_REDIS_HOST}:${FARM_REDIS_PORT:-6379}/${FARM_REDIS_DB:-0}"
 fi
+# The URL carries the password, so it reaches the worker only through the environment
+# (`farm worker` reads --redis from FARM_REDIS_URL): never as `--redis URL`, since a
+# process's argv is readable by every user of the node (/proc/PID/cmdline, `ps`),
+# its environment only by its own user.
 export FARM_REDIS_URL
 
 # --- node-local scratch ------------------------------------------------------------
@@ -84,12 +89,19 @@ worker_name="$(hostname -s)-slurm${SLURM_ARRAY_JOB_ID:-${SLURM_JOB_ID:-0}}_${SLU
 if [ -n "${FARM_SIF:-}" ]; then
     [ -r "$FARM_SIF" ] || die "FARM_SIF=$FARM_SIF is not readable"
     command -v apptainer >/dev/null 2>&1 || die "FARM_SIF is set but apptainer is not on PATH"
+    # Apptainer passes the host environment in, but a variable the image sets (the
+    # worker image sets FARM_HEARTBEAT_FILE) wins over the host's, and a site may
+    # run with --cleanenv. APPTAINERENV_<NAME> sets <NAME> inside the container in
+    # every case, and keeps the URL out of argv (`--env NAME=VALUE` would not).
+    export APPTAINERENV_FARM_REDIS_URL="$FARM_REDIS_URL"
+    export APPTAINERENV_FARM_HEARTBEAT_FILE="$FARM_HEARTBEAT_FILE"
+    export APPTAINERENV_TMPDIR="$TMPDIR"
     apptainer exec --nv --bind "$TMPDIR" ${FARM_BIND:+--bind "$FARM_BIND"} "$FARM_SIF" \
-        farm worker --redis "$FARM_REDIS_URL" --device "$FARM_DEVICE" --gpu 0 \
+        farm worker --device "$FARM_DEVICE" --gpu 0 \
         --name "$worker_name" --work-dir "$TMPDIR/work" &
 else
-    [ -x "$FARM_VENV/bin/farm" ] || die "no farm in $FARM_VENV (run scripts/setup.sh in $FARM_HOME, or set FARM_VENV)"
-    "$FARM_VENV/bin/farm" worker --redis "$FARM_REDIS_URL" --device "$FARM_DEVICE" --gpu 0 \
+    [ -x "$FARM_VENV/bin/farm" ] || die "no farm in $FARM_VENV (run deploy/slurm/install.sh in $FARM_HOME, or set FARM_VENV)"
+    "$FARM_VENV/bin/farm" worker --device "$FARM_DEVICE" --gpu 0 \
         --name "$worker_name" --work-dir "$TMPDIR/work" &
 fi
 worker=$!

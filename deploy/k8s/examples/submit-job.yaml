@@ -1,13 +1,18 @@
-# Plan and enqueue a run from inside the cluster, with the same volumes and paths as
-# the workers (a job spec names the paths the planner saw). Edit the run name and
-# arguments, then:
-#   kubectl -n blanketgen-farm create -f deploy/k8s/examples/submit-job.yaml
-#   kubectl -n blanketgen-farm logs -f job/farm-submit
+# Plan and enqueue a run from inside the cluster, with the same volumes, paths and
+# settings as the workers (a job spec names the paths the planner saw, and the output
+# root comes from the farm-settings ConfigMap, as the workers' does). Edit the run
+# name and arguments, then:
+#   job=$(kubectl -n blanketgen-farm create -f deploy/k8s/examples/submit-job.yaml -o name)
+#   kubectl -n blanketgen-farm logs -f "$job"
+# `create`, not `apply`: the Job has a generateName, not a name, so that every submit
+# gets a Job of its own (farm-submit-<random>) instead of colliding with the last one
+# for the day it is kept (ttlSecondsAfterFinished); `kubectl apply` refuses an object
+# without a name. Submitting the same run again adds nothing, so a rerun is safe.
 # Not part of kustomization.yaml: it is run once per run, not kept running.
 apiVersion: batch/v1
 kind: Job
 metadata:
-  name: farm-submit
+  generateName: farm-submit-
   labels:
     app.kubernetes.io/name: farm-submit
     app.kubernetes.io/part-of: blanketgen-farm
@@ -25,26 +30,44 @@ spec:
         runAsNonRoot: true
         runAsUser: 1000
         runAsGroup: 1000
+        # The container runtime's default syscall filter; planning needs nothing more.
+        seccompProfile:
+          type: RuntimeDefault
       containers:
         - name: submit
-          image: blanketgen-farm/control:latest
+          # Pinned to the project's version (pyproject.toml): the planner and the
+          # workers must be the same farm.
+          image: blanketgen-farm/control:0.1.0
           # Through the image's entry point: `farm submit ...` with FARM_REDIS_URL built
-          # from the password file.
+          # from the password file (in the environment, not on the command line). No
+          # --out: `farm submit` reads FARM_OUTPUT_ROOT, from farm-settings.
           args:
             - submit
             - /data/3dpw
             - --smpl
             - /data/smpl
-            - --out
-            - /farm/out
             - --run
             - 3dpw-full
+          # FARM_OUTPUT_ROOT, FARM_S3_ENDPOINT, ... (deploy/k8s/settings.yaml), the
+          # same as the workers.
+          envFrom:
+            - configMapRef:
+                name: farm-settings
           env:
             - name: FARM_REDIS_HOST
               value: farm-redis
             - name: FARM_REDIS_PASSWORD_FILE
               value: /run/secrets/farm-redis/password
+            # For an s3:// output root: `farm submit` checks the bucket before planning.
+            - name: AWS_SHARED_CREDENTIALS_FILE
+              value: /run/secrets/farm-s3/credentials
+          # No setuid gain (no_new_privs) and no capabilities: planning needs none.
+          securityContext:
+            allowPrivilegeEscalation: false
+            capabilities:
+              drop: ["ALL"]
           volumeMounts:
+            # The dataset is read-only for the farm (see storage.yaml).
             - name: data
               mountPath: /data/3dpw
               subPath: 3dpw
@@ -58,6 +81,9 @@ spec:
             - name: redis-password
               mountPath: /run/secrets/farm-redis
               readOnly: true
+            - name: s3-credentials
+              mountPath: /run/secrets/farm-s3
+              readOnly: true
       volumes:
         - name: data
           persistentVolumeClaim:
@@ -69,3 +95,7 @@ spec:
         - name: redis-password
           secret:
             secretName: farm-redis
+        - name: s3-credentials
+          secret:
+            secretName: farm-s3
+            optional: true
