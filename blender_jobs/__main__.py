@@ -1,27 +1,53 @@
 """``python -m blender_jobs JOB.json``: one job in one process, always with a result.
 
 Whatever happens (a spec that does not parse, a malformed sequence, a missing image,
-a Cycles failure, a bug, SIGTERM) the process ends by writing ``result.json`` with a
-stop reason and a message: into the spec's ``output_dir``, or next to the job file
-when the spec itself cannot be read. Exit status: 0 for any completed stop reason,
-2 for bad input, 1 for every other failure.
+a Cycles failure, a full disk, a bug, SIGTERM) the process ends by writing
+``result.json`` with a stop reason and a message: into the spec's ``output_dir``, or
+next to the job file when the spec itself cannot be read. When that file cannot be
+written either (the disk that failed the job is the one it goes on), the result is
+printed as one line on stdout, :data:`RESULT_LINE_PREFIX` and the JSON, which the
+worker reads from the pipe. Exit status: 0 for any completed stop reason, 2 for bad
+input, 1 for every other failure, 3 when the result could not be written to its file.
+
+The job's inputs are read and checked (the sequence, the bodies, every source image the
+video will use) before ``bpy`` is imported: a bad input fails in seconds, without
+Blender's start-up.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import os
+import shutil
 import signal
 import sys
 import time
 import traceback
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
 
 from pydantic import ValidationError
 
-from farm.contract import RESULT_FILE, FailureClass, JobResult, JobSpec
+from farm.contract import RENDER_PATTERN, RESULT_FILE, FailureClass, JobResult, JobSpec
 from farm.errors import DataError, SettingsError
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+if TYPE_CHECKING:
+    from farm.render.job_inputs import JobInputs
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_RESULT_UNWRITTEN = 0, 1, 2, 3
+
+#: The line on stdout that carries the result when ``result.json`` could not be written:
+#: this prefix, then the result's JSON on the same line (a sibling of the progress lines'
+#: :data:`farm.contract.PROGRESS_PREFIX`; the worker, a higher layer, imports it from here).
+RESULT_LINE_PREFIX = "BLANKETGEN_RESULT "
+
+#: errnos that mean the disk, not the job: full, read-only, over quota, failing.
+STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EIO})
+#: Below this many free bytes on the work dir's file system a render that was not
+#: written is put down to the disk (a frame's PNG needs more than this).
+LOW_SPACE_BYTES = 1 << 20
 
 
 #: Set by SIGTERM; the frame loop stops at its next safe point. The handler must not
@@ -39,11 +65,102 @@ def _fail(failure: FailureClass, message: str, spec: JobSpec | None, started: fl
     return JobResult.failure(spec, failure, message, time.perf_counter() - started)
 
 
+def is_storage_error(exc: OSError) -> bool:
+    """Whether an OSError is the disk's doing (a storage failure, retried elsewhere and
+    not counted) rather than a bug: a full, read-only, over-quota or failing disk, or
+    any error on a named file (the job only opens its own work dir and its inputs)."""
+    return exc.errno in STORAGE_ERRNOS or exc.filename is not None
+
+
+def storage_message(exc: OSError, where: Path) -> str:
+    """``PATH: [ENOSPC] No space left on device``; a write through an open file names no
+    path, and then the job's work dir (where the job writes) stands in for it."""
+    path = exc.filename if exc.filename is not None else f"{where} (the job's work dir)"
+    if exc.errno is not None:
+        reason = f"[{errno.errorcode.get(exc.errno, exc.errno)}] {exc.strerror}"
+    else:
+        reason = str(exc)
+    return f"disk error: {path}: {reason}"
+
+
+def disk_trouble(out_dir: Path) -> str | None:
+    """What is wrong with the work dir's file system, or None: evidence that a render
+    Cycles did not write failed for the disk (no space, read-only), not the scene."""
+    try:
+        usage = shutil.disk_usage(out_dir)
+        st = os.statvfs(out_dir)
+    except OSError as exc:
+        return storage_message(exc, out_dir)
+    if st.f_flag & os.ST_RDONLY:
+        return f"{out_dir} is on a read-only file system"
+    if usage.free < LOW_SPACE_BYTES:
+        return f"{out_dir} has {usage.free} bytes free (no space left on device)"
+    return None
+
+
+def _name_file(exc: OSError, path: Path) -> None:
+    """Give an OSError raised by a write through an open file (which names none) the
+    file it was writing, so the storage failure's message can say where."""
+    if exc.filename is None:
+        exc.filename = str(path)
+
+
+def bad_renders(spec: JobSpec, result: JobResult) -> list[tuple[Path, str]]:
+    """The renders ``result`` counts as written that are not usable images, with why.
+
+    Cycles reports a render FINISHED, and leaves a file of 0 bytes, when the disk is
+    full as it writes the PNG (measured on a full tmpfs, Blender 5.0): the job would end
+    well and compositing would then fail on the frame as a bad input, the one class
+    that is never retried. So each render is decoded here, while the job can still say
+    what went wrong."""
+    import cv2
+
+    bad = []
+    for frame in result.frames_written:
+        path = spec.output_dir / RENDER_PATTERN.format(frame=frame)
+        try:
+            size = path.stat().st_size
+        except OSError as exc:
+            bad.append((path, storage_message(exc, path)))
+            continue
+        if size == 0:
+            bad.append((path, "empty"))
+        elif cv2.imread(str(path), cv2.IMREAD_UNCHANGED) is None:
+            bad.append((path, "does not decode"))
+    return bad
+
+
+def _check_renders(spec: JobSpec, result: JobResult, started: float) -> JobResult:
+    """``result``, or a failure when a render it counts is unusable: ``storage`` when the
+    file is empty (a write that failed) or the work dir's disk is in trouble, else
+    ``render``."""
+    bad = bad_renders(spec, result)
+    if not bad:
+        return result
+    trouble = disk_trouble(spec.output_dir)
+    path, why = bad[0]
+    failure = FailureClass.STORAGE if trouble is not None or why == "empty" else FailureClass.RENDER
+    state = trouble or f"{shutil.disk_usage(spec.output_dir).free} bytes free now"
+    message = (
+        f"{len(bad)} of {len(result.frames_written)} renders Cycles reported written are not"
+        f" usable, first {path}: {why} (a failed write; {state})"
+    )
+    return _fail(failure, message, spec, started)
+
+
 def _write_result(result: JobResult, out_dir: Path) -> None:
+    """``result.json``, written beside and renamed into place (a reader never sees half
+    of it); on a failure the partial file is removed, and the error names the file."""
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = out_dir / (RESULT_FILE + ".tmp")
-    tmp.write_text(result.model_dump_json(indent=2))
-    tmp.replace(out_dir / RESULT_FILE)
+    try:
+        tmp.write_text(result.model_dump_json(indent=2))
+        tmp.replace(out_dir / RESULT_FILE)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        _name_file(exc, out_dir / RESULT_FILE)
+        raise
 
 
 def _describe_validation(exc: ValidationError, source: Path) -> str:
@@ -62,20 +179,33 @@ def _load_spec(path: Path) -> JobSpec:
     return JobSpec.model_validate_json(text)
 
 
-def _load_inputs(spec: JobSpec):  # -> (JobInputs, Path)
-    """The job's inputs: the prepared ``inputs.npz`` if present, else computed now."""
-    from farm.render.job_inputs import INPUTS_FILE, JobInputs
+def _load_inputs(spec: JobSpec) -> tuple[JobInputs, Path]:
+    """The job's inputs: the prepared ``inputs.npz`` if present, else computed now; and
+    the file they came from (for messages). Either way the source images of the frames
+    the video will render are decoded first (:func:`check_source_images`): a missing or
+    corrupt one is a bad input now, not a failed composite after the whole render.
+
+    Runs before ``bpy`` is imported. An OSError reading or writing ``inputs.npz`` is
+    left to :func:`main`, which calls it a storage failure."""
+    from farm.render.job_inputs import INPUTS_FILE, JobInputs, check_source_images
+    from farm.render.scene_plan import output_frame_count
 
     path = spec.output_dir / INPUTS_FILE
     if path.exists():
         try:
-            return JobInputs.load(path), path
-        except (OSError, KeyError, ValueError) as exc:
+            inputs = JobInputs.load(path)
+        except (KeyError, ValueError) as exc:
             raise DataError(path, None, "job inputs written by JobInputs.save", str(exc)) from exc
+        check_source_images(inputs, output_frame_count(spec, inputs))
+        return inputs, path
     from farm.render.job_inputs import prepare_job_inputs
 
-    inputs = prepare_job_inputs(spec)
-    inputs.save(path)  # compositing on the worker reads the image paths from it
+    inputs = prepare_job_inputs(spec)  # checks the images of the frames to render
+    try:
+        inputs.save(path)  # compositing on the worker reads the image paths from it
+    except OSError as exc:
+        _name_file(exc, path)
+        raise
     return inputs, spec.dataset_root / "sequenceFiles" / spec.split / f"{spec.sequence}.pkl"
 
 
@@ -92,22 +222,29 @@ def main(argv: list[str]) -> int:
         spec = _load_spec(job_path)
         out_dir = spec.output_dir
         out_dir.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        inputs, source = _load_inputs(spec)  # before bpy: a bad input fails fast
+        prepare_s = time.perf_counter() - t0
         from blender_jobs.job import Terminated, emit_progress, run_job
         from blender_jobs.render import DeviceUnavailable, RenderError
 
         try:
-            t0 = time.perf_counter()
-            inputs, source = _load_inputs(spec)
-            prepare_s = time.perf_counter() - t0
             emit_progress({"stage": "prepared", "frames": int(inputs.n_frames)})
             result = run_job(spec, inputs, inputs_source=source, emit=emit_progress, stop=_STOP.get)
             result = result.model_copy(
                 update={"timings": result.timings.model_copy(update={"prepare_s": prepare_s})}
             )
+            result = _check_renders(spec, result, started)
         except DeviceUnavailable as exc:
             result = _fail(FailureClass.DEVICE, str(exc), spec, started)
         except RenderError as exc:
-            result = _fail(FailureClass.RENDER, str(exc), spec, started)
+            # Cycles reports a frame it could not write as a render error; on a full or
+            # read-only disk that is the disk's fault, not the scene's.
+            trouble = disk_trouble(out_dir)
+            if trouble is not None:
+                result = _fail(FailureClass.STORAGE, f"{exc} ({trouble})", spec, started)
+            else:
+                result = _fail(FailureClass.RENDER, str(exc), spec, started)
         except Terminated as exc:
             result = _fail(FailureClass.KILLED, str(exc), spec, started)
     except ValidationError as exc:
@@ -117,26 +254,38 @@ def main(argv: list[str]) -> int:
         result = _fail(FailureClass.BAD_INPUT, str(exc), spec, started)
     except MemoryError:
         result = _fail(FailureClass.OUT_OF_MEMORY, "out of memory", spec, started)
+    except OSError as exc:
+        if is_storage_error(exc):
+            result = _fail(FailureClass.STORAGE, storage_message(exc, out_dir), spec, started)
+        else:
+            result = _internal(exc, spec, started)
     except Exception as exc:  # a bug: keep the traceback for whoever reads the result
-        tb = traceback.format_exc()
-        print(tb, file=sys.stderr)
-        result = _fail(
-            FailureClass.INTERNAL,
-            f"{type(exc).__name__}: {exc}\n{tb[-4000:]}",
-            spec,
-            started,
-        )
+        result = _internal(exc, spec, started)
     try:
         _write_result(result, out_dir)
     except OSError as exc:
-        print(f"blender_jobs: could not write {out_dir / RESULT_FILE}: {exc}", file=sys.stderr)
-        print(result.model_dump_json(indent=2), file=sys.stderr)
-        return EXIT_FAILED
+        # The disk that failed the job may be the one result.json goes on: hand the
+        # result to the worker on stdout (one line, one write) and say why on stderr.
+        print(
+            f"blender_jobs: could not write the result: {storage_message(exc, out_dir)}",
+            file=sys.stderr,
+            flush=True,
+        )
+        sys.stdout.write(RESULT_LINE_PREFIX + result.model_dump_json() + "\n")
+        sys.stdout.flush()
+        return EXIT_RESULT_UNWRITTEN
     if result.ok:
         print(f"blender_jobs: {result.video}: {result.stop_reason.value}: {result.message}")
         return EXIT_OK
     print(f"blender_jobs: job failed ({result.failure_class}): {result.message}", file=sys.stderr)
     return EXIT_BAD_INPUT if result.failure_class is FailureClass.BAD_INPUT else EXIT_FAILED
+
+
+def _internal(exc: BaseException, spec: JobSpec | None, started: float) -> JobResult:
+    """A bug: the result keeps the traceback for whoever reads it."""
+    tb = traceback.format_exc()
+    print(tb, file=sys.stderr)
+    return _fail(FailureClass.INTERNAL, f"{type(exc).__name__}: {exc}\n{tb[-4000:]}", spec, started)
 
 
 if __name__ == "__main__":

@@ -204,3 +204,55 @@ def test_damaged_sequence_is_a_data_error(sample_root, tmp_path: Path) -> None:
     with pytest.raises(DataError) as err:
         prepare_job_inputs(_spec(sample_root, tmp_path, dataset_root=root))
     assert str(dest) in str(err.value) and "'poses[0]'" in str(err.value)
+
+
+def _damaged_copy(sample_root, tmp_path: Path) -> Path:
+    """A copy of the pair sequence and its images (copied: the test damages them)."""
+    root = tmp_path / "3DPW"
+    src = sample_root.sequence(PAIR).path
+    dest = root / "sequenceFiles" / "test" / src.name
+    dest.parent.mkdir(parents=True)
+    shutil.copy(src, dest)
+    shutil.copytree(sample_root.dataset_root / "imageFiles" / PAIR, root / "imageFiles" / PAIR)
+    return root
+
+
+def test_only_the_job_frames_images_are_checked(sample_root, tmp_path: Path) -> None:
+    """Frame 25's image deleted: a job over frames 0-5 (or 26 on) is not concerned, one
+    whose frames include 25 fails naming the file and the frame."""
+    root = _damaged_copy(sample_root, tmp_path)
+    gone = root / "imageFiles" / PAIR / "image_00025.jpg"
+    gone.unlink()
+    early = prepare_job_inputs(_spec(sample_root, tmp_path, dataset_root=root, frame_limit=6))
+    assert early.frames[:6].tolist() == list(range(6))
+    late = prepare_job_inputs(_spec(sample_root, tmp_path, dataset_root=root, start=26))
+    assert late.frames[0] == 26
+    with pytest.raises(DataError) as err:
+        prepare_job_inputs(
+            _spec(sample_root, tmp_path, dataset_root=root, start=20, frame_limit=10)
+        )
+    assert str(gone) in str(err.value) and "frame 25" in str(err.value)
+    assert "missing" in str(err.value)
+    with pytest.raises(DataError, match="image_00025.jpg"):  # no limit: to the end
+        prepare_job_inputs(_spec(sample_root, tmp_path, dataset_root=root))
+
+
+def test_an_image_that_does_not_decode_is_a_data_error(sample_root, tmp_path: Path) -> None:
+    """Random bytes under a frame's name exist but are no image: bad input, named, for a
+    job that renders that frame (and only for such a job)."""
+    root = _damaged_copy(sample_root, tmp_path)
+    garbage = root / "imageFiles" / PAIR / "image_00003.jpg"
+    garbage.write_bytes(np.random.default_rng(3).integers(0, 256, 5000, np.uint8).tobytes())
+    with pytest.raises(DataError) as err:
+        prepare_job_inputs(_spec(sample_root, tmp_path, dataset_root=root, frame_limit=6))
+    assert str(garbage) in str(err.value) and "frame 3" in str(err.value)
+    assert "unreadable" in str(err.value)
+    ok = prepare_job_inputs(_spec(sample_root, tmp_path, dataset_root=root, start=4))
+    assert ok.frames[0] == 4
+
+
+def test_frame_zero_is_still_read_for_the_size(sample_root, tmp_path: Path) -> None:
+    root = _damaged_copy(sample_root, tmp_path)
+    (root / "imageFiles" / PAIR / "image_00000.jpg").unlink()
+    with pytest.raises(DataError, match="image_00000.jpg"):
+        prepare_job_inputs(_spec(sample_root, tmp_path, dataset_root=root, start=10, frame_limit=2))

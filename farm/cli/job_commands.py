@@ -18,7 +18,14 @@ from rich.table import Table
 
 from farm.cli import app
 from farm.cli.run_options import JOB_OPTIONS, RunOptions, Smpl, with_run_options
-from farm.contract import SPLITS, DeviceSettings, JobResult, RenderDevice, video_name
+from farm.contract import (
+    SPLITS,
+    DeviceSettings,
+    FailureClass,
+    JobResult,
+    RenderDevice,
+    video_name,
+)
 from farm.errors import FarmError
 from farm.scheduler.plan import make_job
 from farm.storage.layout import promote, staging_dir
@@ -50,6 +57,22 @@ def find_split(dataset_root: Path, sequence: str) -> str:
             param_hint="--split",
         )
     return found[0]
+
+
+def job_exit_code(result: JobResult) -> int:
+    """``farm job``'s exit status for its result: 0 only when a video was made.
+
+    2 for bad input (fix the data, do not retry); 1 for any other failure class, also
+    one whose stop reason is not an error (a blanket that blew up while settling ends
+    as ``simulation_unstable`` with class ``simulation``), and for a job that wrote no
+    frame (a video of nothing, e.g. an invalid camera pose at its start frame): a
+    script that runs ``farm job`` must not take either for a finished video.
+    """
+    if result.failure_class is FailureClass.BAD_INPUT:
+        return 2
+    if result.failure_class is not None or not result.ok or not result.frames_written:
+        return 1
+    return 0
 
 
 def _result_table(result: JobResult, final: Path | None) -> Table:
@@ -155,13 +178,25 @@ def job(
             spec, staging, on_progress=on_progress, timeout_s=timeout, log_path=log_path
         )
     promoted = None
-    if result.ok:
+    if result.ok and result.frames_written:  # a video of no frames is not promoted
         if promote(staging, final):
             promoted = final
         else:
             console.print(f"[yellow]{final} appeared meanwhile; kept {staging}[/yellow]")
     console.print(_result_table(result, promoted))
     console.print(f"job folder (renders, log): {spec.output_dir}")
+    code = job_exit_code(result)
+    if code == 0:
+        return
     if not result.ok:
         console.print(f"[red]job failed ({result.failure_class}):[/red] {result.message}")
-        raise typer.Exit(2 if result.failure_class == "bad_input" else 1)
+    elif not result.frames_written:
+        console.print(
+            f"[red]no video: no frame written ({result.stop_reason.value}):[/red] {result.message}"
+        )
+    else:
+        console.print(
+            f"[red]job stopped with failure class {result.failure_class}"
+            f" ({result.stop_reason.value}):[/red] {result.message}"
+        )
+    raise typer.Exit(code)

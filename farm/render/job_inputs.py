@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import cv2
 import numpy as np
 
 if TYPE_CHECKING:
@@ -97,7 +98,18 @@ class JobInputs:
         return len(self.frames)
 
     def save(self, path: Path) -> None:
+        """Write the arrays to ``path`` (via a temporary file, so a reader never sees half
+        a file). A failed write removes what it wrote: on a full disk the partial file
+        would take the space the job's ``result.json`` still needs."""
         tmp = path.with_name(path.name + ".tmp.npz")
+        try:
+            self._write(tmp)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        tmp.replace(path)
+
+    def _write(self, tmp: Path) -> None:
         np.savez(
             tmp,
             frames=self.frames,
@@ -115,7 +127,6 @@ class JobInputs:
             others_valid=self.others_valid,
             other_subjects=self.other_subjects,
         )
-        tmp.replace(path)
 
     @classmethod
     def load(cls, path: Path) -> JobInputs:
@@ -139,7 +150,35 @@ class JobInputs:
             )
 
 
-def prepare_job_inputs(spec: JobSpec, *, neutral_fallback: bool = False) -> JobInputs:
+def check_source_images(inputs: JobInputs, n_frames: int) -> None:
+    """Decode the source images of the first ``n_frames`` frames of the track: the ones
+    the job will render and composite onto.
+
+    Each must exist and decode (``cv2.imread`` returns None for a truncated header, a
+    file of the wrong format or random bytes); the first that does not is a
+    :class:`~farm.errors.DataError` naming the file and the frame. Checked before Blender
+    starts, so a bad image fails the job in seconds as bad input instead of after the
+    simulation and render, in compositing. Only these frames: a damaged image elsewhere
+    in the sequence does not concern this job (another job, whose frames include it,
+    fails on it). Decoded at an eighth of the size: the decoder still reads the whole
+    stream, for a fraction of the time and memory of a full-size image.
+    """
+    from farm.errors import DataError
+
+    for k in range(min(n_frames, inputs.n_frames)):
+        path = Path(inputs.image_paths[k])
+        frame = int(inputs.frames[k])
+        if not path.is_file():
+            raise DataError(path, None, f"the source image of frame {frame}", "missing")
+        if cv2.imread(str(path), cv2.IMREAD_REDUCED_GRAYSCALE_8) is None:
+            raise DataError(
+                path, None, f"a readable image (the source image of frame {frame})", "unreadable"
+            )
+
+
+def prepare_job_inputs(
+    spec: JobSpec, *, neutral_fallback: bool = False, check_images: bool = True
+) -> JobInputs:
     """The job's subject track from ``spec.start_frame`` to the end of the sequence.
 
     Loads ``<dataset_root>/sequenceFiles/<split>/<sequence>.pkl`` with the validating
@@ -153,8 +192,12 @@ def prepare_job_inputs(spec: JobSpec, *, neutral_fallback: bool = False) -> JobI
     evaluated the same way with their own gender's model and shifted by this subject's
     root, so they keep their place relative to it and to the camera.
 
+    Only the images of the frames the job will render (from the start frame, at most
+    ``spec.frame_limit``) are checked, and decoded (:func:`check_source_images`), with
+    ``check_images``; of the others only frame 0's is read, for the image size.
+
     Raises :class:`~farm.errors.DataError` for a malformed sequence or model, a
-    subject index or start frame outside the sequence.
+    subject index or start frame outside the sequence, a missing or unreadable image.
     """
     import torch
 
@@ -165,7 +208,8 @@ def prepare_job_inputs(spec: JobSpec, *, neutral_fallback: bool = False) -> JobI
     path = sequence_path(spec.dataset_root, spec.split, spec.sequence)
     if not path.is_file():
         raise DataError(path, None, f"the sequence file of {spec.split}/{spec.sequence}", "missing")
-    seq = load_sequence(path, spec.split, dataset_root=spec.dataset_root)
+    # Not every frame's image: a job over frames 0-5 must not fail on a missing frame 25.
+    seq = load_sequence(path, spec.split, dataset_root=spec.dataset_root, check_images=False)
     if not 0 <= spec.subject < len(seq.subjects):
         raise DataError(
             path,
@@ -203,7 +247,7 @@ def prepare_job_inputs(spec: JobSpec, *, neutral_fallback: bool = False) -> JobI
         world = model_o.forward(other.poses[frames], other.betas, other.trans[frames]).vertices
         others[row] = (world.astype(np.float64) - centre[:, None, :]).astype(np.float32)
         others_valid[row] = other.campose_valid[frames]
-    return JobInputs(
+    inputs = JobInputs(
         frames=frames,
         valid=subject.campose_valid[frames].astype(bool),
         vertices=vertices,
@@ -220,3 +264,8 @@ def prepare_job_inputs(spec: JobSpec, *, neutral_fallback: bool = False) -> JobI
         others_valid=others_valid,
         other_subjects=np.array(ids, dtype=np.int64),
     )
+    if check_images:
+        from farm.render.scene_plan import output_frame_count
+
+        check_source_images(inputs, output_frame_count(spec, inputs))
+    return inputs

@@ -10,6 +10,7 @@ and crashes stay out of the caller.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import signal
@@ -19,11 +20,13 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
 import cv2
 
+from blender_jobs.__main__ import RESULT_LINE_PREFIX
 from farm.contract import (
     PROGRESS_PREFIX,
     RENDER_PATTERN,
@@ -52,16 +55,117 @@ _TAIL_LINES = 40
 ProgressCallback = Callable[[dict[str, Any]], None]
 
 
-def _cgroup_oom_kills() -> int | None:
-    """The cgroup's OOM-kill counter (cgroup v2), to tell an OOM kill from others."""
+#: Where the cgroup file systems are mounted. Read through :func:`cgroup_oom_counter`,
+#: whose ``root`` parameter (and :func:`run_blender`'s ``cgroup_root``) lets a test point
+#: it at a fake tree.
+CGROUP_ROOT = Path("/sys/fs/cgroup")
+#: This process's cgroups, one ``id:controllers:path`` line per hierarchy.
+PROC_SELF_CGROUP = Path("/proc/self/cgroup")
+
+
+@dataclass(frozen=True)
+class OomCounter:
+    """One reading of a cgroup's out-of-memory counter: the file and its value.
+
+    Two readings are comparable only when they come from the same file (a v2
+    ``memory.events`` and a v1 ``memory.failcnt`` count different things)."""
+
+    source: Path
+    count: int
+
+
+def _own_cgroup_paths(proc_cgroup: Path) -> tuple[str | None, str | None]:
+    """(cgroup v2 path, cgroup v1 memory controller path) of this process, relative to
+    their mounts; None where ``proc_cgroup`` names none (or cannot be read)."""
+    v2 = v1 = None
     try:
-        for line in Path("/sys/fs/cgroup/memory.events").read_text().splitlines():
-            key, _, value = line.partition(" ")
-            if key == "oom_kill":
+        lines = proc_cgroup.read_text().splitlines()
+    except OSError:
+        return None, None
+    for line in lines:
+        parts = line.split(":", 2)
+        if len(parts) != 3:
+            continue
+        _, controllers, rel = parts
+        if controllers == "":
+            v2 = rel.lstrip("/")
+        elif "memory" in controllers.split(","):
+            v1 = rel.lstrip("/")
+    return v2, v1
+
+
+def _keyed_count(path: Path, key: str) -> int | None:
+    """The value of ``key`` in a flat-keyed cgroup file (``key value`` per line)."""
+    try:
+        for line in path.read_text().splitlines():
+            name, _, value = line.partition(" ")
+            if name == key:
                 return int(value)
     except (OSError, ValueError):
         return None
     return None
+
+
+def _plain_count(path: Path) -> int | None:
+    """The integer a one-value cgroup file holds (``memory.failcnt``)."""
+    try:
+        return int(path.read_text().strip())
+    except (OSError, ValueError):
+        return None
+
+
+def cgroup_oom_counter(
+    root: Path | None = None, *, proc_cgroup: Path = PROC_SELF_CGROUP
+) -> OomCounter | None:
+    """This process's cgroup out-of-memory counter, or None where none can be read.
+
+    Blender runs in its worker's cgroup, so a kernel OOM kill of it is counted here:
+
+    - cgroup v2: ``oom_kill`` in ``memory.events`` (hierarchical: kills in child groups
+      count too);
+    - cgroup v1: ``oom_kill`` in ``memory/.../memory.oom_control`` (kernel 4.13 and
+      later), else ``memory/.../memory.failcnt`` (the times the limit was hit, the only
+      evidence older kernels give).
+
+    The process's own group (from ``/proc/self/cgroup``) is tried first, then the root
+    of the mount, which is the container's own group under a cgroup namespace.
+    """
+    root = CGROUP_ROOT if root is None else root
+    v2, v1 = _own_cgroup_paths(proc_cgroup)
+    for rel in dict.fromkeys([v2, ""] if v2 else [""]):
+        events = root / rel / "memory.events" if rel else root / "memory.events"
+        count = _keyed_count(events, "oom_kill")
+        if count is not None:
+            return OomCounter(events, count)
+    for rel in dict.fromkeys([v1, ""] if v1 else [""]):
+        group = root / "memory" / rel if rel else root / "memory"
+        control = group / "memory.oom_control"
+        count = _keyed_count(control, "oom_kill")
+        if count is not None:
+            return OomCounter(control, count)
+        failcnt = group / "memory.failcnt"
+        count = _plain_count(failcnt)
+        if count is not None:
+            return OomCounter(failcnt, count)
+    return None
+
+
+def signal_death_class(
+    signum: int, before: OomCounter | None, after: OomCounter | None
+) -> FailureClass:
+    """The failure class of a Blender process that died of ``signum`` without a result.
+
+    Out of memory only with evidence: a SIGKILL while the cgroup's OOM counter (the same
+    file, read before the start and after the death) went up. A SIGKILL without that
+    evidence (no counter readable, e.g. no memory controller, or an unchanged one) is a
+    kill like any other: a person's ``kill -9``, a container runtime, a host's own OOM
+    killer outside this cgroup. Every other signal is a kill too.
+    """
+    if signum != signal.SIGKILL or before is None or after is None:
+        return FailureClass.KILLED
+    if before.source != after.source or after.count <= before.count:
+        return FailureClass.KILLED
+    return FailureClass.OUT_OF_MEMORY
 
 
 def _kill_group(proc: subprocess.Popen, grace_s: float) -> None:
@@ -77,13 +181,84 @@ def _kill_group(proc: subprocess.Popen, grace_s: float) -> None:
     proc.wait()
 
 
+def os_error_text(exc: OSError, where: Path | str | None = None) -> str:
+    """``PATH: [ENOSPC] No space left on device``: the file (the error's own, else
+    ``where``) and the errno's name and text, for a storage failure's message."""
+    path = exc.filename if exc.filename is not None else where
+    if exc.errno is not None:
+        reason = f"[{errno.errorcode.get(exc.errno, exc.errno)}] {os.strerror(exc.errno)}"
+    else:
+        reason = str(exc) or type(exc).__name__
+    return reason if path is None else f"{path}: {reason}"
+
+
+class JobLog:
+    """The job's log file, written by the thread that reads Blender's output.
+
+    A log that cannot be written (a full, read-only or over-quota disk) must not stop
+    that thread: Blender would block on a full pipe and the job would end as a timeout
+    on a healthy machine. So a failed write stops the logging, never the reading, and
+    the first error is kept in :attr:`error` for :func:`run_blender` to fail the job as
+    ``storage`` at the end. A write after :meth:`close` (the reader may outlive the
+    join's timeout when a grandchild holds the pipe open) is dropped, not raised.
+    """
+
+    def __init__(self, path: Path | None) -> None:
+        self.path = path
+        self.error: OSError | None = None
+        self._lock = threading.Lock()
+        self._fh: TextIO | None = None
+        if path is not None:
+            self._fh = path.open("a", encoding="utf-8", errors="replace")
+
+    def write(self, text: str) -> None:
+        with self._lock:
+            if self._fh is None:
+                return
+            try:
+                self._fh.write(text)
+                self._fh.flush()
+            except OSError as exc:
+                self.error = exc
+                self._drop()
+            except ValueError:  # closed under us (not through close()): stop writing
+                self._fh = None
+
+    def close(self) -> None:
+        with self._lock:
+            if self._fh is None:
+                return
+            try:
+                self._fh.close()
+            except OSError as exc:
+                if self.error is None:
+                    self.error = exc
+            finally:
+                self._fh = None
+
+    def _drop(self) -> None:
+        """Close after a failed write; what is still buffered cannot be written either."""
+        fh, self._fh = self._fh, None
+        if fh is not None:
+            with contextlib.suppress(OSError, ValueError):
+                fh.close()
+
+
 def _pump(
-    stream: TextIO, log: TextIO | None, tail: deque[str], on_progress: ProgressCallback | None
+    stream: TextIO,
+    log: JobLog,
+    tail: deque[str],
+    on_progress: ProgressCallback | None,
+    results: list[str],
 ) -> None:
+    """Read Blender's output to its end: into the log, the tail kept for messages, the
+    progress callback, and ``results`` (the result line Blender prints when it could
+    not write ``result.json``). Nothing here may raise: the pipe must be drained."""
     for line in stream:
-        if log is not None:
-            log.write(line)
-            log.flush()
+        log.write(line)
+        if line.startswith(RESULT_LINE_PREFIX):
+            results.append(line[len(RESULT_LINE_PREFIX) :])
+            continue
         tail.append(line.rstrip("\n"))
         if line.startswith(PROGRESS_PREFIX) and on_progress is not None:
             try:
@@ -93,8 +268,7 @@ def _pump(
             try:
                 on_progress(event)
             except Exception as exc:  # a callback bug must not stall the job's output
-                if log is not None:
-                    log.write(f"farm.worker.execute: on_progress raised {exc!r}\n")
+                log.write(f"farm.worker.execute: on_progress raised {exc!r}\n")
 
 
 def run_blender(
@@ -104,21 +278,49 @@ def run_blender(
     cancel: threading.Event | None = None,
     timeout_s: float | None = None,
     log_path: Path | None = None,
+    cgroup_root: Path | None = None,
 ) -> JobResult:
     """Run the Blender process for ``spec`` and return its result (never raises for
     what happened inside Blender: a death without ``result.json`` becomes an error
-    result classed killed / out_of_memory / timeout / internal)."""
-    out = Path(spec.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    job_file = out / SPEC_FILE
-    job_file.write_text(spec.model_dump_json(indent=2))
-    result_file = out / RESULT_FILE
-    result_file.unlink(missing_ok=True)  # never read a previous attempt's result
+    result classed killed / out_of_memory / timeout / internal).
 
+    A local disk that fails (the work dir cannot be made or the spec written, the log
+    cannot be written, ``result.json`` cannot be read) is a ``storage`` failure, which
+    does not count toward the job's cap: the same job on a healthy disk can succeed.
+    ``cgroup_root`` is where the cgroup files that tell an OOM kill apart are read
+    (:func:`cgroup_oom_counter`; default :data:`CGROUP_ROOT`).
+    """
     started = time.monotonic()
-    oom_before = _cgroup_oom_kills()
+    out = Path(spec.output_dir)
+    job_file = out / SPEC_FILE
+    result_file = out / RESULT_FILE
+    at = out  # the path each step works on: a write through an open file names none
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        at = job_file
+        job_file.write_text(spec.model_dump_json(indent=2))
+        at = result_file
+        result_file.unlink(missing_ok=True)  # never read a previous attempt's result
+    except OSError as exc:
+        return JobResult.failure(
+            spec,
+            FailureClass.STORAGE,
+            f"could not prepare the job's work dir: {os_error_text(exc, at)}",
+            time.monotonic() - started,
+        )
+    try:
+        log = JobLog(log_path)
+    except OSError as exc:
+        return JobResult.failure(
+            spec,
+            FailureClass.STORAGE,
+            f"could not open the job's log: {os_error_text(exc, log_path)}",
+            time.monotonic() - started,
+        )
+
+    oom_before = cgroup_oom_counter(cgroup_root)
     tail: deque[str] = deque(maxlen=_TAIL_LINES)
-    log = log_path.open("a", encoding="utf-8", errors="replace") if log_path else None
+    result_lines: list[str] = []
     why_killed: FailureClass | None = None
     try:
         proc = subprocess.Popen(
@@ -135,7 +337,7 @@ def run_blender(
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )
         reader = threading.Thread(
-            target=_pump, args=(proc.stdout, log, tail, on_progress), daemon=True
+            target=_pump, args=(proc.stdout, log, tail, on_progress, result_lines), daemon=True
         )
         reader.start()
         while proc.poll() is None:
@@ -150,41 +352,111 @@ def run_blender(
         rc = proc.wait()
         reader.join(timeout=30)
     finally:
-        if log is not None:
-            log.close()
+        log.close()
     elapsed = time.monotonic() - started
-    last = "\n".join(tail)
+    result = _outcome(
+        spec,
+        rc,
+        why_killed,
+        timeout_s,
+        result_file,
+        result_lines,
+        "\n".join(tail),
+        oom_before,
+        cgroup_root,
+        elapsed,
+    )
+    if log.error is not None:
+        # The log is the operator's only record of the attempt: a job whose log was
+        # lost fails as storage (retried, not counted) whatever Blender said.
+        said = f"{result.stop_reason.value}" + (
+            f" ({result.failure_class.value})" if result.failure_class else ""
+        )
+        first = result.message.splitlines()[0] if result.message else ""
+        return JobResult.failure(
+            spec,
+            FailureClass.STORAGE,
+            f"could not write the job's log: {os_error_text(log.error, log.path)};"
+            f" Blender's own result: {said}: {first}",
+            elapsed,
+        )
+    return result
 
+
+def _outcome(
+    spec: JobSpec,
+    rc: int,
+    why_killed: FailureClass | None,
+    timeout_s: float | None,
+    result_file: Path,
+    result_lines: list[str],
+    last: str,
+    oom_before: OomCounter | None,
+    cgroup_root: Path | None,
+    elapsed: float,
+) -> JobResult:
+    """The job's result from how Blender ended: our own kill, ``result.json``, the
+    result line it printed when it could not write the file, or its exit status."""
     if why_killed is FailureClass.TIMEOUT:
         return JobResult.failure(
             spec, why_killed, f"timed out after {timeout_s:.0f} s and was killed", elapsed
         )
     if why_killed is FailureClass.KILLED:
         return JobResult.failure(spec, why_killed, "cancelled and killed", elapsed)
-    if result_file.exists():
+    try:
+        text: str | None = result_file.read_text()
+    except FileNotFoundError:
+        text = None
+    except OSError as exc:
+        return JobResult.failure(
+            spec, FailureClass.STORAGE, f"could not read {os_error_text(exc, result_file)}", elapsed
+        )
+    if text is not None:
         try:
-            return JobResult.model_validate_json(result_file.read_text())
+            return JobResult.model_validate_json(text)
         except ValueError as exc:
             return JobResult.failure(
                 spec, FailureClass.INTERNAL, f"unreadable {result_file}: {exc}", elapsed
             )
-    if rc < 0:
-        sig = signal.Signals(-rc).name
-        oom_after = _cgroup_oom_kills()
-        # SIGKILL that we did not send is the OOM killer's signature; the cgroup's
-        # counter, where readable, tells it apart from a person's kill -9.
-        counted = oom_before is not None and oom_after is not None
-        oom = rc == -signal.SIGKILL and (not counted or oom_after > oom_before)
-        if oom:
+    if result_lines:  # Blender could not write result.json and printed its result instead
+        try:
+            return JobResult.model_validate_json(result_lines[-1])
+        except ValueError as exc:
             return JobResult.failure(
                 spec,
-                FailureClass.OUT_OF_MEMORY,
-                f"Blender was killed by {sig} without a result (most likely the kernel's"
-                f" out-of-memory killer); last output:\n{last}",
+                FailureClass.INTERNAL,
+                f"Blender exited with status {rc} without {result_file} and with an"
+                f" unreadable result line: {exc}",
                 elapsed,
             )
+    if rc < 0:
+        sig = signal.Signals(-rc)
+        oom_after = cgroup_oom_counter(cgroup_root)
+        failure = signal_death_class(sig, oom_before, oom_after)
+        if failure is FailureClass.OUT_OF_MEMORY:
+            assert oom_before is not None and oom_after is not None
+            return JobResult.failure(
+                spec,
+                failure,
+                f"Blender was killed by {sig.name} without a result while the cgroup's"
+                f" out-of-memory counter {oom_after.source} went from {oom_before.count}"
+                f" to {oom_after.count}; last output:\n{last}",
+                elapsed,
+            )
+        if sig == signal.SIGKILL:
+            evidence = (
+                "no cgroup out-of-memory counter readable"
+                if oom_before is None or oom_after is None
+                else f"{oom_after.source} counted no out-of-memory kill"
+            )
+            why = f" ({evidence}, so not classed out of memory)"
+        else:
+            why = ""
         return JobResult.failure(
-            spec, FailureClass.KILLED, f"Blender died of {sig}; last output:\n{last}", elapsed
+            spec,
+            failure,
+            f"Blender died of {sig.name}{why}; last output:\n{last}",
+            elapsed,
         )
     return JobResult.failure(
         spec,
