@@ -187,17 +187,16 @@ def small_disk(tmp_path: Path) -> Iterator[Path]:
 
 
 def _fill(disk: Path) -> Path:
-    """Fill the disk to the last byte with a ballast file."""
+    """Fill the disk to the last byte with a ballast file (unbuffered writes)."""
     ballast = disk / "ballast"
-    with ballast.open("wb") as fh:
-        with contextlib.suppress(OSError):
-            while True:
-                fh.write(b"\0" * (1 << 20))
-                fh.flush()
-        with contextlib.suppress(OSError):
-            while True:
-                fh.write(b"\0" * 4096)
-                fh.flush()
+    fd = os.open(ballast, os.O_WRONLY | os.O_CREAT, 0o600)
+    try:
+        for size in (1 << 20, 4096, 1):
+            with contextlib.suppress(OSError):
+                while True:
+                    os.write(fd, b"\0" * size)
+    finally:
+        os.close(fd)
     return ballast
 
 
@@ -230,9 +229,9 @@ def test_a_full_disk_pauses_the_worker_and_the_job_is_retried_once_space_is_back
             f"the worker to pause (log {w.log_path})",
         )
         rec = led.job(job)
+        farm = str(Path(sys.executable).parent / "farm")
         status = subprocess.run(
-            [sys.executable, "-m", "farm", "status", "--redis", redis_server.url, "--run",
-             "disk", "--json"],
+            [farm, "status", "--redis", redis_server.url, "--run", "disk", "--json"],
             capture_output=True, text=True, check=False,
         )  # fmt: skip
         ballast.unlink()  # space is back

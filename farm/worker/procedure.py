@@ -64,7 +64,7 @@ from farm.settings import FarmSettings
 from farm.storage.layout import VideoKey
 from farm.storage.paths import log_rel
 from farm.storage.roots import LocalRoot, OutputRoot, Promotion, StorageError, check_rel
-from farm.worker.disk_guard import DiskGuard
+from farm.worker.disk_guard import DiskGuard, is_disk_error, says_disk_full
 
 log = logging.getLogger("farm.worker")
 
@@ -344,6 +344,8 @@ class JobProcessor:
         except (StorageError, OSError) as exc:  # a disk or the store: retry later
             log.warning("job %s: storage failure: %s", job_id, exc)
             message = str(exc) if isinstance(exc, StorageError) else _describe_os_error(exc)
+            if is_disk_error(exc) or says_disk_full(message):
+                self._ran_out_of_room(rec.run)
             return self._fail(job_id, token, claim.attempt, FailureClass.STORAGE, message)
         finally:
             with contextlib.suppress(Exception):
@@ -436,6 +438,11 @@ class JobProcessor:
         if problem is None:
             log.warning("%s: disks have room again, resuming", self.identity.name)
         return JobOutcome(rec.id, Outcome.DROPPED, "paused: disks full")
+
+    def _ran_out_of_room(self, run: str) -> None:
+        """A job of ``run`` ran out of room: the next claim waits for more than it had."""
+        with contextlib.suppress(LookupError, StorageError, OSError):
+            self.disks.ran_out(self._work_folders(self._run(run)))
 
     def _stay_quarantined(self, job_id: str, cancel: threading.Event) -> JobOutcome:
         """A quarantined worker takes no job: the message goes back to the queue, and
@@ -567,6 +574,7 @@ class JobProcessor:
             self.device_failures = 0
             return self._record_render_failure(job, result, published_log)
         self.device_failures = 0
+        self.disks.job_fit()
         return self._promote_and_complete(job, ws.stage, result, published_log)
 
     def _execute(self, ws: _Workspace, hb: _Heartbeat, cancel: threading.Event) -> JobResult:
@@ -595,6 +603,8 @@ class JobProcessor:
     ) -> JobOutcome:
         """A render that failed: its failure class decides whether the ledger retries it."""
         cls = result.failure_class or FailureClass.INTERNAL
+        if cls is FailureClass.STORAGE and says_disk_full(result.message):
+            self._ran_out_of_room(job.rec.run)
         fields = _result_fields(result, output=job.final, log_path=published_log)
         fields.pop("output")  # no video came of it
         message = result.message or "failed"
