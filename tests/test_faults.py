@@ -349,9 +349,11 @@ def test_a_worker_whose_ack_failed_works_again(sample: SampleInfo, tmp_path: Pat
     assert att2[-1].worker.startswith("ack-w:"), att2
     log = Path(w.log_path).read_text(errors="replace")
     restarted = int(me.fields.get("consumer_restarts", "0"))
-    # Either kombu recovered by itself, or the watch restarted the stuck consumer.
-    assert restarted >= 0, log[-3000:]
-    print(f"consumer restarts: {restarted}")
+    assert "Couldn't ack" in log, "the fault was not reproduced: no acknowledgement failed"
+    # kombu's consumer never asks for another message after that: only the watch's
+    # restart of the stuck consumer explains the second job.
+    assert restarted >= 1 and "consumer is stuck" in log, log[-3000:]
+    assert led.job(job).state is JobState.SUCCEEDED  # type: ignore[union-attr]
 
 
 # --- 5. a render device that fails ---------------------------------------------------------

@@ -51,7 +51,7 @@ from redis.retry import Retry
 from farm.broker.celery_app import broker_message_count
 from farm.broker.connection import RedisTarget
 from farm.scheduler.connection import LedgerConnection
-from farm.scheduler.ledger import Ledger
+from farm.scheduler.ledger import JobState, Ledger
 from farm.scheduler.maintenance import Maintenance
 from farm.settings import FarmSettings, WorkerSettings
 from farm.util.child_process import child_preexec
@@ -283,10 +283,24 @@ class _Supervisor:
     def _consumer_stuck(self) -> bool:
         """Has this worker taken no message for too long while the queue holds some?"""
         fields = self.ledger.worker_fields(self.worker.name)
-        busy = bool(fields.get("current_job")) or fields.get("state") in ("paused", "quarantined")
+        busy = fields.get("state") in ("paused", "quarantined") or self._owns(
+            fields.get("current_job") or ""
+        )
         waiting = broker_message_count(self.ledger.r, self.settings.queue) > 0
         return self.watch.update(
             busy=busy, queue_has_work=waiting, tasks_seen=fields.get("tasks_seen", "")
+        )
+
+    def _owns(self, job_id: str) -> bool:
+        """Is this worker really running ``job_id``? The registry's current job can be
+        stale: a task whose ledger calls failed could not clear it."""
+        if not job_id:
+            return False
+        rec = self.ledger.job(job_id)
+        return (
+            rec is not None
+            and rec.state is JobState.RUNNING
+            and (rec.owner or "").startswith(f"{self.worker.name}:")
         )
 
     def _restart_consumer(self) -> None:
