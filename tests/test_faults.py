@@ -342,6 +342,7 @@ def test_a_worker_whose_ack_failed_works_again(sample: SampleInfo, tmp_path: Pat
             f"the worker to take new work (log {w.log_path})",
         )
         att2 = led.attempts(job2)
+        first_state = led.job(job).state  # type: ignore[union-attr]
         me = next(x for x in led.workers() if x.name == "ack-w")
     finally:
         stop_workers(w)
@@ -353,7 +354,7 @@ def test_a_worker_whose_ack_failed_works_again(sample: SampleInfo, tmp_path: Pat
     # kombu's consumer never asks for another message after that: only the watch's
     # restart of the stuck consumer explains the second job.
     assert restarted >= 1 and "consumer is stuck" in log, log[-3000:]
-    assert led.job(job).state is JobState.SUCCEEDED  # type: ignore[union-attr]
+    assert first_state is JobState.SUCCEEDED
 
 
 # --- 5. a render device that fails ---------------------------------------------------------
