@@ -325,6 +325,17 @@ def test_a_worker_whose_ack_failed_works_again(sample: SampleInfo, tmp_path: Pat
             f"the first frame (log {w.log_path})",
             poll=0.05,
         )
+        # No process of the worker carries the password on its command line (any user
+        # can read /proc/PID/cmdline), and Blender does not even have it in its
+        # environment.
+        tree = [psutil.Process(w.proc.pid), *psutil.Process(w.proc.pid).children(recursive=True)]
+        assert len(tree) >= 4, tree  # farm worker, celery, its pool child, blender
+        for proc in tree:
+            assert "old-secret" not in " ".join(proc.cmdline()), proc.cmdline()
+        blender = [x for x in tree if "blender_jobs" in x.cmdline()]
+        assert blender and all("old-secret" not in json.dumps(x.environ()) for x in blender), (
+            "Blender was given the ledger's password"
+        )
         # The password changes while the job renders, and every connection is dropped:
         # the worker's reconnects (its ack among them) fail until it is restored.
         admin.config_set("requirepass", "new-secret")
@@ -414,3 +425,35 @@ def test_a_device_that_fails_after_start_quarantines_the_worker(
     assert all(a.outcome == "released" and "device" in a.message for a in tried), tried
     assert all(r.state is JobState.QUEUED for r in recs), recs
     assert all(r.content_failures == 0 and r.infra_failures == 0 for r in recs), recs
+
+
+# --- the smaller faults and the pieces ------------------------------------------------------
+
+
+def test_a_killed_worker_leaves_the_registry(redis_server: EmbeddedRedis) -> None:
+    """A SIGKILLed worker never unregisters: the maintenance expires it."""
+    from farm.scheduler.maintenance import Maintenance
+
+    settings = FAST.model_copy(update={"worker_expire_s": 30.0})
+    led = Ledger(redis_server.client(), settings)
+    led.register_worker("gone", {"host": "h"})
+    led.register_worker("alive", {"host": "h"})
+    led.r.zadd(f"{led.p}:workers", {"gone": int((time.time() - 31) * 1000)})
+    Maintenance(led, lambda ids: None, settings).tick()
+    assert [w.name for w in led.workers()] == ["alive"]
+    assert led.worker_fields("gone").get("expired_at"), "kept a while, marked expired"
+    assert led.r.ttl(f"{led.p}:worker:gone") > 0
+
+
+def test_retries_back_off_exponentially_with_jitter() -> None:
+    import random
+
+    from farm.scheduler.backoff import retry_backoff_s
+
+    s = FarmSettings(retry_backoff_s=10.0, retry_backoff_max_s=100.0)
+    rng = random.Random(1)
+    for attempt, full in ((1, 10.0), (2, 20.0), (3, 40.0), (4, 80.0), (5, 100.0), (9, 100.0)):
+        draws = [retry_backoff_s(s, attempt, rng) for _ in range(200)]
+        assert all(full / 2 <= d <= full for d in draws), (attempt, min(draws), max(draws))
+        assert max(draws) - min(draws) > full / 4, "jittered"
+    assert retry_backoff_s(FarmSettings(retry_backoff_s=0), 3) == 0.0

@@ -427,3 +427,63 @@ def test_worker_registry(r: redis.Redis) -> None:
     assert abs(w.heartbeat_at - time.time()) < 5
     led.unregister_worker("gpu-box-1")
     assert led.workers() == []
+
+
+def test_a_failed_job_waits_out_its_back_off_in_the_ledger(r: redis.Redis) -> None:
+    """Not claimable before it is due, not re-published by reconciliation meanwhile,
+    published by the maintenance when due; a person's requeue skips the wait; the
+    success of a later attempt clears the earlier failure."""
+    from farm.contract import FailureClass
+    from farm.scheduler.maintenance import Maintenance
+
+    led = _ledger(r, reconcile_grace_s=0.0)
+    led.create_run(RUN)
+    (job,) = _jobs(1)
+    led.add_jobs([job], enqueue=True)
+    published: list[str] = []
+    maint = Maintenance(led, published.extend, led.settings)
+    tok = _running(led, job.job_id)
+    state = led.fail(job.job_id, tok, FailureClass.RENDER, "flaky", backoff_s=1.5)
+    assert state is JobState.QUEUED
+    rec = led.job(job.job_id)
+    assert rec is not None and rec.failure_class == "render"
+    early = led.claim(job.job_id, "w2", _token())
+    assert (early.ok, early.reason) == (False, "not_yet"), early
+    assert maint.publish_due_retries() == [] and maint.reconcile(force=True) == []
+    time.sleep(1.6)
+    assert maint.publish_due_retries() == [job.job_id] and published == [job.job_id]
+    assert maint.publish_due_retries() == [], "published once"
+    tok2 = _running(led, job.job_id, "w2")
+    fields = {"stop_reason": "completed", "frames_done": 1, "result": "{}"}
+    assert led.complete(job.job_id, tok2, fields)[0]
+    done = led.job(job.job_id)
+    assert done is not None and done.failure_class is None and done.message == ""
+
+    # A requeue by a person does not wait for the back-off.
+    (other,) = _jobs(1, seq="seqB")
+    led.add_jobs([other], enqueue=True)
+    tok3 = _running(led, other.job_id)
+    led.fail(other.job_id, tok3, FailureClass.STORAGE, "disk", backoff_s=600)
+    assert led.claim(other.job_id, "w3", _token()).reason == "not_yet"
+    assert led.enqueue([other.job_id], from_states=[JobState.QUEUED], reset=True)
+    assert led.claim(other.job_id, "w3", _token()).ok
+
+
+def test_reaping_holds_for_one_lease_after_the_ledger_was_out_of_reach(r: redis.Redis) -> None:
+    led = _ledger(r, lease_s=1.0, heartbeat_s=0.25, reaper_interval_s=0.1)
+    led.create_run(RUN)
+    (job,) = _jobs(1)
+    led.add_jobs([job], enqueue=True)
+    _running(led, job.job_id)
+    assert led.reap() == ([], []) and led.reap_held_until is None  # stamps the ledger
+    time.sleep(1.2)  # no reaper for longer than the gap, and the lease ran out
+    assert led.reap() == ([], []), "held: the owner may be alive and reconnecting"
+    assert led.reap_held_until is not None
+    takeover = led.claim(job.job_id, "w9", _token())
+    assert takeover.reason == "owned", "a redelivery cannot take it either"
+    reaped: list[str] = []
+    end = time.monotonic() + 1.5
+    while time.monotonic() < end and not reaped:  # reapers back at their usual pace
+        reaped += led.reap()[0]
+        time.sleep(0.05)
+    assert reaped == [job.job_id], "after one lease the dead owner's job goes"

@@ -61,7 +61,9 @@ def _exclusions(
         return
     from farm.scheduler.connection import connect
 
-    conn = connect(redis_url, None if redis_url else local_out, holder="farm export")
+    # A local run's ledger only where there is one: with FARM_REDIS_URL set and --farm-out
+    # naming a cluster's output root on a shared disk, the cluster's ledger is meant.
+    conn = connect(redis_url, local_out if local and not redis_url else None, holder="farm export")
     try:
         ledger = conn.ledger
         if run is None:

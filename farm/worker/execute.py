@@ -13,6 +13,7 @@ import contextlib
 import errno
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -271,6 +272,21 @@ def _pump(
                 log.write(f"farm.worker.execute: on_progress raised {exc!r}\n")
 
 
+#: Variables Blender never needs and must not see: the ledger's URL (its password),
+#: the object store's keys, the dashboard's token. A scene script, an add-on or a crash
+#: dump of the Blender process cannot leak what it was never given.
+_SECRET_ENV = re.compile(
+    r"^(FARM_REDIS_|FARM_S3_|FARM_DASHBOARD_TOKEN|AWS_|CELERY_BROKER|REDIS_PASSWORD)"
+)
+
+
+def blender_env() -> dict[str, str]:
+    """The environment of a Blender job: the worker's, less its secrets."""
+    env = {k: v for k, v in os.environ.items() if not _SECRET_ENV.match(k)}
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
 def run_blender(
     spec: JobSpec,
     *,
@@ -334,7 +350,7 @@ def run_blender(
             # Its own process group (killpg reaches everything), and SIGKILL if this
             # process dies: a worker killed mid-job must not leave Blender rendering.
             preexec_fn=child_preexec(new_session=True, death_signal=signal.SIGKILL),
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            env=blender_env(),
         )
         reader = threading.Thread(
             target=_pump, args=(proc.stdout, log, tail, on_progress, result_lines), daemon=True

@@ -53,7 +53,9 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import Any, TypeVar
+
+import redis
 
 from farm.contract import DeviceSettings, FailureClass, JobResult, JobSpec, RenderDevice
 from farm.errors import DataError
@@ -69,6 +71,7 @@ from farm.worker.disk_guard import DiskGuard, is_disk_error, says_disk_full
 log = logging.getLogger("farm.worker")
 
 Publish = Callable[[list[str]], None]
+T = TypeVar("T")
 
 
 def canonical_digest(spec: JobSpec) -> str:
@@ -375,8 +378,10 @@ class JobProcessor:
         ``retry``. A refusal (no state) means this attempt had already lost the job."""
         retryable = not final and cls is not FailureClass.BAD_INPUT
         backoff = retry_backoff_s(self.settings, attempt) if retryable else 0.0
-        state = self.ledger.fail(
-            job_id, token, cls, message, fields=fields, final=final, backoff_s=backoff
+        state = self._patient(
+            lambda: self.ledger.fail(
+                job_id, token, cls, message, fields=fields, final=final, backoff_s=backoff
+            )
         )
         detail = f"{cls.value}: {message}"
         if state is JobState.QUEUED:
@@ -386,6 +391,25 @@ class JobProcessor:
                 detail += f" (retry in {backoff:.0f} s)"
             return JobOutcome(job_id, Outcome.RETRY, detail)
         return JobOutcome(job_id, Outcome.FAILED if state else Outcome.LOST, detail)
+
+    def _patient(self, call: Callable[[], T]) -> T:
+        """A ledger write that records finished work (ownership before promotion, the
+        completion, the failure), retried while the ledger is unreachable or refuses
+        this worker's credentials for up to a lease: a render that finished during a
+        short outage is recorded instead of thrown away. After that the error goes up;
+        the lease expires and the job is rendered again, or completed from its
+        manifest if it was promoted."""
+        deadline = time.monotonic() + self.settings.lease_s
+        delay = 0.5
+        while True:
+            try:
+                return call()
+            except (redis.ConnectionError, redis.TimeoutError, redis.AuthenticationError):
+                if time.monotonic() + delay > deadline:
+                    raise
+                log.warning("the ledger is unreachable; retrying in %.1f s", delay)
+                time.sleep(delay)
+                delay = min(delay * 2, 5.0)
 
     # -- pausing and quarantine --------------------------------------------------------
 
@@ -622,7 +646,7 @@ class JobProcessor:
             promoted = job.root.promote(
                 stage,
                 job.key,
-                still_owner=lambda: self.ledger.owns(job.job_id, job.token),
+                still_owner=lambda: self._patient(lambda: self.ledger.owns(job.job_id, job.token)),
                 frames=result.frames_written,  # a folder short of a frame is not promoted
             )
         finally:
@@ -674,8 +698,10 @@ class JobProcessor:
             previous=rec.id,
         )
         fields = _result_fields(result, output=job.final, log_path=log_path)
-        ok, created = self.ledger.complete(
-            rec.id, job.token, fields, outcome=outcome, follow_up=follow
+        ok, created = self._patient(
+            lambda: self.ledger.complete(
+                rec.id, job.token, fields, outcome=outcome, follow_up=follow
+            )
         )
         if not ok:
             return JobOutcome(rec.id, Outcome.LOST, "lease lost before completion")
