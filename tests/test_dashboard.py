@@ -617,6 +617,32 @@ def test_workers_page_shows_device_current_job_and_heartbeat(page, served: Serve
         served.ledger.unregister_worker(name)
 
 
+def test_workers_page_shows_paused_and_quarantined_workers_with_the_reason(
+    page,
+    served: Served,  # noqa: ANN001
+) -> None:
+    """The states a worker sets in the registry when it stops claiming (issue 12)."""
+    paused, sick = "full-disk-node", "sick-gpu-node"
+    served.ledger.register_worker(paused, {"host": "a", "device": "cpu"})
+    served.ledger.register_worker(sick, {"host": "b", "device": "optix", "gpu": 0})
+    served.ledger.set_worker_fields(paused, state="paused", state_reason="only 0.2 MiB free on /x")
+    served.ledger.set_worker_fields(
+        sick, state="quarantined", state_reason="3 device failures in a row; last: OPTIX"
+    )
+    try:
+        page.goto(f"{served.url}/workers")
+        for name, state, reason in (
+            (paused, "paused", "only 0.2 MiB free on /x"),
+            (sick, "quarantined", "3 device failures in a row"),
+        ):
+            cell = page.locator(f'#workers tr[data-worker="{name}"] td.worker-state')
+            assert cell.get_attribute("data-state") == state
+            assert state in cell.inner_text() and reason in cell.inner_text()
+    finally:
+        served.ledger.unregister_worker(paused)
+        served.ledger.unregister_worker(sick)
+
+
 def test_the_dashboard_outlives_the_local_run_it_watched(tmp_path: Path) -> None:
     """Opened on a live local run, the dashboard keeps working when the run ends and
     its Redis stops: it then serves the run's data itself (and says so in redis.json)."""

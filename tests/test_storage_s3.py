@@ -282,6 +282,24 @@ def test_promotion_uploads_every_file_before_the_manifest(s3: S3Server, tmp_path
     )
 
 
+def test_a_staged_video_short_of_a_frame_is_not_uploaded(s3: S3Server, tmp_path: Path) -> None:
+    """The frame-completeness check runs before the first byte goes up: a staging folder
+    whose frame went missing after its manifest was written (or whose manifest lacks a
+    frame the render wrote) leaves nothing in the store."""
+    from farm.storage.layout import IncompleteVideo
+
+    root = _root(s3, "incomplete")
+    key = _stage_video(tmp_path / "stage", frames=4, seed=21)
+    (tmp_path / "stage" / "image_00002.jpg").unlink()
+    with pytest.raises(IncompleteVideo, match="image_00002.jpg"):
+        root.promote(tmp_path / "stage", key, frames=[0, 1, 2, 3])
+    assert not root.occupied(key) and not root.exists(f"{key.rel}/image_00000.jpg")
+    key2 = _stage_video(tmp_path / "stage2", frames=3, seed=22, sequence="walk_01")
+    with pytest.raises(IncompleteVideo, match=r"frames \[3\] are not in meta.json"):
+        root.promote(tmp_path / "stage2", key2, frames=[0, 1, 2, 3])
+    assert root.promote(tmp_path / "stage2", key2, frames=[0, 1, 2]) is Promotion.PROMOTED
+
+
 def test_uploads_send_their_bodies_without_waiting_for_100_continue(
     s3: S3Server, tmp_path: Path
 ) -> None:

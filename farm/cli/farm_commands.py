@@ -37,8 +37,9 @@ def build_run_settings(
     sequences: list[str] | None = None,
     **choices: Any,
 ) -> RunSettings:
-    """Run settings from loose keywords (``profile``, ``blanket``, ``frames``, ... as in
-    :class:`RunOptions`), for callers that are not a command: the demo, tests."""
+    """Run settings from loose keywords (``config``, ``profile``, ``blanket``, ``frames``,
+    ... as in :class:`RunOptions`), for callers that are not a command: the demo, tests.
+    Over a ``config`` file, a keyword counts as given when it is not the default."""
     opts = RunOptions(run=name, split=splits, sequence=sequences, **choices)
     return opts.run_settings(dataset_root, smpl_dir, output_root, min_frames=min_frames)
 

@@ -8,6 +8,12 @@ hands a command all of them as one argument (as RQ's ``pass_cli_config`` hands i
 commands a ``CliConfig``), and :meth:`RunOptions.run_settings` is the one translation
 into the planner's input, :class:`~farm.scheduler.plan.RunSettings`.
 
+``--config run.toml`` (all three commands) reads the scene, blanket, cloth and render
+settings from a file (:mod:`farm.scheduler.run_config`); the options the user typed
+override it. To tell those from defaults the wrapper asks click where each value came
+from (``Context.get_parameter_source``) and records the typed ones in
+:attr:`RunOptions.given`.
+
 ``farm job`` is older than the other two and spells a few options its own way
 (``--preset`` for ``--blanket``, other help texts); :data:`JOB_OPTIONS` keeps those
 spellings, so its command line stays as it was while the options behind it are the same.
@@ -18,15 +24,16 @@ from __future__ import annotations
 import functools
 import inspect
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Annotated, Any, TypeVar, get_type_hints
 
 import typer
 
-from farm.contract import RENDER_PROFILES, SPLITS, RenderProfile, SceneSettings
+from farm.contract import RENDER_PROFILES, SPLITS
 from farm.errors import SettingsError
 from farm.scheduler.plan import RunSettings
+from farm.scheduler.run_config import effective_settings, load_run_config
 from farm.storage.roots import normalize_location
 
 # -- the option types -------------------------------------------------------------------
@@ -63,15 +70,35 @@ Split = Annotated[list[str] | None, typer.Option("--split", help="Only this spli
 Seq = Annotated[
     list[str] | None, typer.Option("--sequence", help="Only this sequence (repeatable).")
 ]
+Config = Annotated[
+    Path | None,
+    typer.Option(
+        "--config",
+        dir_okay=False,
+        help="TOML file with the run's settings: tables scene, blanket, cloth and render"
+        " (every key with its default: examples/run.toml). Options given on the command"
+        " line override it: the profile and blanket presets replace its render and blanket"
+        " tables, the other options one key each.",
+    ),
+]
+
+#: Where a value that does not count as given comes from (click's ParameterSource names;
+#: Typer bundles its own click, so the enum is compared by name).
+_DEFAULT_SOURCES = frozenset({"DEFAULT", "DEFAULT_MAP"})
+#: The parameter through which Typer hands the wrapper the command's context.
+_CTX = "_run_options_ctx"
 
 
 @dataclass(frozen=True)
 class RunOptions:
     """What a person chooses about a run on the command line (None: the preset's value).
 
-    The field order is the order of the options in ``--help``.
+    The field order is the order of the options in ``--help``. ``given`` is not an
+    option: the names of the options the user passed (set by :func:`with_run_options`);
+    None, for a RunOptions built in code, counts every value other than its default.
     """
 
+    config: Config = None
     profile: Profile = "paper"
     blanket: Blanket = "paper"
     frames: Frames = None
@@ -84,6 +111,13 @@ class RunOptions:
     split: Split = None
     sequence: Seq = None
     run: RunName = "main"
+    given: frozenset[str] | None = field(default=None, metadata={"option": False})
+
+    def is_given(self, name: str) -> bool:
+        """Did the user choose this option (rather than leave its default)?"""
+        if self.given is not None:
+            return name in self.given
+        return getattr(self, name) != _DEFAULTS[name]
 
     def run_settings(
         self,
@@ -93,20 +127,15 @@ class RunOptions:
         *,
         min_frames: int = 1,
     ) -> RunSettings:
-        """The planner's input for these choices. Paths are made absolute, because workers
-        elsewhere read them; an object-store URL is kept as it is."""
-        try:
-            prof = RenderProfile.named(self.profile)
-            scene = SceneSettings.preset(self.blanket)
-        except ValueError as exc:
-            raise SettingsError(str(exc)) from None
+        """The planner's input for these choices, over the ``--config`` file if any.
+        Paths are made absolute, because workers elsewhere read them; an object-store
+        URL is kept as it is."""
+        config = load_run_config(self.config) if self.config is not None else None
         p_update: dict[str, object] = {}
         if self.scale is not None:
             p_update["resolution_scale"] = self.scale
         if self.samples is not None:
             p_update["max_samples"] = self.samples
-        if p_update:
-            prof = RenderProfile.model_validate({**prof.model_dump(), **p_update})
         c_update: dict[str, object] = {}
         if self.grid is not None:
             c_update["grid"] = self.grid
@@ -114,9 +143,14 @@ class RunOptions:
             c_update["settle_frames"] = self.settle
         if self.settle_max is not None:
             c_update["settle_max_frames"] = self.settle_max
-        if c_update:
-            cloth = scene.cloth.model_validate({**scene.cloth.model_dump(), **c_update})
-            scene = scene.model_copy(update={"cloth": cloth})
+        prof, scene = effective_settings(
+            config,
+            profile=self.profile,
+            blanket=self.blanket,
+            given={n for n in ("profile", "blanket") if self.is_given(n)},
+            render=p_update,
+            cloth=c_update,
+        )
         for s in self.split or []:
             if s not in SPLITS:
                 raise SettingsError(f"--split must be one of {', '.join(SPLITS)}, got {s!r}")
@@ -152,10 +186,15 @@ JobPreset = Annotated[str, typer.Option("--preset", help="Blanket preset: paper|
 JobGrid = Annotated[int | None, typer.Option("--grid", min=2, help="Cloth rectangles per side.")]
 JobScale = Annotated[float | None, typer.Option("--scale", help="Render resolution scale (0, 1].")]
 
-#: RunOptions field -> its option type, in ``--help`` order: every field as declared.
-RUN_OPTIONS: Mapping[str, Any] = get_type_hints(RunOptions, include_extras=True)
+_DEFAULTS = {f.name: f.default for f in fields(RunOptions)}
+_HINTS = get_type_hints(RunOptions, include_extras=True)
+#: RunOptions field -> its option type, in ``--help`` order: every option as declared.
+RUN_OPTIONS: Mapping[str, Any] = {
+    f.name: _HINTS[f.name] for f in fields(RunOptions) if f.metadata.get("option", True)
+}
 #: The fields ``farm job`` offers, as it spells them; the others keep their defaults.
 JOB_OPTIONS: Mapping[str, Any] = {
+    "config": Config,
     "frames": JobFrames,
     "profile": JobProfile,
     "blanket": JobPreset,
@@ -175,9 +214,12 @@ def with_run_options(
     with ``opts`` replaced by one parameter per entry of ``options`` (a RunOptions field
     and its option type), in place, and packs those values into a RunOptions before
     calling the command. Where ``opts`` stands in the signature is where the options
-    appear in ``--help``.
+    appear in ``--help``. The options whose value click did not take from its default
+    (the command line, an environment variable) are the RunOptions' ``given``: the
+    wrapper asks Typer for the context (a ``typer.Context`` parameter: the command's
+    own if it has one) to read each option's parameter source.
     """
-    defaults = {f.name: f.default for f in fields(RunOptions)}
+    defaults = {name: _DEFAULTS[name] for name in RUN_OPTIONS}
     unknown = set(options) - set(defaults)
     if unknown:
         raise TypeError(f"not RunOptions fields: {', '.join(sorted(unknown))}")
@@ -187,6 +229,14 @@ def with_run_options(
         if "opts" not in sig.parameters:
             raise TypeError(f"{command.__name__} has no 'opts: RunOptions' parameter")
         kind = sig.parameters["opts"].kind
+        own_ctx = next(
+            (
+                p.name
+                for p in sig.parameters.values()
+                if isinstance(p.annotation, type) and issubclass(p.annotation, typer.Context)
+            ),
+            None,
+        )
         params: list[inspect.Parameter] = []
         for p in sig.parameters.values():
             if p.name != "opts":
@@ -196,10 +246,25 @@ def with_run_options(
                 inspect.Parameter(name, kind, default=defaults[name], annotation=annotation)
                 for name, annotation in options.items()
             ]
+        if own_ctx is None:  # ours, keyword-only, before a **kwargs if there is one
+            at = next((i for i, p in enumerate(params) if p.kind is p.VAR_KEYWORD), len(params))
+            params.insert(
+                at,
+                inspect.Parameter(_CTX, inspect.Parameter.KEYWORD_ONLY, annotation=typer.Context),
+            )
 
         @functools.wraps(command)
         def wrapper(*args: Any, **kwargs: Any) -> R:
-            opts = RunOptions(**{name: kwargs.pop(name) for name in options})
+            ctx = kwargs.pop(_CTX, None) if own_ctx is None else kwargs.get(own_ctx)
+            given = None
+            if ctx is not None:
+                given = frozenset(
+                    name
+                    for name in options
+                    if (source := ctx.get_parameter_source(name)) is not None
+                    and source.name not in _DEFAULT_SOURCES
+                )
+            opts = RunOptions(given=given, **{name: kwargs.pop(name) for name in options})
             return command(*args, opts=opts, **kwargs)
 
         # Typer reads both: the signature for the option types, the annotations for the
@@ -216,6 +281,7 @@ def with_run_options(
 
 
 __all__ = [
+    "Config",
     "JOB_OPTIONS",
     "RUN_OPTIONS",
     "RunName",
