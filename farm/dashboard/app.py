@@ -24,6 +24,7 @@ from fastapi.staticfiles import StaticFiles
 
 from farm.dashboard.errors import install_error_handlers
 from farm.dashboard.routes import ROUTERS
+from farm.dashboard.routes.metrics import router as metrics_router
 from farm.dashboard.state import Dashboard
 from farm.dashboard.templating import HERE, make_templates
 
@@ -39,4 +40,5 @@ def create_app(dash: Dashboard) -> FastAPI:
     app.mount("/static", StaticFiles(directory=str(HERE / "static")), name="static")
     for router in ROUTERS:
         app.include_router(router)
+    app.include_router(metrics_router)  # /metrics (Prometheus)
     return app
