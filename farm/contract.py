@@ -412,6 +412,10 @@ class StageTimings(_Model):
     simulate_s: float = 0.0
     render_s: float = 0.0
     composite_s: float = 0.0
+    #: Promotion into the output root (a rename, or the object store's upload): measured
+    #: by the worker after the manifest is written, so it is in the ledger's copy of the
+    #: result (and the metrics), not in ``meta.json``.
+    upload_s: float = 0.0
     total_s: float = 0.0
 
 

@@ -25,7 +25,8 @@ name                                 type       labels and meaning
                                                 for a success, a release, an exclusion)
 ``farm_stage_seconds``               histogram  ``run``, ``stage``: the stage timings of
                                                 the succeeded jobs (prepare, scene, settle,
-                                                simulate, render, composite, total)
+                                                simulate, render, composite, upload,
+                                                total)
 ``farm_workers_alive``               gauge      registered workers with a heartbeat
                                                 younger than a lease
 ``farm_workers``                     gauge      ``state``: registered workers by state
@@ -57,9 +58,9 @@ What each scrape reads, and what it keeps:
 
 The stage histogram holds one observation per succeeded job and stage: a job leaves
 it when it stops being succeeded (an exclusion, a re-queue), so its buckets may go
-down then, which Prometheus' ``rate`` reads as a counter reset. The ledger records no
-upload time of its own (promotion is not a stage of :class:`~farm.contract.StageTimings`);
-any ``<stage>_s`` a job's timings carry is exposed, so one added there appears here.
+down then, which Prometheus' ``rate`` reads as a counter reset. ``upload`` is the
+worker's promotion into the output root (a rename, or the object store's upload).
+Any ``<stage>_s`` a job's timings carry is exposed, so one added there appears here.
 """
 
 from __future__ import annotations

@@ -642,6 +642,7 @@ class JobProcessor:
         says it is this job's video (see :meth:`_already_promoted`)."""
         # Promote only while still the owner (asked again right before the video
         # becomes visible).
+        started = time.monotonic()
         try:
             promoted = job.root.promote(
                 stage,
@@ -663,6 +664,8 @@ class JobProcessor:
                 return JobOutcome(job.job_id, Outcome.FAILED, msg)
             outcome = Outcome.ALREADY_PROMOTED
             return self._complete(job, done, outcome=outcome, log_path=published_log)
+        timings = result.timings.model_copy(update={"upload_s": time.monotonic() - started})
+        result = result.model_copy(update={"timings": timings})
         return self._complete(job, result, outcome=Outcome.SUCCEEDED, log_path=published_log)
 
     def _record_worker_error(self, job: _OwnedJob, exc: Exception) -> JobOutcome:
