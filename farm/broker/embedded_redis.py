@@ -9,14 +9,24 @@ most about a second of writes, which the reconciliation on start-up repairs),
 ``noeviction`` (kombu's bindings must never be evicted), no TCP port, and a clean
 ``SHUTDOWN SAVE`` at the end. Debian's ``redis-server`` works the same way
 (``executable=``); the tests use both.
+
+A server on a given data directory always listens on the same socket
+(:func:`default_socket_path`): whoever serves a run's data after whoever served it
+before (the run, then a dashboard, then the run resumed) is found at the address the
+run's workers, ``farm logs`` and open clients already have. The server is started from
+the process's starter thread (:func:`farm.util.child_process.popen_owned`), so it gets
+SIGTERM when its owner *process* dies, never when the thread that asked for it exits.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
 import signal
+import socket
+import stat
 import subprocess
 import tempfile
 import time
@@ -30,7 +40,7 @@ from redis.retry import Retry
 
 from farm.broker.connection import parse_redis_url
 from farm.errors import FarmError
-from farm.util.child_process import child_preexec
+from farm.util.child_process import popen_owned
 
 
 class EmbeddedRedisError(FarmError):
@@ -54,6 +64,53 @@ def bundled_redis_server() -> str:
 
 
 _MULTI_WORD = frozenset({"save", "bind"})
+#: Unix socket paths are limited to 107 bytes (``sun_path``); ours stay well under.
+_SOCKET_PATH_MAX = 100
+
+
+def _private_dir(path: Path) -> Path:
+    """``path`` as a directory of this user's only (created 0700): refused if it is a
+    link, another user's or not a directory, since whoever controls it could put a
+    socket of their own where a client of ours would connect."""
+    try:
+        path.mkdir(mode=0o700, exist_ok=True)
+        st = os.lstat(path)
+    except OSError as exc:
+        raise EmbeddedRedisError(f"cannot create the socket folder {path}: {exc}") from None
+    if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.geteuid():
+        raise EmbeddedRedisError(
+            f"{path} is not a folder of this user's: it cannot hold the embedded Redis socket"
+        )
+    if st.st_mode & 0o077:
+        os.chmod(path, 0o700)
+    return path
+
+
+def default_socket_path(data_dir: Path) -> Path:
+    """The one socket path of a server on ``data_dir``, the same on every start:
+    ``<tmp>/bgfarm-<uid>/<hash of the data dir>.sock``. A data dir's own path can be too
+    long for a unix socket (107 bytes), so the socket lives in a short private folder,
+    named after a hash of the resolved data dir."""
+    key = hashlib.sha256(str(Path(data_dir).resolve()).encode()).hexdigest()[:24]
+    base = Path(tempfile.gettempdir())
+    name = f"bgfarm-{os.geteuid()}"
+    if len(str(base / name / key)) + len(".sock") + 1 > _SOCKET_PATH_MAX:
+        base = Path("/tmp")  # a long TMPDIR
+    return _private_dir(base / name) / f"{key}.sock"
+
+
+def _someone_listens(path: Path) -> bool:
+    """Whether a process accepts connections on the unix socket ``path`` (a stale socket
+    file, left by a server that was killed, refuses them)."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(2.0)
+        try:
+            s.connect(str(path))
+        except (ConnectionRefusedError, FileNotFoundError):
+            return False
+        except OSError:
+            return True  # not ours to take (a permission problem, a full backlog)
+        return True
 
 
 def _quote(value: str) -> str:
@@ -69,7 +126,8 @@ class EmbeddedRedis:
     """A redis-server child process on a unix socket (and optionally a loopback port).
 
     ``data_dir`` holds the config, the AOF and RDB files and the log; starting a server
-    on the same ``data_dir`` again loads what the previous one persisted.
+    on the same ``data_dir`` again loads what the previous one persisted, on the same
+    socket (:func:`default_socket_path`, unless ``socket_path`` is given).
     """
 
     def __init__(
@@ -89,14 +147,8 @@ class EmbeddedRedis:
         self.password = password
         self.appendfsync = appendfsync
         self.extra_config = dict(extra_config or {})
-        self._own_socket_dir: Path | None = None
-        if socket_path is None:
-            # Unix socket paths are limited to ~107 bytes: keep it short, in a private dir.
-            self._own_socket_dir = Path(tempfile.mkdtemp(prefix="bgfarm-"))
-            os.chmod(self._own_socket_dir, 0o700)
-            socket_path = self._own_socket_dir / "redis.sock"
-        self.socket_path = Path(socket_path)
-        if len(str(self.socket_path)) > 100:
+        self.socket_path = Path(socket_path or default_socket_path(self.data_dir))
+        if len(str(self.socket_path)) > _SOCKET_PATH_MAX:
             raise EmbeddedRedisError(f"socket path too long for a unix socket: {self.socket_path}")
         self.proc: subprocess.Popen[bytes] | None = None
 
@@ -154,15 +206,23 @@ class EmbeddedRedis:
         conf = self.data_dir / "redis.conf"
         conf.write_text(self._config())
         os.chmod(conf, 0o600)
-        if self.socket_path.exists():
-            self.socket_path.unlink()
-        # SIGTERM on the owner's death: Redis then saves and exits by itself.
-        self.proc = subprocess.Popen(
+        if self.socket_path.exists() or self.socket_path.is_symlink():
+            if _someone_listens(self.socket_path):
+                # Another server on this data (its socket is the data dir's): two would
+                # write one AOF. Whoever started it must stop it first.
+                raise EmbeddedRedisError(
+                    f"a Redis server already listens on {self.socket_path}, the socket of"
+                    f" {self.data_dir}: stop it first"
+                )
+            self.socket_path.unlink()  # left by a server that was killed
+        # SIGTERM on the owner process's death (from whichever thread this is called):
+        # Redis then saves and exits by itself.
+        self.proc = popen_owned(
             [self.executable, str(conf)],
+            death_signal=signal.SIGTERM,
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
-            preexec_fn=child_preexec(death_signal=signal.SIGTERM),
         )
         deadline = time.monotonic() + timeout_s
         client = self.client(retry=False)
@@ -223,10 +283,9 @@ class EmbeddedRedis:
         self.proc = None
 
     def close(self) -> None:
-        """Stop the server and remove the private socket directory."""
+        """Stop the server (Redis removes its socket as it exits; the socket's folder
+        is shared and stays)."""
         self.stop()
-        if self._own_socket_dir is not None:
-            shutil.rmtree(self._own_socket_dir, ignore_errors=True)
 
     def log_tail(self, lines: int = 20) -> str:
         log = self.data_dir / "redis.log"
@@ -256,15 +315,28 @@ class EmbeddedRedis:
         self.close()
 
 
+def process_alive(pid: object) -> bool:
+    """Whether ``pid`` is a process that still runs (an exited child that its parent
+    has not reaped yet, a zombie, does not)."""
+    if not isinstance(pid, int) or pid <= 0:
+        return False
+    try:
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except (psutil.NoSuchProcess, psutil.AccessDenied):
+        return psutil.pid_exists(pid)
+
+
 def read_live_info(path: Path) -> dict[str, object] | None:
     """What :meth:`EmbeddedRedis.write_info` recorded in ``path``, or None when the file
-    is missing or unreadable or its owner process is no longer alive (a server whose
-    owner died is not one to connect to)."""
+    is missing or unreadable, its owner process is no longer alive (a server whose owner
+    died is not one to connect to) or the server it names has exited."""
     try:
         info = json.loads(Path(path).read_text())
     except (OSError, ValueError):
         return None
-    pid = info.get("owner_pid") if isinstance(info, dict) else None
-    if not isinstance(pid, int) or not psutil.pid_exists(pid):
+    if not isinstance(info, dict) or not process_alive(info.get("owner_pid")):
+        return None
+    server = info.get("pid")
+    if server is not None and not process_alive(server):
         return None
     return info

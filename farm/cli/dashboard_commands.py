@@ -3,20 +3,27 @@
 It binds to 127.0.0.1 by default: on a cluster, reach it through an SSH tunnel or a
 ``kubectl port-forward``, or bind it elsewhere with ``--host`` knowing that anyone who
 can reach the port can read the run (changing it still needs the token).
+
+The port is bound before anything else happens, and uvicorn serves that very socket:
+a port in use is one line and exit status 2, before a login link (and its token) is
+printed or a Redis server is started on a stopped run's data.
 """
 
 from __future__ import annotations
 
+import errno
 import ipaddress
 import os
 import signal
+import socket
 import threading
 from pathlib import Path
 from types import FrameType
-from typing import Annotated
+from typing import Annotated, NoReturn
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from farm.cli import app
 from farm.errors import FarmError
@@ -26,6 +33,31 @@ console = Console(stderr=True)
 
 def _exit_on_sigterm(signum: int, frame: FrameType | None) -> None:
     raise SystemExit(0)
+
+
+def _fail(exc: Exception) -> NoReturn:
+    """One line on stderr (never wrapped, nothing read as markup) and exit status 2."""
+    console.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False, soft_wrap=True)
+    raise typer.Exit(2) from None
+
+
+def _bind(host: str, port: int) -> socket.socket:
+    """A socket bound to ``host:port`` (as uvicorn binds one), or a one-line FarmError."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    shown = f"[{host}]" if ":" in host else host
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        if exc.errno == errno.EADDRINUSE:
+            raise FarmError(
+                f"cannot listen on {shown}:{port}: the port is in use (another farm"
+                " dashboard?); choose another with --port"
+            ) from None
+        raise FarmError(f"cannot listen on {shown}:{port}: {exc.strerror or exc}") from None
+    return sock
 
 
 def _is_loopback(host: str) -> bool:
@@ -85,10 +117,14 @@ def dashboard_command(
         auth.check_token_strength(token)
         if output_root is not None and not output_root.is_dir():
             raise FarmError(f"--output-root {output_root} is not a directory")
+        sock = _bind(host, port)  # before a token is printed or a server started
+    except (FarmError, ValueError) as exc:
+        _fail(exc)
+    try:
         conn = connect(redis_url, farm_out, holder="farm dashboard")
     except (FarmError, ValueError) as exc:
-        console.print(f"[red]error:[/red] {exc}", highlight=False)
-        raise typer.Exit(2) from None
+        sock.close()
+        _fail(exc)
     try:
         dash = Dashboard(
             conn=conn,
@@ -117,6 +153,8 @@ def dashboard_command(
         # runs the clean-up below (stop a Redis we started, remove its redis.json).
         signal.signal(signal.SIGTERM, _exit_on_sigterm)
         threading.Thread(target=dash.warm, name="warm-up", daemon=True).start()
-        uvicorn.run(web, host=host, port=port, log_level="warning", access_log=False)
+        config = uvicorn.Config(web, host=host, port=port, log_level="warning", access_log=False)
+        uvicorn.Server(config).run(sockets=[sock])  # the socket bound above
     finally:
+        sock.close()
         conn.close()

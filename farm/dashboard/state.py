@@ -5,6 +5,13 @@ and the caches that make pages quick at 100,000 jobs (a :class:`RunTracker` per 
 runs' settings, the object stores opened). :func:`create_app` keeps it on
 ``app.state.dashboard``; routes ask for it with the :data:`DashboardDep` dependency rather
 than closing over it, so each area of routes can live in its own module.
+
+A job's pictures come from the video at its place under the output root only when that
+video is the job's own (:meth:`Dashboard.own_video`): the manifest there must be of
+the same job spec, compared by the canonical digest the worker compares before it
+reuses a promoted video. Another run (another ledger, or ``--output-root`` pointing at
+another run's output) can have a video of the same name there, and a failed job has no
+video at all.
 """
 
 from __future__ import annotations
@@ -19,15 +26,17 @@ from urllib.parse import quote
 from fastapi import Depends, HTTPException, Request
 
 from farm.dashboard.files import relative_url_path
+from farm.errors import DataError
 from farm.operator.logs import latest_render
 from farm.operator.views import JobRow, RunTracker
 from farm.render.compositing import PREVIEW_NAME
 from farm.scheduler.connection import LedgerConnection
 from farm.scheduler.ledger import JobRecord, JobState
 from farm.scheduler.plan import RunSettings
-from farm.storage.layout import VideoKey
+from farm.storage.layout import MANIFEST, VideoKey, read_manifest
 from farm.storage.paths import video_location
 from farm.storage.roots import OutputRoot, StorageError
+from farm.worker.procedure import canonical_digest
 
 
 @dataclass
@@ -38,7 +47,9 @@ class Dashboard:
     token: str
     output_root: Path | None = None  # overrides the run's (a different mount)
     _stores: dict[str, OutputRoot] = field(default_factory=dict)
-    _complete: set[tuple[str, str]] = field(default_factory=set)  # (run, video rel)
+    _complete: set[tuple[str, str]] = field(default_factory=set)  # (job id, video rel)
+    #: The canonical digest of a manifest's spec, by (path, mtime, size) of meta.json.
+    _digests: dict[tuple[str, int, int], str] = field(default_factory=dict)
     default_run: str | None = None
     poll_s: float = 3.0
     _trackers: dict[str, RunTracker] = field(default_factory=dict)
@@ -106,6 +117,54 @@ class Dashboard:
             return Path(rec.output)
         return Path(video_location(root, rec.split, rec.sequence, rec.video))
 
+    def _folder_manifest_digest(self, folder: Path) -> str | None:
+        """The canonical digest of the spec in ``folder``'s manifest (None: no readable
+        manifest); read once per version of the file."""
+        path = folder / MANIFEST
+        try:
+            st = path.stat()
+        except OSError:
+            return None
+        key = (str(path), st.st_mtime_ns, st.st_size)
+        with self._lock:
+            digest = self._digests.get(key)
+        if digest is None:
+            try:
+                digest = canonical_digest(read_manifest(path).spec)
+            except (DataError, OSError):
+                return None
+            with self._lock:
+                self._digests[key] = digest
+        return digest
+
+    def _object_video_is_own(self, store: OutputRoot, rec: JobRecord) -> bool:
+        """The same for an object store; only a match is remembered (a manifest is
+        never taken back, and a job without its video now may have it later)."""
+        key = VideoKey(rec.split, rec.sequence, rec.video)
+        with self._lock:
+            if (rec.id, key.rel) in self._complete:
+                return True
+        try:
+            manifest = store.read_manifest(key)
+        except (StorageError, DataError):
+            return False
+        if manifest is None or canonical_digest(manifest.spec) != canonical_digest(rec.spec):
+            return False
+        with self._lock:
+            self._complete.add((rec.id, key.rel))
+        return True
+
+    def own_video(self, rec: JobRecord) -> bool:
+        """Whether the video at the job's place under the root is this job's: its
+        manifest holds this job's spec (equal canonical digests, as the worker checks
+        before it completes a job from a video already there). A video of the same
+        name from another run, or one rendered with other settings, is not."""
+        store = self.object_store(rec.run)
+        if store is not None:
+            return self._object_video_is_own(store, rec)
+        digest = self._folder_manifest_digest(self.video_dir(rec))
+        return digest is not None and digest == canonical_digest(rec.spec)
+
     def object_store(self, run: str) -> OutputRoot | None:
         """The run's output root when it is an object store (None: a path)."""
         location = self.output_root or self.run_settings(run).output_root
@@ -117,26 +176,24 @@ class Dashboard:
             return self._stores[run]
 
     def _object_thumbnail(self, store: OutputRoot, rec: JobRecord) -> tuple[str | None, str]:
-        """The contact sheet of a complete video (its manifest is there); a running
-        job's frames are on its worker's own disk, out of reach."""
+        """The contact sheet of the job's complete video (its manifest is there, and of
+        this job); a running job's frames are on its worker's own disk, out of reach."""
+        if not self._object_video_is_own(store, rec):
+            return None, "preview"
         key = VideoKey(rec.split, rec.sequence, rec.video)
-        if (rec.run, key.rel) not in self._complete:
-            try:
-                if not store.occupied(key):
-                    return None, "preview"
-            except StorageError:
-                return None, "preview"
-            self._complete.add((rec.run, key.rel))  # a manifest is never taken back
         return f"/files/{quote(rec.run)}/{quote(f'{key.rel}/{PREVIEW_NAME}')}", "preview"
 
     def thumbnail(self, rec: JobRecord) -> tuple[str | None, str]:
         """(URL, kind) of the picture that shows a job: its contact sheet once
-        promoted, the newest rendered frame while it runs."""
+        promoted (its own video's: :meth:`own_video`), the newest rendered frame while
+        it runs (from its own attempt's work folder)."""
         store = self.object_store(rec.run)
         if store is not None:
             return self._object_thumbnail(store, rec)
         if rec.state is JobState.RUNNING:
             return self.file_url(rec.run, latest_render(self.root(rec.run), rec)), "live"
+        if not self.own_video(rec):
+            return None, "preview"
         return self.file_url(rec.run, self.video_dir(rec) / PREVIEW_NAME), "preview"
 
 

@@ -32,13 +32,13 @@ from rich.table import Table
 
 from farm.broker.embedded_redis import EmbeddedRedis, read_live_info
 from farm.errors import FarmError, SettingsError
-from farm.scheduler.connection import LedgerConnection
+from farm.scheduler.connection import LedgerConnection, serve_local_run
 from farm.scheduler.ledger import JobRecord, JobState, Ledger, RunSummary
 from farm.scheduler.maintenance import Maintenance
 from farm.scheduler.plan import RunSettings
 from farm.scheduler.submit import SubmitResult, submit_run
 from farm.settings import FarmSettings
-from farm.storage.paths import farm_dir, redis_data_dir, redis_info_path
+from farm.storage.paths import farm_dir, redis_info_path
 from farm.util.child_process import child_preexec
 
 
@@ -208,12 +208,17 @@ def run_local(
     console = console or Console()
     settings = settings or FarmSettings()
     out, fdir = _claim_output_root(run)
-    server = EmbeddedRedis(redis_data_dir(out))
-    server.start()
+    # Started and recorded in redis.json under the output root's lock; a dashboard
+    # left open on the ended run hands its server over, another live run is refused.
+    server, taken = serve_local_run(out, run.name)
+    if taken is not None:
+        console.print(
+            f"{taken} was serving this run's ledger: its server is stopped and this run"
+            " serves it now (on the same socket, so it goes on reading it)"
+        )
     farm = _LocalFarm(server, redis_info_path(out))
     started = time.monotonic()
     try:
-        server.write_info(farm.info_path, owner_pid=os.getpid(), run=run.name)
         conn = LedgerConnection.for_service(server.url, settings, str(farm.info_path))
         ledger = conn.ledger
         result = _submit(ledger, run, conn.publisher, console)
@@ -233,7 +238,8 @@ def run_local(
 
 def _claim_output_root(run: RunSettings) -> tuple[Path, Path]:
     """The run's output root and its farm dir, refused unless it is a path (the ledger
-    lives there) and no other local run is live on it."""
+    lives there). Whether another process serves its ledger is for
+    :func:`~farm.scheduler.connection.serve_local_run` to settle, under the lock."""
     if not isinstance(run.output_root, Path):
         raise SettingsError(
             f"--out {run.output_root}: a local run keeps its ledger (an embedded Redis) under"
@@ -243,12 +249,6 @@ def _claim_output_root(run: RunSettings) -> tuple[Path, Path]:
     out = Path(run.output_root)
     fdir = farm_dir(out)
     fdir.mkdir(parents=True, exist_ok=True)
-    live = read_redis_info(out)
-    if live is not None:
-        raise SettingsError(
-            f"another local run is using {out} (owner pid {live.get('owner_pid')}); wait for it"
-            " or choose another --out"
-        )
     return out, fdir
 
 

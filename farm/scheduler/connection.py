@@ -9,18 +9,28 @@ A local run's server stops with the run, but reviewing and excluding videos happ
 mostly *after* the run (the paper excluded 238 videos by hand afterwards). So when no
 run is live under ``OUT``, the operator command starts the embedded server on the
 run's data itself and records itself in ``redis.json`` as its owner, exactly as
-``farm run`` does: a ``farm run`` that resumes while the dashboard is open is then
-refused instead of starting a second server on the same files, and other operator
-commands share the dashboard's server. Without either option, ``FARM_REDIS_URL`` is
-used. The Celery app for re-queues is built from the same URL: the broker and the
-ledger are one Redis.
+``farm run`` does, and other operator commands share that server. A ``farm run`` that
+resumes while an operator (the dashboard) serves the data takes the server over
+(:func:`serve_local_run`): it shuts the operator's server down cleanly and starts its
+own on the same data and the same socket, so the operator's clients find it where they
+were; a run never takes another run's. Every step that may start, stop or record a
+server on a run's data holds the output root's operator lock. Without either option,
+``FARM_REDIS_URL`` is used. The Celery app for re-queues is built from the same URL:
+the broker and the ledger are one Redis.
+
+Operator commands fail fast and in one line: the first PING (:meth:`LedgerConnection.check`)
+has a connect and read timeout of :data:`OPERATOR_TIMEOUT_S`, and whatever the address
+answers that is not Redis (a web server, a silent port) is named as such.
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
+import json
 import os
+import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -31,7 +41,7 @@ from redis.backoff import ExponentialBackoff, NoBackoff
 from redis.retry import Retry
 
 from farm.broker.connection import RedisTarget, parse_redis_url
-from farm.broker.embedded_redis import EmbeddedRedis, read_live_info
+from farm.broker.embedded_redis import EmbeddedRedis, process_alive, read_live_info
 from farm.errors import SettingsError
 from farm.scheduler.ledger import Ledger
 from farm.settings import FarmSettings
@@ -41,6 +51,12 @@ if TYPE_CHECKING:
     from celery import Celery
 
     from farm.broker.celery_app import JobPublisher
+
+#: An operator command's connect timeout, and the read timeout of its first PING: a
+#: wrong address (a silent port, a firewall that drops packets) fails in seconds.
+OPERATOR_TIMEOUT_S = 3.0
+#: What a server should answer; said in every error about an address that is not one.
+_EXPECTED = "expected a Redis server's reply to PING"
 
 
 @dataclass
@@ -74,7 +90,8 @@ class LedgerConnection:
                 self.target.client()
                 if self.patient
                 else self.target.client(
-                    retry=Retry(ExponentialBackoff(cap=0.5, base=0.05), retries=3)
+                    retry=Retry(ExponentialBackoff(cap=0.5, base=0.05), retries=3),
+                    socket_connect_timeout=OPERATOR_TIMEOUT_S,
                 )
             )
         return self._client
@@ -103,31 +120,57 @@ class LedgerConnection:
         return JobPublisher(self.celery, self.settings.queue)
 
     def check(self) -> None:
-        """Fail early with a clear message when the server does not answer."""
-        # A client without retries: a dead socket should fail in milliseconds, not ride
-        # out a 30 s outage the way a worker's client does.
-        probe = self.target.client(retry=Retry(NoBackoff(), 0), retry_on_error=[])
+        """Fail early, in one line, when the server does not answer as Redis does."""
+        # A client without retries and with short timeouts: a dead socket should fail in
+        # milliseconds and a silent port in seconds, not ride out a 30 s outage the way
+        # a worker's client does.
+        probe = self.target.client(
+            retry=Retry(NoBackoff(), 0),
+            retry_on_error=[],
+            socket_connect_timeout=OPERATOR_TIMEOUT_S,
+            socket_timeout=OPERATOR_TIMEOUT_S,
+        )
+        where = f"the ledger's Redis at {self.target.display} ({self.source})"
         try:
             probe.ping()
         except redis.AuthenticationError as exc:
             if not self.target.password:
                 raise SettingsError(
-                    f"the ledger's Redis at {self.target.display} needs a password"
-                    f" (redis://:PASSWORD@host...): {exc}"
+                    f"{where} needs a password (redis://:PASSWORD@host...): {_line(exc)}"
                 ) from None
-            raise SettingsError(
-                f"the ledger's Redis at {self.target.display} refused the credentials: {exc}"
-            ) from None
+            raise SettingsError(f"{where} refused the credentials: {_line(exc)}") from None
         except redis.ResponseError as exc:
             if "NOAUTH" in str(exc):
                 raise SettingsError(
-                    f"the ledger's Redis at {self.target.display} needs a password"
-                    " (redis://:PASSWORD@host...)"
+                    f"{where} needs a password (redis://:PASSWORD@host...)"
                 ) from None
-            raise
-        except (redis.ConnectionError, redis.TimeoutError, OSError) as exc:
             raise SettingsError(
-                f"cannot reach the ledger's Redis at {self.target.display} ({self.source}): {exc}"
+                f"{where} did not answer as a Redis server: {_line(exc)} ({_EXPECTED})"
+            ) from None
+        except redis.BusyLoadingError:
+            raise SettingsError(
+                f"{where} is loading its data into memory: try again in a moment"
+            ) from None
+        except redis.TimeoutError as exc:
+            if "connect" in str(exc).lower():
+                raise SettingsError(
+                    f"cannot reach {where}: no connection within {OPERATOR_TIMEOUT_S:g} s"
+                    " (expected a Redis server listening there)"
+                ) from None
+            raise SettingsError(
+                f"{where} did not answer within {OPERATOR_TIMEOUT_S:g} s ({_EXPECTED};"
+                " is it the Redis port?)"
+            ) from None
+        except (redis.ConnectionError, OSError) as exc:
+            if "connecting to" in str(exc) or isinstance(exc, OSError):
+                raise SettingsError(f"cannot reach {where}: {_line(exc)}") from None
+            # Connected, then the peer closed or reset it: something that is not Redis.
+            raise SettingsError(
+                f"{where} did not answer as a Redis server: {_line(exc)} ({_EXPECTED})"
+            ) from None
+        except redis.RedisError as exc:  # a protocol error: it answered, but not in RESP
+            raise SettingsError(
+                f"{where} did not answer as a Redis server: {_line(exc)} ({_EXPECTED})"
             ) from None
         finally:
             probe.close()
@@ -161,10 +204,11 @@ class LedgerConnection:
                 self.celery.close()
         if self.server is not None:
             assert self.farm_out is not None
-            info = redis_info_path(self.farm_out)
-            self.server.close()
-            self.server = None
-            info.unlink(missing_ok=True)
+            with _farm_lock(self.farm_out):
+                self.server.close()
+                self.server = None
+                # Not once a resumed `farm run` took the data over: then it is its.
+                _unlink_if_owned(redis_info_path(self.farm_out))
 
     def __enter__(self) -> LedgerConnection:
         return self
@@ -173,9 +217,25 @@ class LedgerConnection:
         self.close()
 
 
+def _line(exc: BaseException, limit: int = 160) -> str:
+    """An exception's message as one short line (a protocol error quotes raw bytes)."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _unlink_if_owned(info_path: Path) -> None:
+    """Remove ``redis.json`` if this process is the owner it names."""
+    try:
+        info = json.loads(info_path.read_text())
+    except (OSError, ValueError):
+        return
+    if isinstance(info, dict) and info.get("owner_pid") == os.getpid():
+        info_path.unlink(missing_ok=True)
+
+
 @contextlib.contextmanager
-def _farm_lock(farm_out: Path):
-    """Serialise operator commands that may start a stopped run's server."""
+def _farm_lock(farm_out: Path) -> Iterator[None]:
+    """Serialise whatever may start, stop or record a server on a run's data."""
     lock = operator_lock_path(farm_out)
     lock.parent.mkdir(parents=True, exist_ok=True)
     with open(lock, "a") as fh:
@@ -218,6 +278,78 @@ def _local_run(farm_out: Path, settings: FarmSettings, holder: str) -> LedgerCon
             server=server,
             holder=holder,
         )
+
+
+def _shut_down_operator_server(
+    info: dict[str, object], holder: str, farm_out: Path, timeout_s: float
+) -> None:
+    """Stop the server an operator command started on a run's data (``SHUTDOWN SAVE``:
+    everything it wrote is on disk) and wait until its process has exited."""
+    url, pid = info.get("url"), info.get("pid")
+    if not isinstance(url, str) or not isinstance(pid, int):
+        raise SettingsError(
+            f"{redis_info_path(farm_out)}: {holder} holds {farm_out} but its record names no"
+            " server (keys 'url', 'pid'); stop it and run again"
+        )
+    client = parse_redis_url(url).client(
+        retry=Retry(NoBackoff(), 0), retry_on_error=[], socket_timeout=timeout_s
+    )
+    try:
+        client.execute_command("SHUTDOWN", "SAVE")
+    except (redis.ConnectionError, redis.TimeoutError):
+        pass  # the server closes the connection as it exits
+    except redis.RedisError as exc:
+        raise SettingsError(
+            f"{holder} serves {farm_out}'s ledger and its Redis refused to shut down"
+            f" ({_line(exc)}); stop it and run again"
+        ) from None
+    finally:
+        client.close()
+    deadline = time.monotonic() + timeout_s
+    while process_alive(pid):
+        if time.monotonic() > deadline:
+            raise SettingsError(
+                f"{holder} serves {farm_out}'s ledger and its Redis (pid {pid}) did not"
+                f" stop within {timeout_s:g} s; stop it and run again"
+            )
+        time.sleep(0.05)
+
+
+def serve_local_run(
+    farm_out: Path, run: str, *, handover_timeout_s: float = 60.0
+) -> tuple[EmbeddedRedis, str | None]:
+    """The embedded server a ``farm run`` owns on its output root's data, started and
+    recorded in ``redis.json``; and who served the data before it (``"farm dashboard
+    (pid N)"``), if anyone did.
+
+    An operator command that serves an ended run's data (the dashboard, left open for
+    review) hands it over: its server is shut down cleanly and ours starts on the same
+    files and the same socket, so its clients reconnect to the run's server without
+    noticing. Another live run is never taken over: that is refused, naming it.
+    """
+    farm_out = Path(farm_out)
+    info_path = redis_info_path(farm_out)
+    with _farm_lock(farm_out):
+        live = read_live_info(info_path)
+        taken: str | None = None
+        if live is not None:
+            holder = live.get("held_by")
+            if not isinstance(holder, str):
+                raise SettingsError(
+                    f"another local run is using {farm_out}: run {live.get('run')!r}"
+                    f" (farm run, owner pid {live.get('owner_pid')}); wait for it or choose"
+                    " another --out"
+                )
+            taken = f"{holder} (pid {live.get('owner_pid')})"
+            _shut_down_operator_server(live, taken, farm_out, handover_timeout_s)
+        server = EmbeddedRedis(redis_data_dir(farm_out))
+        server.start()
+        try:
+            server.write_info(info_path, owner_pid=os.getpid(), run=run)
+        except BaseException:
+            server.close()
+            raise
+        return server, taken
 
 
 def connect(

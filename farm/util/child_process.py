@@ -5,6 +5,12 @@ on rendering (for hours, on a GPU) into a directory nobody will promote, and an
 embedded Redis whose owner died would keep a socket that the next run trips over.
 Linux's ``PR_SET_PDEATHSIG`` asks the kernel to signal the child when its parent dies,
 which also covers the SIGKILL case that no signal handler can.
+
+The kernel ties that signal to the *thread* that forked the child, not to the process:
+a child started from a short-lived thread (a web server's worker pool retires idle
+threads after seconds) is signalled when that thread exits, while its owner lives on.
+:func:`popen_owned` starts children from one thread kept for the life of the process,
+whichever thread asks, so their death signal means what it says: the process died.
 """
 
 from __future__ import annotations
@@ -12,9 +18,16 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+import queue
 import signal
+import subprocess
 import sys
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future
+from typing import Any, TypeVar
+
+T = TypeVar("T")
 
 _PR_SET_PDEATHSIG = 1
 
@@ -41,7 +54,8 @@ def child_preexec(
     not reach it), and a signal when the parent dies.
 
     The kernel sends the signal when the *thread* that started the child exits: start
-    such children from a thread that lives as long as they should (the main thread).
+    such children from a thread that lives as long as they should (the main thread),
+    or with :func:`popen_owned` from any thread.
     """
     parent = os.getpid()
 
@@ -64,3 +78,68 @@ def kill_group(pid: int, sig: int = signal.SIGKILL) -> bool:
         return True
     except ProcessLookupError:
         return False
+
+
+class _Starter:
+    """One daemon thread that runs the calls handed to it, for the life of the process.
+
+    Daemon: it must never keep the interpreter alive, and it only ends when the whole
+    process does (blocked on its queue, it never returns to Python during shutdown), so
+    a death signal tied to it fires when the process dies and not before.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._calls: queue.SimpleQueue[tuple[Future[Any], Callable[[], Any]]] = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+
+    def call(self, fn: Callable[[], T]) -> T:
+        """``fn()`` run on the starter thread; its result or its exception here."""
+        with self._lock:
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(
+                    target=self._loop, name="child-starter", daemon=True
+                )
+                self._thread.start()
+        if threading.current_thread() is self._thread:
+            return fn()  # a call from the starter itself would wait on itself
+        future: Future[T] = Future()
+        self._calls.put((future, fn))
+        return future.result()
+
+    def _loop(self) -> None:
+        while True:
+            future, fn = self._calls.get()
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(fn())
+            except BaseException as exc:  # handed to the caller, who raises it
+                future.set_exception(exc)
+
+
+_STARTER = _Starter()
+
+
+def _new_starter_after_fork() -> None:
+    # The child of a fork has none of its parent's threads: it gets a starter of its own.
+    global _STARTER
+    _STARTER = _Starter()
+
+
+os.register_at_fork(after_in_child=_new_starter_after_fork)
+
+
+def popen_owned(
+    args: Sequence[str],
+    *,
+    new_session: bool = True,
+    death_signal: int = signal.SIGTERM,
+    **popen_kwargs: Any,
+) -> subprocess.Popen[bytes]:
+    """:class:`subprocess.Popen` of a child that gets ``death_signal`` when this
+    *process* dies, whichever thread calls (see the module docstring): the fork happens
+    on the process's starter thread. ``popen_kwargs`` go to Popen (not ``preexec_fn``,
+    which is :func:`child_preexec`'s)."""
+    preexec = child_preexec(new_session=new_session, death_signal=death_signal)
+    return _STARTER.call(lambda: subprocess.Popen(args, preexec_fn=preexec, **popen_kwargs))

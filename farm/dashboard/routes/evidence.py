@@ -3,8 +3,10 @@ drawn over it (:mod:`farm.dashboard.evidence`).
 
 Read-only, so it needs no token, like ``/files/``. Nothing in the request names a file:
 the job id is only looked up in the ledger, the folder is the job's video folder under
-the run's output root (:meth:`Dashboard.video_dir`), and the frame is a number that
-must be one of the video's frames (its labels say which). From a folder root both
+the run's output root (:meth:`Dashboard.video_dir`), and only when the video there is
+the job's own (:meth:`Dashboard.own_video`: not another run's of the same name), and
+the frame is a number that must be one of the video's frames (its labels say which).
+From a folder root both
 files must resolve inside the root; from an object store only a complete video's
 published files are read (as ``/files/`` does).
 """
@@ -78,6 +80,8 @@ def evidence(dash: DashboardDep, job_id: str, frame: int | None = None) -> Respo
             raise HTTPException(404, "the video has no ground-truth check with a worst frame")
         frame = check.worst_frames[0]
     try:
+        if not dash.own_video(rec):  # not another run's video of the same name
+            raise NoEvidence("the job has no video of its own under the output root")
         store = dash.object_store(rec.run)
         labels, read_frame = _from_folder(dash, rec) if store is None else _from_store(store, rec)
         if frame not in labels.frames:  # checked before a file name is made of it
