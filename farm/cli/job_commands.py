@@ -13,6 +13,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -137,7 +138,7 @@ def job(
         )
         spec, final = planned.spec, Path(planned.output)
     except (FarmError, ValueError, typer.BadParameter) as exc:
-        console.print(f"[red]error:[/red] {exc}")
+        console.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False, soft_wrap=True)
         raise typer.Exit(2) from exc
     if final.exists():
         console.print(f"[red]error:[/red] {final} already exists; remove it to render again")

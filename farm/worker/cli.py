@@ -13,6 +13,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from farm.errors import FarmError, SettingsError
 from farm.settings import FarmSettings, WorkerSettings
@@ -70,6 +71,6 @@ def worker_main(
             loglevel=loglevel,
         )
     except (FarmError, ValueError) as exc:
-        console.print(f"[red]error:[/red] {exc}")
+        console.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
     raise typer.Exit(rc)
