@@ -25,9 +25,16 @@ import os
 import uuid
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import redis
 from celery import Celery
+from celery.utils.nodenames import anon_nodename
+from celery.utils.saferepr import saferepr
+from kombu.common import maybe_declare
+from kombu.entity import maybe_delivery_mode
+from kombu.serialization import dumps as kombu_dumps
+from kombu.utils import json as kombu_json
 
 from farm.broker.connection import RedisTarget, parse_redis_url
 from farm.settings import FarmSettings
@@ -85,8 +92,233 @@ def job_of_task(task_id: str) -> str:
     return task_id.split(TASK_ID_SEP, 1)[0]
 
 
-def publish_jobs(app: Celery, job_ids: Iterable[str], queue: str) -> int:
-    """Send one "run job X" message per id; returns how many were sent."""
+#: Messages per LPUSH (one pipeline round trip) when publishing many.
+PUBLISH_BATCH = 500
+
+
+def _origin(app: Celery) -> dict[str, Any]:
+    """What ``send_task`` adds to every message from where it is sent (the same for all
+    of one publish): the reply-to id of this thread, the node name, and, inside a
+    worker's task (a follow-up), the parent and root task ids."""
+    parent = app.current_worker_task
+    root_id = parent_id = None
+    if parent:
+        root_id = parent.request.root_id or parent.request.id
+        parent_id = parent.request.id
+    levels = app.conf.task_repr_maxlevels
+    return {
+        "reply_to": app.thread_oid,
+        "root_id": root_id,
+        "parent_id": parent_id,
+        "origin": anon_nodename(),
+        "kwargsrepr": saferepr({}, app.amqp.kwargsrepr_maxsize, maxlevels=levels),
+        "argsrepr_maxsize": app.amqp.argsrepr_maxsize,
+        "maxlevels": levels,
+        "serializer": app.conf.task_serializer,
+        "sent_event": app.conf.task_send_sent_event,
+    }
+
+
+#: JSON text of a string, exactly as kombu's json writes it (ensure_ascii).
+_json_str = json.encoder.encode_basestring_ascii  # type: ignore[attr-defined]
+
+
+def _argsrepr(args: list[str], o: dict[str, Any]) -> str:
+    """Celery's ``saferepr`` of the args, which is plain ``repr`` for a short printable
+    id without quotes or backslashes (the farm's ids: 5 µs saved per message)."""
+    (job_id,) = args
+    if (
+        len(job_id) < o["argsrepr_maxsize"] - 16
+        and job_id.isprintable()
+        and "'" not in job_id
+        and "\\" not in job_id
+    ):
+        return repr(args)
+    return saferepr(args, o["argsrepr_maxsize"], maxlevels=o["maxlevels"])
+
+
+def task_message(
+    app: Celery,
+    channel: Any,
+    job_id: str,
+    queue: str,
+    *,
+    delivery_mode: int = 2,
+    origin: dict[str, Any] | None = None,
+    task_id: str | None = None,
+    delivery_tag: str | None = None,
+) -> str:
+    """The broker entry of one "run job X" message, as kombu's Redis transport stores it
+    in the queue's list (a JSON envelope: headers, properties, base64 body).
+
+    Built from the pieces Celery's ``send_task`` uses (the app's
+    ``amqp.create_task_message`` with the arguments it passes, kombu's serializer
+    registry, the channel's own ``prepare_message`` and body encoding), minus its
+    per-message machinery: routing (a direct queue is kombu's anonymous exchange,
+    routing key = queue), publish signals, connection checks, and the settings read
+    again for every message (``origin``: read once per publish). Tests hold it equal to
+    what ``send_task`` writes, field by field."""
+    o = _origin(app) if origin is None else origin
+    task_id = new_task_id(job_id) if task_id is None else task_id
+    args = [job_id]
+    headers, properties, body, _ = app.amqp.create_task_message(
+        task_id,
+        TASK_NAME,
+        args,
+        None,
+        reply_to=o["reply_to"],
+        root_id=o["root_id"],
+        parent_id=o["parent_id"],
+        create_sent_event=o["sent_event"],
+        ignore_result=None,
+        origin=o["origin"],
+        argsrepr=_argsrepr(args, o),
+        kwargsrepr=o["kwargsrepr"],
+    )
+    content_type, content_encoding, payload = kombu_dumps(body, serializer=o["serializer"])
+    properties = {**properties, "delivery_mode": delivery_mode}
+    message = channel.prepare_message(
+        payload, 0, content_type, content_encoding, headers, properties
+    )
+    message["body"], body_encoding = channel.encode_body(message["body"], channel.body_encoding)
+    props = message["properties"]
+    props["body_encoding"] = body_encoding
+    props["delivery_tag"] = str(uuid.uuid4()) if delivery_tag is None else delivery_tag
+    props["delivery_info"].update(exchange="", routing_key=queue)
+    return kombu_json.dumps(message)
+
+
+class TaskMessages:
+    """Broker entries for many job ids of one publish, fast: :func:`task_message` run
+    once on placeholders gives the entry's JSON text with a slot for each value that
+    differs from job to job (task id, args repr, delivery tag, body); each job then
+    fills the slots with its own JSON-encoded values. The template is checked against
+    :func:`task_message` itself before it is used; if they differ (another Celery or
+    kombu puts the job's values elsewhere) every entry is built the slow way."""
+
+    _SLOTS = ("tid", "args", "tag", "body")
+
+    def __init__(self, app: Celery, channel: Any, queue: str, *, delivery_mode: int = 2):
+        self.app, self.channel, self.queue, self.mode = app, channel, queue, delivery_mode
+        self.origin = _origin(app)
+        self.encoding = channel.body_encoding
+        self.template: str | None = None
+        try:
+            self.template, self.body_head, self.body_tail = self._template()
+            probe = "probe/train/seq_s0_f00048"
+            tid, tag = new_task_id(probe), str(uuid.uuid4())
+            ok = json.loads(self._fast(probe, tid, tag)) == json.loads(self._slow(probe, tid, tag))
+        except (ValueError, TypeError, KeyError):
+            ok = False
+        if not ok:
+            self.template = None
+
+    def _slow(self, job_id: str, tid: str | None = None, tag: str | None = None) -> str:
+        return task_message(
+            self.app,
+            self.channel,
+            job_id,
+            self.queue,
+            delivery_mode=self.mode,
+            origin=self.origin,
+            task_id=tid,
+            delivery_tag=tag,
+        )
+
+    def _template(self) -> tuple[str, str, str]:
+        tok = {name: f"\x00{name}\x00" for name in (*self._SLOTS, "job")}
+        o = {**self.origin}
+        headers, properties, body, _ = self.app.amqp.create_task_message(
+            tok["tid"],
+            TASK_NAME,
+            [tok["job"]],
+            None,
+            reply_to=o["reply_to"],
+            root_id=o["root_id"],
+            parent_id=o["parent_id"],
+            create_sent_event=o["sent_event"],
+            ignore_result=None,
+            origin=o["origin"],
+            argsrepr=tok["args"],
+            kwargsrepr=o["kwargsrepr"],
+        )
+        content_type, content_encoding, payload = kombu_dumps(body, serializer=o["serializer"])
+        job_json = kombu_json.dumps(tok["job"])
+        if payload.count(job_json) != 1:
+            raise ValueError("the job id is not where the template expects it")
+        head, tail = payload.split(job_json)
+        message = self.channel.prepare_message(
+            tok["body"], 0, content_type, content_encoding, headers,
+            {**properties, "delivery_mode": self.mode},
+        )  # fmt: skip
+        props = message["properties"]
+        props["body_encoding"] = self.channel.encode_body(payload, self.encoding)[1]
+        props["delivery_tag"] = tok["tag"]
+        props["delivery_info"].update(exchange="", routing_key=self.queue)
+        text = kombu_json.dumps(message).replace("%", "%%")
+        for name in self._SLOTS:
+            text = text.replace(kombu_json.dumps(tok[name]), f"%({name})s")
+        if "\\u0000" in text:  # a placeholder left over (a value derived from one)
+            raise ValueError("a placeholder was copied into another field")
+        return text, head, tail
+
+    def _fast(self, job_id: str, tid: str, tag: str) -> str:
+        assert self.template is not None
+        body = self.body_head + _json_str(job_id) + self.body_tail
+        return self.template % {
+            "tid": _json_str(tid),
+            "args": _json_str(_argsrepr([job_id], self.origin)),
+            "tag": _json_str(tag),
+            "body": _json_str(self.channel.encode_body(body, self.encoding)[0]),
+        }
+
+    def __call__(self, job_id: str) -> str:
+        if self.template is None:
+            return self._slow(job_id)
+        return self._fast(job_id, new_task_id(job_id), str(uuid.uuid4()))
+
+
+def publish_jobs(
+    app: Celery, job_ids: Iterable[str], queue: str, *, batch: int = PUBLISH_BATCH
+) -> int:
+    """Send one "run job X" message per id; returns how many were sent.
+
+    Batched: each ``batch`` messages go to the queue's list in one LPUSH (one round
+    trip, all or none of them), in order (the first id is consumed first), instead of
+    one ``send_task`` per job (:class:`TaskMessages` builds the entries). The
+    connection is the app's broker connection (its URL, TLS and password). A batch
+    that fails on a lost connection is sent once more after reconnecting: a duplicate
+    is harmless (a worker drops a message for a job that is not queued, or owned), a
+    missing message is what reconciliation repairs.
+    """
+    ids = list(job_ids)
+    if not ids:
+        return 0
+    sent = 0
+    with app.connection_for_write() as conn:
+        channel = conn.default_channel
+        q = app.amqp.queues[queue]
+        maybe_declare(q, channel)
+        mode = maybe_delivery_mode(q.exchange.delivery_mode or app.conf.task_default_delivery_mode)
+        message = TaskMessages(app, channel, queue, delivery_mode=mode)
+        for i in range(0, len(ids), batch):
+            entries = [message(job_id) for job_id in ids[i : i + batch]]
+            for attempt in range(2):
+                try:
+                    with channel.conn_or_acquire() as client:
+                        # Priority 0 (the default) is the queue's own list in kombu.
+                        client.lpush(queue, *entries)
+                    break
+                except (redis.ConnectionError, redis.TimeoutError):
+                    if attempt:
+                        raise
+            sent += len(entries)
+    return sent
+
+
+def publish_jobs_one_by_one(app: Celery, job_ids: Iterable[str], queue: str) -> int:
+    """One ``send_task`` per id, the way the farm published before batching (kept for
+    the benches' before/after and the tests that hold both formats equal)."""
     n = 0
     with app.producer_or_acquire() as producer:
         for job_id in job_ids:

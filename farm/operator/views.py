@@ -5,7 +5,10 @@ second or two, so reading every job's hash each time is out. :class:`RunTracker`
 a few small fields per job (group, frames, failure class) and refreshes only what
 changed: each refresh reads the per-state index sets (ids and the time each job
 entered its state), and re-reads a job's fields only when it moved or is running.
-Counts come from the ledger's own counters, not from the cache.
+The job table and the review page read those rows; :func:`overview` (``farm status``,
+the dashboard's overview) reads none of them: every number it shows comes from the
+ledger's own counters, kept by its transitions (:meth:`Ledger.run_stats`), so a cold
+overview of 100,000 jobs is a few reads.
 
 Frames: a finished video counts the frames it has (``frames_done``); a job still to run
 counts the frames it would make if nothing stops it early (``frames_expected``). When a
@@ -24,7 +27,7 @@ from dataclasses import dataclass
 
 from pydantic import BaseModel
 
-from farm.scheduler.ledger import TERMINAL_STATES, Event, JobState, Ledger
+from farm.scheduler.ledger import TERMINAL_STATES, Event, GroupStats, JobState, Ledger
 
 #: Fields read per job (HMGET, never the spec). Split, sequence, subject and start come
 #: from the job id itself (``<run>/<split>/<sequence>_s<subject>_f<start>``).
@@ -203,8 +206,12 @@ class RunTracker:
             return dict(self._rows)
 
     def recent_failures(self, count: int) -> list[Event]:
-        """The newest failed attempts, newest first (kept from the events the refresh
-        reads; the history is scanned back only on the first refresh)."""
+        """The newest failed attempts, newest first: the run's failure stream (one read,
+        :meth:`Ledger.recent_failures`); for a run planned before it existed, the
+        history scanned back (cached here, extended by the refreshes)."""
+        found = self.ledger.recent_failures(self.run, count)
+        if found is not None:
+            return found
         with self._lock:
             if self._failures is None or count > FAILURES_KEPT:
                 found = self.ledger.recent_events(
@@ -227,8 +234,8 @@ class RunTracker:
         # Take the history's position first: changes made while we read are replayed.
         self._last_event = self.ledger.last_event_id(self.run) or "0-0"
         members: dict[str, tuple[JobState, float]] = {}
-        for st in JobState:
-            for job_id, ts in self.ledger.state_members(self.run, st):
+        for st, pairs in self.ledger.states_members(self.run).items():
+            for job_id, ts in pairs:
                 members[job_id] = (st, ts)
         stale = {
             job_id: ts
@@ -247,18 +254,26 @@ class RunTracker:
     def _incremental(self) -> None:
         changed: dict[str, float] = {}
         after = self._last_event or "-"
-        while True:
-            page = self.ledger.events(self.run, after=after, count=5000)
-            for e in page:
-                changed[e.job] = e.ts
-                if e.type in FAILURE_EVENTS and self._failures is not None:
-                    newest = self._failures[-1].id if self._failures else "0-0"
-                    if _stream_id(e.id) > _stream_id(newest):  # not already from the scan
-                        self._failures.append(e)
-            if page:
-                after = page[-1].id
-            if len(page) < 5000:
-                break
+        if self._failures is not None:  # a run without a failure stream: read in full
+            while True:
+                page = self.ledger.events(self.run, after=after, count=5000)
+                for e in page:
+                    changed[e.job] = e.ts
+                    if e.type in FAILURE_EVENTS:
+                        newest = self._failures[-1].id if self._failures else "0-0"
+                        if _stream_id(e.id) > _stream_id(newest):  # not already scanned
+                            self._failures.append(e)
+                if page:
+                    after = page[-1].id
+                if len(page) < 5000:
+                    break
+        else:  # only which jobs changed: the events' other fields are not needed
+            while True:
+                last, n, pairs = self.ledger.changes(self.run, after=after, count=5000)
+                changed.update(pairs)
+                after = last or after
+                if n < 5000:
+                    break
         self._last_event = after if after != "-" else self._last_event
         for job_id, row in self._rows.items():
             if row.state is JobState.RUNNING and job_id not in changed:
@@ -389,7 +404,71 @@ def _failure_items(events: Iterable[Event]) -> list[FailureItem]:
 
 
 def overview(tracker: RunTracker, *, failures: int = 10) -> RunOverview:
-    """The run's progress, throughput, ETA, failures and workers, right now."""
+    """The run's progress, throughput, ETA, failures and workers, right now.
+
+    From the ledger's counters (:meth:`Ledger.run_stats`), the run's failure stream and
+    the worker registry: a few reads whatever the run's size, and the tracker's rows are
+    neither read nor refreshed (the job table and the review page use those). The same
+    numbers as :func:`overview_by_scan`, which reads every job."""
+    ledger, run = tracker.ledger, tracker.run
+    st = ledger.run_stats(run, window_s=THROUGHPUT_WINDOW_S)
+    now = st.at
+    window = max(now - st.since, 1e-3)
+    remaining = st.frames_expected - st.frames_done
+    jobs_per_hour = st.succeeded_since / window * 3600.0 if st.succeeded_since else None
+    frames_per_min = st.frames_since / window * 60.0 if st.frames_since else None
+    eta = None
+    if remaining <= 0:
+        eta = 0.0 if st.done else None
+    elif frames_per_min:
+        eta = remaining / (frames_per_min / 60.0)
+    events = tracker.recent_failures(failures)  # the run's failure stream: one read
+    return RunOverview(
+        run=run,
+        at=now,
+        total=st.total,
+        by_state=st.by_state,
+        done=st.done,
+        frames_done=st.frames_done,
+        frames_expected=st.frames_expected,
+        splits=_stat_groups(st.groups, by_split=True),
+        sequences=_stat_groups(st.groups, by_split=False),
+        throughput=Throughput(
+            window_s=round(window, 1),
+            jobs=st.succeeded_since,
+            frames=st.frames_since,
+            jobs_per_hour=jobs_per_hour,
+            frames_per_min=frames_per_min,
+        ),
+        eta_s=eta,
+        gt_suspect=st.gt_suspect,
+        failed_by_class=st.failed_by_class,
+        excluded_by_reason=st.excluded_by_reason,
+        recent_failures=_failure_items(events),
+        workers=worker_rows(ledger),
+    )
+
+
+def _stat_groups(groups: dict[str, GroupStats], *, by_split: bool) -> list[GroupProgress]:
+    acc: dict[str, GroupProgress] = {}
+    for group, g in groups.items():
+        name = group.split("/", 1)[0] if by_split else group
+        p = acc.get(name)
+        if p is None:
+            p = acc[name] = GroupProgress(name=name, jobs={}, total=0)
+        for state, n in g.jobs.items():
+            p.jobs[state] = p.jobs.get(state, 0) + n
+            p.total += n
+        p.frames_done += g.frames_done
+        p.frames_expected += g.frames_expected
+        p.gt_suspect += g.gt_suspect
+    return [acc[k] for k in sorted(acc)]
+
+
+def overview_by_scan(tracker: RunTracker, *, failures: int = 10) -> RunOverview:
+    """:func:`overview` computed from every job's row (the tracker's full read and
+    the history scanned back for failures), as it was before the ledger kept the
+    counters: the reference the counters are tested against, and the bench's "before"."""
     ledger, run = tracker.ledger, tracker.run
     rows = tracker.refresh()
     now = ledger.server_time()

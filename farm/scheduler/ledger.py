@@ -9,7 +9,12 @@ against every other worker, reaper and operator, and it keeps three things in st
 - a sorted set per state per run (scored by the time the job entered the state), so
   counts and paged lists stay fast at 100,000 jobs;
 - a counter hash per run (by state, and by ``split/sequence`` and state), so a run
-  summary is one HGETALL;
+  summary is one HGETALL; and the counters an overview needs beyond states (frames
+  done and expected per run and per ``split/sequence``, ground-truth suspects per
+  ``split/sequence``, failed jobs by class, excluded jobs by reason, frames finished
+  per second of the last hour): each job's hash remembers its share (``tally``) and
+  every transition moves it, so :meth:`Ledger.run_stats` answers at 100,000 jobs
+  without reading one job;
 - the run's event stream (XADD), the history an operator reads back;
 - the run's index of ground-truth suspects: a succeeded job whose hash says
   ``gt_suspect = "1"`` (the worker's 2D check, :mod:`farm.labels.gt_check`) is in it
@@ -32,9 +37,17 @@ Key layout (prefix ``bg`` by default)::
     bg:run:<run>:st:<state>         zset: job id -> ms when it entered <state>
     bg:run:<run>:counts             hash: <state>, <split>/<sequence>|<state>, total
     bg:run:<run>:events             stream of state changes
+    bg:run:<run>:failures           stream: the newest ~1,000 failed attempts (events
+                                    failed / retry / lost, under their history ids)
+    bg:run:<run>:tally              hash: fd, fe, <split>/<sequence>|fd|fe|gt; counted,
+                                    failures_kept (set while both are complete)
+    bg:run:<run>:failed_by_class    hash: failure class -> failed jobs
+    bg:run:<run>:excluded_by_reason hash: reason -> excluded jobs
+    bg:run:<run>:done_frames        hash: epoch second -> frames of the jobs that entered
+                                    succeeded then (and are still there), for an hour
     bg:run:<run>:gt_suspect         zset: succeeded job id whose ground truth the worker's
                                     2D check flagged (gt_suspect "1") -> ms it succeeded
-    bg:job:<id>                     hash: the job
+    bg:job:<id>                     hash: the job (``tally``: its share of the counters)
     bg:job:<id>:attempts            list of JSON attempt records
     bg:leases                       zset: running job id -> lease deadline (ms)
     bg:workers                      zset: worker name -> last heartbeat (ms)
@@ -263,6 +276,59 @@ class RunSummary:
 
 
 @dataclass(frozen=True)
+class GroupStats:
+    """One ``split/sequence`` of a run, from the ledger's counters."""
+
+    jobs: dict[str, int]  # state -> jobs (states with none left out)
+    frames_done: int = 0
+    frames_expected: int = 0
+    gt_suspect: int = 0
+
+
+@dataclass(frozen=True)
+class RunStats:
+    """A run's numbers from its counters (:meth:`Ledger.run_stats`), one snapshot.
+
+    Frames count as ``farm status`` shows them: a succeeded video its frames done, a
+    job still to run the frames it is expected to make (a running one at least what it
+    made so far), failed and excluded jobs nothing."""
+
+    run: str
+    at: float  # the server's time (seconds since the epoch)
+    since: float  # start of the throughput window (seconds)
+    total: int
+    by_state: dict[str, int]
+    groups: dict[str, GroupStats]  # "<split>/<sequence>" -> its numbers
+    frames_done: int
+    frames_expected: int
+    gt_suspect: int
+    failed_by_class: dict[str, int]  # most first
+    excluded_by_reason: dict[str, int]  # most first
+    succeeded_since: int  # jobs that entered succeeded since ``since`` (and still are)
+    frames_since: int  # their frames
+
+    @property
+    def terminal(self) -> int:
+        return sum(self.by_state.get(s, 0) for s in TERMINAL_STATES)
+
+    @property
+    def done(self) -> bool:
+        return self.total > 0 and self.terminal == self.total
+
+
+def _pairs(flat: list[str] | dict) -> dict[str, str]:
+    """A flat HGETALL (as a script's JSON gives it: an empty one is ``{}``) as a dict."""
+    if not flat:
+        return {}
+    return dict(zip(flat[::2], flat[1::2], strict=True))  # type: ignore[index]
+
+
+def _most_first(flat: list[str]) -> dict[str, int]:
+    counts = [(k, int(v)) for k, v in _pairs(flat).items() if int(v) > 0]
+    return dict(sorted(counts, key=lambda kv: (-kv[1], kv[0])))
+
+
+@dataclass(frozen=True)
 class WorkerInfo:
     name: str
     heartbeat_at: float
@@ -330,6 +396,11 @@ class Ledger:
                 "exclude",
                 "include",
                 "due_retries",
+                "run_stats",
+                "count_jobs",
+                "changes",
+                "fields",
+                "members",
             )
         }
 
@@ -391,19 +462,52 @@ class Ledger:
         """Create jobs that do not exist yet; returns the ids created (in order).
 
         With ``enqueue`` they go straight to ``queued`` (the caller then publishes
-        their messages); otherwise they wait in ``planned``.
+        their messages); otherwise they wait in ``planned``. Per batch: the ids the
+        ledger has already are looked up first (:meth:`new_jobs`), so re-submitting a
+        run does not even build their fields, then one script adds the others
+        (:meth:`add_job_args`; it checks again, so a concurrent submit adds nothing
+        twice).
         """
-        state = JobState.QUEUED if enqueue else JobState.PLANNED
         added: list[str] = []
-        chunk: list[str] = []
+        chunk: list[PlannedJob] = []
         for job in jobs:
-            chunk += [job.job_id, json.dumps(job_fields(job))]
-            if len(chunk) >= 2 * batch:
-                added += self._call("add_jobs", state.value, *chunk)
+            chunk.append(job)
+            if len(chunk) >= batch:
+                added += self.add_job_args(self.job_args(self.new_jobs(chunk)), enqueue=enqueue)
                 chunk = []
         if chunk:
-            added += self._call("add_jobs", state.value, *chunk)
+            added += self.add_job_args(self.job_args(self.new_jobs(chunk)), enqueue=enqueue)
         return added
+
+    def new_jobs(self, jobs: Sequence[PlannedJob], *, batch: int = 2000) -> list[PlannedJob]:
+        """Those of ``jobs`` the ledger does not have (one ZMSCORE per run and batch)."""
+        known: set[str] = set()
+        for i in range(0, len(jobs), batch):
+            by_run: dict[str, list[str]] = {}
+            for job in jobs[i : i + batch]:
+                by_run.setdefault(job.spec.run, []).append(job.job_id)
+            pipe = self.r.pipeline(transaction=False)
+            for run, ids in by_run.items():
+                pipe.zmscore(self._run_key(run, "jobs"), ids)
+            for ids, scores in zip(by_run.values(), pipe.execute(), strict=True):
+                known.update(i for i, sc in zip(ids, scores, strict=True) if sc is not None)
+        return [job for job in jobs if job.job_id not in known] if known else list(jobs)
+
+    @staticmethod
+    def job_args(jobs: Iterable[PlannedJob]) -> list[str]:
+        """The add_jobs script's arguments for these jobs (pure Python: a submitter can
+        build the next batch's while the ledger adds this one)."""
+        argv: list[str] = []
+        for job in jobs:
+            fields = job_fields(job)
+            spec = fields.pop("spec")
+            argv += (job.job_id, json.dumps(fields), spec)
+        return argv
+
+    def add_job_args(self, argv: Sequence[str], *, enqueue: bool = False) -> list[str]:
+        """Run the add_jobs script on :meth:`job_args`; returns the ids it created."""
+        state = JobState.QUEUED if enqueue else JobState.PLANNED
+        return self._call("add_jobs", state.value, *argv) if argv else []
 
     def enqueue(
         self,
@@ -657,6 +761,81 @@ class Ledger:
             gt_suspect=int(suspects),
         )
 
+    #: The longest throughput window :meth:`run_stats` can answer (the frames finished
+    #: per second are kept an hour, common.lua).
+    STATS_WINDOW_MAX_S = 3600.0
+
+    def run_stats(self, run: str, *, window_s: float = 900.0) -> RunStats:
+        """A run's counts, frames, failures and recent throughput from its counters:
+        one script, whatever the run's size. A run planned before the ledger kept these
+        counters is counted once first (:meth:`count_jobs`, a pass over its jobs)."""
+        window_ms = int(min(max(window_s, 0.0), self.STATS_WINDOW_MAX_S) * 1000)
+        for _ in range(2):
+            reply = json.loads(self._call("run_stats", run, window_ms))
+            now, since, counts, tally, failed, excluded, suspects, jobs, frames = reply
+            t = _pairs(tally)
+            if t.get("counted") == "1" or not self.r.exists(self._run_key(run, "jobs")):
+                break
+            self.count_jobs(run)
+        raw = {k: int(v) for k, v in _pairs(counts).items()}
+        by_state = {s.value: raw.get(s.value, 0) for s in JobState}
+        states = {s.value for s in JobState}
+        group_jobs: dict[str, dict[str, int]] = {}
+        for key, n in raw.items():
+            group, _, st = key.rpartition("|")
+            if group and st in states and n > 0:
+                group_jobs.setdefault(group, {})[st] = n
+        groups = {
+            g: GroupStats(
+                jobs={s.value: jobs_[s.value] for s in JobState if s.value in jobs_},
+                frames_done=int(t.get(f"{g}|fd", 0)),
+                frames_expected=int(t.get(f"{g}|fe", 0)),
+                gt_suspect=int(t.get(f"{g}|gt", 0)),
+            )
+            for g, jobs_ in group_jobs.items()
+        }
+        return RunStats(
+            run=run,
+            at=int(now) / 1000.0,
+            since=int(since) / 1000.0,
+            total=raw.get("total", 0),
+            by_state=by_state,
+            groups=groups,
+            frames_done=int(t.get("fd", 0)),
+            frames_expected=int(t.get("fe", 0)),
+            gt_suspect=int(suspects),
+            failed_by_class=_most_first(failed),
+            excluded_by_reason=_most_first(excluded),
+            succeeded_since=int(jobs),
+            frames_since=int(frames),
+        )
+
+    def count_jobs(self, run: str, *, batch: int = 1000) -> int:
+        """Count a run's jobs that predate the ledger's counters into them (every job of
+        a run planned by this version is counted as it is added); then the run's
+        counters are complete, and its failure stream is rebuilt from the history.
+        Safe beside live transitions and beside another pass. Returns the jobs counted."""
+        n = 0
+        chunk: list[str] = []
+        for job_id in self.iter_jobs(run, page=batch):
+            chunk.append(job_id)
+            if len(chunk) >= batch:
+                n += self._call("count_jobs", run, "0", *chunk)
+                chunk = []
+        return n + self._call("count_jobs", run, "1", *chunk)
+
+    def recent_failures(self, run: str, count: int = 10) -> list[Event] | None:
+        """The run's newest failed attempts (events ``failed``, ``retry``, ``lost``),
+        newest first, from its failure stream (one read); None when the run has no
+        complete one (planned before it existed and not counted yet)."""
+        pipe = self.r.pipeline(transaction=False)
+        pipe.hget(self._run_key(run, "tally"), "failures_kept")
+        pipe.xrevrange(self._run_key(run, "failures"), "+", "-", count=max(count, 0) or 1)
+        kept, rows = pipe.execute()
+        if kept != "1":
+            return None
+        return [_event(eid, f) for eid, f in rows[: max(count, 0)]]
+
     def gt_suspects(self, run: str, *, offset: int = 0, limit: int | None = None) -> list[str]:
         """Succeeded job ids of a run whose ground truth the 2D check flagged, in the
         order they succeeded (one page with ``limit``): what a review starts from."""
@@ -712,13 +891,7 @@ class Ledger:
             else:
                 rows = self.r.xrange(key, start, "+", count=n)
             for eid, f in rows:
-                yield Event(
-                    id=eid,
-                    job=f.get("job", ""),
-                    type=f.get("type", ""),
-                    ts=int(f.get("ts", 0)) / 1000.0,
-                    fields=f,
-                )
+                yield _event(eid, f)
             seen += len(rows)
             if len(rows) < n or (limit is not None and seen >= limit):
                 return
@@ -728,6 +901,18 @@ class Ledger:
         """Events of a run, oldest first, strictly after the stream id ``after``."""
         start = after if after == "-" else f"({after}"
         return list(self._walk_events(run, start, newest_first=False, page=count, limit=count))
+
+    def changes(
+        self, run: str, *, after: str = "-", count: int = 5000
+    ) -> tuple[str | None, int, list[tuple[str, float]]]:
+        """The jobs the run's history names strictly after the stream id ``after``,
+        oldest first: (last entry id read or None, entries read, [(job, seconds)]). What
+        :meth:`events` gives, minus every field but the job and the time (a reader that
+        re-reads the jobs itself parses a fifth of it)."""
+        flat = json.loads(self._call("changes", run, after, count))
+        last, rest = flat[0], flat[1:]
+        pairs = [(job, int(ts) / 1000.0) for job, ts in zip(rest[::2], rest[1::2], strict=True)]
+        return (last or None), len(pairs), pairs
 
     def job_events(self, run: str, job_id: str) -> list[Event]:
         """Every event of one job (scans the run's history: for tests and detail views)."""
@@ -832,18 +1017,44 @@ class Ledger:
             raise LedgerError(f"job {job_id!r} is not excluded (it is {state})")
         return state
 
-    def field_rows(self, ids: Sequence[str], names: Sequence[str]) -> list[dict[str, str | None]]:
-        """A few hash fields of many jobs in one round trip (HMGET, not the whole spec):
-        what overviews and filtered tables need at 100,000 jobs."""
-        pipe = self.r.pipeline(transaction=False)
-        for job_id in ids:
-            pipe.hmget(self._job_key(job_id), list(names))
-        return [dict(zip(names, row, strict=True)) for row in pipe.execute()]
+    def field_rows(
+        self, ids: Sequence[str], names: Sequence[str], *, batch: int = 2000
+    ) -> list[dict[str, str | None]]:
+        """A few hash fields of many jobs, ``batch`` jobs per reply (one script, not one
+        HMGET each, and never the spec): what overviews and filtered tables need at
+        100,000 jobs. A missing job has every field None."""
+        names = list(names)
+        n = len(names)
+        if n == 0:
+            return [{} for _ in ids]
+        out: list[dict[str, str | None]] = []
+        for i in range(0, len(ids), batch):
+            chunk = ids[i : i + batch]
+            if not chunk:
+                continue
+            flat = [
+                v if v is not False else None
+                for v in json.loads(self._call("fields", n, *names, *chunk))
+            ]
+            out += [dict(zip(names, flat[k : k + n], strict=True)) for k in range(0, len(flat), n)]
+        return out
 
     def state_members(self, run: str, state: JobState) -> list[tuple[str, float]]:
         """(job id, seconds since the epoch it entered ``state``), oldest first."""
-        key = self._run_key(run, f"st:{JobState(state).value}")
-        return [(i, s / 1000.0) for i, s in self.r.zrange(key, 0, -1, withscores=True)]
+        return self.states_members(run, [state])[JobState(state)]
+
+    def states_members(
+        self, run: str, states: Iterable[JobState] = tuple(JobState)
+    ) -> dict[JobState, list[tuple[str, float]]]:
+        """:meth:`state_members` of several states in one reply (one JSON text per
+        state, which a client parses far faster than 200,000 reply elements)."""
+        wanted = [JobState(s) for s in states]
+        texts = self._call("members", run, *(s.value for s in wanted))
+        out: dict[JobState, list[tuple[str, float]]] = {}
+        for st, text in zip(wanted, texts, strict=True):
+            flat = json.loads(text)
+            out[st] = [(i, float(ms) / 1000.0) for i, ms in zip(flat[::2], flat[1::2], strict=True)]
+        return out
 
     def recent_events(
         self, run: str, *, count: int = 20, types: Iterable[str] | None = None, scan: int = 2000
@@ -875,6 +1086,16 @@ class Ledger:
     def run_created_at(self, run: str) -> float | None:
         v = self.r.hget(self._run_key(run), "created_at")
         return int(v) / 1000.0 if v else None
+
+
+def _event(eid: str, f: dict[str, str]) -> Event:
+    return Event(
+        id=eid,
+        job=f.get("job", ""),
+        type=f.get("type", ""),
+        ts=int(f.get("ts", 0)) / 1000.0,
+        fields=f,
+    )
 
 
 def _flat(fields: dict[str, Any]) -> dict[str, str]:

@@ -1,9 +1,12 @@
 """Submitting a run: plan it, record it in the ledger, queue its new jobs, publish them.
 
 The order matters for crashes: the ledger learns about a job (state ``queued``) before
-its message is published. A publisher that dies in between leaves queued jobs without
-messages, which the reconciliation of any worker re-publishes; the other order could
-leave messages for jobs the ledger has never heard of.
+its message is published, batch by batch (one script adds 500 jobs, one LPUSH publishes
+their messages: :func:`farm.broker.celery_app.publish_jobs`). A publisher that dies in
+between leaves queued jobs without messages, which the reconciliation of any worker
+re-publishes; the other order could leave messages for jobs the ledger has never heard
+of. Re-submitting publishes nothing: only the jobs the ledger did not have are added,
+and only those are published.
 
 Runs never share videos. Two runs in one output root that render the same subject of
 the same sequence would write the same folder names (``<split>/<sequence>/<video>``),
@@ -14,7 +17,9 @@ the new one an output root of its own.
 from __future__ import annotations
 
 import re
+from collections import deque
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,6 +36,13 @@ class SubmitResult:
     tracks: int = 0
     sequences: int = 0
     bad_sequences: list[tuple[str, str, str]] = field(default_factory=list)
+
+
+def _publish_written(wrote: Future[list[str]], publish: Callable[[list[str]], None]) -> list[str]:
+    ids = wrote.result()
+    if ids:
+        publish(ids)
+    return ids
 
 
 def submit_run(
@@ -51,11 +63,29 @@ def submit_run(
     refuse_shared_videos(ledger, run, plan)
     new_run = ledger.create_run(run)
     added: list[str] = []
-    for i in range(0, len(plan.jobs), batch):
-        ids = ledger.add_jobs(plan.jobs[i : i + batch], enqueue=True, batch=batch)
-        if ids:
-            publish(ids)
-        added += ids
+    todo = ledger.new_jobs(plan.jobs)
+    # A pipeline of three lanes, each in order: this thread builds batch k + 1's ledger
+    # arguments while one thread waits on the ledger's script for batch k (the GIL is
+    # free while it waits on Redis) and another publishes batch k - 1's messages, each
+    # batch only after its own ledger write has returned.
+    writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="submit-ledger")
+    sender = ThreadPoolExecutor(max_workers=1, thread_name_prefix="submit-publish")
+    inflight: deque[Future[list[str]]] = deque()
+    try:
+        for i in range(0, len(todo), batch):
+            wrote = writer.submit(
+                ledger.add_job_args, ledger.job_args(todo[i : i + batch]), enqueue=True
+            )
+            inflight.append(sender.submit(_publish_written, wrote, publish))
+            while len(inflight) > 2:
+                added += inflight.popleft().result()
+        while inflight:
+            added += inflight.popleft().result()
+    finally:
+        # After a failure nothing more is written or sent; what was written and not
+        # sent is queued without a message, which reconciliation publishes.
+        writer.shutdown(cancel_futures=True)
+        sender.shutdown(cancel_futures=True)
     return SubmitResult(
         run=run,
         new_run=new_run,

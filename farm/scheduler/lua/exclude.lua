@@ -7,7 +7,10 @@ local j = redis.call('HMGET', k, 'state', 'run', 'group')
 if not j[1] then return {'missing', ''} end
 redis.call('HSET', k, 'excluded', '1', 'exclude_reason', reason, 'exclude_note', note,
   'excluded_by', who, 'excluded_at', NOW)
-if j[1] == 'excluded' then return {'ok', 'excluded'} end
+if j[1] == 'excluded' then
+  recount(id, j[2], j[3], 'excluded') -- another reason: the counts by reason follow
+  return {'ok', 'excluded'}
+end
 if j[1] == 'running' then
   finish_attempt(id, {outcome = 'excluded', message = reason})
   end_ownership(id)
