@@ -177,6 +177,29 @@ def test_status_table_and_watch_end_when_done(
     assert "run cli" in out and "6/6" in out and "done" in out
 
 
+def test_status_and_requeue_say_when_nobody_is_working(
+    runner: CliRunner, server: EmbeddedRedis, fx: Fixture
+) -> None:
+    """Queued jobs and no live worker: an ETA would be a lie, so both commands say it;
+    ``--json`` has the flag and the run's effective settings in ``--config`` layout."""
+    code, out, err = farm(runner, server, "status", "--json")
+    st = json.loads(out)
+    assert code == 0 and st["nobody_working"] is False, err  # w1 is alive
+    assert st["settings"]["cloth"]["grid"] == fx.run.scene.cloth.grid
+    assert set(st["settings"]) == {"scene", "blanket", "cloth", "render"}
+    fx.led.unregister_worker("w1")
+    code, out, err = farm(runner, server, "status", "--json")
+    assert json.loads(out)["nobody_working"] is True
+    code, out, err = farm(runner, server, "status")
+    assert code == 0 and "no live worker" in " ".join(out.split()), out
+    assert "ETA" not in out
+    code, out, err = farm(runner, server, "requeue", "--json")
+    assert code == 0 and json.loads(out)["nobody_working"] is True
+    fx.led.register_worker("w2", {"host": "h"})
+    code, out, err = farm(runner, server, "status", "--json")
+    assert json.loads(out)["nobody_working"] is False
+
+
 def test_requeue_failed_not_excluded_and_publishes(
     runner: CliRunner, server: EmbeddedRedis, fx: Fixture, r: redis.Redis
 ) -> None:

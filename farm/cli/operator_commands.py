@@ -29,7 +29,14 @@ from farm.cli import app
 from farm.errors import FarmError
 from farm.operator import actions
 from farm.operator.logs import job_logs, store_logs, tail
-from farm.operator.views import RunOverview, RunTracker, format_duration, overview, pick_run
+from farm.operator.views import (
+    RunOverview,
+    RunTracker,
+    format_duration,
+    overview,
+    pick_run,
+    worker_rows,
+)
 from farm.scheduler.connection import LedgerConnection, connect
 from farm.scheduler.ledger import JobRecord, JobState
 from farm.storage.roots import OutputRoot
@@ -134,7 +141,12 @@ def _headline(ov: RunOverview) -> Text:
         if tp.frames_per_min and tp.jobs_per_hour
         else "no job finished recently"
     )
-    eta = "done" if ov.done else f"ETA {format_duration(ov.eta_s)} (at least)"
+    if ov.done:
+        eta = "done"
+    elif ov.nobody_working:
+        eta = "no live worker: queued jobs wait until one is started (farm worker / farm run)"
+    else:
+        eta = f"ETA {format_duration(ov.eta_s)} (at least)"
     text = Text()
     text.append(f"run {ov.run}", style="bold")
     text.append(f": {ov.total} jobs  {states}\n")
@@ -315,6 +327,8 @@ def requeue_command(
                     )
             return
         res = actions.requeue(conn, ids, clear=clear)
+        # Re-queued work goes nowhere without a worker: say so now, not after an hour.
+        idle = bool(res.queued) and not any(w.alive for w in worker_rows(conn.ledger))
     if as_json:
         _print_json(
             {
@@ -322,6 +336,7 @@ def requeue_command(
                 "skipped": res.skipped,
                 "published": res.published,
                 "clear": clear,
+                "nobody_working": idle,
             }
         )
         return
@@ -344,6 +359,14 @@ def requeue_command(
         + (", failure history cleared" if clear else "")
         + (f", {len(res.skipped)} skipped" if res.skipped else "")
     )
+    if idle:
+        err_console.print(
+            "[yellow]warning:[/yellow] no live worker is registered: the re-queued jobs wait"
+            " until one is started (farm worker --redis URL, or farm run --out OUT to resume"
+            " a local run)",
+            highlight=False,
+            soft_wrap=True,
+        )
     if jobs and res.skipped and not res.queued:
         raise typer.Exit(1)
 

@@ -24,10 +24,12 @@ import time
 from collections import Counter, deque
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
 from pydantic import BaseModel
 
 from farm.scheduler.ledger import TERMINAL_STATES, Event, GroupStats, JobState, Ledger
+from farm.scheduler.run_config import settings_tables
 
 #: Fields read per job (HMGET, never the spec). Split, sequence, subject and start come
 #: from the job id itself (``<run>/<split>/<sequence>_s<subject>_f<start>``).
@@ -161,6 +163,23 @@ class RunOverview(BaseModel):
     excluded_by_reason: dict[str, int]
     recent_failures: list[FailureItem]
     workers: list[WorkerRow]
+    #: Jobs wait (queued) and no live worker is registered: nothing will happen until
+    #: one is started. ``farm status`` says so instead of an ETA, and so do the
+    #: dashboard and ``farm requeue``.
+    nobody_working: bool = False
+    #: The run's effective settings in ``--config`` layout (``[scene]``, ``[blanket]``,
+    #: ``[cloth]``, ``[render]``: :func:`farm.scheduler.run_config.settings_tables`).
+    settings: dict[str, dict[str, Any]] = {}
+
+
+def nobody_working(by_state: dict[str, int], workers: list[WorkerRow]) -> bool:
+    """Queued jobs, and no live worker that could take them."""
+    return by_state.get("queued", 0) > 0 and not any(w.alive for w in workers)
+
+
+def run_settings_tables(ledger: Ledger, run: str) -> dict[str, dict[str, Any]]:
+    settings = ledger.get_run(run)
+    return {} if settings is None else settings_tables(settings)
 
 
 def _int(v: str | None, default: int = 0) -> int:
@@ -423,6 +442,7 @@ def overview(tracker: RunTracker, *, failures: int = 10) -> RunOverview:
     elif frames_per_min:
         eta = remaining / (frames_per_min / 60.0)
     events = tracker.recent_failures(failures)  # the run's failure stream: one read
+    workers = worker_rows(ledger)
     return RunOverview(
         run=run,
         at=now,
@@ -445,7 +465,9 @@ def overview(tracker: RunTracker, *, failures: int = 10) -> RunOverview:
         failed_by_class=st.failed_by_class,
         excluded_by_reason=st.excluded_by_reason,
         recent_failures=_failure_items(events),
-        workers=worker_rows(ledger),
+        workers=workers,
+        nobody_working=nobody_working(st.by_state, workers),
+        settings=run_settings_tables(ledger, run),
     )
 
 
@@ -522,7 +544,9 @@ def overview_by_scan(tracker: RunTracker, *, failures: int = 10) -> RunOverview:
         failed_by_class=dict(failed_by_class.most_common()),
         excluded_by_reason=dict(excluded_by_reason.most_common()),
         recent_failures=_failure_items(tracker.recent_failures(failures)),
-        workers=worker_rows(ledger),
+        workers=(workers := worker_rows(ledger)),
+        nobody_working=nobody_working(summary.by_state, workers),
+        settings=run_settings_tables(ledger, run),
     )
 
 
