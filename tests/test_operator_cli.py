@@ -23,6 +23,7 @@ from farm.broker.celery_app import broker_job_ids
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.cli import app
 from farm.contract import FailureClass
+from farm.operator.actions import default_operator
 from farm.scheduler.ledger import JobState, Ledger
 from farm.scheduler.plan import RunSettings, make_job
 from farm.settings import FarmSettings
@@ -217,9 +218,20 @@ def test_requeue_failed_not_excluded_and_publishes(
     # Without --clear the history stays: one more content failure fails it again.
     assert sim.content_failures == 3 and sim.failure_class == "simulation"
     assert fx.led.state(fx.ids["excl"]) is JobState.EXCLUDED
+    # Who asked is recorded, in the event and the job (default user@host).
+    queued = [e for e in fx.led.job_events(RUN, fx.ids["sim"]) if e.type == "queued"]
+    assert queued[-1].fields["by"] == default_operator()
+    assert fx.led.r.hget(f"{fx.led.p}:job:{fx.ids['sim']}", "requeued_by") == default_operator()
     # Nothing failed any more: a second requeue moves nothing.
     code, out, _ = farm(runner, server, "requeue")
     assert code == 0 and "nothing to re-queue" in out
+
+
+def test_requeue_records_who_asked(runner: CliRunner, server: EmbeddedRedis, fx: Fixture) -> None:
+    code, out, err = farm(runner, server, "requeue", fx.ids["bad"], "--by", "dana")
+    assert code == 0, err
+    (ev,) = [e for e in fx.led.job_events(RUN, fx.ids["bad"]) if e.type == "queued"][-1:]
+    assert ev.fields["by"] == "dana"
 
 
 def test_requeue_clear_by_sequence_and_by_id(

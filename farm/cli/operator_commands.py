@@ -303,6 +303,7 @@ def requeue_command(
         typer.Option("--clear", help="Reset the failure history (counters, class, message)."),
     ] = False,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Show what would move.")] = False,
+    by: ByOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Send failed jobs back to the queue. Excluded jobs are never re-queued."""
@@ -326,7 +327,7 @@ def requeue_command(
                         f"{'would queue' if s == 'failed' else 'would skip (' + s + ')'} {i}"
                     )
             return
-        res = actions.requeue(conn, ids, clear=clear)
+        res = actions.requeue(conn, ids, clear=clear, who=by)
         # Re-queued work goes nowhere without a worker: say so now, not after an hour.
         idle = bool(res.queued) and not any(w.alive for w in worker_rows(conn.ledger))
     if as_json:

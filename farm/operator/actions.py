@@ -71,12 +71,15 @@ class RequeueOutcome:
     published: int = 0
 
 
-def requeue(conn: LedgerConnection, job_ids: list[str], *, clear: bool = False) -> RequeueOutcome:
+def requeue(
+    conn: LedgerConnection, job_ids: list[str], *, clear: bool = False, who: str | None = None
+) -> RequeueOutcome:
     """Send failed jobs back to the queue (and publish their messages).
 
     With ``clear`` the failure counters, class, message and flag are reset, so the job
     gets the full attempt cap again; without it, one more content failure fails it.
-    The attempt list is kept either way: it is the job's history.
+    The attempt list is kept either way: it is the job's history. ``who`` is recorded
+    (default ``user@host``).
     """
     ledger = conn.ledger
     out = RequeueOutcome()
@@ -94,7 +97,9 @@ def requeue(conn: LedgerConnection, job_ids: list[str], *, clear: bool = False) 
         else:
             candidates.append(job_id)
     # The script moves only jobs that are still failed at this instant.
-    out.queued = ledger.enqueue(candidates, from_states=(JobState.FAILED,), reset=clear)
+    out.queued = ledger.enqueue(
+        candidates, from_states=(JobState.FAILED,), reset=clear, who=who or default_operator()
+    )
     for job_id in set(candidates) - set(out.queued):
         out.skipped[job_id] = "changed state meanwhile"
     out.published = conn.publish(out.queued)

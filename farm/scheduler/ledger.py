@@ -516,17 +516,22 @@ class Ledger:
         from_states: Iterable[JobState] = (JobState.PLANNED,),
         reset: bool = False,
         batch: int = 1000,
+        who: str = "",
     ) -> list[str]:
-        """Move jobs to ``queued`` from the given states; returns the ids that moved."""
+        """Move jobs to ``queued`` from the given states; returns the ids that moved.
+        ``who`` (a person's re-queue) is recorded in each event and job (``requeued_by``)."""
         allowed = ",".join(JobState(s).value for s in from_states)
         moved: list[str] = []
+        flag = "1" if reset else "0"
         for i in range(0, len(ids), batch):
-            moved += self._call("enqueue", allowed, "1" if reset else "0", *ids[i : i + batch])
+            moved += self._call("enqueue", allowed, flag, who, *ids[i : i + batch])
         return moved
 
-    def requeue(self, ids: Sequence[str], *, reset: bool = True) -> list[str]:
+    def requeue(self, ids: Sequence[str], *, reset: bool = True, who: str = "") -> list[str]:
         """A person's requeue of failed or excluded jobs, clearing their failure history."""
-        return self.enqueue(ids, from_states=(JobState.FAILED, JobState.EXCLUDED), reset=reset)
+        return self.enqueue(
+            ids, from_states=(JobState.FAILED, JobState.EXCLUDED), reset=reset, who=who
+        )
 
     def exclude(self, job_id: str, reason: str, *, note: str = "", who: str = "") -> str:
         """Take a job out of the run (any state); returns its previous state."""

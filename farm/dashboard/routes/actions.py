@@ -55,6 +55,7 @@ class IncludeBody(BaseModel):
 class RequeueBody(BaseModel):
     jobs: list[str] = Field(min_length=1, max_length=10_000)
     clear: bool = False
+    who: str = Field("", max_length=80)
 
 
 def _who(request: Request, given: str) -> str:
@@ -107,9 +108,14 @@ def api_include(request: Request, dash: DashboardDep, body: IncludeBody) -> Any:
 
 
 @router.post("/api/requeue")
-def api_requeue(dash: DashboardDep, body: RequeueBody) -> Any:
+def api_requeue(dash: DashboardDep, body: RequeueBody, request: Request) -> Any:
     def go() -> Any:
-        res = actions.requeue(dash.conn, list(dict.fromkeys(body.jobs)), clear=body.clear)
+        res = actions.requeue(
+            dash.conn,
+            list(dict.fromkeys(body.jobs)),
+            clear=body.clear,
+            who=_who(request, body.who),
+        )
         return {
             "ok": bool(res.queued),
             "queued": res.queued,
