@@ -140,6 +140,12 @@ def test_an_attempt_removes_only_its_own_jobs_leftovers_and_is_promoted_complete
     finally:
         stop_workers(w)
     assert rec.state is JobState.SUCCEEDED, _log(w)  # type: ignore[union-attr]
+    # The worker's health counters (the workers page and farm status --json show them).
+    health = led.worker_fields("iso-w")
+    assert (health["jobs_done"], health["jobs_failed"], health["frames_written"]) == (
+        "1", "0", "6",
+    ), health  # fmt: skip
+    assert health["version_blender"].startswith("5.") and health["version_farm"], health
     assert (other_old / "frame.jpg").is_file() and (other_new / "frame.jpg").is_file()
     assert (other_work / "frame.jpg").is_file(), "another run's work dir was removed"
     assert not dead_own.exists(), "a dead attempt of this job should have been cleaned up"

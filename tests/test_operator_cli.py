@@ -153,6 +153,8 @@ def test_status_json_counts_frames_workers_failures(
     assert (fx.ids["sim"], "failed", "simulation") in recent
     (w,) = st["workers"]
     assert w["name"] == "w1" and w["device"] == "cuda" and w["gpu"] == "0"
+    assert (w["jobs_done"], w["jobs_failed"], w["frames_written"]) == (0, 0, 0)
+    assert w["uptime_s"] is not None and w["uptime_s"] >= 0
     assert w["current_job"] == fx.ids["run"] and w["alive"] is True
     assert st["throughput"]["jobs"] == 1 and st["throughput"]["frames"] == 31
     assert st["eta_s"] is not None and st["eta_s"] > 0
@@ -225,6 +227,20 @@ def test_requeue_failed_not_excluded_and_publishes(
     # Nothing failed any more: a second requeue moves nothing.
     code, out, _ = farm(runner, server, "requeue")
     assert code == 0 and "nothing to re-queue" in out
+
+
+def test_worker_rows_report_health_from_the_registry(fx: Fixture) -> None:
+    from farm.operator.views import worker_rows
+
+    fx.led.count_worker_job("w1", succeeded=True, frames=30)
+    fx.led.count_worker_job("w1", succeeded=True, frames=30)
+    fx.led.count_worker_job("w1", succeeded=False)
+    fx.led.set_worker_fields("w1", version_farm="0.1.0", version_blender="5.0.1")
+    started = float(fx.led.worker_fields("w1")["started_at"]) / 1000
+    (w,) = worker_rows(fx.led, now=started + 30)
+    assert (w.jobs_done, w.jobs_failed, w.frames_written) == (2, 1, 60)
+    assert w.uptime_s == 30.0 and w.frames_per_min == 120.0
+    assert w.versions == {"farm": "0.1.0", "blender": "5.0.1"}
 
 
 def test_requeue_records_who_asked(runner: CliRunner, server: EmbeddedRedis, fx: Fixture) -> None:

@@ -138,6 +138,14 @@ class WorkerRow(BaseModel):
     #: device failed job after job) or "silent" (no heartbeat for a lease).
     state: str = "idle"
     state_reason: str = ""
+    #: Counted by the worker itself (its registry entry) since it started.
+    jobs_done: int = 0
+    jobs_failed: int = 0
+    frames_written: int = 0
+    uptime_s: float | None = None
+    frames_per_min: float | None = None  # frames written over its uptime
+    #: The software it renders with: farm, Blender (from its device probe), Python.
+    versions: dict[str, str] = {}
     fields: dict[str, str] = {}
 
 
@@ -390,6 +398,12 @@ def worker_rows(ledger: Ledger, *, now: float | None = None) -> list[WorkerRow]:
         state = f.get("state") or ("working" if w.current_job else "idle")
         if not alive:
             state = "silent"
+        started_s = int(started) / 1000.0 if started and started.isdigit() else None
+        uptime = max(0.0, (now if alive else w.heartbeat_at) - started_s) if started_s else None
+        frames = _int(f.get("frames_written"))
+        versions = {
+            k.removeprefix("version_"): v for k, v in f.items() if k.startswith("version_") and v
+        }
         out.append(
             WorkerRow(
                 name=w.name,
@@ -402,6 +416,12 @@ def worker_rows(ledger: Ledger, *, now: float | None = None) -> list[WorkerRow]:
                 started_at=int(started) / 1000.0 if started and started.isdigit() else None,
                 state=state,
                 state_reason=f.get("state_reason", "") if f.get("state") else "",
+                jobs_done=_int(f.get("jobs_done")),
+                jobs_failed=_int(f.get("jobs_failed")),
+                frames_written=frames,
+                uptime_s=round(uptime, 1) if uptime is not None else None,
+                frames_per_min=round(frames / (uptime / 60.0), 2) if uptime and frames else None,
+                versions=versions,
                 fields=dict(f),
             )
         )

@@ -977,6 +977,14 @@ class Ledger:
     def worker_fields(self, name: str) -> dict[str, str]:
         return self.r.hgetall(f"{self.p}:worker:{name}")
 
+    def count_worker_job(self, name: str, *, succeeded: bool, frames: int = 0) -> None:
+        """A job this worker finished: counted in its registry entry (worker health)."""
+        pipe = self.r.pipeline(transaction=False)
+        pipe.hincrby(f"{self.p}:worker:{name}", "jobs_done" if succeeded else "jobs_failed", 1)
+        if frames:
+            pipe.hincrby(f"{self.p}:worker:{name}", "frames_written", int(frames))
+        pipe.execute()
+
     def worker_took_task(self, name: str) -> None:
         """Count a message this worker's pool took (the consumer watch reads it)."""
         self.r.hincrby(f"{self.p}:worker:{name}", "tasks_seen", 1)

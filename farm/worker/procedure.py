@@ -384,6 +384,8 @@ class JobProcessor:
             )
         )
         detail = f"{cls.value}: {message}"
+        if state is not None:
+            self._count(succeeded=False)
         if state is JobState.QUEUED:
             if backoff <= 0:
                 self.publish([job_id])
@@ -480,6 +482,7 @@ class JobProcessor:
         """The render device failed (not the job): hand the job back without using up
         its caps, and quarantine this worker after enough such failures in a row."""
         self.device_failures += 1
+        self._count(succeeded=False)
         reason = result.message or "render device failure"
         n, cap = self.device_failures, self.settings.device_failures_to_quarantine
         log.error("%s: device failure %d of %d in a row: %s", self.identity.name, n, cap, reason)
@@ -710,7 +713,13 @@ class JobProcessor:
             return JobOutcome(rec.id, Outcome.LOST, "lease lost before completion")
         if created:
             self.publish([created])
+        self._count(succeeded=True, frames=len(result.frames_written))
         return JobOutcome(rec.id, outcome, result.stop_reason.value, created)
+
+    def _count(self, *, succeeded: bool, frames: int = 0) -> None:
+        """This worker's own tally in the registry (informational: never fails a job)."""
+        with contextlib.suppress(Exception):
+            self.ledger.count_worker_job(self.identity.name, succeeded=succeeded, frames=frames)
 
     @staticmethod
     def _already_promoted(root: OutputRoot, key: VideoKey, planned: JobSpec) -> JobResult | None:

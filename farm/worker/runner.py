@@ -32,8 +32,10 @@ registry counts the restart.
 from __future__ import annotations
 
 import contextlib
+import importlib.metadata
 import logging
 import os
+import platform
 import signal
 import socket
 import subprocess
@@ -138,6 +140,13 @@ def _probe(worker: WorkerSettings, settings: FarmSettings) -> ProbeResult | None
     return result
 
 
+def _farm_version() -> str:
+    try:
+        return importlib.metadata.version("blanketgen-farm")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
 def _register(
     ledger: Ledger,
     worker: WorkerSettings,
@@ -158,6 +167,12 @@ def _register(
             "queue": settings.queue,
             "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES", ""),
             "probe": "" if probe is None else f"{probe.device} ({probe.seconds:.1f} s)",
+            "version_farm": _farm_version(),
+            "version_blender": "" if probe is None else (probe.blender or ""),
+            "version_python": platform.python_version(),
+            "jobs_done": 0,
+            "jobs_failed": 0,
+            "frames_written": 0,
             "tasks_seen": 0,
             "consumer_restarts": 0,
         },
