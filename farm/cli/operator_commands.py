@@ -143,6 +143,8 @@ def _headline(ov: RunOverview) -> Text:
     )
     if ov.done:
         eta = "done"
+    elif ov.paused_by is not None:
+        eta = f"paused by {ov.paused_by} at {_when(ov.paused_at)} (farm resume)"
     elif ov.nobody_working:
         eta = "no live worker: queued jobs wait until one is started (farm worker / farm run)"
     else:
@@ -469,6 +471,56 @@ def include_command(
         f" at {_when(at)}" + (" (message sent to the queue)" if state == "queued" else ""),
         highlight=False,
     )
+
+
+# -- pause / resume ------------------------------------------------------------------------
+
+
+@app.command("pause")
+def pause_command(
+    by: ByOpt = None,
+    redis_url: RedisOpt = None,
+    farm_out: FarmOutOpt = None,
+    run: RunOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Stop workers from starting the run's jobs; running jobs finish. `farm resume` undoes it."""
+    with _ledger(redis_url, farm_out) as conn:
+        name = pick_run(conn.ledger, run)
+        who = by or actions.default_operator()
+        conn.ledger.pause_run(name, who=who)
+    if as_json:
+        _print_json({"run": name, "paused": True, "by": who})
+        return
+    console.print(
+        f"[yellow]paused[/yellow] {name} (by {who}): no new job of it starts; running ones"
+        " finish. `farm resume` to go on.",
+        highlight=False,
+    )
+
+
+@app.command("resume")
+def resume_command(
+    by: ByOpt = None,
+    redis_url: RedisOpt = None,
+    farm_out: FarmOutOpt = None,
+    run: RunOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Let workers start a paused run's jobs again (its queued jobs are published)."""
+    with _ledger(redis_url, farm_out) as conn:
+        name = pick_run(conn.ledger, run)
+        who = by or actions.default_operator()
+        was = conn.ledger.run_paused(name)
+        ids = conn.ledger.resume_run(name, who=who)
+        sent = conn.publish(ids) if ids else 0
+    if as_json:
+        _print_json({"run": name, "was_paused": was is not None, "published": sent, "by": who})
+        return
+    if was is None:
+        console.print(f"{name} is not paused", highlight=False)
+        return
+    console.print(f"[green]resumed[/green] {name} (by {who}): {sent} queued jobs published")
 
 
 # -- logs --------------------------------------------------------------------------------

@@ -175,9 +175,17 @@ class RunOverview(BaseModel):
     #: one is started. ``farm status`` says so instead of an ETA, and so do the
     #: dashboard and ``farm requeue``.
     nobody_working: bool = False
+    #: Who paused the run (``farm pause``) and since when; None while it runs.
+    paused_by: str | None = None
+    paused_at: float | None = None
     #: The run's effective settings in ``--config`` layout (``[scene]``, ``[blanket]``,
     #: ``[cloth]``, ``[render]``: :func:`farm.scheduler.run_config.settings_tables`).
     settings: dict[str, dict[str, Any]] = {}
+
+
+def _paused(ledger: Ledger, run: str) -> dict[str, Any]:
+    p = ledger.run_paused(run)
+    return {} if p is None else {"paused_by": p[0], "paused_at": p[1]}
 
 
 def nobody_working(by_state: dict[str, int], workers: list[WorkerRow]) -> bool:
@@ -488,6 +496,7 @@ def overview(tracker: RunTracker, *, failures: int = 10) -> RunOverview:
         workers=workers,
         nobody_working=nobody_working(st.by_state, workers),
         settings=run_settings_tables(ledger, run),
+        **_paused(ledger, run),
     )
 
 
@@ -567,6 +576,7 @@ def overview_by_scan(tracker: RunTracker, *, failures: int = 10) -> RunOverview:
         workers=(workers := worker_rows(ledger)),
         nobody_working=nobody_working(summary.by_state, workers),
         settings=run_settings_tables(ledger, run),
+        **_paused(ledger, run),
     )
 
 

@@ -447,6 +447,35 @@ class Ledger:
             )
         return False
 
+    def pause_run(self, name: str, *, who: str = "") -> bool:
+        """Stop workers from claiming the run's jobs (running ones finish). False: no
+        such run. Their messages are dropped; :meth:`resume_run` publishes them again."""
+        key = self._run_key(name)
+        if not self.r.exists(key):
+            return False
+        now_ms = int(time.time() * 1000)
+        self.r.hset(key, mapping={"paused": "1", "paused_by": who, "paused_at": now_ms})
+        return True
+
+    def resume_run(self, name: str, *, who: str = "") -> list[str]:
+        """Let workers claim the run's jobs again; returns its queued jobs, for the
+        caller to publish (their messages were dropped while it was paused)."""
+        key = self._run_key(name)
+        if self.r.hget(key, "paused") != "1":
+            return []
+        self.r.hset(key, mapping={"paused": "0", "resumed_by": who})
+        self.r.hdel(key, "paused_at", "paused_by")
+        ids = [i for i, _ in self.state_members(name, JobState.QUEUED)]
+        waiting = self.waiting_retries(ids)  # the maintenance publishes those when due
+        return [i for i in ids if i not in waiting]
+
+    def run_paused(self, name: str) -> tuple[str, float] | None:
+        """(who, since) while the run is paused, else None."""
+        h = self.r.hmget(self._run_key(name), "paused", "paused_by", "paused_at")
+        if h[0] != "1":
+            return None
+        return h[1] or "", int(h[2] or 0) / 1000.0
+
     def get_run(self, name: str) -> RunSettings | None:
         raw = self.r.hget(self._run_key(name), "settings")
         return RunSettings.model_validate_json(raw) if raw else None

@@ -106,6 +106,7 @@ class Maintenance:
             candidates = [
                 job_id
                 for run in runs
+                if self.ledger.run_paused(run) is None  # resuming publishes those
                 for job_id in self.ledger.queued_before(run, cutoff)
                 if job_id not in present
             ]

@@ -5,6 +5,7 @@
 --   'missing' no such job
 --   'not_yet' the job waits out a retry back-off until the given time (the
 --             maintenance publishes it then)
+--   'paused'  its run is paused by an operator (resuming publishes its queued jobs)
 -- A running job whose lease has expired is taken over here (the lost attempt is
 -- recorded exactly as the reaper would), so a redelivery need not wait for the reaper.
 local id, worker, token = ARGV[3], ARGV[4], ARGV[5]
@@ -22,6 +23,7 @@ if state == 'running' then
   state = 'queued'
 end
 if state ~= 'queued' then return {'state', state} end
+if redis.call('HGET', P .. ':run:' .. j[2], 'paused') == '1' then return {'paused', j[2]} end
 local retry_at = tonumber(redis.call('HGET', k, 'retry_at') or '0')
 if retry_at > NOW then return {'not_yet', tostring(retry_at)} end
 redis.call('HDEL', k, 'retry_at')

@@ -1,0 +1,84 @@
+"""Pausing and resuming a run, with a real worker: a paused run's jobs are not started
+(their messages are dropped), ``farm status`` says who paused it, and ``farm resume``
+publishes its queued jobs again so the worker renders them."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from farm_testing import FAST, small_run, stop_workers, wait_for
+
+from farm.broker.celery_app import make_celery, publish_jobs
+from farm.broker.connection import parse_redis_url
+from farm.broker.embedded_redis import EmbeddedRedis
+from farm.local.run import start_local_worker
+from farm.sample import write_sample
+from farm.scheduler.ledger import JobState, Ledger
+from farm.scheduler.submit import submit_run
+
+pytestmark = [pytest.mark.redis, pytest.mark.blender]
+
+
+def _farm(url: str, *args: str) -> subprocess.CompletedProcess[str]:
+    farm = str(Path(sys.executable).parent / "farm")
+    return subprocess.run(
+        [farm, *args, "--redis", url], capture_output=True, text=True, check=False,
+        env={**os.environ, "COLUMNS": "200"},
+    )  # fmt: skip
+
+
+def test_a_paused_run_starts_nothing_until_it_is_resumed(tmp_path: Path) -> None:
+    sample = write_sample(tmp_path / "sample", n_frames=60, width=180, height=320)
+    srv = EmbeddedRedis(tmp_path / "redis").start()
+    target = parse_redis_url(srv.url)
+    led = Ledger(target.client(), FAST)
+    app = make_celery(target, FAST)
+    run = small_run(
+        "ctl", sample.dataset_root, sample.smpl_dir, tmp_path / "out", frame_limit=6,
+        sequences=("outdoors_solo_00",), resolution_scale=0.5,
+    )  # fmt: skip
+    job = "ctl/train/outdoors_solo_00_s0_f00000"
+    w = None
+    try:
+        missing = _farm(srv.url, "pause", "--run", "ctl", "--by", "erin")
+        assert missing.returncode != 0 and "ctl" in missing.stderr, missing  # no such run yet
+        submit_run(led, run, lambda ids: publish_jobs(app, ids, FAST.queue))
+        res = _farm(srv.url, "pause", "--run", "ctl", "--by", "erin")
+        assert res.returncode == 0 and "paused" in res.stdout, res.stderr
+        w = start_local_worker(srv.url, "ctl-w", FAST, tmp_path / "logs")
+        wait_for(lambda: any(x.name == "ctl-w" for x in led.workers()), 120, "the worker")
+        # The message reaches the worker, which drops it: the job stays queued, unstarted.
+        wait_for(
+            lambda: any(e.type == "dropped" for e in led.job_events("ctl", job)), 60, "the drop"
+        )
+        time.sleep(FAST.reconcile_interval_s * 2)  # reconciliation does not re-send it
+        rec = led.job(job)
+        assert rec is not None and rec.state is JobState.QUEUED and rec.attempts == 0, rec
+        st = json.loads(_farm(srv.url, "status", "--run", "ctl", "--json").stdout)
+        assert st["paused_by"] == "erin" and st["paused_at"]
+        table = _farm(srv.url, "status", "--run", "ctl").stdout
+        assert "paused by erin" in " ".join(table.split()), table
+        res = _farm(srv.url, "resume", "--run", "ctl", "--by", "erin", "--json")
+        assert res.returncode == 0, res.stderr
+        assert json.loads(res.stdout) == {
+            "run": "ctl", "was_paused": True, "published": 1, "by": "erin",
+        }  # fmt: skip
+        done = wait_for(
+            lambda: (r := led.job(job)) and r.state is JobState.SUCCEEDED and r,
+            300,
+            f"the resumed job (log {w.log_path})",
+        )
+        assert done.attempts == 1  # type: ignore[union-attr]
+        assert (
+            json.loads(_farm(srv.url, "status", "--run", "ctl", "--json").stdout)["paused_by"]
+            is None
+        )
+    finally:
+        stop_workers(w)
+        srv.close()
