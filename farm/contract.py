@@ -391,6 +391,7 @@ class FailureClass(StrEnum):
     TIMEOUT = "timeout"  # infrastructure
     DEVICE = "device"  # infrastructure: the requested GPU is missing on this worker
     INTERNAL = "internal"  # a bug: counts toward the cap
+    CANCELLED = "cancelled"  # an operator cancelled the job (farm cancel): not retried
 
 
 INFRASTRUCTURE_FAILURES = frozenset(

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import psutil
 import pytest
 from farm_testing import FAST, small_run, stop_workers, wait_for
 
@@ -82,3 +83,66 @@ def test_a_paused_run_starts_nothing_until_it_is_resumed(tmp_path: Path) -> None
     finally:
         stop_workers(w)
         srv.close()
+
+
+def _blender_of(token: str) -> list[psutil.Process]:
+    out = []
+    for p in psutil.process_iter(["cmdline"]):
+        cmd = p.info.get("cmdline") or []
+        if "blender_jobs" in cmd and any(token in c for c in cmd):
+            out.append(p)
+    return out
+
+
+def test_a_cancelled_running_job_stops_at_once_and_can_be_requeued(tmp_path: Path) -> None:
+    sample = write_sample(tmp_path / "sample", n_frames=60, width=180, height=320)
+    srv = EmbeddedRedis(tmp_path / "redis").start()
+    target = parse_redis_url(srv.url)
+    led = Ledger(target.client(), FAST)
+    app = make_celery(target, FAST)
+    out = tmp_path / "out"
+    run = small_run(
+        "cx", sample.dataset_root, sample.smpl_dir, out, frame_limit=24,
+        sequences=("outdoors_solo_00",), resolution_scale=0.5,
+    )  # fmt: skip
+    job = "cx/train/outdoors_solo_00_s0_f00000"
+    submit_run(led, run, lambda ids: publish_jobs(app, ids, FAST.queue))
+    w = start_local_worker(srv.url, "cx-w", FAST, tmp_path / "logs")
+    try:
+        rec = wait_for(
+            lambda: (
+                (r := led.job(job)) and r.state is JobState.RUNNING and r.frames_done >= 1 and r
+            ),
+            300,
+            f"the first frame (log {w.log_path})",
+            poll=0.05,
+        )
+        token = rec.token  # type: ignore[union-attr]
+        assert _blender_of(token)
+        res = _farm(srv.url, "cancel", job, "--by", "frank", "--json")
+        assert res.returncode == 0, res.stderr
+        assert json.loads(res.stdout) == {
+            "job": job, "previous_state": "running", "state": "failed", "by": "frank",
+        }  # fmt: skip
+        cancelled_at = time.monotonic()
+        wait_for(lambda: not _blender_of(token), 30, "the worker to kill Blender")
+        stopped_s = time.monotonic() - cancelled_at
+        time.sleep(FAST.heartbeat_interval_s * 2)
+        after = led.job(job)
+        assert after is not None and after.state is JobState.FAILED
+        assert after.failure_class == "cancelled" and "frank" in after.message
+        assert not (out / "train" / "outdoors_solo_00" / "outdoors_solo_00_s0_f00000").exists()
+        assert led.attempts(job)[-1].outcome == "cancelled"
+        # Re-queued, it renders from the start and finishes.
+        res = _farm(srv.url, "requeue", job, "--clear", "--by", "frank")
+        assert res.returncode == 0, res.stderr
+        done = wait_for(
+            lambda: (r := led.job(job)) and r.state is JobState.SUCCEEDED and r,
+            300,
+            f"the re-queued job (log {w.log_path})",
+        )
+        assert done.failure_class is None  # type: ignore[union-attr]
+    finally:
+        stop_workers(w)
+        srv.close()
+    assert stopped_s < FAST.heartbeat_interval_s + 15, stopped_s

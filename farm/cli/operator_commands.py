@@ -473,6 +473,36 @@ def include_command(
     )
 
 
+@app.command("cancel")
+def cancel_command(
+    video: VideoArg,
+    by: ByOpt = None,
+    redis_url: RedisOpt = None,
+    farm_out: FarmOutOpt = None,
+    run: RunOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Cancel a queued or running job: its Blender is killed, nothing of it is kept, and
+    it ends as failed (cancelled); `farm requeue` brings it back."""
+    job_id, prev, after = _change_membership(
+        video,
+        by,
+        redis_url,
+        farm_out,
+        run,
+        lambda conn, job_id, who: actions.cancel(conn, job_id, who=who),
+    )
+    who = after.raw.get("cancelled_by")
+    if as_json:
+        _print_json({"job": job_id, "previous_state": prev, "state": after.state.value, "by": who})
+        return
+    console.print(
+        f"[red]cancelled[/red] {job_id} (was {prev}), by {who}"
+        + ("; its worker stops it at its next heartbeat" if prev == "running" else ""),
+        highlight=False,
+    )
+
+
 # -- pause / resume ------------------------------------------------------------------------
 
 

@@ -138,6 +138,12 @@ def exclude(
     return conn.ledger.exclude(job_id, reason.value, note=note, who=who)
 
 
+def cancel(conn: LedgerConnection, job_id: str, *, who: str) -> str:
+    """Cancel a queued or running job; returns the state it was in. It ends as failed
+    (``cancelled``), and ``farm requeue`` brings it back."""
+    return conn.ledger.cancel(job_id, who=who)
+
+
 def include(conn: LedgerConnection, job_id: str, *, who: str) -> str:
     """Take an excluded video back; returns its new state (published if ``queued``)."""
     state = conn.ledger.include(job_id, who=who)

@@ -396,6 +396,7 @@ class Ledger:
                 "exclude",
                 "include",
                 "due_retries",
+                "cancel",
                 "run_stats",
                 "count_jobs",
                 "changes",
@@ -446,6 +447,17 @@ class Ledger:
                 f" (existing: {existing.comparable()}, new: {run.comparable()})"
             )
         return False
+
+    def cancel(self, job_id: str, *, who: str) -> str:
+        """Cancel a planned, queued or running job; returns the state it was in. It ends
+        failed with class ``cancelled``; a running attempt is fenced off (its worker
+        kills Blender at its next heartbeat and hands nothing back)."""
+        status, detail = self._call("cancel", job_id, who)
+        if status == "missing":
+            raise LookupError(f"no job {job_id!r}")
+        if status == "state":
+            raise LedgerError(f"{job_id} is {detail}: only planned, queued or running jobs")
+        return detail
 
     def pause_run(self, name: str, *, who: str = "") -> bool:
         """Stop workers from claiming the run's jobs (running ones finish). False: no
