@@ -534,7 +534,9 @@ def test_an_unreachable_store_is_an_infrastructure_failure_and_the_job_is_retrie
     outcome = _processor(led, tmp_path, published).process(rec.id)
     assert outcome.outcome == "retry" and "storage" in outcome.detail, outcome
     again = led.job(rec.id)
-    assert again is not None and again.state is JobState.QUEUED and published == [rec.id]
+    assert again is not None and again.state is JobState.QUEUED
+    # It waits out its back-off in the ledger; the maintenance publishes it when due.
+    assert published == [] and led.waiting_retries([rec.id]) == {rec.id}
     assert again.content_failures == 0 and again.infra_failures == 1
     (attempt,) = led.attempts(rec.id)
     assert attempt.failure_class == "storage" and attempt.infrastructure
