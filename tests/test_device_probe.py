@@ -183,14 +183,14 @@ def test_timeout_is_a_failed_probe_and_kills_the_group(
     no_injection: None, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     started: list[subprocess.Popen[str]] = []
-    spawn = device_probe._spawn
+    spawn = device_probe.popen_group
 
     def recording_spawn(argv: list[str]) -> subprocess.Popen[str]:
         proc = spawn(argv)
         started.append(proc)
         return proc
 
-    monkeypatch.setattr(device_probe, "_spawn", recording_spawn)
+    monkeypatch.setattr(device_probe, "popen_group", recording_spawn)
     r = probe_device("cpu", None, 0, timeout_s=0.01)
     assert not r.ok and r.exit_code is None
     assert r.error is not None and r.error.startswith(

@@ -15,10 +15,12 @@ whichever thread asks, so their death signal means what it says: the process die
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import os
 import queue
+import re
 import signal
 import subprocess
 import sys
@@ -78,6 +80,57 @@ def kill_group(pid: int, sig: int = signal.SIGKILL) -> bool:
         return True
     except ProcessLookupError:
         return False
+
+
+#: Variables a Blender child never needs and must not see: the ledger's URL (its
+#: password), the object store's keys, the dashboard's token. A scene script, an
+#: add-on or a crash dump of the Blender process cannot leak what it was never given.
+_SECRET_ENV = re.compile(
+    r"^(FARM_REDIS_|FARM_S3_|FARM_DASHBOARD_TOKEN|AWS_|CELERY_BROKER|REDIS_PASSWORD)"
+)
+
+
+def secret_free_env() -> dict[str, str]:
+    """This process's environment less the farm's secrets, unbuffered (for the
+    Blender processes: a job, a device probe)."""
+    env = {k: v for k, v in os.environ.items() if not _SECRET_ENV.match(k)}
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def popen_group(argv: Sequence[str]) -> subprocess.Popen[str]:
+    """A child in its own session and process group (one ``killpg`` reaches all of
+    it), killed if this process dies (a worker killed mid-job must not leave Blender
+    rendering), its stdout and stderr one line-buffered text pipe, without the farm's
+    secrets in its environment. The death signal is tied to the calling thread: call it
+    from a thread that lives as long as the child should."""
+    return subprocess.Popen(
+        list(argv),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        text=True,
+        errors="replace",
+        bufsize=1,
+        preexec_fn=child_preexec(new_session=True, death_signal=signal.SIGKILL),
+        env=secret_free_env(),
+    )
+
+
+def stop_group(proc: subprocess.Popen[Any], grace_s: float, wait_s: float | None = None) -> bool:
+    """SIGTERM the child's process group, SIGKILL whatever is left after ``grace_s``,
+    and reap it: within ``wait_s`` if given (False if the leader is still there then: a
+    process stuck in a driver call dies only when the call returns), else however long
+    it takes."""
+    if kill_group(proc.pid, signal.SIGTERM):
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=grace_s)
+    kill_group(proc.pid, signal.SIGKILL)  # children left in the group, or a stuck leader
+    try:
+        proc.wait(timeout=wait_s)
+    except subprocess.TimeoutExpired:
+        return False
+    return True
 
 
 class _Starter:

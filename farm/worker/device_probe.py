@@ -18,9 +18,7 @@ driver call cannot be interrupted from inside. The prefix below must match
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -32,7 +30,7 @@ from typing import Any
 
 from farm.contract import RenderDevice
 from farm.errors import FarmError, SettingsError
-from farm.util.child_process import child_preexec, kill_group
+from farm.util.child_process import popen_group, stop_group
 
 #: Start of the probe's one result line (``blender_jobs.probe.PROBE_PREFIX``).
 PROBE_PREFIX = "FARM-PROBE "
@@ -108,22 +106,6 @@ def probe_argv(device: str, gpu: int | None, threads: int) -> list[str]:
     return argv
 
 
-def _spawn(argv: list[str]) -> subprocess.Popen[str]:
-    """Start the probe: its own session and process group (one ``killpg`` reaches all
-    of it) and SIGKILL if this process dies, as for a job's Blender process."""
-    return subprocess.Popen(
-        argv,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        stdin=subprocess.DEVNULL,
-        text=True,
-        errors="replace",
-        bufsize=1,
-        preexec_fn=child_preexec(new_session=True, death_signal=signal.SIGKILL),
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
-
-
 def _read(stream: Any, tail: deque[str], found: list[str]) -> None:
     for line in stream:
         line = line.rstrip("\n")
@@ -131,24 +113,6 @@ def _read(stream: Any, tail: deque[str], found: list[str]) -> None:
             found.append(line[len(PROBE_PREFIX) :])
         else:
             tail.append(line)
-
-
-def _kill(proc: subprocess.Popen[str]) -> bool:
-    """SIGTERM the probe's group, then SIGKILL whatever is left of it, and reap it.
-
-    False if the leader is still there after SIGKILL: a process stuck in a driver call
-    (uninterruptible sleep) dies only when the call returns, and the caller must not
-    hang on it, which is the whole point of the timeout.
-    """
-    kill_group(proc.pid, signal.SIGTERM)
-    with contextlib.suppress(subprocess.TimeoutExpired):
-        proc.wait(timeout=KILL_GRACE_S)
-    kill_group(proc.pid, signal.SIGKILL)  # children left in the group, or a stuck leader
-    try:
-        proc.wait(timeout=KILL_WAIT_S)
-    except subprocess.TimeoutExpired:
-        return False
-    return True
 
 
 def run_probe_command(argv: list[str], requested: str, timeout_s: float) -> ProbeResult:
@@ -163,7 +127,7 @@ def run_probe_command(argv: list[str], requested: str, timeout_s: float) -> Prob
     tail: deque[str] = deque(maxlen=_TAIL_LINES)
     found: list[str] = []
     try:
-        proc = _spawn(argv)
+        proc = popen_group(argv)
     except OSError as exc:
         return ProbeResult(False, requested, None, (), 0.0, f"could not start the probe: {exc}")
     reader = threading.Thread(target=_read, args=(proc.stdout, tail, found), daemon=True)
@@ -173,9 +137,9 @@ def run_probe_command(argv: list[str], requested: str, timeout_s: float) -> Prob
         proc.wait(timeout=timeout_s)
     except subprocess.TimeoutExpired:
         timed_out = True
-        reaped = _kill(proc)
+        reaped = stop_group(proc, KILL_GRACE_S, KILL_WAIT_S)
     except BaseException:  # interrupted (KeyboardInterrupt): leave nothing running
-        _kill(proc)
+        stop_group(proc, KILL_GRACE_S, KILL_WAIT_S)
         raise
     # The group is dead, so the pipe is closed unless something escaped the group.
     reader.join(timeout=5.0)

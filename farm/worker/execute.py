@@ -13,9 +13,7 @@ import contextlib
 import errno
 import json
 import os
-import re
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -43,7 +41,7 @@ from farm.labels.gt_check import check_labels
 from farm.render import compositing
 from farm.render.job_inputs import INPUTS_FILE, JobInputs
 from farm.storage.layout import ManifestFrame, write_manifest
-from farm.util.child_process import child_preexec
+from farm.util.child_process import popen_group, stop_group
 
 if TYPE_CHECKING:
     from farm.labels.labels_file import VideoLabels
@@ -169,19 +167,6 @@ def signal_death_class(
     return FailureClass.OUT_OF_MEMORY
 
 
-def _kill_group(proc: subprocess.Popen, grace_s: float) -> None:
-    """SIGTERM the whole process group, then SIGKILL it if it is still there."""
-    try:
-        os.killpg(proc.pid, signal.SIGTERM)
-    except ProcessLookupError:
-        return
-    with contextlib.suppress(subprocess.TimeoutExpired):
-        proc.wait(timeout=grace_s)
-    with contextlib.suppress(ProcessLookupError):
-        os.killpg(proc.pid, signal.SIGKILL)  # also reaps children left in the group
-    proc.wait()
-
-
 def os_error_text(exc: OSError, where: Path | str | None = None) -> str:
     """``PATH: [ENOSPC] No space left on device``: the file (the error's own, else
     ``where``) and the errno's name and text, for a storage failure's message."""
@@ -272,21 +257,6 @@ def _pump(
                 log.write(f"farm.worker.execute: on_progress raised {exc!r}\n")
 
 
-#: Variables Blender never needs and must not see: the ledger's URL (its password),
-#: the object store's keys, the dashboard's token. A scene script, an add-on or a crash
-#: dump of the Blender process cannot leak what it was never given.
-_SECRET_ENV = re.compile(
-    r"^(FARM_REDIS_|FARM_S3_|FARM_DASHBOARD_TOKEN|AWS_|CELERY_BROKER|REDIS_PASSWORD)"
-)
-
-
-def blender_env() -> dict[str, str]:
-    """The environment of a Blender job: the worker's, less its secrets."""
-    env = {k: v for k, v in os.environ.items() if not _SECRET_ENV.match(k)}
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
-
-
 def run_blender(
     spec: JobSpec,
     *,
@@ -339,19 +309,7 @@ def run_blender(
     result_lines: list[str] = []
     why_killed: FailureClass | None = None
     try:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "blender_jobs", str(job_file)],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            text=True,
-            errors="replace",
-            bufsize=1,
-            # Its own process group (killpg reaches everything), and SIGKILL if this
-            # process dies: a worker killed mid-job must not leave Blender rendering.
-            preexec_fn=child_preexec(new_session=True, death_signal=signal.SIGKILL),
-            env=blender_env(),
-        )
+        proc = popen_group([sys.executable, "-m", "blender_jobs", str(job_file)])
         reader = threading.Thread(
             target=_pump, args=(proc.stdout, log, tail, on_progress, result_lines), daemon=True
         )
@@ -362,7 +320,7 @@ def run_blender(
             elif timeout_s is not None and time.monotonic() - started > timeout_s:
                 why_killed = FailureClass.TIMEOUT
             if why_killed is not None:
-                _kill_group(proc, KILL_GRACE_S)
+                stop_group(proc, KILL_GRACE_S)
                 break
             time.sleep(_POLL_S)
         rc = proc.wait()
