@@ -137,6 +137,29 @@ def _argsrepr(args: list[str], o: dict[str, Any]) -> str:
     return saferepr(args, o["argsrepr_maxsize"], maxlevels=o["maxlevels"])
 
 
+def _create_message(
+    app: Celery, o: dict[str, Any], task_id: str, args: list[str], argsrepr: str
+) -> tuple[dict[str, Any], dict[str, Any], Any]:
+    """Celery's own task message for ``run job X`` with this publisher's origin fields
+    (headers, properties, body): what ``send_task`` builds, for the batch publisher's
+    template and for the full message it is checked against."""
+    headers, properties, body, _ = app.amqp.create_task_message(
+        task_id,
+        TASK_NAME,
+        args,
+        None,
+        reply_to=o["reply_to"],
+        root_id=o["root_id"],
+        parent_id=o["parent_id"],
+        create_sent_event=o["sent_event"],
+        ignore_result=None,
+        origin=o["origin"],
+        argsrepr=argsrepr,
+        kwargsrepr=o["kwargsrepr"],
+    )
+    return headers, properties, body
+
+
 def task_message(
     app: Celery,
     channel: Any,
@@ -161,20 +184,7 @@ def task_message(
     o = _origin(app) if origin is None else origin
     task_id = new_task_id(job_id) if task_id is None else task_id
     args = [job_id]
-    headers, properties, body, _ = app.amqp.create_task_message(
-        task_id,
-        TASK_NAME,
-        args,
-        None,
-        reply_to=o["reply_to"],
-        root_id=o["root_id"],
-        parent_id=o["parent_id"],
-        create_sent_event=o["sent_event"],
-        ignore_result=None,
-        origin=o["origin"],
-        argsrepr=_argsrepr(args, o),
-        kwargsrepr=o["kwargsrepr"],
-    )
+    headers, properties, body = _create_message(app, o, task_id, args, _argsrepr(args, o))
     content_type, content_encoding, payload = kombu_dumps(body, serializer=o["serializer"])
     properties = {**properties, "delivery_mode": delivery_mode}
     message = channel.prepare_message(
@@ -228,19 +238,8 @@ class TaskMessages:
     def _template(self) -> tuple[str, str, str]:
         tok = {name: f"\x00{name}\x00" for name in (*self._SLOTS, "job")}
         o = {**self.origin}
-        headers, properties, body, _ = self.app.amqp.create_task_message(
-            tok["tid"],
-            TASK_NAME,
-            [tok["job"]],
-            None,
-            reply_to=o["reply_to"],
-            root_id=o["root_id"],
-            parent_id=o["parent_id"],
-            create_sent_event=o["sent_event"],
-            ignore_result=None,
-            origin=o["origin"],
-            argsrepr=tok["args"],
-            kwargsrepr=o["kwargsrepr"],
+        headers, properties, body = _create_message(
+            self.app, o, tok["tid"], [tok["job"]], tok["args"]
         )
         content_type, content_encoding, payload = kombu_dumps(body, serializer=o["serializer"])
         job_json = kombu_json.dumps(tok["job"])
