@@ -252,8 +252,25 @@ class JobRecord:
         )
 
 
+class _RunTotals:
+    """``terminal`` and ``done`` from a run's ``total`` and ``by_state`` (a summary's or
+    a counters snapshot's)."""
+
+    total: int
+    by_state: dict[str, int]
+
+    @property
+    def terminal(self) -> int:
+        return sum(self.by_state.get(s, 0) for s in TERMINAL_STATES)
+
+    @property
+    def done(self) -> bool:
+        """Every job has reached a terminal state."""
+        return self.total > 0 and self.terminal == self.total
+
+
 @dataclass(frozen=True)
-class RunSummary:
+class RunSummary(_RunTotals):
     """Counts of one run by state, overall and per split and per ``split/sequence``."""
 
     run: str
@@ -264,15 +281,6 @@ class RunSummary:
     #: Succeeded jobs whose ground truth the 2D check flagged (for an operator to review:
     #: nothing is excluded automatically).
     gt_suspect: int = 0
-
-    @property
-    def terminal(self) -> int:
-        return sum(self.by_state.get(s, 0) for s in TERMINAL_STATES)
-
-    @property
-    def done(self) -> bool:
-        """Every job has reached a terminal state."""
-        return self.total > 0 and self.terminal == self.total
 
 
 @dataclass(frozen=True)
@@ -286,7 +294,7 @@ class GroupStats:
 
 
 @dataclass(frozen=True)
-class RunStats:
+class RunStats(_RunTotals):
     """A run's numbers from its counters (:meth:`Ledger.run_stats`), one snapshot.
 
     Frames count as ``farm status`` shows them: a succeeded video its frames done, a
@@ -306,14 +314,6 @@ class RunStats:
     excluded_by_reason: dict[str, int]  # most first
     succeeded_since: int  # jobs that entered succeeded since ``since`` (and still are)
     frames_since: int  # their frames
-
-    @property
-    def terminal(self) -> int:
-        return sum(self.by_state.get(s, 0) for s in TERMINAL_STATES)
-
-    @property
-    def done(self) -> bool:
-        return self.total > 0 and self.terminal == self.total
 
 
 def _pairs(flat: list[str] | dict) -> dict[str, str]:
