@@ -284,7 +284,10 @@ class _Supervisor:
         try:
             self.maint.tick()
             now = time.monotonic()
-            if now - self.last_beat >= _REGISTRY_BEAT_S:
+            # At least as often as a job's heartbeat: a worker counts as alive while its
+            # entry is younger than a lease, so a beat slower than that (short test
+            # leases) would make a healthy worker look silent now and then.
+            if now - self.last_beat >= min(_REGISTRY_BEAT_S, self.settings.heartbeat_interval_s):
                 self.last_beat = now
                 if self._consumer_stuck():
                     self._restart_consumer()
