@@ -28,12 +28,20 @@ than ``paper`` and a mean SSIM >= 0.98.
 
     .venv/bin/python bench/bench_render_quality.py [--frames 3] [--grid 75]
         [--samples-ref 2048] [--profile NAME|FILE.toml ...] [--full-size]
-        [--out DIR] [--json PATH]
+        [--out DIR [--reuse]] [--json PATH]
+
+With ``--out DIR --reuse`` a second run keeps what the first one made with the same
+inputs: the cloth track (same sample, frames, grid, seed and settle) and every render
+whose profile is unchanged (``case.json`` beside each render records both) -- so trying
+a candidate profile costs its own render, not another reference. Timings of reused
+renders are the earlier run's: for the final table, run without ``--reuse``.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import math
 import os
 import shutil
@@ -145,6 +153,22 @@ def score(ref: Case, case: Case, margin: int) -> None:
         case.psnr.append(psnr(a, b))
 
 
+#: Beside each render (and the simulation): the inputs it was made from, for --reuse.
+CASE_FILE = "case.json"
+
+
+def _record(out: Path, key: dict[str, object]) -> None:
+    (out / CASE_FILE).write_text(json.dumps(key, sort_keys=True))
+
+
+def _reusable(out: Path, key: dict[str, object]) -> bool:
+    """Whether ``out`` holds a finished render (or simulation) of exactly these inputs."""
+    try:
+        return json.loads((out / CASE_FILE).read_text()) == json.loads(json.dumps(key))
+    except (OSError, ValueError):
+        return False
+
+
 def _mean(xs: list[float]) -> float:
     return float(np.mean(xs)) if xs else math.nan
 
@@ -186,7 +210,14 @@ def main() -> None:
     )
     ap.add_argument("--out", type=Path, help="work in this folder and keep it")
     ap.add_argument("--json", type=Path, help="write the figures to this file")
+    ap.add_argument(
+        "--reuse",
+        action="store_true",
+        help="with --out: keep the track and every render whose inputs are unchanged",
+    )
     args = ap.parse_args()
+    if args.reuse and not args.out:
+        raise SystemExit("--reuse needs --out DIR (the folder an earlier run kept)")
     if args.samples_ref < 2048:
         print(f"note: --samples-ref {args.samples_ref} < 2048: not a converged reference")
 
@@ -226,12 +257,19 @@ def main() -> None:
 
         # -- simulate once -----------------------------------------------------------------
         sim_out = work / "simulate"
-        shutil.rmtree(sim_out, ignore_errors=True)
-        track.unlink(missing_ok=True)
-        console.print(f"simulating once: grid {args.grid}, {args.frames} frames ...")
-        cmd = [*farm, "job", *common, "--out", str(sim_out), "--config", str(base_cfg)]
-        cmd += ["--profile", "fast", "--stage", "simulate", "--track", str(track)]
-        sim_wall = run_logged(cmd, work / "logs" / "simulate.log", "simulate")
+        sim_key = {"common": common, "cloth": cloth_cfg}
+        sim_wall = math.nan
+        if not (args.reuse and _reusable(sim_out, sim_key) and track.is_file()):
+            shutil.rmtree(sim_out, ignore_errors=True)
+            track.unlink(missing_ok=True)
+            console.print(f"simulating once: grid {args.grid}, {args.frames} frames ...")
+            cmd = [*farm, "job", *common, "--out", str(sim_out), "--config", str(base_cfg)]
+            cmd += ["--profile", "fast", "--stage", "simulate", "--track", str(track)]
+            sim_wall = run_logged(cmd, work / "logs" / "simulate.log", "simulate")
+            _record(sim_out, sim_key)
+        else:
+            console.print(f"reusing the cloth track {track}")
+        track_sha = hashlib.sha256(track.read_bytes()).hexdigest()
         sim = work_result(sim_out)
         if not sim.frames_written:
             raise SystemExit(f"the simulation kept no frame ({sim.stop_reason}): {sim.message}")
@@ -242,6 +280,12 @@ def main() -> None:
         # -- render every profile from that track -----------------------------------------
         for case in cases:
             out = work / case.label
+            key = {"track": track_sha, "profile": case.profile.model_dump(mode="json")}
+            if args.reuse and _reusable(out, key):
+                case.result, case.video_dir = video_result(out, VIDEO)
+                case.wall_s = math.nan
+                console.print(f"reusing {case.label}: {case.render_per_frame:.2f} s/frame")
+                continue
             shutil.rmtree(out, ignore_errors=True)
             cmd = [*farm, "job", *common, "--out", str(out), "--stage", "render"]
             cmd += ["--track", str(track)]
@@ -255,6 +299,7 @@ def main() -> None:
             console.print(f"rendering: {case.label} ...")
             case.wall_s = run_logged(cmd, work / "logs" / f"{case.label}.log", case.label)
             case.result, case.video_dir = video_result(out, VIDEO)
+            _record(out, key)
             console.print(
                 f"  {case.frames} frames, {case.render_per_frame:.2f} s/frame render,"
                 f" {case.wall_s:.0f} s job"
@@ -326,7 +371,8 @@ def main() -> None:
             f" paper and mean SSIM >= {GOAL_SSIM}): "
             + (f"holds for {', '.join(winners)}" if winners else "not met by any profile")
         )
-        console.print(f"simulation (once, shared): {sim_wall:.1f} s wall")
+        if not math.isnan(sim_wall):
+            console.print(f"simulation (once, shared): {sim_wall:.1f} s wall")
 
         if args.json:
             figures = {
