@@ -343,7 +343,7 @@ def build_scene(spec: JobSpec, plan: ScenePlan, track: ClothTrack | None = None)
     scene_mod.set_timeline(scene, plan.n_scene_frames)
     scene.use_gravity = True
     scene.gravity = tuple(float(x) for x in plan.gravity)
-    scene_mod.add_world(scene)
+    scene_mod.add_world(scene, plan.world_strength)
     scene_mod.add_sun(scene, plan.sun_direction, plan.sun_strength)
 
     out, driver = spec.output_dir, spec.scene.body_driver
@@ -363,7 +363,7 @@ def build_scene(spec: JobSpec, plan: ScenePlan, track: ClothTrack | None = None)
     body_mod.add_bed(cols[scene_mod.BED], plan.bed_matrix, plan.bed_size_m)
     if track is not None:
         blanket = cloth_mod.add_posed_blanket(
-            cols[scene_mod.BLANKET], plan.blanket, plan.cloth, plan.color
+            cols[scene_mod.BLANKET], plan.blanket, plan.cloth, plan.color, plan.fabric
         )
         return BuiltScene(scene=scene, camera=camera, blanket=blanket, device=device)
     blanket = cloth_mod.add_blanket(
@@ -373,6 +373,7 @@ def build_scene(spec: JobSpec, plan: ScenePlan, track: ClothTrack | None = None)
         plan.cloth,
         plan.n_scene_frames,
         plan.color,
+        plan.fabric,
     )
     return BuiltScene(scene=scene, camera=camera, blanket=blanket, device=device)
 

@@ -112,7 +112,8 @@ def set_camera_pose(obj: bpy.types.Object, R: np.ndarray, t: np.ndarray) -> None
 
 
 def add_sun(scene: bpy.types.Scene, direction: np.ndarray, strength: float) -> bpy.types.Object:
-    """A sun (parallel rays) shining along ``-direction`` (``direction`` points to it)."""
+    """A sun (parallel rays) shining along ``-direction`` (``direction`` points to it):
+    the plan's direction and strength (the settings', or a "varied" look's draw)."""
     data = bpy.data.lights.new("Sun", "SUN")
     data.energy = strength
     obj = bpy.data.objects.new("Sun", data)
@@ -123,8 +124,10 @@ def add_sun(scene: bpy.types.Scene, direction: np.ndarray, strength: float) -> b
     return obj
 
 
-def add_world(scene: bpy.types.Scene) -> None:
-    """Blender's default grey world, so shadowed folds are dark rather than black.
+def add_world(scene: bpy.types.Scene, strength: float = 1.0) -> None:
+    """Blender's default grey world, so shadowed folds are dark rather than black;
+    ``strength`` scales its fill (the plan's ``world_strength``: 1 but for a "varied"
+    look, which draws how bright the shade is).
 
     With a transparent film the world is never seen directly; it only fills light.
     """
@@ -134,6 +137,7 @@ def add_world(scene: bpy.types.Scene) -> None:
     bg = world.node_tree.nodes.get("Background")
     if bg is not None:
         bg.inputs["Color"].default_value = (DEFAULT_WORLD_GREY,) * 3 + (1.0,)
+        bg.inputs["Strength"].default_value = float(strength)
     scene.world = world
 
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import hashlib
 from enum import StrEnum
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -248,6 +248,19 @@ class SceneSettings(_Model):
     )
     sun_strength: float = Field(3.0, ge=0)
     sun_elevation_deg: float = Field(50.0)
+    look: Literal["colour", "varied"] = Field(
+        "colour",
+        description=(
+            "What each video's seed draws. 'colour' (the paper): only the blanket's colour,"
+            " uniform in RGB, in the sun above. 'varied': also a procedural fabric pattern"
+            " (plain, stripes, checks or heather, in the blanket's UV space so it folds with"
+            " the cloth, its second colour and scale drawn too) and the light (the sun within"
+            " 30 degrees of the direction above, never below 15 degrees over the bed, its"
+            " strength x0.6-1.4, the grey world's fill x0.6-1.8): farm.render.scene_plan."
+            "draw_look. The colour of a seed is the same with either; the simulation is too,"
+            " so the variants of one simulation (--variants) differ in their whole look."
+        ),
+    )
 
     @classmethod
     def preset(cls, name: str) -> SceneSettings:
@@ -342,6 +355,10 @@ class JobStage(StrEnum):
 #: The spec fields of the stage split; left out of a spec's digest at their defaults,
 #: so that a combined job's digest is what it was before the split existed.
 _STAGE_FIELDS = {"stage": JobStage.ALL, "cloth_track": None, "variant": 0}
+#: The scene fields added since finished videos were first recognised by their digest;
+#: left out of it at their defaults in the same way, so that a spec that does not use
+#: them keeps the digest it had before they existed.
+_SCENE_FIELDS = {"look": "colour"}
 
 
 class JobSpec(_Model):
@@ -404,9 +421,16 @@ class JobSpec(_Model):
         )
 
     def digest(self) -> str:
-        """Stable hash of the spec (what makes two renders comparable)."""
-        at_default = {k for k, v in _STAGE_FIELDS.items() if getattr(self, k) == v}
-        return hashlib.sha256(self.model_dump_json(exclude=at_default).encode()).hexdigest()[:16]
+        """Stable hash of the spec (what makes two renders comparable). Fields added to
+        the spec later (:data:`_STAGE_FIELDS`, :data:`_SCENE_FIELDS`) count only away from
+        their defaults, so the videos made before them keep their digest."""
+        exclude: dict[str, Any] = {
+            k: True for k, v in _STAGE_FIELDS.items() if getattr(self, k) == v
+        }
+        scene = {k for k, v in _SCENE_FIELDS.items() if getattr(self.scene, k) == v}
+        if scene:
+            exclude["scene"] = scene
+        return hashlib.sha256(self.model_dump_json(exclude=exclude).encode()).hexdigest()[:16]
 
 
 def video_name(sequence: str, subject: int, start_frame: int, variant: int = 0) -> str:

@@ -18,10 +18,11 @@ from (``Context.get_parameter_source``) and records the typed ones in
 them. It used to call the blanket preset ``--preset``; that spelling is still read, as a
 hidden deprecated alias of ``--blanket`` (:data:`JOB_ALIASES`), so old scripts go on.
 
-Options that take one of a fixed set (render profile, blanket preset, split, render
-device) are typed with that set, read from where the code keeps it
+Options that take one of a fixed set (render profile, blanket preset, look, split,
+render device) are typed with that set, read from where the code keeps it
 (:data:`farm.contract.RENDER_PROFILES`, :data:`~farm.contract.BLANKET_PRESETS`,
-:data:`~farm.contract.SPLITS`, :class:`~farm.contract.RenderDevice`): ``--help`` lists
+``SceneSettings.look``, :data:`~farm.contract.SPLITS`,
+:class:`~farm.contract.RenderDevice`): ``--help`` lists
 the values, and any other value is a usage error (exit status 2) that names them.
 """
 
@@ -33,7 +34,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Any, Literal, TypeVar, get_type_hints
+from typing import Annotated, Any, Literal, TypeVar, get_args, get_type_hints
 
 import typer
 
@@ -43,6 +44,7 @@ from farm.contract import (
     SPLITS,
     RenderDevice,
     RenderProfile,
+    SceneSettings,
 )
 from farm.errors import SettingsError
 from farm.scheduler.plan import RunSettings
@@ -57,6 +59,8 @@ from farm.storage.roots import normalize_location
 ProfileName = Literal[tuple(RENDER_PROFILES)]  # type: ignore[valid-type]
 BlanketName = Literal[tuple(BLANKET_PRESETS)]  # type: ignore[valid-type]
 SplitName = Literal[tuple(SPLITS)]  # type: ignore[valid-type]
+#: ``--look``'s values: those of ``SceneSettings.look`` itself.
+LookName = Literal[get_args(SceneSettings.model_fields["look"].annotation)]  # type: ignore[valid-type]
 #: The repeatable ``--split``'s values: Typer takes a list of an Enum, not of a Literal.
 SplitChoice = StrEnum("SplitChoice", {s: s for s in SPLITS})
 
@@ -90,6 +94,15 @@ Blanket = Annotated[BlanketName, typer.Option("--blanket", help=_blanket_help())
 PresetAlias = Annotated[
     BlanketName | None,
     typer.Option("--preset", hidden=True, help="Deprecated spelling of --blanket."),
+]
+Look = Annotated[
+    LookName | None,
+    typer.Option(
+        "--look",
+        help="What each video's seed draws: colour (the paper: the blanket's colour only)"
+        " or varied (also a fabric pattern, plain, stripes, checks or heather, and the"
+        " sun's direction and strength): the key look of the --config file's scene table.",
+    ),
 ]
 Frames = Annotated[
     int | None, typer.Option("--frames", min=1, help="At most N output frames per video.")
@@ -134,8 +147,8 @@ Variants = Annotated[
         "--variants",
         min=1,
         max=16,
-        help="Videos rendered from each simulation, each with its own seed (colour);"
-        " more than 1 splits the stages.",
+        help="Videos rendered from each simulation, each with its own seed (colour; with"
+        " --look varied also fabric and light); more than 1 splits the stages.",
     ),
 ]
 SplitStages = Annotated[
@@ -192,6 +205,7 @@ class RunOptions:
     config: Config = None
     profile: Profile = "paper"
     blanket: Blanket = "paper"
+    look: Look = None
     frames: Frames = None
     grid: Grid = None
     settle: Settle = None
@@ -243,6 +257,7 @@ class RunOptions:
             given={n for n in ("profile", "blanket") if self.is_given(n)},
             render=p_update,
             cloth=c_update,
+            scene={"look": self.look} if self.look is not None else None,
         )
         for s in self.split or []:
             if s not in SPLITS:
@@ -282,7 +297,8 @@ RUN_OPTIONS: Mapping[str, Any] = {
 
 #: The fields ``farm job`` offers; the others keep their defaults.
 JOB_OPTIONS: Mapping[str, Any] = {
-    name: RUN_OPTIONS[name] for name in ("config", "frames", "profile", "blanket", "grid", "scale")
+    name: RUN_OPTIONS[name]
+    for name in ("config", "frames", "profile", "blanket", "look", "grid", "scale")
 }
 #: ``farm job``'s deprecated spellings: parameter name -> (the RunOptions field it
 #: sets, its hidden option type).
@@ -419,6 +435,8 @@ __all__ = [
     "Gpu",
     "JOB_ALIASES",
     "JOB_OPTIONS",
+    "Look",
+    "LookName",
     "Profile",
     "RUN_OPTIONS",
     "RunName",

@@ -3,7 +3,9 @@
 :func:`build_scene_plan` turns a :class:`~farm.contract.JobSpec` and its
 :class:`~farm.render.job_inputs.JobInputs` into a :class:`ScenePlan`: the camera, the bed
 and blanket placement, gravity, the sun, the bodies' tracks, the blanket's colour and
-the scene's frame numbering. It is pure numpy, so the whole positioning step can be
+the scene's frame numbering, and the blanket's look (:class:`Look`: plain fabric in the
+default sun, or with ``SceneSettings.look = "varied"`` a fabric pattern and a sun of
+their own per seed). It is pure numpy, so the whole positioning step can be
 tested without Blender; :mod:`blender_jobs.job` only applies the plan (builds the scene,
 settles the cloth, renders the frames), the way Kubric keeps a renderer-agnostic scene
 in ``kubric.core`` and lets its Blender renderer copy it into bpy.
@@ -18,10 +20,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
-from farm.contract import BlanketPlacement, ClothSettings, JobSpec
+from farm.contract import BlanketPlacement, ClothSettings, JobSpec, SceneSettings
 from farm.errors import DataError
 from farm.render import geometry
 from farm.render.job_inputs import JobInputs
@@ -67,6 +70,10 @@ class ScenePlan:
     #: One (F, V, 3) track per other subject held out in the render (none when
     #: ``SceneSettings.other_subjects`` is "none").
     other_tracks: tuple[np.ndarray, ...]
+    #: The blanket's fabric pattern (:data:`PLAIN` unless the look is "varied").
+    fabric: FabricPattern
+    #: Factor on the grey world's fill light (1: Blender's default world).
+    world_strength: float
 
     @property
     def n_out(self) -> int:
@@ -88,6 +95,150 @@ def blanket_color(seed: int) -> tuple[float, float, float]:
     """The video's colour, uniform in RGB, drawn from the job's seed."""
     r, g, b = np.random.default_rng(seed).uniform(0.0, 1.0, 3)
     return float(r), float(g), float(b)
+
+
+# -- the look of a video: fabric pattern and light ----------------------------------------
+
+FabricKind = Literal["plain", "stripes", "checks", "heather"]
+#: The patterns a "varied" look draws from, each as likely: plain keeps some variants as
+#: the paper's single-colour blanket; stripes and checks (gingham: two crossed stripe
+#: sets, three tones) are the common woven patterns; heather is a fine two-tone mottle,
+#: as of a knit or melange yarn.
+FABRIC_KINDS: tuple[FabricKind, ...] = ("plain", "stripes", "checks", "heather")
+#: Repeats per metre of the flat blanket: stripes and checks from a few broad bands to
+#: fine ones (5 to 33 cm a repeat), heather as a yarn-sized mottle (1.5 to 4 cm).
+STRIPES_PER_M = (3.0, 20.0)
+CHECKS_PER_M = (3.0, 12.0)
+HEATHER_PER_M = (25.0, 65.0)
+#: The sun of a "varied" look: within this angle of the settings' direction, at least
+#: this high above the bed plane on the camera's side (so the side the camera sees is
+#: always lit: never a black blanket), at the settings' strength times a factor drawn in
+#: this range; the grey world's fill likewise.
+SUN_CONE_DEG = 30.0
+SUN_MIN_ELEVATION_DEG = 15.0
+SUN_STRENGTH_FACTOR = (0.6, 1.4)
+WORLD_STRENGTH_FACTOR = (0.6, 1.8)
+#: The look's own random stream, keyed by the seed: a draw apart from the colour's
+#: ``default_rng(seed)``, so the colour of a seed is ``blanket_color(seed)`` with either look.
+_LOOK_STREAM = 0x4C4F4F4B  # "LOOK"
+
+
+@dataclass(frozen=True)
+class FabricPattern:
+    """A procedural pattern laid out in metres of the flat blanket and read through its
+    UV map, so it is woven into the cloth: it folds, stretches and moves with it.
+
+    The blanket's own colour (:attr:`ScenePlan.color`) is the ground; ``second_color``
+    the pattern's other colour. ``per_m`` is repeats per metre, ``duty`` the share of a
+    stripe repeat in the second colour, ``axis`` the blanket axis along which the
+    stripes alternate (``width``: bands that run along the blanket's length).
+    """
+
+    kind: FabricKind = "plain"
+    second_color: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    per_m: float = 0.0
+    duty: float = 0.5
+    axis: Literal["width", "length"] = "width"
+
+
+#: The paper's blanket: one colour, no pattern.
+PLAIN = FabricPattern()
+
+
+@dataclass(frozen=True, eq=False)
+class Look:
+    """What a video's seed draws besides its colour: fabric and light."""
+
+    fabric: FabricPattern
+    #: (3,) unit vector towards the sun.
+    sun_direction: np.ndarray
+    sun_strength: float
+    world_strength: float
+
+
+def _second_color(rng: np.random.Generator, color: tuple[float, float, float]) -> tuple:
+    """The pattern's other colour: half the time uniform in RGB like the ground (the
+    paper's distribution), half a darker or lighter shade of the ground (tone on tone,
+    as most patterned blankets are)."""
+    c = np.asarray(color)
+    if rng.uniform() < 0.5:
+        out = rng.uniform(0.0, 1.0, 3)
+    elif rng.uniform() < 0.5:
+        out = c * rng.uniform(0.3, 0.65)
+    else:
+        out = c + (1.0 - c) * rng.uniform(0.35, 0.7)
+    return tuple(float(x) for x in out)
+
+
+def _log_uniform(rng: np.random.Generator, lo_hi: tuple[float, float]) -> float:
+    """Scales are drawn evenly per octave: as many fine as broad patterns."""
+    lo, hi = lo_hi
+    return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+
+
+def draw_fabric(rng: np.random.Generator, color: tuple[float, float, float]) -> FabricPattern:
+    """One fabric pattern of :data:`FABRIC_KINDS`, its second colour and scale."""
+    kind = FABRIC_KINDS[int(rng.integers(len(FABRIC_KINDS)))]
+    if kind == "plain":
+        return PLAIN
+    second = _second_color(rng, color)
+    if kind == "stripes":
+        return FabricPattern(
+            kind,
+            second,
+            per_m=_log_uniform(rng, STRIPES_PER_M),
+            duty=float(rng.uniform(0.2, 0.6)),
+            axis="width" if rng.uniform() < 0.5 else "length",
+        )
+    if kind == "checks":
+        return FabricPattern(kind, second, per_m=_log_uniform(rng, CHECKS_PER_M), duty=0.5)
+    return FabricPattern(kind, second, per_m=_log_uniform(rng, HEATHER_PER_M))
+
+
+def elevation_deg(direction: np.ndarray, axes: geometry.BedAxes) -> float:
+    """Degrees of ``direction`` above the bed plane, towards the camera (negative: below)."""
+    d = np.asarray(direction, dtype=np.float64)
+    s = float(d @ -axes.away) / float(np.linalg.norm(d))
+    return float(np.rad2deg(np.arcsin(np.clip(s, -1.0, 1.0))))
+
+
+def draw_sun(rng: np.random.Generator, axes: geometry.BedAxes, base: np.ndarray) -> np.ndarray:
+    """A direction uniform over the spherical cap of :data:`SUN_CONE_DEG` around
+    ``base``, redrawn while it is below :data:`SUN_MIN_ELEVATION_DEG` (or below ``base``
+    itself where the settings put the sun lower than that): the sun never sets behind
+    the bed, so the camera's side of the blanket is always in its light."""
+    base = np.asarray(base, dtype=np.float64) / np.linalg.norm(base)
+    frame = geometry.look_rotation(base)
+    floor = min(SUN_MIN_ELEVATION_DEG, elevation_deg(base, axes)) - 1e-9
+    cos_max = np.cos(np.deg2rad(SUN_CONE_DEG))
+    for _ in range(64):
+        cos_t = rng.uniform(cos_max, 1.0)
+        phi = rng.uniform(0.0, 2.0 * np.pi)
+        sin_t = np.sqrt(max(0.0, 1.0 - cos_t * cos_t))
+        d = cos_t * base + sin_t * (np.cos(phi) * frame[:, 0] + np.sin(phi) * frame[:, 1])
+        d /= np.linalg.norm(d)
+        if elevation_deg(d, axes) >= floor:
+            return d
+    return base  # pragma: no cover - some 45 % or more of the cap is above the floor
+
+
+def draw_look(seed: int, st: SceneSettings, axes: geometry.BedAxes) -> Look:
+    """The look of the video of ``seed``: with ``st.look == "colour"`` the paper's
+    (plain fabric in the settings' sun and Blender's grey world, the same for every
+    seed); with "varied" a pattern and light of its own, from a random stream apart
+    from the colour's, so the seed's colour is the same either way."""
+    sun = geometry.sun_direction(axes, st.sun_elevation_deg)
+    if st.look == "colour":
+        return Look(PLAIN, sun, st.sun_strength, 1.0)
+    # Fabric and light each have their own stream: a redrawn sun never shifts the pattern.
+    fabric_rng = np.random.default_rng([seed, _LOOK_STREAM, 0])
+    light_rng = np.random.default_rng([seed, _LOOK_STREAM, 1])
+    return Look(
+        fabric=draw_fabric(fabric_rng, blanket_color(seed)),
+        sun_direction=draw_sun(light_rng, axes, sun),
+        sun_strength=st.sun_strength * float(light_rng.uniform(*SUN_STRENGTH_FACTOR)),
+        world_strength=float(light_rng.uniform(*WORLD_STRENGTH_FACTOR)),
+    )
 
 
 def output_frame_count(spec: JobSpec, inputs: JobInputs) -> int:
@@ -130,10 +281,11 @@ def build_scene_plan(spec: JobSpec, inputs: JobInputs) -> ScenePlan:
     """The paper's positioning step for one job, from the first frame's body and camera.
 
     Deterministic: the same spec and inputs give the same plan (the seed only draws the
-    colour). The other subjects are held out in every frame, also where 3DPW marks
-    their camera pose invalid: their body is then less exact, but a blanket drawn over
-    a nearer person is the worse error (it showed on the demo's pair while the near
-    subject's camera poses were invalid).
+    colour and, with the "varied" look, the fabric and light: :func:`draw_look`). The
+    other subjects are held out in every frame, also where 3DPW marks their camera pose
+    invalid: their body is then less exact, but a blanket drawn over a nearer person is
+    the worse error (it showed on the demo's pair while the near subject's camera poses
+    were invalid).
     """
     st = spec.scene
     cs = st.cloth
@@ -157,6 +309,7 @@ def build_scene_plan(spec: JobSpec, inputs: JobInputs) -> ScenePlan:
         first_body if st.bed_centre == "body" else None,
     )
     n_others = len(inputs.others) if st.other_subjects == "holdout" else 0
+    look = draw_look(spec.seed, st, axes)
     return ScenePlan(
         frames=tuple(int(f) for f in inputs.frames[:n_out]),
         limit_frame=int(inputs.frames[n_out]) if n_out < inputs.n_frames else None,
@@ -168,8 +321,8 @@ def build_scene_plan(spec: JobSpec, inputs: JobInputs) -> ScenePlan:
         ),
         axes=axes,
         gravity=geometry.gravity(axes, cs.gravity_m_s2),
-        sun_direction=geometry.sun_direction(axes, st.sun_elevation_deg),
-        sun_strength=st.sun_strength,
+        sun_direction=look.sun_direction,
+        sun_strength=look.sun_strength,
         bed_matrix=bed_M,
         bed_size_m=st.bed_size_m,
         blanket_matrix=geometry.blanket_matrix(first_body, axes, st.blanket),
@@ -179,4 +332,6 @@ def build_scene_plan(spec: JobSpec, inputs: JobInputs) -> ScenePlan:
         faces=inputs.faces,
         body_track=track,
         other_tracks=tuple(inputs.others[i, :n_out] for i in range(n_others)),
+        fabric=look.fabric,
+        world_strength=look.world_strength,
     )

@@ -19,7 +19,8 @@ model refuses, is a :class:`RunConfigError` whose one line names the file, the k
 :func:`effective_settings` lays the command line over the file, and the file over the
 defaults: ``--profile`` / ``--blanket``, when given,
 replace the file's whole ``[render]`` / ``[blanket]`` table with that preset; ``--grid``,
-``--settle``, ``--settle-max``, ``--scale`` and ``--samples`` replace one key each.
+``--settle``, ``--settle-max``, ``--scale``, ``--samples`` and ``--look`` replace one key
+each.
 
 ``examples/run.toml`` lists every key with its default and documentation; it is this
 module's output (``python -m farm.scheduler.run_config > examples/run.toml``) and a test
@@ -224,6 +225,7 @@ def effective_settings(
     given: Collection[str] = (),
     render: Mapping[str, Any] | None = None,
     cloth: Mapping[str, Any] | None = None,
+    scene: Mapping[str, Any] | None = None,
 ) -> tuple[RenderProfile, SceneSettings]:
     """The render profile and scene of a run: the command line over the file over the
     defaults.
@@ -231,8 +233,8 @@ def effective_settings(
     ``profile`` and ``blanket`` are preset names (``--profile``, ``--blanket``);
     ``given`` says which of the two the command line named: a given one replaces the
     file's table, one not given is used only where the file has no such table.
-    ``render`` and ``cloth`` are the command line's single keys (``max_samples``,
-    ``grid``, ...), which replace the file's.
+    ``render``, ``cloth`` and ``scene`` are the command line's single keys
+    (``max_samples``, ``grid``, ``look``, ...), which replace the file's.
     """
     cfg = config or RunConfig(path=Path("."))
     try:
@@ -251,10 +253,9 @@ def effective_settings(
     cloth_settings = cfg.cloth if cfg.cloth is not None else ClothSettings()
     if cloth:
         cloth_settings = ClothSettings.model_validate({**cloth_settings.model_dump(), **cloth})
-    scene = SceneSettings.model_validate(
-        {**cfg.scene, "blanket": placement, "cloth": cloth_settings}
+    return prof, SceneSettings.model_validate(
+        {**cfg.scene, **(scene or {}), "blanket": placement, "cloth": cloth_settings}
     )
-    return prof, scene
 
 
 # -- the same layout out of a run's settings ---------------------------------------------
@@ -324,7 +325,8 @@ HEADER = """\
 #
 # The command line overrides the file, where given: --profile and --blanket
 # replace the whole [render] and [blanket] table with that preset; --grid, --settle,
-# --settle-max (cloth) and --scale, --samples (render) replace one key each.
+# --settle-max (cloth), --scale, --samples (render) and --look (scene) replace one
+# key each.
 # Run-level choices (--run, --frames, --window, --split, --sequence) stay on
 # the command line. The settings a run got are recorded with it in the ledger.
 #
