@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from farm.contract import MIN_RESTART_GAP, derive_seed
+from farm.contract import MIN_RESTART_GAP, DeviceSettings, JobStage, derive_seed
 from farm.errors import DataError
 from farm.scheduler.plan import (
     RunSettings,
@@ -19,6 +19,7 @@ from farm.scheduler.plan import (
     next_start,
     plan_run,
     plan_track,
+    render_jobs,
     segments,
     valid_stretches,
 )
@@ -230,3 +231,65 @@ def test_job_ids_are_deterministic_and_distinct() -> None:
     c = make_job(_run(name="r2"), "train", "s", 0, 48, 600, 600)
     assert a.job_id == b.job_id and a.spec == b.spec
     assert c.job_id != a.job_id and c.spec.seed != a.spec.seed
+
+
+# -- split stages: the track's name ------------------------------------------------------
+
+
+def test_a_split_run_on_an_object_store_is_accepted_and_names_its_track_by_key() -> None:
+    """Split stages on ``s3://`` (refused before tracks went through the object store):
+    a stage job names its track relative to the output root, the same for both kinds
+    of root, so the ledger never holds a URL mangled by ``Path`` (``s3:/bucket``)."""
+    run = RunSettings(
+        name="r1",
+        dataset_root=Path("/data/3dpw"),
+        smpl_dir=Path("/data/smpl"),
+        output_root="s3://bucket/x",
+        variants=2,
+    )
+    assert run.split and run.output_root == "s3://bucket/x"
+    assert RunSettings.model_validate_json(run.model_dump_json()) == run
+    rel = Path(".farm/tracks/r1/train/seqA_s0_f00000.npz")
+    sim = make_job(run, "train", "seqA", 0, 0, 600, 600)
+    assert sim.spec.stage is JobStage.SIMULATE and sim.spec.cloth_track == rel
+    assert sim.job_id == "r1/train/seqA_s0_f00000.sim"
+    assert sim.output == f"s3://bucket/x/{rel}"
+    assert "s3:" not in sim.spec.model_dump_json()
+    renders = render_jobs(
+        run, sim.spec, frames=5, segment_end=600, sequence_frames=600, previous=sim.job_id
+    )
+    assert [r.spec.cloth_track for r in renders] == [rel, rel]
+    assert [r.output for r in renders] == [
+        "s3://bucket/x/train/seqA/seqA_s0_f00000",
+        "s3://bucket/x/train/seqA/seqA_s0_f00000_v1",
+    ]
+    # A path root: the same key in the spec, the file's path as the simulation's output.
+    local = make_job(_run(split_stages=True), "train", "seqA", 0, 0, 600, 600)
+    assert local.spec.cloth_track == rel and local.output == Path("/out") / rel
+    one = RunSettings(
+        name="r1",
+        dataset_root=Path("/d"),
+        smpl_dir=Path("/m"),
+        output_root="s3://b-1/x",
+        split_stages=True,
+    )
+    assert one.split and one.variants == 1
+
+
+def test_a_combined_job_keeps_its_digest_and_a_render_ignores_where_its_track_was_read() -> None:
+    from farm.worker.procedure import canonical_digest
+
+    combined = make_job(_run(), "train", "seqA", 0, 0, 600, 600).spec
+    assert combined.stage is JobStage.ALL and combined.cloth_track is None
+    bare = combined.model_copy(update={"output_dir": Path("/"), "device": DeviceSettings()})
+    assert canonical_digest(combined) == bare.digest()  # as before the stage split
+    run = _run(variants=2)
+    sim = make_job(run, "train", "seqA", 0, 0, 600, 600)
+    (v0, v1) = render_jobs(
+        run, sim.spec, frames=5, segment_end=600, sequence_frames=600, previous=sim.job_id
+    )
+    # The manifest records the copy its Blender read (an object store's download).
+    read = v0.spec.model_copy(
+        update={"cloth_track": Path("/scratch/w/attempt1.x/seqA_s0_f00000.npz")}
+    )
+    assert canonical_digest(read) == canonical_digest(v0.spec) != canonical_digest(v1.spec)

@@ -14,7 +14,12 @@ S3 or MinIO. Covered:
 - a real farm run of the sample (real Redis, ``farm worker`` processes, Blender) writes
   its videos there, and the export reads them from there;
 - a worker killed during its upload leaves no manifest; the job is redone by another
-  worker and the video ends complete, once.
+  worker and the video ends complete, once;
+- split stages: a run of two variants on a ``--stages simulate`` and a ``--stages
+  render`` worker keeps its cloth tracks as objects under ``.farm/tracks/`` and its
+  videos in the bucket, nothing on a local disk; a render whose track object is gone
+  (or is not its simulation's) fails at once naming the track; a track upload that
+  fails completes nothing and the simulation is retried as a storage failure.
 """
 
 from __future__ import annotations
@@ -29,10 +34,11 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pytest
 from farm_testing import (
     FAST,
@@ -48,15 +54,18 @@ from pydantic import SecretStr
 from farm.broker.celery_app import make_celery, publish_jobs
 from farm.broker.connection import parse_redis_url
 from farm.broker.embedded_redis import EmbeddedRedis
-from farm.contract import JobResult, JobSpec, StopReason
+from farm.contract import JobResult, JobSpec, JobStage, StopReason
 from farm.errors import DataError, SettingsError
-from farm.local.run import LocalWorker
+from farm.local.run import LocalWorker, start_local_worker
+from farm.render.cloth_track import ClothTrack, read_track, write_track
 from farm.sample import SampleInfo, write_sample
+from farm.scheduler.connection import connect
 from farm.scheduler.ledger import JobRecord, JobState, Ledger
-from farm.scheduler.plan import RunSettings, make_job
+from farm.scheduler.plan import RunSettings, is_simulation, make_job
 from farm.scheduler.submit import submit_run
 from farm.settings import FarmSettings
 from farm.storage.layout import MANIFEST, ManifestFrame, VideoKey, write_manifest
+from farm.storage.paths import cloth_track_rel
 from farm.storage.roots import (
     LocalRoot,
     ObjectRoot,
@@ -455,14 +464,21 @@ def ledger_with_a_job(
         srv.close()
 
 
-def _processor(led: Ledger, tmp_path: Path, published: list[str]):  # noqa: ANN202
+def _processor(  # noqa: ANN202
+    led: Ledger,
+    tmp_path: Path,
+    published: list[str],
+    execute: Callable[..., JobResult] | None = None,
+):
+    """The worker's procedure on ``led``; ``execute`` stands in for Blender (default:
+    none may run)."""
     from farm.worker.procedure import JobProcessor, WorkerIdentity
 
     def no_render(*args: object, **kw: object) -> JobResult:
         raise AssertionError("Blender must not run: the video is already in the store")
 
     identity = WorkerIdentity(name="proc-worker", work_root=tmp_path / "work")
-    return JobProcessor(led, published.extend, identity, led.settings, execute=no_render)
+    return JobProcessor(led, published.extend, identity, led.settings, execute=execute or no_render)
 
 
 def _stage_for(rec: JobRecord, staging: Path, *, stop_frame: int = 2) -> None:
@@ -823,3 +839,266 @@ def test_a_worker_killed_during_its_upload_leaves_no_manifest_and_the_job_is_red
         assert not _staging_files(tmp_path, "s3kill-b")
     finally:
         server.stop()
+
+
+# -- split stages: cloth tracks in the object store -------------------------------------------
+
+TRACK_SEQ = "outdoors_solo_00"
+TRACK_RUN = "tr"
+
+
+def _track_rel(run: str, video: str) -> str:
+    return cloth_track_rel(run, "train", video)
+
+
+@contextlib.contextmanager
+def _split_ledger(
+    server: S3Server, sample: SampleInfo, tmp_path: Path, prefix: str
+) -> Iterator[tuple[Ledger, JobRecord]]:
+    """A real Redis ledger holding the one queued simulation of a two-variant run whose
+    output root is ``s3://renders/<prefix>``."""
+    run = small_run(
+        TRACK_RUN, sample.dataset_root, sample.smpl_dir, f"s3://{BUCKET}/{prefix}",  # type: ignore[arg-type]
+        frame_limit=2, sequences=(TRACK_SEQ,), variants=2,
+    )  # fmt: skip
+    srv = EmbeddedRedis(tmp_path / "redis").start()
+    try:
+        led = Ledger(srv.client(), server.settings(FAST))
+        submit_run(led, run, lambda ids: None)
+        (sim_id,) = list(led.iter_jobs(TRACK_RUN))
+        rec = led.job(sim_id)
+        assert rec is not None and is_simulation(sim_id)
+        yield led, rec
+    finally:
+        srv.close()
+
+
+def _a_track(spec: JobSpec, coverage: float = 0.5) -> ClothTrack:
+    """A cloth track of ``spec``'s blanket for its first two frames (what the simulate
+    stage writes, without Blender)."""
+    g = spec.scene.cloth.grid
+    frames = np.array([spec.start_frame, spec.start_frame + 1], dtype=np.int32)
+    return ClothTrack(
+        video=spec.track_name, spec_digest=spec.digest(), grid=g,
+        width_m=spec.scene.blanket.width_m, length_m=spec.scene.blanket.length_m,
+        frames=frames, vertices=np.zeros((2, (g + 1) ** 2, 3), np.float32),
+        min_body_distance_m=np.zeros(2, np.float32), coverage=np.full(2, coverage, np.float32),
+        settle_frames=6, settle_residual_m_s=0.01, stop_reason="frame_limit", stop_frame=2,
+        message="",
+    )  # fmt: skip
+
+
+def _simulate_without_blender(spec: JobSpec, staging: Path, **kw: object) -> JobResult:
+    """The simulate stage's output without Blender: a real track file written where the
+    worker pointed the spec (its work folder, for an object store), and its result."""
+    assert spec.stage is JobStage.SIMULATE and spec.cloth_track is not None
+    assert spec.cloth_track.is_absolute() and "s3:" not in str(spec.cloth_track)
+    track = _a_track(spec)
+    digest = write_track(spec.cloth_track, track)
+    return JobResult(
+        spec_digest=spec.digest(),
+        video=spec.track_name,
+        frames_written=[int(f) for f in track.frames],
+        stop_frame=2,
+        stop_reason=StopReason.FRAME_LIMIT,
+        blanket_color=(0.0, 0.0, 0.0),
+        stage=JobStage.SIMULATE,
+        cloth_track_sha256=digest,
+    )
+
+
+def test_both_kinds_of_root_keep_a_track_under_the_same_key(s3: S3Server, tmp_path: Path) -> None:
+    """Publish, fetch and a missing track, under a path and in the object store."""
+    rel = _track_rel("r", "walk_00_s0_f00000")
+    spec = JobSpec(
+        dataset_root=Path("/d"), smpl_dir=Path("/m"), split="train", sequence="walk_00",
+        subject=0, start_frame=0, seed=1, output_dir=Path("/w"),
+    )  # fmt: skip
+    made = tmp_path / "made.npz"
+    digest = write_track(made, _a_track(spec))
+    local, store = LocalRoot(tmp_path / "out"), _root(s3, f"keys/{tmp_path.name}")
+    assert local.local_track_path(tmp_path / "work", rel) == tmp_path / "out" / rel  # in place
+    assert store.local_track_path(tmp_path / "work", rel) == tmp_path / "work" / Path(rel).name
+    for root in (local, store):
+        with pytest.raises(FileNotFoundError, match=rel):
+            root.fetch_track(rel, tmp_path / "got" / "t.npz")
+        assert root.publish_track(made, rel) == root.location_of(rel)
+        assert root.exists(rel)
+        got = root.fetch_track(rel, tmp_path / "got" / f"{type(root).__name__}.npz")
+        assert read_track(got)[1] == digest
+    assert not list((tmp_path / "got").glob(".*.fetch")), "a partial download stayed"
+
+
+def test_a_render_whose_track_object_was_deleted_fails_naming_the_track(
+    s3: S3Server, sample: SampleInfo, tmp_path: Path
+) -> None:
+    """The simulation uploads its track and only then creates its renders; a render
+    whose track object has gone since fails at once (``bad_input``: rendering again
+    cannot bring the track back), naming the track's key, before Blender starts. A
+    track object that is not the one the simulation recorded is refused the same way."""
+    prefix = f"tracks/{tmp_path.name}"
+    root = _root(s3, prefix)
+    video = f"{TRACK_SEQ}_s0_f00000"
+    rel = _track_rel(TRACK_RUN, video)
+    with _split_ledger(s3, sample, tmp_path, prefix) as (led, sim):
+        published: list[str] = []
+        out = _processor(led, tmp_path, published, _simulate_without_blender).process(sim.id)
+        assert out.outcome == "succeeded", out
+        done = led.job(sim.id)
+        assert done is not None and done.state is JobState.SUCCEEDED
+        assert done.output == f"s3://{BUCKET}/{prefix}/{rel}"
+        assert root.exists(rel)
+        recorded = JobResult.model_validate_json(done.raw["result"]).cloth_track_sha256
+        assert read_track(s3.objects(f"{prefix}/{rel}"))[1] == recorded
+        v0, v1 = f"{TRACK_RUN}/train/{video}", f"{TRACK_RUN}/train/{video}_v1"
+        assert {v0, v1} <= set(published)
+        for v in (v0, v1):
+            r = led.job(v)
+            assert r is not None and r.state is JobState.QUEUED and r.spec.cloth_track == Path(rel)
+
+        root.fs.rm(f"{BUCKET}/{prefix}/{rel}")  # the track object is deleted
+        assert not root.exists(rel)
+        out = _processor(led, tmp_path, []).process(v0)  # Blender must not start
+        assert out.outcome == "failed" and rel in out.detail, out
+        failed = led.job(v0)
+        assert failed is not None and failed.state is JobState.FAILED
+        assert failed.failure_class == "bad_input" and rel in failed.message
+        assert "farm requeue" in failed.message and sim.id in failed.message
+        (attempt,) = led.attempts(v0)
+        assert attempt.failure_class == "bad_input" and not attempt.infrastructure
+
+        # A valid track, but not the simulation's, in its place.
+        other = tmp_path / "other.npz"
+        write_track(other, _a_track(sim.spec, coverage=0.9))
+        root.publish_track(other, rel)
+        out = _processor(led, tmp_path, []).process(v1)
+        assert out.outcome == "failed" and "is not the one" in out.detail, out
+        assert rel in out.detail and led.job(v1).failure_class == "bad_input"  # type: ignore[union-attr]
+    assert not list((tmp_path / "work").rglob("*.npz")), "a local track copy stayed"
+
+
+def test_a_track_upload_that_fails_completes_nothing_and_the_simulation_is_retried(
+    sample: SampleInfo, tmp_path: Path
+) -> None:
+    """Real Blender simulates; the store stops answering before the worker uploads the
+    track: a storage failure naming the track, retried after its back-off, with no render
+    job, no follow-up and no track object."""
+    from farm.worker.execute import execute_job
+
+    server = S3Server(tmp_path / "own").start()
+    prefix = "cut-track"
+    video = f"{TRACK_SEQ}_s0_f00000"
+    rel = _track_rel(TRACK_RUN, video)
+    blender: list[JobResult] = []
+
+    def simulate_then_stop_the_store(spec: JobSpec, staging: Path, **kw: object) -> JobResult:
+        result = execute_job(spec, staging, **kw)  # type: ignore[arg-type]
+        blender.append(result)
+        server.stop()
+        return result
+
+    try:
+        with _split_ledger(server, sample, tmp_path, prefix) as (led, sim):
+            published: list[str] = []
+            proc = _processor(led, tmp_path, published, simulate_then_stop_the_store)
+            out = proc.process(sim.id)
+            (result,) = blender
+            assert result.ok and result.cloth_track_sha256, result
+            assert out.outcome == "retry" and "storage" in out.detail and rel in out.detail, out
+            again = led.job(sim.id)
+            assert again is not None and again.state is JobState.QUEUED
+            assert again.content_failures == 0 and again.infra_failures == 1
+            assert published == [] and led.waiting_retries([sim.id]) == {sim.id}
+            (attempt,) = led.attempts(sim.id)
+            assert attempt.failure_class == "storage" and attempt.infrastructure
+            assert "could not upload the cloth track" in attempt.message
+            assert rel in attempt.message and server.endpoint in attempt.message
+            assert list(led.iter_jobs(TRACK_RUN)) == [sim.id], "renders or a follow-up appeared"
+            assert not list((tmp_path / "work").rglob("*.npz")), "the local track stayed"
+        server.start()
+        assert not _root(server, prefix).exists(rel)
+        assert not server.objects(f"{prefix}/.farm/tracks").exists()
+    finally:
+        server.stop()
+
+
+def test_a_split_run_of_two_variants_keeps_its_tracks_and_videos_in_the_object_store(
+    s3: S3Server, sample: SampleInfo, tmp_path: Path
+) -> None:
+    """``--variants 2`` on ``s3://``: a ``--stages simulate`` worker uploads each
+    simulation's track to ``.farm/tracks/``, a ``--stages render`` worker downloads it
+    and uploads both variants' videos; nothing is kept on a local disk."""
+    settings = s3.settings(FAST)
+    prefix = "runs/split"
+    url = f"s3://{BUCKET}/{prefix}"
+    name = "s3split"
+    run = small_run(
+        name, sample.dataset_root, sample.smpl_dir, url, frame_limit=2,  # type: ignore[arg-type]
+        sequences=(TRACK_SEQ,), variants=2,
+    )  # fmt: skip
+    srv = EmbeddedRedis(tmp_path / "redis").start()
+    logs, work = tmp_path / "logs", tmp_path / "work"
+    workers: list[LocalWorker] = []
+    conn = connect(srv.url, settings=settings)
+    try:
+        # Through the farm's publisher: the simulation on its stage's own queue.
+        submit_run(conn.ledger, run, conn.publisher)
+        led = conn.ledger
+        workers = [
+            start_local_worker(
+                srv.url, "s3sim", settings, logs, stages="simulate", work_dir=work / "s3sim"
+            ),
+            start_local_worker(
+                srv.url, "s3render", settings, logs, stages="render", work_dir=work / "s3render"
+            ),
+        ]
+        wait_for(lambda: led.summary(name).done, 600, f"the split run (logs {logs})")
+        recs = _records(led, name)
+        attempts = {r.id: led.attempts(r.id) for r in recs}
+    finally:
+        stop_workers(*workers)
+        conn.close()
+        srv.close()
+    assert recs and all(r.state is JobState.SUCCEEDED for r in recs), [
+        (r.id, r.state, r.failure_class, r.message) for r in recs
+    ]
+    root = _root(s3, prefix)
+    sims = [r for r in recs if is_simulation(r.id)]
+    renders = {r.video: r for r in recs if not is_simulation(r.id)}
+    assert len(sims) >= 2, "the subject's follow-up simulation runs too"
+    assert len(renders) == 2 * len(sims)
+    tracks = set()
+    for sim in sims:
+        video = sim.video.removesuffix(".sim")
+        rel = _track_rel(name, video)
+        tracks.add(rel)
+        assert sim.output == f"{url}/{rel}" and root.exists(rel)
+        assert [a.worker.split(":")[0] for a in attempts[sim.id]] == ["s3sim"]
+        digest = JobResult.model_validate_json(sim.raw["result"]).cloth_track_sha256
+        assert read_track(s3.objects(f"{prefix}/{rel}"))[1] == digest
+        colours = set()
+        for v in (video, f"{video}_v1"):
+            r = renders[v]
+            assert r.spec.cloth_track == Path(rel) and r.previous == sim.id
+            assert [a.worker.split(":")[0] for a in attempts[r.id]] == ["s3render"]
+            m = root.read_manifest(VideoKey(r.split, r.sequence, r.video))
+            assert m is not None and r.output == f"{url}/{r.split}/{r.sequence}/{r.video}"
+            assert m.result.stage is JobStage.RENDER and m.result.cloth_track_sha256 == digest
+            assert len(m.frames) == int(r.raw["frames_written"]) >= 1
+            # Its Blender read the download in the render worker's own work folder.
+            assert m.spec.cloth_track is not None and str(work / "s3render") in str(
+                m.spec.cloth_track
+            )
+            colours.add(m.result.blanket_color)
+        assert len(colours) == 2, "the variants share a colour"
+    stored = s3.objects(f"{prefix}/.farm/tracks")
+    assert {f".farm/tracks/{p.relative_to(stored).as_posix()}" for p in stored.rglob("*")
+            if p.is_file()} == tracks  # fmt: skip
+    assert sorted(root.videos()) == sorted(
+        VideoKey(r.split, r.sequence, r.video) for r in renders.values()
+    )
+    # Nothing on a local disk: no track, no staging, no output root of a mangled URL.
+    assert not list(tmp_path.rglob("*.npz")), "a local cloth track stayed"
+    assert not _staging_files(tmp_path)
+    assert not list(sample.root.rglob(".farm")) and not (Path.cwd() / "s3:").exists()
+    assert not any("s3:/" + BUCKET in r.spec_json for r in recs)

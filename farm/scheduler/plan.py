@@ -24,6 +24,18 @@ the output root's ``.farm/tracks/``); when it completes, the worker creates its 
 jobs (:func:`render_jobs`: one per variant, each its own seed and video) and its
 follow-up simulation in the same ledger step. The follow-up rule keys off the
 simulation, whose stop frame is the video's.
+
+A planned stage job names its track by its place *relative to the output root*
+(``spec.cloth_track`` is the relative path
+:func:`~farm.storage.paths.cloth_track_rel`, ``.farm/tracks/<run>/<split>/<video>.npz``),
+for a path root and an object store alike: the spec's field is a ``Path``, which
+would mangle a URL (``s3://b/x`` becomes ``s3:/b/x``), and a relative name does not
+depend on where a shared filesystem is mounted. The worker resolves it for Blender
+(:mod:`farm.worker.procedure`): the file in place under a path root, a copy in the
+attempt's work folder for an object store (uploaded after the simulation, downloaded
+before a render). An absolute ``cloth_track`` (planned before tracks were named this
+way, always under a path root) is used as it is. A combined job has no track, so its
+spec, and its digest, are what they always were.
 """
 
 from __future__ import annotations
@@ -33,7 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 from farm import __version__
 from farm.contract import (
@@ -49,7 +61,12 @@ from farm.contract import (
     video_name,
 )
 from farm.errors import DataError
-from farm.storage.paths import cloth_track_path, run_work_root, video_location
+from farm.storage.paths import (
+    cloth_track_location,
+    cloth_track_rel,
+    run_work_root,
+    video_location,
+)
 from farm.storage.roots import OutputLocation
 
 
@@ -86,16 +103,6 @@ class RunSettings(BaseModel):
         1, ge=1, le=16, description="Videos rendered from each simulation, each its own colour."
     )
     farm_version: str = __version__
-
-    @model_validator(mode="after")
-    def _check_stages(self) -> RunSettings:
-        if self.split and not isinstance(self.output_root, Path):
-            raise ValueError(
-                "split stages keep their cloth tracks on a shared filesystem: give a path"
-                f" output root, not {self.output_root!r} (or run without --variants and"
-                " --split-stages)"
-            )
-        return self
 
     @property
     def split(self) -> bool:
@@ -276,7 +283,8 @@ def make_job(
     if run.split:
         stage = {
             "stage": JobStage.SIMULATE,
-            "cloth_track": cloth_track_path(Path(run.output_root), run.name, split, name),
+            # Relative to the output root, whatever its kind (see the module doc).
+            "cloth_track": Path(cloth_track_rel(run.name, split, name)),
         }
     spec = JobSpec(
         run=run.name,
@@ -296,7 +304,7 @@ def make_job(
         **stage,
     )
     if spec.stage is JobStage.SIMULATE:
-        output: Path | str = str(spec.cloth_track)
+        output = cloth_track_location(run.output_root, run.name, split, name)
     else:
         output = video_dir(run.output_root, split, sequence, name)
     return PlannedJob(

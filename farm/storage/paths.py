@@ -8,13 +8,15 @@ The videos themselves follow the design's layout (:mod:`farm.storage.layout`:
     <out>/.farm/redis.json                      how to reach the live server, its owner
     <out>/.farm/operator.lock                   serialises operators that start it
     <out>/.farm/logs/<run>/<split>/<video>.attempt<N>.log   each attempt's Blender log
+    <out>/.farm/tracks/<run>/<split>/<video>.npz            a simulation's cloth track
     <out>/.farm/work/<run>/<split>/<video>/<token>/         an attempt's scratch space
     <out>/.work/<video>.<token>/                a one-off ``farm job``'s scratch space
 
-Object-store roots keep the logs at the same relative name under their prefix; their
-scratch space is on the worker's own disk (:func:`run_work_root`). The dashboard, the
-operator views, the local run and the worker all ask here rather than joining names
-themselves, so a change of layout is a change of this module.
+Object-store roots keep the logs and the cloth tracks at the same relative names
+under their prefix; their scratch space is on the worker's own disk
+(:func:`run_work_root`). The dashboard, the operator views, the local run and the
+worker all ask here rather than joining names themselves, so a change of layout is a
+change of this module.
 """
 
 from __future__ import annotations
@@ -80,13 +82,23 @@ def attempt_work_dir(output_root: Path | str, run: str, split: str, video: str, 
 
 def cloth_track_rel(run: str, split: str, track: str) -> str:
     """Where a simulation's cloth track lives, relative to the output root (the run's
-    work area: the render stage of every variant reads it, on any worker)."""
+    work area: the render stage of every variant reads it, on any worker). The same
+    name under a path root and under an object store's prefix, so a planned job names
+    its track by this alone, whatever kind of root the run has."""
     return f"{FARM_DIR}/{TRACKS_DIR}/{run}/{split}/{track}.npz"
 
 
 def cloth_track_path(output_root: Path, run: str, split: str, track: str) -> Path:
     """A simulation's cloth track under a path output root."""
     return Path(output_root) / cloth_track_rel(run, split, track)
+
+
+def cloth_track_location(output_root: Path | str, run: str, split: str, track: str) -> Path | str:
+    """A simulation's cloth track as a path under a path output root, a URL under an
+    object-store root (what the ledger shows as the simulation's output)."""
+    if isinstance(output_root, str):
+        return f"{output_root.rstrip('/')}/{cloth_track_rel(run, split, track)}"
+    return cloth_track_path(output_root, run, split, track)
 
 
 def job_work_dir(out: Path, video: str, token: str) -> Path:

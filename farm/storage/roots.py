@@ -24,6 +24,16 @@ as with the rename.
 The staging folder of an object-store root is on the worker's own disk (its work
 root), and so are the Blender logs while the job runs; each attempt's log is uploaded
 to ``<prefix>/.farm/logs/`` when the attempt ends.
+
+A split run's cloth tracks (:mod:`farm.render.cloth_track`) live at the same relative
+name in both kinds of root, ``.farm/tracks/<run>/<split>/<video>.npz``
+(:func:`farm.storage.paths.cloth_track_rel`). Under a path, Blender writes and reads
+the file in place (it writes beside and renames, so a track is whole or absent). In an
+object store, Blender writes and reads a copy in the attempt's work folder
+(:meth:`OutputRoot.local_track_path`); the worker uploads a finished simulation's track
+(:meth:`OutputRoot.publish_track`) before it completes the simulation, and downloads
+it before a render (:meth:`OutputRoot.fetch_track`). One PUT per track: an object
+store makes an object visible whole or not at all, so no render reads half a track.
 """
 
 from __future__ import annotations
@@ -207,6 +217,25 @@ class OutputRoot(ABC):
         """Make a finished attempt's log available at ``rel``; returns its location."""
 
     @abstractmethod
+    def local_track_path(self, work: Path, rel: str) -> Path:
+        """Where this attempt's Blender writes (a simulation) or reads (a render) the
+        cloth track that lives at ``rel`` under the root; ``work`` is the attempt's
+        work folder."""
+
+    @abstractmethod
+    def publish_track(self, local: Path, rel: str) -> str:
+        """Make a finished simulation's track (the file ``local``) readable at ``rel``
+        by every render worker; returns its location. :class:`StorageError` when it
+        could not be put there (nothing is at ``rel`` then, or what was before)."""
+
+    @abstractmethod
+    def fetch_track(self, rel: str, dest: Path) -> Path:
+        """The cloth track at ``rel``, available at ``dest`` (a download, or nothing to
+        do when ``dest`` is the track itself); returns ``dest``. FileNotFoundError, naming
+        the track's location, when there is no track at ``rel``; StorageError when the
+        root could not be read."""
+
+    @abstractmethod
     def promote(
         self,
         staging: Path,
@@ -351,6 +380,37 @@ class LocalRoot(OutputRoot):
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(local, target)
         return str(target)
+
+    def local_track_path(self, work: Path, rel: str) -> Path:
+        # In place: Blender's write (beside, then renamed) makes it whole or absent, and
+        # every render worker mounts the root.
+        return self.path / check_rel(rel)
+
+    def publish_track(self, local: Path, rel: str) -> str:
+        target = self.path / check_rel(rel)
+        if Path(local) != target:  # written elsewhere: copied beside, renamed into place
+            tmp = target.with_name(f".{target.name}.{os.getpid()}.publish")
+            try:
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(local, tmp)
+                os.replace(tmp, target)
+            except OSError as exc:
+                with contextlib.suppress(OSError):
+                    tmp.unlink()
+                raise StorageError(
+                    f"could not publish the cloth track {local} to {target}: {exc}"
+                ) from exc
+        return str(target)
+
+    def fetch_track(self, rel: str, dest: Path) -> Path:
+        source = self.path / check_rel(rel)
+        if not source.is_file():
+            raise FileNotFoundError(f"{source}: no such cloth track")
+        dest = Path(dest)
+        if dest != source:  # a copy elsewhere (the worker reads tracks in place)
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(source, dest)
+        return dest
 
     def promote(
         self,
@@ -520,6 +580,38 @@ class ObjectRoot(OutputRoot):
             raise self._fail(f"could not upload the log {local}", exc) from exc
         Path(local).unlink(missing_ok=True)  # the store has it; scratch disks fill up
         return self.location_of(rel)
+
+    def local_track_path(self, work: Path, rel: str) -> Path:
+        # In the attempt's work folder, so it goes with it (a killed attempt's too: the
+        # next attempt of the job removes the work folders of earlier ones).
+        return Path(work) / PurePosixPath(check_rel(rel)).name
+
+    def publish_track(self, local: Path, rel: str) -> str:
+        # One PUT: the object appears whole or not at all (a multipart upload is not
+        # visible before it is completed), and a second attempt's track replaces it.
+        try:
+            self.fs.put_file(str(local), self._key(rel), timeout=self.settings.s3_upload_timeout_s)
+        except self._errors as exc:
+            raise self._fail(f"could not upload the cloth track {local} to {rel}", exc) from exc
+        return self.location_of(rel)
+
+    def fetch_track(self, rel: str, dest: Path) -> Path:
+        dest = Path(dest)
+        tmp = dest.with_name(f".{dest.name}.fetch")
+        try:
+            dest.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:  # the worker's own disk
+            raise StorageError(f"could not make {dest.parent}: {exc}") from exc
+        try:
+            self.fs.get_file(self._key(rel), str(tmp))
+        except FileNotFoundError:
+            tmp.unlink(missing_ok=True)
+            raise FileNotFoundError(f"{self.location_of(rel)}: no such cloth track") from None
+        except self._errors as exc:
+            tmp.unlink(missing_ok=True)
+            raise self._fail(f"could not download the cloth track {rel}", exc) from exc
+        tmp.replace(dest)  # never a half-downloaded track under the name Blender reads
+        return dest
 
     def promote(
         self,

@@ -18,6 +18,17 @@ The output root is a path or an object store (:mod:`farm.storage.roots`): promot
 rename there, or an upload whose manifest goes last; a failed upload is an
 infrastructure failure (``storage``) and the job is retried.
 
+A split run's stage jobs name their cloth track relative to the output root (see
+:mod:`farm.scheduler.plan`); the attempt's spec points Blender at a real file
+(:meth:`~farm.storage.roots.OutputRoot.local_track_path`): the track in place under a
+path root, a copy in the attempt's work folder for an object store. A finished
+simulation's track is published (uploaded) while the attempt still owns the job, and
+only then is the simulation completed, so its renders never start without their
+track; a failed upload is a ``storage`` failure, retried, and completes nothing. A
+render first fetches its track (downloads it) and checks it against the digest its
+simulation recorded; a track that is gone or not the simulation's fails the render
+for good (``bad_input``): rendering again cannot bring it back.
+
 Failures are retried after a back-off (:mod:`farm.scheduler.backoff`): the ledger holds
 the job and the maintenance publishes it when due. Every OSError of the worker's own
 disks is a ``storage`` failure (infrastructure: it never counts toward the content
@@ -66,12 +77,13 @@ from farm.contract import (
     RenderDevice,
 )
 from farm.errors import DataError
+from farm.render.cloth_track import read_track
 from farm.scheduler.backoff import retry_backoff_s
 from farm.scheduler.ledger import JobRecord, JobState, Ledger
-from farm.scheduler.plan import RunSettings, follow_up_job, render_jobs
+from farm.scheduler.plan import RunSettings, follow_up_job, is_simulation, render_jobs
 from farm.settings import FarmSettings
 from farm.storage.layout import VideoKey
-from farm.storage.paths import log_rel
+from farm.storage.paths import cloth_track_rel, log_rel
 from farm.storage.roots import LocalRoot, OutputRoot, Promotion, StorageError, check_rel
 from farm.worker.disk_guard import DiskGuard, is_disk_error, says_disk_full
 
@@ -83,9 +95,15 @@ T = TypeVar("T")
 
 def canonical_digest(spec: JobSpec) -> str:
     """The spec's digest without what differs between attempts of one job (the work
-    directory and the device): two renders with equal canonical digests are the same
-    video."""
-    return spec.model_copy(update={"output_dir": Path("/"), "device": DeviceSettings()}).digest()
+    directory, the device, and where the attempt's Blender found the cloth track: a
+    manifest records the local copy an object-store render read, the ledger the track's
+    name in the root): two renders with equal canonical digests are the same video.
+    The track itself is the video's simulation, named by the spec's other fields, and
+    a combined job (no track) keeps the digest it always had."""
+    update: dict[str, Any] = {"output_dir": Path("/"), "device": DeviceSettings()}
+    if spec.cloth_track is not None:
+        update["cloth_track"] = Path(cloth_track_rel(spec.run, spec.split, spec.track_name))
+    return spec.model_copy(update=update).digest()
 
 
 @dataclass
@@ -156,7 +174,10 @@ class _Workspace:
     stage: Path  # the video is assembled here, then promoted
     rel_log: str  # the log's place in the output root
     log_path: Path  # the log while the attempt runs
-    spec: JobSpec  # the planned spec, pointed at ``work`` and this worker's device
+    spec: JobSpec  # the planned spec, pointed at ``work``, its track and this device
+    #: A stage job's cloth track relative to the output root; None for a combined job,
+    #: and for a track planned as an absolute path (read and written where it says).
+    track_rel: str | None = None
 
 
 class _Shutdown:
@@ -528,6 +549,9 @@ class JobProcessor:
         ws = self._prepare_inputs(job, attempt)
         hb = _Heartbeat(self.ledger, job.job_id, token, self.settings.heartbeat_interval_s, cancel)
         try:
+            unusable = self._fetch_track(job, ws)
+            if unusable is not None:
+                return unusable
             return self._render_and_record(job, ws, hb, cancel, shutdown)
         except (StorageError, OSError):
             _rmtree(ws.stage)
@@ -579,10 +603,85 @@ class JobProcessor:
         rel_log = log_rel(rec.run, rec.split, rec.video, attempt)
         log_path = job.root.local_log_path(work_root, rel_log)
         log_path.parent.mkdir(parents=True, exist_ok=True)
-        spec = job.planned.model_copy(
-            update={"output_dir": work, "device": self.identity.device_settings()}
+        update: dict[str, Any] = {"output_dir": work, "device": self.identity.device_settings()}
+        track_rel = None
+        planned_track = job.planned.cloth_track
+        if planned_track is not None:
+            if planned_track.is_absolute():  # planned before tracks were named by key
+                update["cloth_track"] = planned_track
+            else:
+                track_rel = check_rel(planned_track.as_posix())
+                update["cloth_track"] = job.root.local_track_path(work, track_rel)
+        spec = job.planned.model_copy(update=update)
+        return _Workspace(work, stage, rel_log, log_path, spec, track_rel)
+
+    def _fetch_track(self, job: _OwnedJob, ws: _Workspace) -> JobOutcome | None:
+        """Before a render: its cloth track where its Blender reads it (downloaded from
+        an object store), and the one its simulation recorded. A track that is gone, or
+        is not the simulation's, fails the render for good, naming the track: rendering
+        again cannot bring it back (its simulation succeeded, and is not run again).
+        None: render. A store that cannot be read raises StorageError (retried)."""
+        if job.planned.stage is not JobStage.RENDER:
+            return None
+        local = ws.spec.cloth_track
+        assert local is not None  # a render's spec has one
+        sim = job.rec.previous or "its simulation"
+        where = self._track_location(job, ws)
+        try:
+            if ws.track_rel is not None:
+                job.root.fetch_track(ws.track_rel, local)
+            elif not local.is_file():
+                raise FileNotFoundError(where)
+        except FileNotFoundError:
+            message = (
+                f"the cloth track {where} is not in the output root: {sim} wrote it and"
+                " succeeded, so rendering again cannot help; restore the track and"
+                " `farm requeue` this job, or simulate the video again"
+            )
+            return self._fail(
+                job.job_id, job.token, job.attempt, FailureClass.BAD_INPUT, message, final=True
+            )
+        expected = self._recorded_track_digest(job.rec)
+        if expected is None:
+            return None  # Blender's own read still checks the track's checksum
+        try:
+            _, digest = read_track(local)
+        except DataError as exc:
+            problem = str(exc)
+        else:
+            if digest == expected:
+                return None
+            problem = f"its digest {digest[:12]} is not the {expected[:12]} {sim} recorded"
+        message = (
+            f"the cloth track {where} is not the one {sim} wrote: {problem};"
+            " simulate the video again"
         )
-        return _Workspace(work, stage, rel_log, log_path, spec)
+        return self._fail(
+            job.job_id, job.token, job.attempt, FailureClass.BAD_INPUT, message, final=True
+        )
+
+    @staticmethod
+    def _track_location(job: _OwnedJob, ws: _Workspace) -> str:
+        """The stage job's track as messages and the ledger name it: its place in the
+        output root (a path, or a URL that holds its key), or the path it was planned at."""
+        if ws.track_rel is not None:
+            return job.root.location_of(ws.track_rel)
+        return str(ws.spec.cloth_track)
+
+    def _recorded_track_digest(self, rec: JobRecord) -> str | None:
+        """The cloth track digest the render's simulation recorded when it completed;
+        None when there is no such record (a render planned by hand, a ledger that
+        cannot be read now): the render then relies on the track's own checksum."""
+        if not rec.previous or not is_simulation(rec.previous):
+            return None
+        try:
+            sim = self.ledger.job(rec.previous)
+            if sim is None or not sim.result_json:
+                return None
+            return JobResult.model_validate_json(sim.result_json).cloth_track_sha256
+        except (redis.RedisError, ValueError) as exc:
+            log.warning("job %s: could not read its simulation's record: %s", rec.id, exc)
+            return None
 
     def _render_and_record(
         self,
@@ -610,22 +709,34 @@ class JobProcessor:
         self.device_failures = 0
         self.disks.job_fit()
         if job.planned.stage is JobStage.SIMULATE:
-            _rmtree(ws.stage)  # a simulation has no video: its track is in the output root
-            return self._complete_simulation(job, result, published_log)
+            _rmtree(ws.stage)  # a simulation has no video: its output is its track
+            return self._complete_simulation(job, ws, result, published_log)
         return self._promote_and_complete(job, ws.stage, result, published_log)
 
     def _complete_simulation(
-        self, job: _OwnedJob, result: JobResult, published_log: str | None
+        self, job: _OwnedJob, ws: _Workspace, result: JobResult, published_log: str | None
     ) -> JobOutcome:
-        """A finished simulation: its track is in the output root (Blender renamed it into
-        place); complete it with its render jobs (one per variant, none when it kept no
-        frame) and the subject's follow-up simulation, in one ledger step, then publish
-        them to their queues."""
+        """A finished simulation: publish its track to the output root (an upload for an
+        object store; under a path Blender wrote it in place), while this attempt still
+        owns the job; then complete it with its render jobs (one per variant, none when
+        it kept no frame) and the subject's follow-up simulation, in one ledger step,
+        and publish them to their queues. A failed upload raises StorageError: nothing
+        is completed, and the simulation is retried as any storage failure is."""
         rec, spec = job.rec, job.planned
-        track = spec.cloth_track
-        if track is None or not Path(track).is_file() or not result.cloth_track_sha256:
-            message = f"the simulation reported success but wrote no cloth track at {track}"
+        local = ws.spec.cloth_track
+        if local is None or not local.is_file() or not result.cloth_track_sha256:
+            message = (
+                f"the simulation reported success but wrote no cloth track at {local}"
+                f" (for {self._track_location(job, ws)})"
+            )
             return self._fail(job.job_id, job.token, job.attempt, FailureClass.STORAGE, message)
+        if ws.track_rel is None:
+            track = str(local)  # planned as a path: Blender wrote it there
+        else:
+            # Not over the track of the attempt that took the job from this one.
+            if not self._patient(lambda: self.ledger.owns(job.job_id, job.token)):
+                return JobOutcome(rec.id, Outcome.LOST, "lease lost before the track was stored")
+            track = job.root.publish_track(local, ws.track_rel)
         n = len(result.frames_written)
         renders = (
             render_jobs(
@@ -647,7 +758,7 @@ class JobProcessor:
             sequence_frames=rec.sequence_frames,
             previous=rec.id,
         )
-        fields = _result_fields(result, output=str(track), log_path=published_log)
+        fields = _result_fields(result, output=track, log_path=published_log)
         fields["frames_done"] = 0  # frames are counted by the videos rendered from it
         ok, created, new_renders = self._patient(
             lambda: self.ledger.complete_with_renders(

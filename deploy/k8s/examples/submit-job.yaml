@@ -43,7 +43,8 @@ spec:
           # --out: `farm submit` reads FARM_OUTPUT_ROOT, from farm-settings.
           # --split-stages: simulate jobs for farm-sim-workers, render jobs for the GPU
           # workers (which take render jobs only; a run submitted without it needs
-          # FARM_WORKER_STAGES=all on them). It needs a path output root, not s3://.
+          # FARM_WORKER_STAGES=all on them). The tracks go through the output root,
+          # the shared volume or s3:// alike.
           args:
             - submit
             - /data/3dpw
