@@ -50,6 +50,25 @@ EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_RESULT_UNWRITTEN = 0, 1, 2, 3
 #: :data:`farm.contract.PROGRESS_PREFIX`; the worker, a higher layer, imports it from here).
 RESULT_LINE_PREFIX = "BLANKETGEN_RESULT "
 
+#: ``python -m blender_jobs --serve``: a Blender session, many jobs in one process
+#: (:func:`serve`).
+SERVE_FLAG = "--serve"
+#: A session's line when it takes a job, after its reset: this prefix, then JSON
+#: ``{"job": n, "pid": ..., "path": ..., "reset_s": ..., "data": {kind: count}}``.
+JOB_START_PREFIX = "BLANKETGEN_JOB_START "
+#: A session's line when a job is over: this prefix, then JSON ``{"job": n, "path": ...,
+#: "rc": status}`` (the exit status a fresh process would have ended with).
+JOB_END_PREFIX = "BLANKETGEN_JOB_END "
+#: A session's status for a job it refused, without running it: its reset left data of
+#: an earlier job (the session exits; the worker runs the job in a fresh one).
+EXIT_SESSION_UNCLEAN = 4
+#: The data-block kinds a job creates, whose counts each session job's start line
+#: reports (all zero after the reset, as in a fresh process).
+JOB_DATA_KINDS = (
+    "objects", "meshes", "materials", "images", "textures", "node_groups",
+    "collections", "cameras", "lights", "worlds", "actions", "cache_files",
+)  # fmt: skip
+
 #: errnos that mean the disk, not the job: full, read-only, over quota, failing.
 STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EIO})
 #: Below this many free bytes on the work dir's file system a render that was not
@@ -188,6 +207,28 @@ def _load_spec(path: Path) -> JobSpec:
     return JobSpec.model_validate_json(text)
 
 
+def _body_cache(spec: JobSpec) -> JobInputs | None:
+    """A render's inputs from its cloth track (the simulation's body cache), so the
+    render needs no torch, SMPL model or sequence file; None for other stages and for a
+    track without one (version 1). A bad track is a DataError here, as in the render.
+    The cached image paths must lie under this spec's dataset root (they are read, and
+    came from a file); a track of the same video made from a dataset elsewhere is not
+    used (the inputs are computed from this one)."""
+    from farm.contract import JobStage
+    from farm.render.cloth_track import read_track
+
+    if spec.stage is not JobStage.RENDER or spec.cloth_track is None:
+        return None
+    track, _ = read_track(spec.cloth_track)
+    inputs = track.inputs
+    if inputs is None:
+        return None
+    root = spec.dataset_root.resolve()
+    if not all(Path(p).resolve().is_relative_to(root) for p in inputs.image_paths):
+        return None
+    return inputs
+
+
 def _load_inputs(spec: JobSpec) -> tuple[JobInputs, Path]:
     """The job's inputs: the prepared ``inputs.npz`` if present, else computed now; and
     the file they came from (for messages). Either way the source images of the frames
@@ -207,6 +248,16 @@ def _load_inputs(spec: JobSpec) -> tuple[JobInputs, Path]:
             raise DataError(path, None, "job inputs written by JobInputs.save", str(exc)) from exc
         check_source_images(inputs, output_frame_count(spec, inputs))
         return inputs, path
+    cached = _body_cache(spec)
+    if cached is not None:
+        check_source_images(cached, output_frame_count(spec, cached))
+        try:
+            cached.save(path)  # compositing on the worker reads the image paths from it
+        except OSError as exc:
+            _name_file(exc, path)
+            raise
+        assert spec.cloth_track is not None  # only a render has a body cache
+        return cached, spec.cloth_track
     from farm.render.job_inputs import prepare_job_inputs
 
     inputs = prepare_job_inputs(spec)  # checks the images of the frames to render
@@ -219,13 +270,25 @@ def _load_inputs(spec: JobSpec) -> tuple[JobInputs, Path]:
 
 
 def main(argv: list[str]) -> int:
+    """``python -m blender_jobs JOB.json``: one job, then exit with its status;
+    ``python -m blender_jobs --serve``: a session (:func:`serve`)."""
     started = time.perf_counter()
+    if argv[1:] == [SERVE_FLAG]:
+        return serve(sys.stdin)
     if len(argv) != 2:
-        print("usage: python -m blender_jobs JOB.json", file=sys.stderr)
+        print(f"usage: python -m blender_jobs JOB.json | {SERVE_FLAG}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    job_path = Path(argv[1]).resolve()
-    out_dir = job_path.parent
     signal.signal(signal.SIGTERM, _on_sigterm)
+    return run_job_file(Path(argv[1]), started)
+
+
+def run_job_file(job_file: Path, started: float) -> int:
+    """One job, from its spec file to ``result.json`` (or the result line) and the exit
+    status: the whole job of a fresh process and of each job of a session, so the two
+    modes cannot drift apart. ``started``: when the job was handed over (failures are
+    timed from there). SIGTERM must already be routed to :func:`_on_sigterm`."""
+    job_path = job_file.resolve()
+    out_dir = job_path.parent
     spec: JobSpec | None = None
     try:
         spec = _load_spec(job_path)

@@ -205,10 +205,15 @@ def _run_job(
     check_inputs(spec, inputs, output_frame_count(spec, inputs), inputs_source)
     # --- the scene (paper: Data loading, Positioning) --------------------------------
     t0 = time.perf_counter()
+    if spec.stage is JobStage.RENDER:
+        assert spec.cloth_track is not None  # the spec's validator makes sure
+        track, digest = read_track(spec.cloth_track)
+        # Placed as the simulation placed them (None: a version 1 track, planned anew).
+        plan = build_scene_plan(spec, inputs, bed_axes=track.bed_axes)
+        tally = JobTally(spec, plan, t_start)
+        return render_from_track(spec, inputs, plan, tally, emit, stop, (track, digest), t0)
     plan = build_scene_plan(spec, inputs)
     tally = JobTally(spec, plan, t_start)
-    if spec.stage is JobStage.RENDER:
-        return render_from_track(spec, inputs, plan, tally, emit, stop)
     built = build_scene(spec, plan)
     tally.device = built.device
     tally.timings["scene_s"] = time.perf_counter() - t0
@@ -216,12 +221,15 @@ def _run_job(
     if failed is None:
         failed = render_frames(spec, inputs, plan, built, tally, emit, stop)
     if spec.stage is JobStage.SIMULATE:
-        return save_track(spec, plan, tally, failed)
+        return save_track(spec, inputs, plan, tally, failed)
     return failed
 
 
-def save_track(spec: JobSpec, plan: ScenePlan, tally: JobTally, result: JobResult) -> JobResult:
-    """Write the simulation's cloth track to ``spec.cloth_track``; its result says so."""
+def save_track(
+    spec: JobSpec, inputs: JobInputs, plan: ScenePlan, tally: JobTally, result: JobResult
+) -> JobResult:
+    """Write the simulation's cloth track to ``spec.cloth_track``, with the plan's bed
+    axes and the body cache (the inputs of the frames it kept); its result says so."""
     assert spec.cloth_track is not None  # the spec's validator makes sure
     n_vertices = (plan.cloth.grid + 1) ** 2
     vertices = (
@@ -246,6 +254,8 @@ def save_track(spec: JobSpec, plan: ScenePlan, tally: JobTally, result: JobResul
         message=result.message,
         failure_class=result.failure_class.value if result.failure_class else None,
         timings={k: tally.timings[k] for k in ("scene_s", "settle_s", "simulate_s")},
+        bed_axes=plan.axes,
+        inputs=inputs.head(len(result.frames_written)),
     )
     digest = write_track(spec.cloth_track, track)
     return result.model_copy(update={"cloth_track_sha256": digest})
@@ -258,13 +268,14 @@ def render_from_track(
     tally: JobTally,
     emit: Emit,
     stop: StopRequested,
+    read: tuple[ClothTrack, str],
+    t0: float,
 ) -> JobResult:
-    """Render the video a simulate job's cloth track describes: the same scene, with a
-    blanket posed from the track at every frame (no cloth modifier, so no solver runs)
-    and the track's stop reason, settle and per-frame checks as the result's."""
-    assert spec.cloth_track is not None  # the spec's validator makes sure
-    t0 = time.perf_counter()
-    track, digest = read_track(spec.cloth_track)
+    """Render the video a simulate job's cloth track (``read``: the track and its
+    digest) describes: the same scene, with a blanket posed from the track at every
+    frame (no cloth modifier, so no solver runs) and the track's stop reason, settle and
+    per-frame checks as the result's. ``t0``: when the scene's step began."""
+    track, digest = read
     check_track(spec, plan, track)
     built = build_scene(spec, plan, track=track)
     tally.device = built.device

@@ -224,3 +224,31 @@ def test_failure_result(tmp_path: Path, with_spec: bool) -> None:
     assert r.video == (spec.video_name if spec else "")
     assert r.spec_digest == (spec.digest() if spec else "")
     assert JobResult.model_validate_json(r.model_dump_json()) == r
+
+
+def test_a_render_of_fewer_frames_places_the_scene_as_its_simulation_did(tmp_path: Path) -> None:
+    """The body steps away from the camera each frame, so with ``bed_clearance = track``
+    the bed goes behind the deepest frame *planned*. A simulation planned 12 frames and
+    kept 4; its render (frame limit 4, as ``render_jobs`` makes it) would plan a nearer
+    bed, one the simulated blanket lies behind, unless it takes the simulation's axes."""
+    inputs = _inputs(tmp_path)
+    st = SceneSettings(bed_clearance="track")
+    sim = build_scene_plan(_spec(tmp_path, scene=st), inputs)
+    render_spec = _spec(tmp_path, scene=st, frame_limit=4)
+    alone = build_scene_plan(render_spec, inputs.head(4))
+    assert alone.axes.depth_m < sim.axes.depth_m - 0.1  # the bug the axes fix
+    plan = build_scene_plan(render_spec, inputs.head(4), bed_axes=sim.axes)
+    for name in ("bed_matrix", "gravity", "blanket_matrix", "sun_direction"):
+        assert np.array_equal(getattr(plan, name), getattr(sim, name)), name
+    assert plan.frames == sim.frames[:4] and plan.body_track.shape[0] == 4
+
+
+def test_inputs_head_keeps_the_first_frames_of_every_array(tmp_path: Path) -> None:
+    inputs = _inputs(tmp_path, n_others=2)
+    head = inputs.head(3)
+    assert head.n_frames == 3 and list(head.frames) == [START, START + 1, START + 2]
+    assert head.others.shape == (2, 3, inputs.vertices.shape[1], 3)
+    assert head.image_paths == inputs.image_paths[:3] and np.array_equal(head.faces, inputs.faces)
+    back = JobInputs.from_bytes(head.to_bytes())
+    assert np.array_equal(back.vertices, head.vertices) and back.image_paths == head.image_paths
+    assert np.array_equal(back.others_valid, head.others_valid)

@@ -14,6 +14,9 @@ The track file itself (checksummed ``.npz``) is tested without Blender.
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -25,6 +28,8 @@ from farm.cli import app
 from farm.contract import JobResult, JobSpec, JobStage, variant_seed, video_name
 from farm.errors import DataError
 from farm.render.cloth_track import ClothTrack, read_track, write_track
+from farm.render.geometry import BedAxes
+from farm.render.job_inputs import JobInputs
 from farm.storage.layout import read_manifest
 
 PAIR = "courtyard_pair_00"
@@ -68,6 +73,57 @@ def test_a_cloth_track_round_trips_and_refuses_a_changed_byte(tmp_path: Path) ->
         read_track(tmp_path / "missing.npz")
     with pytest.raises(ValueError, match="needs vertices of shape"):
         ClothTrack(**{**_track().__dict__, "grid": 5})
+
+
+def _body_cache(tmp_path: Path, frames: list[int]) -> JobInputs:
+    n = len(frames)
+    return JobInputs(
+        frames=np.array(frames, np.int64), valid=np.ones(n, bool),
+        vertices=np.full((n, 5, 3), 0.5, np.float32), joints=np.zeros((n, 24, 3), np.float32),
+        faces=np.array([[0, 1, 2]], np.int32), cam_R=np.repeat(np.eye(3)[None], n, axis=0),
+        cam_t=np.zeros((n, 3)), K=np.eye(3), width=180, height=320,
+        image_paths=tuple(str(tmp_path / f"image_{f:05d}.jpg") for f in frames),
+        gender="female",
+    )  # fmt: skip
+
+
+def test_a_track_carries_its_bed_axes_and_body_cache_under_its_checksum(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    axes = BedAxes(
+        origin=np.array([0.1, 0.2, 0.3]), away=np.array([0.0, 0.0, 1.0]),
+        up=np.array([0.0, 1.0, 0.0]), right=np.array([1.0 / 3, 0.0, 0.0]), depth_m=0.123456789,
+    )  # fmt: skip
+    path = tmp_path / "seq.npz"
+    track = _track()
+    track.bed_axes, track.inputs = axes, _body_cache(tmp_path, [10, 11, 12])
+    write_track(path, track)
+    back, _ = read_track(path)
+    assert back.bed_axes is not None and back.inputs is not None
+    for name in ("origin", "away", "up", "right"):  # exact: a float's repr reads back
+        assert np.array_equal(getattr(back.bed_axes, name), getattr(axes, name))
+    assert back.bed_axes.depth_m == axes.depth_m
+    assert np.array_equal(back.inputs.vertices, track.inputs.vertices)
+    assert back.inputs.image_paths == track.inputs.image_paths and back.inputs.gender == "female"
+    # The body cache is under the checksum: one changed byte in it is refused.
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    cache = arrays["inputs_npz"].copy()
+    cache[-100] ^= 1
+    np.savez(path, **{**arrays, "inputs_npz": cache})
+    with pytest.raises(DataError, match=r"seq\.npz, key 'sha256'"):
+        read_track(path)
+    # A body cache of other frames than the track's is refused, naming it.
+    track.inputs = _body_cache(tmp_path, [10, 11, 13])
+    write_track(path, track)
+    with pytest.raises(DataError, match="key 'inputs_npz'"):
+        read_track(path)
+    # A version 1 track (before the axes and the cache) is still read: its render
+    # plans and prepares as it did.
+    monkeypatch.setattr("farm.render.cloth_track.TRACK_VERSION", 1)
+    write_track(path, _track())
+    old, _ = read_track(path)
+    assert old.bed_axes is None and old.inputs is None and len(old.frames) == 3
 
 
 def test_a_stage_job_needs_a_track_and_a_variant_has_its_own_seed_and_name() -> None:
@@ -178,3 +234,44 @@ def test_each_kind_of_worker_consumes_its_queues() -> None:
     assert worker_queues("q", "simulate") == ["q.simulate"]
     with pytest.raises(ValueError, match="stage must be"):
         worker_queues("q", "bake")
+
+
+@pytest.mark.blender
+def test_a_render_needs_neither_the_sequence_file_nor_the_body_model(tmp_path: Path) -> None:
+    """The render stage reads the bodies and cameras of its frames from the track's body
+    cache: with the sequence file and the SMPL models gone after the simulation, the
+    render still makes the video (and computes no body, so imports no torch)."""
+    from farm.sample import write_sample
+
+    sample = write_sample(tmp_path / "sample", n_frames=8, width=180, height=320, seed=0)
+    out = tmp_path / "split"
+    _job(sample, out, "--stage", "simulate")
+    name = f"{PAIR}_s0_f00000"
+    sim_dir = _job_dir(out, f"{name}.sim")
+    sim_spec = JobSpec.model_validate_json((sim_dir / "job.json").read_text())
+    track_path = sim_spec.cloth_track
+    assert track_path is not None
+    track, _ = read_track(track_path)
+    assert track.inputs is not None and track.bed_axes is not None
+    assert list(track.inputs.frames) == list(track.frames)
+    for pkl in (sample.dataset_root / "sequenceFiles").rglob("*.pkl"):
+        pkl.unlink()
+    shutil.rmtree(sample.smpl_dir)
+    work = tmp_path / "render"
+    spec = sim_spec.for_stage(JobStage.RENDER, track_path).model_copy(
+        update={"output_dir": work, "frame_limit": len(track.frames)}
+    )
+    work.mkdir()
+    (work / "job.json").write_text(spec.model_dump_json())
+    probe = "import runpy, sys; runpy.run_module('blender_jobs', run_name='__main__')"
+    check = f"import sys; sys.argv = ['blender_jobs', {str(work / 'job.json')!r}]; {probe}"
+    done = subprocess.run(
+        [sys.executable, "-X", "importtime", "-c", check],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout + done.stderr[-3000:]
+    result = JobResult.model_validate_json((work / "result.json").read_text())
+    assert result.stage is JobStage.RENDER and result.frames_written == list(track.frames)
+    assert all((work / f"render_{f:05d}.png").is_file() for f in track.frames)
+    imported = {line.split("|")[-1].strip() for line in done.stderr.splitlines() if "|" in line}
+    assert "torch" not in imported and "smplx" not in imported

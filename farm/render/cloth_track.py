@@ -7,6 +7,13 @@ settle frames used and the residual speed, the stop reason, frame and message, a
 frame the blanket-to-body distance and the coverage. The grid size and the blanket's
 dimensions say which mesh the vertices belong to.
 
+It also carries what the render stage would otherwise have to recompute, and could get
+wrong: the simulation's bed axes (the bed, gravity and sun are placed from them, and
+with ``bed_clearance = "track"`` they depend on every frame the *simulation* planned,
+not only on the frames it kept), and the body cache, the job inputs of the kept frames
+(bodies, cameras, image paths), so a render needs neither torch nor SMPL nor the
+sequence file, and no body evaluation: seconds of every render job (``bench/``).
+
 One ``.npz`` file (numpy's own container: no new dependency, read with memory maps,
 ~4 bytes a coordinate; ``bench/bench_stages.py`` measures it against PC2), written
 beside and renamed into place, with a SHA-256 of every array in it, so a render never
@@ -27,9 +34,16 @@ from pathlib import Path
 import numpy as np
 
 from farm.errors import DataError
+from farm.render.geometry import BedAxes
+from farm.render.job_inputs import JobInputs
 
 #: Bumped when the layout changes; a reader refuses a version it does not know.
-TRACK_VERSION = 1
+#: Version 2 added the bed axes and the body cache; a version 1 track (neither) is
+#: still read, and its render recomputes both as before.
+TRACK_VERSION = 2
+_READABLE_VERSIONS = (1, 2)
+#: The body cache's array: the job inputs' own ``.npz`` bytes (:meth:`JobInputs.to_bytes`).
+_INPUTS_ARRAY = "inputs_npz"
 #: The arrays of a track file, with their dtypes (the rest is the JSON header).
 _ARRAYS = {
     "frames": np.int32,
@@ -61,6 +75,10 @@ class ClothTrack:
     #: The simulation's own stage seconds (scene, settle, simulate), for the render
     #: stage's result and the benches.
     timings: dict[str, float] = field(default_factory=dict)
+    #: The simulation plan's bed axes (None in a version 1 track).
+    bed_axes: BedAxes | None = None
+    #: The body cache: the job inputs of the frames the track holds (None: not kept).
+    inputs: JobInputs | None = None
 
     def __post_init__(self) -> None:
         n = len(self.frames)
@@ -89,12 +107,42 @@ class ClothTrack:
             "message": self.message,
             "failure_class": self.failure_class,
             "timings": self.timings,
+            "bed_axes": None if self.bed_axes is None else _axes_json(self.bed_axes),
         }
+
+
+def _axes_json(axes: BedAxes) -> dict[str, object]:
+    """Bed axes as JSON numbers (a float's repr reads back to the same float)."""
+    return {
+        "origin": [float(x) for x in axes.origin],
+        "away": [float(x) for x in axes.away],
+        "up": [float(x) for x in axes.up],
+        "right": [float(x) for x in axes.right],
+        "depth_m": float(axes.depth_m),
+    }
+
+
+def _axes_from_json(raw: dict[str, object]) -> BedAxes:
+    def vec(key: str) -> np.ndarray:
+        v = np.asarray(raw[key], dtype=np.float64)
+        if v.shape != (3,):
+            raise ValueError(f"bed_axes.{key} has shape {v.shape}, expected (3,)")
+        return v
+
+    return BedAxes(
+        origin=vec("origin"),
+        away=vec("away"),
+        up=vec("up"),
+        right=vec("right"),
+        depth_m=float(raw["depth_m"]),  # type: ignore[arg-type]
+    )
 
 
 def _digest(header: bytes, arrays: dict[str, np.ndarray]) -> str:
     h = hashlib.sha256(header)
-    for name in _ARRAYS:
+    for name in (*_ARRAYS, _INPUTS_ARRAY):
+        if name not in arrays:  # the body cache is optional
+            continue
         a = np.ascontiguousarray(arrays[name])
         h.update(name.encode() + str(a.shape).encode() + a.dtype.str.encode())
         h.update(a.tobytes())
@@ -104,6 +152,8 @@ def _digest(header: bytes, arrays: dict[str, np.ndarray]) -> str:
 def write_track(path: Path, track: ClothTrack) -> str:
     """Write ``track`` to ``path`` (beside, then renamed into place); returns its SHA-256."""
     arrays = {name: np.asarray(getattr(track, name), dtype=dt) for name, dt in _ARRAYS.items()}
+    if track.inputs is not None:
+        arrays[_INPUTS_ARRAY] = np.frombuffer(track.inputs.to_bytes(), dtype=np.uint8)
     header = json.dumps(track.header(), sort_keys=True).encode()
     digest = _digest(header, arrays)
     buf = io.BytesIO()
@@ -138,11 +188,14 @@ def read_track(path: Path) -> tuple[ClothTrack, str]:
         header = json.loads(header_bytes)
     except ValueError as exc:
         raise DataError(path, "header", "a JSON header", str(exc)) from None
-    if header.get("version") != TRACK_VERSION:
+    if header.get("version") not in _READABLE_VERSIONS:
         raise DataError(
-            path, "version", f"track version {TRACK_VERSION}", repr(header.get("version"))
+            path,
+            "version",
+            f"a track version of {list(_READABLE_VERSIONS)}",
+            repr(header.get("version")),
         )
-    digest = _digest(header_bytes, {k: raw[k] for k in _ARRAYS})
+    digest = _digest(header_bytes, {k: raw[k] for k in (*_ARRAYS, _INPUTS_ARRAY) if k in raw})
     if str(raw["sha256"]) != digest:
         raise DataError(path, "sha256", "the checksum of its contents", "does not match")
     try:
@@ -163,7 +216,18 @@ def read_track(path: Path) -> tuple[ClothTrack, str]:
             message=header["message"],
             failure_class=header.get("failure_class"),
             timings=dict(header.get("timings") or {}),
+            bed_axes=_axes_from_json(header["bed_axes"]) if header.get("bed_axes") else None,
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise DataError(path, "header", "a complete cloth track header", str(exc)) from None
+    if _INPUTS_ARRAY in raw:
+        try:
+            track.inputs = JobInputs.from_bytes(raw[_INPUTS_ARRAY].tobytes())
+        except (KeyError, ValueError, OSError, zipfile.BadZipFile) as exc:
+            raise DataError(path, _INPUTS_ARRAY, "the job inputs of its frames", str(exc)) from None
+        held = [int(f) for f in track.frames]
+        if [int(f) for f in track.inputs.frames] != held:
+            raise DataError(
+                path, _INPUTS_ARRAY, f"the job inputs of frames {held}", str(track.inputs.frames)
+            )
     return track, digest

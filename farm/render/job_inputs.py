@@ -23,9 +23,10 @@ neither torch nor the dataset reader (it prepares them itself if the file is abs
 
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, BinaryIO
 
 import cv2
 import numpy as np
@@ -97,6 +98,39 @@ class JobInputs:
     def n_frames(self) -> int:
         return len(self.frames)
 
+    def head(self, n: int) -> JobInputs:
+        """The inputs of the first ``n`` frames only (a render of a cloth track needs the
+        bodies and cameras of the frames the track holds, not the rest of the sequence)."""
+        assert self.others is not None and self.others_valid is not None  # __post_init__
+        return JobInputs(
+            frames=self.frames[:n],
+            valid=self.valid[:n],
+            vertices=self.vertices[:n],
+            joints=self.joints[:n],
+            faces=self.faces,
+            cam_R=self.cam_R[:n],
+            cam_t=self.cam_t[:n],
+            K=self.K,
+            width=self.width,
+            height=self.height,
+            image_paths=self.image_paths[:n],
+            gender=self.gender,
+            others=self.others[:, :n],
+            others_valid=self.others_valid[:, :n],
+            other_subjects=self.other_subjects,
+        )
+
+    def to_bytes(self) -> bytes:
+        """The :meth:`save` file's bytes, for a container of its own (a cloth track)."""
+        buf = io.BytesIO()
+        self._write(buf)
+        return buf.getvalue()
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> JobInputs:
+        """:meth:`to_bytes`'s inverse (``ValueError``/``KeyError`` if they are not)."""
+        return cls.load(io.BytesIO(data))
+
     def save(self, path: Path) -> None:
         """Write the arrays to ``path`` (via a temporary file, so a reader never sees half
         a file). A failed write removes what it wrote: on a full disk the partial file
@@ -109,7 +143,7 @@ class JobInputs:
             raise
         tmp.replace(path)
 
-    def _write(self, tmp: Path) -> None:
+    def _write(self, tmp: Path | BinaryIO) -> None:
         np.savez(
             tmp,
             frames=self.frames,
@@ -129,7 +163,7 @@ class JobInputs:
         )
 
     @classmethod
-    def load(cls, path: Path) -> JobInputs:
+    def load(cls, path: Path | BinaryIO) -> JobInputs:
         """Read :meth:`save`'s file; one written before ``others`` existed has none."""
         with np.load(path, allow_pickle=False) as z:
             extra = {k: z[k] for k in ("others", "others_valid", "other_subjects") if k in z.files}

@@ -277,8 +277,15 @@ def check_inputs(spec: JobSpec, inputs: JobInputs, n_out: int, source: Path) -> 
             raise DataError(path, None, f"the source image of frame {int(inputs.frames[k])}")
 
 
-def build_scene_plan(spec: JobSpec, inputs: JobInputs) -> ScenePlan:
+def build_scene_plan(
+    spec: JobSpec, inputs: JobInputs, *, bed_axes: geometry.BedAxes | None = None
+) -> ScenePlan:
     """The paper's positioning step for one job, from the first frame's body and camera.
+
+    ``bed_axes``: axes fixed already, a render stage's from its simulation (its cloth
+    track): the bed, gravity, the blanket and the sun are placed from them exactly as
+    the simulation placed them, although the render plans fewer frames (the ones the
+    track kept) and ``bed_clearance = "track"`` fits the axes to the planned frames.
 
     Deterministic: the same spec and inputs give the same plan (the seed only draws the
     colour and, with the "varied" look, the fabric and light: :func:`draw_look`). The
@@ -294,7 +301,7 @@ def build_scene_plan(spec: JobSpec, inputs: JobInputs) -> ScenePlan:
     settle_cap = max(cs.settle_frames, cs.settle_max_frames) if can_retime else cs.settle_frames
     track = inputs.vertices[:n_out]
     first_body = inputs.vertices[0].astype(np.float64)
-    axes = geometry.bed_axes(
+    axes = bed_axes or geometry.bed_axes(
         first_body,
         inputs.cam_R[0],
         inputs.cam_t[0],
