@@ -9,7 +9,8 @@ one ``--stages render`` on a real redis-server, Blender with tiny settings.
 - A simulation worker killed mid-simulation: the simulation runs again (its lease
   expires), the renders once. A render worker killed mid-render: the render runs again,
   the simulation is not repeated.
-- Messages go to the stage's own queue.
+- Messages go to the stage's own queue; a simulation published to the combined queue
+  (which render workers take too) is rerouted by the render worker, not run there.
 """
 
 from __future__ import annotations
@@ -24,8 +25,10 @@ import numpy as np
 import pytest
 from farm_testing import FAST, blender_processes, small_run, stop_workers, wait_for
 
-from farm.broker.celery_app import queue_length, stage_queue
+from farm.broker.celery_app import make_celery, publish_jobs, queue_length, stage_queue
+from farm.broker.connection import parse_redis_url
 from farm.broker.embedded_redis import EmbeddedRedis
+from farm.broker.queues import queue_keys
 from farm.contract import JobResult, JobStage
 from farm.local.run import LocalWorker, start_local_worker
 from farm.scheduler.connection import LedgerConnection, connect
@@ -184,5 +187,38 @@ def test_a_killed_render_worker_repeats_the_render_only(
         renders = conn.ledger.attempts(V0)
         assert len(renders) == 2 and renders[1].worker.startswith("render-2")
         assert renders[-1].outcome == "succeeded"
+    finally:
+        stop_workers(*workers)
+
+
+def test_a_simulation_published_to_the_render_workers_queue_is_rerouted_not_run(
+    sample_root, ledgers: tuple[LedgerConnection, str], tmp_path: Path
+) -> None:
+    """A publisher without the ledger's routes (by hand, an older farm) puts every
+    message on the combined queue, which render workers also take. The render worker
+    must send the simulation to its own queue, not simulate on a GPU node."""
+    conn, url = ledgers
+    out = tmp_path / "out"
+    run = small_run(
+        RUN, sample_root.dataset_root, sample_root.smpl_dir, out, frame_limit=2,
+        sequences=(SOLO,), resolution_scale=0.5,  split_stages=True,
+    )  # fmt: skip
+    app = make_celery(parse_redis_url(url), FAST)
+    submit_run(conn.ledger, run, lambda ids: publish_jobs(app, ids, FAST.queue))
+    on_combined = sum(conn.client.llen(k) for k in queue_keys(FAST.queue))
+    assert on_combined == 1  # on the combined jobs' own queue
+    logs = tmp_path / "logs"
+    workers = [start_local_worker(url, "render-w", FAST, logs, stages="render")]
+    try:
+        wait_for(
+            lambda: queue_length(conn.client, stage_queue(FAST.queue, "simulate")) == 1,
+            120,
+            f"the render worker to reroute the simulation (logs in {logs})",
+        )
+        assert conn.ledger.state(SIM) is JobState.QUEUED and not conn.ledger.attempts(SIM)
+        workers.append(start_local_worker(url, "sim-w", FAST, logs, stages="simulate"))
+        _done(conn, [SIM, V0], 600, f"the run (logs in {logs})")
+        assert [a.worker.split(":")[0] for a in conn.ledger.attempts(SIM)] == ["sim-w"]
+        assert [a.worker.split(":")[0] for a in conn.ledger.attempts(V0)] == ["render-w"]
     finally:
         stop_workers(*workers)

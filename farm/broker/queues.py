@@ -53,3 +53,13 @@ def worker_queues(queue: str, stages: str) -> list[str]:
     if stages == "render":
         return [stage_queue(queue, "render"), queue]
     return [stage_queue(queue, stages)]
+
+
+def serves(stages: str, job_stage: str) -> bool:
+    """Whether a ``farm worker --stages STAGES`` runs a job of ``job_stage`` (``all``,
+    ``simulate`` or ``render``): the jobs of the queues :func:`worker_queues` gives it."""
+    if stages == "all":
+        return True
+    if stages == "render":
+        return job_stage in ("render", "all")
+    return job_stage == stages

@@ -68,6 +68,7 @@ from typing import Any, TypeVar
 
 import redis
 
+from farm.broker.queues import serves
 from farm.contract import (
     DeviceSettings,
     FailureClass,
@@ -115,6 +116,7 @@ class WorkerIdentity:
     gpu: int | None = None
     threads: int = 0
     work_root: Path | None = None  # None: the run's own work root under the output
+    stages: str = "all"  # which jobs it runs (``farm worker --stages``; farm.broker.queues)
 
     def owner(self) -> str:
         """The ledger's owner label for an attempt run by this process."""
@@ -347,6 +349,8 @@ class JobProcessor:
                 worker=self.identity.name,
             )
             return JobOutcome(job_id, Outcome.DROPPED, rec.state.value)
+        if not serves(self.identity.stages, rec.spec.stage):
+            return self._reroute(rec)
         if self.quarantined is not None:
             return self._stay_quarantined(job_id, cancel)
         paused = self._pause_while_disks_are_full(rec, cancel, shutdown)
@@ -497,6 +501,22 @@ class JobProcessor:
         """A job of ``run`` ran out of room: the next claim waits for more than it had."""
         with contextlib.suppress(LookupError, StorageError, OSError):
             self.disks.ran_out(self._work_folders(self._run(run)))
+
+    def _reroute(self, rec: JobRecord) -> JobOutcome:
+        """A job of a stage this worker does not run (a message published to the wrong
+        queue: by hand, by an older farm, by a publisher without the ledger's routes)
+        goes to its own stage's queue instead of being run here: a render worker must
+        not simulate on a GPU node, nor a CPU simulation worker render."""
+        self.publish([rec.id])  # routed by the ledger to the queue of the job's stage
+        self.ledger.note(
+            rec.run,
+            rec.id,
+            "rerouted",
+            reason=f"a {rec.spec.stage.value} job; this worker runs {self.identity.stages}",
+            worker=self.identity.name,
+        )
+        log.info("job %s: a %s job, sent to its own queue", rec.id, rec.spec.stage.value)
+        return JobOutcome(rec.id, Outcome.DROPPED, "rerouted")
 
     def _stay_quarantined(self, job_id: str, cancel: threading.Event) -> JobOutcome:
         """A quarantined worker takes no job: the message goes back to the queue, and

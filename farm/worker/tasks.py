@@ -40,6 +40,7 @@ def processor() -> JobProcessor:
             gpu=ws.gpu,
             threads=ws.threads,
             work_root=Path(ws.work_root) if ws.work_root else None,
+            stages=ws.stages,
         )
         publish = JobPublisher(
             app,
