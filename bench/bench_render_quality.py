@@ -8,7 +8,8 @@ differs. The profiles:
 
 - ``reference``: the ``paper`` profile's settings with ``--samples-ref`` samples per
   pixel (at least 2048 for a real run), no time limit, no denoising and no adaptive
-  sampling (``--ref-adaptive 0``: every pixel gets every sample), given to ``farm job``
+  sampling (``--ref-adaptive 0``: every pixel gets every sample), rendered inside the
+  blanket's projected box only (exact: outside it the render is empty), given to ``farm job``
   as the ``[render]`` table of a ``--config`` file;
 - ``paper`` and ``fast`` (``farm.contract.RENDER_PROFILES``), and any ``--profile`` given:
   a profile name, or a TOML file whose ``[render]`` table is a candidate profile (the
@@ -16,7 +17,8 @@ differs. The profiles:
 
 Per profile: render seconds per output frame (the job's ``timings.render_s`` over its
 frames: Cycles alone, not Blender's start or the scene build), the speed-up over
-``paper``, and the SSIM (Wang et al. 2004: Gaussian window, sigma 1.5, colour, over the
+``paper``, the same in CPU seconds of all of Blender's threads (``render_cpu_s``: on a
+machine other work shares, wall seconds rise with that work, CPU seconds much less), and the SSIM (Wang et al. 2004: Gaussian window, sigma 1.5, colour, over the
 three channels; scikit-image's when installed, else the same formula with OpenCV)
 against the reference, on the composited frames (``image_<frame>.jpg``, what the
 dataset ships) inside the blanket's box: the bounding box of the reference's mask
@@ -108,6 +110,14 @@ class Case:
     def render_per_frame(self) -> float:
         return self.result.timings.render_s / max(1, self.frames) if self.result else math.nan
 
+    @property
+    def render_cpu_per_frame(self) -> float:
+        """CPU seconds of all of Blender's threads: what the render costs on a machine
+        other work shares (the wall seconds then depend on that work)."""
+        if not self.result or not self.result.timings.render_cpu_s:
+            return math.nan
+        return self.result.timings.render_cpu_s / max(1, self.frames)
+
 
 def reference_profile(samples: int, adaptive: float) -> RenderProfile:
     return RenderProfile.named("paper").model_copy(
@@ -117,6 +127,10 @@ def reference_profile(samples: int, adaptive: float) -> RenderProfile:
             "time_limit_s": 0.0,
             "adaptive_threshold": adaptive,
             "denoise": False,
+            # Exact, and cheaper: nothing of the blanket lies outside its projected box
+            # (the body and bed are holdouts, there is no shadow catcher), so the border
+            # render keeps every pixel the score looks at.
+            "crop_to_blanket": True,
         }
     )
 
@@ -159,6 +173,12 @@ CASE_FILE = "case.json"
 
 def _record(out: Path, key: dict[str, object]) -> None:
     (out / CASE_FILE).write_text(json.dumps(key, sort_keys=True))
+
+
+def _profile_key(profile: RenderProfile) -> dict[str, object]:
+    """A profile as --reuse compares it: the fields set away from their defaults (so a
+    render stays reusable when a later version adds fields with defaults)."""
+    return profile.model_dump(mode="json", exclude_defaults=True)
 
 
 def _reusable(out: Path, key: dict[str, object]) -> bool:
@@ -280,7 +300,7 @@ def main() -> None:
         # -- render every profile from that track -----------------------------------------
         for case in cases:
             out = work / case.label
-            key = {"track": track_sha, "profile": case.profile.model_dump(mode="json")}
+            key = {"track": track_sha, "profile": _profile_key(case.profile)}
             if args.reuse and _reusable(out, key):
                 case.result, case.video_dir = video_result(out, VIDEO)
                 case.wall_s = math.nan
@@ -348,6 +368,12 @@ def main() -> None:
         row("render s / frame", [f"{c.render_per_frame:.2f}" for c in cases])
         speedup = {c.label: paper.render_per_frame / c.render_per_frame for c in cases}
         row("speed-up vs paper", [f"{speedup[c.label]:.1f}x" for c in cases])
+        row("render CPU s / frame", [_fmt(c.render_cpu_per_frame, ".2f") for c in cases])
+        row(
+            "CPU speed-up vs paper",
+            [_fmt(paper.render_cpu_per_frame / c.render_cpu_per_frame, ".1f") + "x"
+             for c in cases],
+        )  # fmt: skip
         row("SSIM mean", [_fmt(_mean(c.ssim), ".4f") for c in cases])
         row("SSIM min", [_fmt(min(c.ssim, default=math.nan), ".4f") for c in cases])
         row("PSNR dB (mean)", [_fmt(_mean(c.psnr), ".1f") for c in cases])
@@ -397,6 +423,7 @@ def main() -> None:
                         "frames": c.result.frames_written if c.result else [],
                         "render_s": c.result.timings.render_s if c.result else None,
                         "render_s_per_frame": c.render_per_frame,
+                        "render_cpu_s_per_frame": c.render_cpu_per_frame,
                         "speedup_vs_paper": speedup[c.label],
                         "ssim": c.ssim,
                         "ssim_mean": _mean(c.ssim),

@@ -283,13 +283,14 @@ def render_from_track(
     tally.settle_used, tally.residual = track.settle_frames, track.settle_residual_m_s
     for k, src in enumerate(int(f) for f in track.frames):
         check_stop(stop, f"before frame {src}")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         built.scene.frame_set(plan.scene_frame(k, track.settle_frames))
         cloth_mod.set_blanket_vertices(built.blanket, track.vertices[k])
         R, t = inputs.cam_R[k], inputs.cam_t[k]
         scene_mod.set_camera_pose(built.camera, R, t)
         render_frame(spec, built.scene, built.blanket, plan.camera, R, t, src)
         tally.timings["render_s"] += time.perf_counter() - t0
+        tally.timings["render_cpu_s"] += time.process_time() - c0
         check_stop(stop, f"while rendering frame {src}")
         tally.written.append(src)
         tally.distances.append(float(track.min_body_distance_m[k]))
@@ -506,11 +507,12 @@ def render_frames(
         if spec.stage is JobStage.SIMULATE:  # the render stage renders it from the track
             tally.cloth.append(cloth.astype(np.float32))
         else:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             R, t = inputs.cam_R[k], inputs.cam_t[k]
             scene_mod.set_camera_pose(built.camera, R, t)
             render_frame(spec, built.scene, built.blanket, plan.camera, R, t, src)
             timings["render_s"] += time.perf_counter() - t0
+            timings["render_cpu_s"] += time.process_time() - c0
             check_stop(stop, f"while rendering frame {src}")  # Cycles may have been cut short
         tally.written.append(src)
         emit(_frame_event(plan, tally, src, verdict, cov))

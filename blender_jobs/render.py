@@ -36,6 +36,12 @@ def configure_cycles(scene: bpy.types.Scene, profile: RenderProfile, seed: int) 
     if profile.denoise:
         cy.denoiser = "OPENIMAGEDENOISE"
         cy.denoising_quality = profile.denoise_quality
+    cy.max_bounces = profile.max_bounces
+    cy.diffuse_bounces = profile.diffuse_bounces
+    cy.glossy_bounces = profile.glossy_bounces
+    cy.transmission_bounces = profile.transmission_bounces
+    cy.transparent_max_bounces = profile.transparent_bounces
+    cy.sample_clamp_indirect = profile.clamp_indirect
     cy.seed = int(seed)
     cy.use_animated_seed = True
     cy.use_layer_samples = "USE"  # diagnostic layers set their own few samples

@@ -295,6 +295,17 @@ class RenderProfile(_Model):
     crop_to_blanket: bool = Field(
         False, description="Border render limited to the blanket's projected bounding box."
     )
+    # Light paths (Cycles' own defaults, the paper's: it names no other). The blanket is
+    # a diffuse cloth lit by one sun and a grey world, so paths past a bounce or two
+    # carry little light and much of the noise.
+    max_bounces: int = Field(12, ge=0, description="Bounces of any kind, at most.")
+    diffuse_bounces: int = Field(4, ge=0)
+    glossy_bounces: int = Field(4, ge=0)
+    transmission_bounces: int = Field(12, ge=0)
+    transparent_bounces: int = Field(8, ge=0)
+    clamp_indirect: float = Field(
+        10.0, ge=0, description="Clamp of indirect light per sample (0: none); fewer fireflies."
+    )
 
     @classmethod
     def named(cls, name: str) -> RenderProfile:
@@ -359,6 +370,16 @@ _STAGE_FIELDS = {"stage": JobStage.ALL, "cloth_track": None, "variant": 0}
 #: left out of it at their defaults in the same way, so that a spec that does not use
 #: them keeps the digest it had before they existed.
 _SCENE_FIELDS = {"look": "colour"}
+#: The render profile's light-path fields, left out of the digest at Cycles' defaults
+#: for the same reason.
+_LIGHT_PATH_FIELDS = (
+    "max_bounces",
+    "diffuse_bounces",
+    "glossy_bounces",
+    "transmission_bounces",
+    "transparent_bounces",
+    "clamp_indirect",
+)
 
 
 class JobSpec(_Model):
@@ -422,14 +443,19 @@ class JobSpec(_Model):
 
     def digest(self) -> str:
         """Stable hash of the spec (what makes two renders comparable). Fields added to
-        the spec later (:data:`_STAGE_FIELDS`, :data:`_SCENE_FIELDS`) count only away from
-        their defaults, so the videos made before them keep their digest."""
+        the spec later (:data:`_STAGE_FIELDS`, :data:`_SCENE_FIELDS`,
+        :data:`_LIGHT_PATH_FIELDS`) count only away from their defaults, so the videos
+        made before them keep their digest."""
         exclude: dict[str, Any] = {
             k: True for k, v in _STAGE_FIELDS.items() if getattr(self, k) == v
         }
         scene = {k for k, v in _SCENE_FIELDS.items() if getattr(self.scene, k) == v}
         if scene:
             exclude["scene"] = scene
+        defaults = RenderProfile.model_fields
+        profile = {k for k in _LIGHT_PATH_FIELDS if getattr(self.profile, k) == defaults[k].default}
+        if profile:
+            exclude["profile"] = profile
         return hashlib.sha256(self.model_dump_json(exclude=exclude).encode()).hexdigest()[:16]
 
 
@@ -498,6 +524,9 @@ class StageTimings(_Model):
     settle_s: float = 0.0
     simulate_s: float = 0.0
     render_s: float = 0.0
+    #: CPU seconds of the render (all of Blender's threads): Cycles' cost on a shared
+    #: machine, where wall seconds depend on what else runs (the benches read it).
+    render_cpu_s: float = 0.0
     composite_s: float = 0.0
     #: Promotion into the output root (a rename, or the object store's upload): measured
     #: by the worker after the manifest is written, so it is in the ledger's copy of the

@@ -96,8 +96,12 @@ SCAN_CHUNK = 2000
 STAGE_BUCKETS: tuple[float, ...] = (
     0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300, 600, 1200, 1800, 3600, 7200,
 )  # fmt: skip
+#: Timings that are not a stage: the render's CPU seconds measure the render stage.
+NOT_STAGES = frozenset({"render_cpu_s"})
 #: Stages always exposed (zero observations included), from the worker's StageTimings.
-STAGES: tuple[str, ...] = tuple(n.removesuffix("_s") for n in StageTimings.model_fields)
+STAGES: tuple[str, ...] = tuple(
+    n.removesuffix("_s") for n in StageTimings.model_fields if n not in NOT_STAGES
+)
 #: Worker states, as :func:`~farm.operator.views.worker_rows` names them.
 WORKER_STATES = ("working", "idle", "paused", "quarantined", "silent")
 
@@ -259,7 +263,8 @@ def _stages(timings: str | None) -> dict[str, float]:
     return {
         k.removesuffix("_s"): float(v)
         for k, v in raw.items()
-        if k.endswith("_s") and isinstance(v, int | float) and not isinstance(v, bool)
+        if k.endswith("_s") and k not in NOT_STAGES
+        and isinstance(v, int | float) and not isinstance(v, bool)
         and math.isfinite(v) and v >= 0
     }  # fmt: skip
 
