@@ -42,6 +42,10 @@ def configure_cycles(scene: bpy.types.Scene, profile: RenderProfile, seed: int) 
     cy.transmission_bounces = profile.transmission_bounces
     cy.transparent_max_bounces = profile.transparent_bounces
     cy.sample_clamp_indirect = profile.clamp_indirect
+    cy.denoising_prefilter = profile.denoise_prefilter
+    cy.use_light_tree = profile.light_tree
+    cy.blur_glossy = profile.filter_glossy
+    cy.use_guiding = profile.path_guiding
     cy.seed = int(seed)
     cy.use_animated_seed = True
     cy.use_layer_samples = "USE"  # diagnostic layers set their own few samples

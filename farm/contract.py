@@ -306,6 +306,21 @@ class RenderProfile(_Model):
     clamp_indirect: float = Field(
         10.0, ge=0, description="Clamp of indirect light per sample (0: none); fewer fireflies."
     )
+    denoise_prefilter: Literal["NONE", "FAST", "ACCURATE"] = Field(
+        "ACCURATE",
+        description=(
+            "How OpenImageDenoise treats its albedo and normal guides: ACCURATE denoises"
+            " them first (two more passes), FAST takes them as they are (a plain cloth's"
+            " albedo and normals are nearly noise-free already)."
+        ),
+    )
+    light_tree: bool = Field(True, description="Cycles' light tree (one sun: little to gain).")
+    filter_glossy: float = Field(
+        1.0, ge=0, description="Blur of glossy reflections after a bounce (less noise)."
+    )
+    path_guiding: bool = Field(
+        False, description="Cycles' path guiding (CPU only): learns where indirect light is."
+    )
 
     @classmethod
     def named(cls, name: str) -> RenderProfile:
@@ -370,8 +385,8 @@ _STAGE_FIELDS = {"stage": JobStage.ALL, "cloth_track": None, "variant": 0}
 #: left out of it at their defaults in the same way, so that a spec that does not use
 #: them keeps the digest it had before they existed.
 _SCENE_FIELDS = {"look": "colour"}
-#: The render profile's light-path fields, left out of the digest at Cycles' defaults
-#: for the same reason.
+#: The render profile's light-path and sampling fields, left out of the digest at
+#: Cycles' defaults for the same reason.
 _LIGHT_PATH_FIELDS = (
     "max_bounces",
     "diffuse_bounces",
@@ -379,6 +394,10 @@ _LIGHT_PATH_FIELDS = (
     "transmission_bounces",
     "transparent_bounces",
     "clamp_indirect",
+    "denoise_prefilter",
+    "light_tree",
+    "filter_glossy",
+    "path_guiding",
 )
 
 
