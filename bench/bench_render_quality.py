@@ -11,15 +11,16 @@ differs. The profiles:
   sampling (``--ref-adaptive 0``: every pixel gets every sample), rendered inside the
   blanket's projected box only (exact: outside it the render is empty), given to ``farm job``
   as the ``[render]`` table of a ``--config`` file;
-- ``paper`` and ``fast`` (``farm.contract.RENDER_PROFILES``), and any ``--profile`` given:
-  a profile name, or a TOML file whose ``[render]`` table is a candidate profile (the
-  keys of ``examples/run.toml``).
+- ``paper``, ``balanced`` and ``fast`` (``farm.contract.RENDER_PROFILES``), and any
+  ``--profile`` given: a profile name, or a TOML file whose ``[render]`` table is a
+  candidate profile (the keys of ``examples/run.toml``).
 
 Per profile: render seconds per output frame (the job's ``timings.render_s`` over its
 frames: Cycles alone, not Blender's start or the scene build), the speed-up over
 ``paper``, the same in CPU seconds of all of Blender's threads (``render_cpu_s``: on a
-machine other work shares, wall seconds rise with that work, CPU seconds much less), and the SSIM (Wang et al. 2004: Gaussian window, sigma 1.5, colour, over the
-three channels; scikit-image's when installed, else the same formula with OpenCV)
+machine other work shares, wall seconds rise with that work, CPU seconds much less),
+and the SSIM (Wang et al. 2004: Gaussian window, sigma 1.5, colour, over the three
+channels; scikit-image's when installed, else the same formula with OpenCV)
 against the reference, on the composited frames (``image_<frame>.jpg``, what the
 dataset ships) inside the blanket's box: the bounding box of the reference's mask
 (``masks/image_<frame>.png`` > 50 %) with a margin. Outside the blanket every profile
@@ -265,10 +266,11 @@ def main() -> None:
         cases = [
             Case("reference", reference_profile(args.samples_ref, args.ref_adaptive), True),
             Case("paper", RenderProfile.named("paper"), via_config=False),
+            Case("balanced", RenderProfile.named("balanced"), via_config=False),
             Case("fast", RenderProfile.named("fast"), via_config=False),
         ]
         for spec in args.profile:
-            if spec in ("paper", "fast"):
+            if spec in ("paper", "balanced", "fast"):
                 continue
             cases.append(extra_case(spec, {c.label for c in cases}))
 

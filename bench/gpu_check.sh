@@ -6,7 +6,9 @@
 # cloth track with the `fast` and `paper` profiles on the CPU, with CUDA and with OptiX
 # (`--stage render --device ...`), and prints one table: render seconds per frame
 # (Blender's own render_s over the frames: GPU-seconds on a GPU) and the SSIM of each
-# GPU render against the CPU render of the same profile, inside the blanket's box.
+# GPU render against the CPU render of the same profile, inside the blanket's box;
+# then 1, 2 and 3 render processes sharing the GPU (GPU_CHECK_SHARE), wall seconds per
+# frame of all of them together: whether `farm worker --concurrency` > 1 pays on a GPU.
 # A device that is not there is reported as such (the job fails its probe), not hidden.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -38,8 +40,25 @@ for profile in fast paper; do
     done
 done
 
+# Several render processes sharing the one GPU (`farm worker --concurrency K` on a GPU
+# node): K render jobs of the same track at once (variants 0..K-1, `fast`, OptiX), the
+# wall seconds of all of them, so throughput can be compared with one process at a time.
+SHARE=${GPU_CHECK_SHARE:-"1 2 3"}
+for k in $SHARE; do
+    echo "gpu_check: $k render process(es) sharing the GPU"
+    t0=$(date +%s.%N)
+    for v in $(seq 0 $((k - 1))); do
+        "$FARM" "${common[@]}" --out "$WORK/share$k" --stage render --variant "$v" \
+            --profile fast --device optix >"$WORK/share$k-$v.log" 2>&1 &
+    done
+    wait
+    t1=$(date +%s.%N)
+    echo "$k $t0 $t1" >>"$WORK/share.txt"
+done
+
 .venv/bin/python - "$WORK" "$SEQ" <<'EOF'
-"""The table: render seconds per frame per profile and device, SSIM against the CPU."""
+"""The tables: render seconds per frame per profile and device, SSIM against the CPU;
+then the throughput of K render processes sharing the GPU."""
 import json
 import sys
 from pathlib import Path
@@ -90,5 +109,22 @@ for profile in ("fast", "paper"):
         ssim = "-" if v is None or cpu is None else f"{box_ssim(cpu, v):.4f}"
         shown = "failed" if spf is None else f"{spf:.3f}"
         print(f"{profile:8} {device:6} {shown:>15} {ssim:>12}")
+share = work / "share.txt"
+if share.is_file():
+    print(f"\n{'processes':>9} {'wall s':>8} {'frames':>7} {'wall s / frame':>15} {'vs 1':>6}")
+    base = None
+    for line in share.read_text().split("\n"):
+        if not line.strip():
+            continue
+        k, t0, t1 = line.split()
+        frames = 0
+        for r in (work / f"share{k}").glob(".work/*/result.json"):
+            res = json.loads(r.read_text())
+            if res["stop_reason"] != "error":
+                frames += len(res["frames_written"])
+        wall = float(t1) - float(t0)
+        per = wall / frames if frames else float("nan")
+        base = per if base is None else base
+        print(f"{k:>9} {wall:8.1f} {frames:7d} {per:15.3f} {base / per:5.2f}x")
 print(f"(work folder: {work})")
 EOF

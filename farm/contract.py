@@ -342,6 +342,26 @@ RENDER_PROFILES: dict[str, RenderProfile] = {
         denoise_quality="BALANCED",
         crop_to_blanket=True,
     ),
+    # Measured against an 8192-sample reference in bench/bench_render_quality.py: the
+    # cheapest tried with a mean SSIM >= 0.98 (fast: 0.974). The blanket is diffuse
+    # cloth under one sun and a grey world: past two diffuse bounces and one glossy the
+    # paths carry little light and much noise; without the light tree each sample costs
+    # a third less here, and the extra samples buy back more than it loses.
+    "balanced": RenderProfile(
+        name="balanced",
+        max_samples=96,
+        time_limit_s=0.0,
+        adaptive_threshold=0.02,
+        denoise=True,
+        denoise_quality="HIGH",
+        crop_to_blanket=True,
+        max_bounces=4,
+        diffuse_bounces=2,
+        glossy_bounces=1,
+        transmission_bounces=0,
+        transparent_bounces=2,
+        light_tree=False,
+    ),
 }
 
 
