@@ -3,7 +3,7 @@
 # root: `bash bench/gpu_check.sh [FRAMES]`). It installs what it needs (scripts/setup.sh:
 # the venv, bpy, the project), writes a sample at 3DPW's real size (1080 x 1920),
 # simulates one video once on the CPU (`farm job --stage simulate`), renders that same
-# cloth track with the `fast` and `paper` profiles on the CPU, with CUDA and with OptiX
+# cloth track with the `fast`, `balanced` and `paper` profiles on the CPU, with CUDA and with OptiX
 # (`--stage render --device ...`), and prints one table: render seconds per frame
 # (Blender's own render_s over the frames: GPU-seconds on a GPU) and the SSIM of each
 # GPU render against the CPU render of the same profile, inside the blanket's box;
@@ -31,7 +31,7 @@ echo "gpu_check: simulating once on the CPU ($FRAMES frames at 1080 x 1920)"
 "$FARM" "${common[@]}" --out "$WORK/sim" --stage simulate --profile fast >"$WORK/sim.log" 2>&1 \
     || { tail -20 "$WORK/sim.log"; exit 1; }
 
-for profile in fast paper; do
+for profile in fast balanced paper; do
     for device in cpu cuda optix; do
         out="$WORK/$profile-$device"
         echo "gpu_check: rendering $profile on $device"
@@ -101,7 +101,7 @@ def box_ssim(a: Path, b: Path) -> float:
 
 
 print(f"{'profile':8} {'device':6} {'render s/frame':>15} {'SSIM vs CPU':>12}")
-for profile in ("fast", "paper"):
+for profile in ("fast", "balanced", "paper"):
     cpu = video(work / f"{profile}-cpu")
     for device in ("cpu", "cuda", "optix"):
         out = work / f"{profile}-{device}"
