@@ -27,7 +27,10 @@
 #      FARM_DEVICE says (a Kubernetes ConfigMap may set it for every pod), claims no
 #      GPU, passes no --gpu and sees no GPU (CUDA_VISIBLE_DEVICES empty), so it never
 #      holds memory on a GPU that a render worker beside it uses. FARM_THREADS, when
-#      set, caps Blender's CPU threads (`--threads`) for either kind.
+#      set, caps Blender's CPU threads (`--threads`) for either kind. FARM_CONCURRENCY
+#      (default 1) is how many jobs a GPU worker runs at once on its one GPU
+#      (`--concurrency`): several render processes can keep a GPU busy while each does
+#      its CPU part (scene build, compositing); `bench/gpu_check.sh` measures 1 to 3.
 #
 # Usage: farm-entrypoint.sh worker | dashboard | <any farm subcommand and flags>
 set -eu
@@ -110,6 +113,8 @@ worker)
     if [ -n "$threads" ]; then
         set -- --threads "$threads" "$@"
     fi
+    concurrency=${FARM_CONCURRENCY:-1}
+    case "$concurrency" in '' | *[!0-9]* | 0) die "FARM_CONCURRENCY must be a whole number >= 1, got '$concurrency'" ;; esac
     # Blender's per-job work files stay in the container (an emptyDir on Kubernetes),
     # not under the output root, which may be a network share or an object store.
     work_dir=${FARM_WORK_DIR:-/tmp/farm-work}
@@ -133,6 +138,9 @@ worker)
     fi
     echo "farm-entrypoint: worker for stages $stages on device ${FARM_DEVICE:-optix}, gpu $gpu (CUDA_VISIBLE_DEVICES=${CUDA_VISIBLE_DEVICES:-all}), work dir $work_dir" >&2
     # No --redis: farm reads FARM_REDIS_URL (exported above) from the environment.
+    if [ "$concurrency" != 1 ]; then
+        set -- --concurrency "$concurrency" "$@"
+    fi
     exec farm worker --stages "$stages" --device "${FARM_DEVICE:-optix}" --gpu "$gpu" --work-dir "$work_dir" "$@"
     ;;
 dashboard)

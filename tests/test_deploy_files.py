@@ -1413,9 +1413,16 @@ def test_entrypoint_passes_other_commands_to_farm(tmp_path: Path, stub: Stub) ->
             {"FARM_REDIS_URL": "redis://x", "FARM_WORKER_STAGES": "simulate", "FARM_THREADS": "4c"},
             "FARM_THREADS must be a whole number, got '4c'",
         ),
+        (
+            {"FARM_REDIS_URL": "redis://x", "FARM_CONCURRENCY": "0"},
+            "FARM_CONCURRENCY must be a whole number >= 1, got '0'",
+        ),
     ],
-    ids=["no-redis", "both-set", "missing-file", "bad-count", "bad-stages", "bad-threads"],
-)
+    ids=[
+        "no-redis", "both-set", "missing-file", "bad-count", "bad-stages", "bad-threads",
+        "bad-concurrency",
+    ],
+)  # fmt: skip
 def test_entrypoint_refuses_bad_settings_clearly(
     stub: Stub, env: dict[str, str], message: str
 ) -> None:
@@ -1502,6 +1509,7 @@ def test_entrypoint_render_worker_passes_its_stage(stub: Stub) -> None:
         FARM_WORKER_STAGES="render",
         FARM_DEVICE="cuda",
         FARM_GPU="1",
+        FARM_CONCURRENCY="2",
         STUB_EXIT_AT_ONCE="1",
     )
     assert run([str(ENTRYPOINT), "worker"], env=env).returncode == 0
@@ -1516,6 +1524,8 @@ def test_entrypoint_render_worker_passes_its_stage(stub: Stub) -> None:
         "1",
         "--work-dir",
         "/tmp/farm-work",
+        "--concurrency",
+        "2",
     ]
 
 
