@@ -177,6 +177,11 @@ class WorkerSettings(BaseSettings):
         pattern=r"^(all|simulate|render)$",
         description="Which jobs it takes: simulations, renders, or all (and combined jobs).",
     )
+    blender_session: bool = Field(
+        False,
+        description="Run render-stage jobs one after another in one long-lived Blender"
+        " process per slot (farm.worker.blender_session) instead of a process each.",
+    )
 
     def as_env(self) -> dict[str, str]:
         return {

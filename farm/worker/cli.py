@@ -72,6 +72,17 @@ def worker_main(
             " (both stages and combined jobs).",
         ),
     ] = Stages.ALL,
+    blender_session: Annotated[
+        bool,
+        typer.Option(
+            "--blender-session/--no-blender-session",
+            envvar="FARM_BLENDER_SESSION",
+            help="Render-stage jobs run one after another in one long-lived Blender per"
+            " slot (a factory-empty scene each, a fresh process every 50 jobs) instead of"
+            " a Blender process each: saves Python's and Blender's start per job."
+            " Simulations and combined jobs always get a process each.",
+        ),
+    ] = False,
     loglevel: Annotated[
         LogLevel,
         typer.Option(
@@ -96,6 +107,7 @@ def worker_main(
             threads=threads,
             work_root=str(work_dir.resolve()) if work_dir else None,
             stages=stages.value,
+            blender_session=blender_session,
         )
         rc = run_worker(
             redis_url,

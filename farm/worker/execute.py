@@ -5,6 +5,11 @@ This is the worker's whole job minus the ledger: the farm's Celery task calls
 Blender runs as ``python -m blender_jobs job.json`` in its own process group, so a
 timeout or a cancel can kill it together with anything it started, and its memory
 and crashes stay out of the caller.
+
+A render worker may instead keep one Blender for its render-stage jobs
+(:mod:`farm.worker.blender_session`, ``farm worker --blender-session``): the job is
+supervised the same way (:func:`supervise_blender`: work dir, log, OOM evidence,
+:func:`_outcome`), only the process that runs it (:data:`Drive`) differs.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
@@ -46,6 +51,7 @@ from farm.util.child_process import popen_group, stop_group
 
 if TYPE_CHECKING:
     from farm.labels.labels_file import VideoLabels
+    from farm.worker.blender_session import BlenderSession
 
 #: Seconds between SIGTERM and SIGKILL of the Blender process group.
 KILL_GRACE_S = 10.0
@@ -231,6 +237,36 @@ class JobLog:
                 fh.close()
 
 
+@dataclass
+class JobOutput:
+    """Where one job's Blender output goes, line by line: its log, the tail kept for
+    messages, the progress callback, and the result lines (the result Blender prints
+    when it could not write ``result.json``). One per job, whichever process runs it
+    (a fresh one, or a session: :mod:`farm.worker.blender_session`)."""
+
+    log: JobLog
+    on_progress: ProgressCallback | None = None
+    tail: deque[str] = field(default_factory=lambda: deque(maxlen=_TAIL_LINES))
+    results: list[str] = field(default_factory=list)
+
+    def take(self, line: str) -> None:
+        """One line of output. Nothing here may raise: the pipe must be drained."""
+        self.log.write(line)
+        if line.startswith(RESULT_LINE_PREFIX):
+            self.results.append(line[len(RESULT_LINE_PREFIX) :])
+            return
+        self.tail.append(line.rstrip("\n"))
+        if line.startswith(PROGRESS_PREFIX) and self.on_progress is not None:
+            try:
+                event = json.loads(line[len(PROGRESS_PREFIX) :])
+            except json.JSONDecodeError:
+                return
+            try:
+                self.on_progress(event)
+            except Exception as exc:  # a callback bug must not stall the job's output
+                self.log.write(f"farm.worker.execute: on_progress raised {exc!r}\n")
+
+
 def _pump(
     stream: TextIO,
     log: JobLog,
@@ -241,21 +277,32 @@ def _pump(
     """Read Blender's output to its end: into the log, the tail kept for messages, the
     progress callback, and ``results`` (the result line Blender prints when it could
     not write ``result.json``). Nothing here may raise: the pipe must be drained."""
+    output = JobOutput(log, on_progress, tail, results)
     for line in stream:
-        log.write(line)
-        if line.startswith(RESULT_LINE_PREFIX):
-            results.append(line[len(RESULT_LINE_PREFIX) :])
-            continue
-        tail.append(line.rstrip("\n"))
-        if line.startswith(PROGRESS_PREFIX) and on_progress is not None:
-            try:
-                event = json.loads(line[len(PROGRESS_PREFIX) :])
-            except json.JSONDecodeError:
-                continue
-            try:
-                on_progress(event)
-            except Exception as exc:  # a callback bug must not stall the job's output
-                log.write(f"farm.worker.execute: on_progress raised {exc!r}\n")
+        output.take(line)
+
+
+class Watch:
+    """Why a running job must be killed now, if it must: its cancel event (the lease is
+    lost, the worker is stopping) or its timeout, counted from ``started``."""
+
+    def __init__(
+        self, cancel: threading.Event | None, timeout_s: float | None, started: float
+    ) -> None:
+        self.cancel, self.timeout_s, self.started = cancel, timeout_s, started
+
+    def verdict(self) -> FailureClass | None:
+        if self.cancel is not None and self.cancel.is_set():
+            return FailureClass.KILLED
+        if self.timeout_s is not None and time.monotonic() - self.started > self.timeout_s:
+            return FailureClass.TIMEOUT
+        return None
+
+
+#: Runs Blender on a prepared job file until the job is over, its output into the
+#: :class:`JobOutput`, killing it when the :class:`Watch` says so; returns the exit
+#: status (negative: the signal it died of) and why it was killed (None: not by us).
+Drive = Callable[[Path, JobOutput, Watch], tuple[int, FailureClass | None]]
 
 
 def run_blender(
@@ -277,6 +324,54 @@ def run_blender(
     ``cgroup_root`` is where the cgroup files that tell an OOM kill apart are read
     (:func:`cgroup_oom_counter`; default :data:`CGROUP_ROOT`).
     """
+    return supervise_blender(
+        spec,
+        fresh_process,
+        on_progress=on_progress,
+        cancel=cancel,
+        timeout_s=timeout_s,
+        log_path=log_path,
+        cgroup_root=cgroup_root,
+    )
+
+
+def fresh_process(
+    job_file: Path, output: JobOutput, watch: Watch
+) -> tuple[int, FailureClass | None]:
+    """:data:`Drive` with a process of its own: ``python -m blender_jobs JOB.json``, its
+    whole process group killed (SIGTERM, then SIGKILL) when the watch says so."""
+    why_killed: FailureClass | None = None
+    proc = popen_group([sys.executable, "-m", "blender_jobs", str(job_file)])
+    reader = threading.Thread(
+        target=_pump,
+        args=(proc.stdout, output.log, output.tail, output.on_progress, output.results),
+        daemon=True,
+    )
+    reader.start()
+    while proc.poll() is None:
+        why_killed = watch.verdict()
+        if why_killed is not None:
+            stop_group(proc, KILL_GRACE_S)
+            break
+        time.sleep(_POLL_S)
+    rc = proc.wait()
+    reader.join(timeout=30)
+    return rc, why_killed
+
+
+def supervise_blender(
+    spec: JobSpec,
+    drive: Drive,
+    *,
+    on_progress: ProgressCallback | None = None,
+    cancel: threading.Event | None = None,
+    timeout_s: float | None = None,
+    log_path: Path | None = None,
+    cgroup_root: Path | None = None,
+) -> JobResult:
+    """:func:`run_blender` with the process that runs the job left to ``drive`` (a fresh
+    one: :func:`fresh_process`; a session's: :mod:`farm.worker.blender_session`): the
+    work dir, the log, the OOM evidence and the result are the same either way."""
     started = time.monotonic()
     out = Path(spec.output_dir)
     job_file = out / SPEC_FILE
@@ -306,26 +401,9 @@ def run_blender(
         )
 
     oom_before = cgroup_oom_counter(cgroup_root)
-    tail: deque[str] = deque(maxlen=_TAIL_LINES)
-    result_lines: list[str] = []
-    why_killed: FailureClass | None = None
+    output = JobOutput(log, on_progress)
     try:
-        proc = popen_group([sys.executable, "-m", "blender_jobs", str(job_file)])
-        reader = threading.Thread(
-            target=_pump, args=(proc.stdout, log, tail, on_progress, result_lines), daemon=True
-        )
-        reader.start()
-        while proc.poll() is None:
-            if cancel is not None and cancel.is_set():
-                why_killed = FailureClass.KILLED
-            elif timeout_s is not None and time.monotonic() - started > timeout_s:
-                why_killed = FailureClass.TIMEOUT
-            if why_killed is not None:
-                stop_group(proc, KILL_GRACE_S)
-                break
-            time.sleep(_POLL_S)
-        rc = proc.wait()
-        reader.join(timeout=30)
+        rc, why_killed = drive(job_file, output, Watch(cancel, timeout_s, started))
     finally:
         log.close()
     elapsed = time.monotonic() - started
@@ -335,8 +413,8 @@ def run_blender(
         why_killed,
         timeout_s,
         result_file,
-        result_lines,
-        "\n".join(tail),
+        output.results,
+        "\n".join(output.tail),
         oom_before,
         cgroup_root,
         elapsed,
@@ -449,6 +527,7 @@ def execute_job(
     cancel: threading.Event | None = None,
     timeout_s: float | None = None,
     log_path: Path | None = None,
+    session: BlenderSession | None = None,
 ) -> JobResult:
     """Render one job and composite it into ``video_staging_dir`` with its manifest
     (a simulate job only runs Blender: it writes the spec's cloth track).
@@ -456,9 +535,15 @@ def execute_job(
     On success the staging folder holds the finished video (frames, masks,
     ``meta.json``, ``preview.jpg``), ready for :func:`farm.storage.layout.promote`.
     A failed job leaves it without a manifest and returns the error result.
+
+    With a ``session`` (``farm worker --blender-session``) a render-stage job runs in
+    that long-lived Blender process instead of a fresh one; simulations and combined
+    jobs always get a fresh process (a cloth solver's state is heavy, and the
+    combined path stays as it is).
     """
     t_start = time.monotonic()
-    result = run_blender(
+    blender = session.run if session is not None and spec.stage is JobStage.RENDER else run_blender
+    result = blender(
         spec, on_progress=on_progress, cancel=cancel, timeout_s=timeout_s, log_path=log_path
     )
     if not result.ok or spec.stage is JobStage.SIMULATE:

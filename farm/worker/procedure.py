@@ -117,6 +117,7 @@ class WorkerIdentity:
     threads: int = 0
     work_root: Path | None = None  # None: the run's own work root under the output
     stages: str = "all"  # which jobs it runs (``farm worker --stages``; farm.broker.queues)
+    blender_session: bool = False  # render jobs in one Blender (``--blender-session``)
 
     def owner(self) -> str:
         """The ledger's owner label for an attempt run by this process."""
@@ -305,6 +306,10 @@ class JobProcessor:
             from farm.worker.execute import execute_job
 
             execute = execute_job
+            if identity.blender_session:
+                from farm.worker.blender_session import session_execute
+
+                execute = session_execute()
         self.execute = execute
         self._runs: dict[str, RunSettings] = {}
         self._roots: dict[str, OutputRoot] = {}

@@ -7,6 +7,8 @@ The process tree of one worker::
      +- celery worker      Celery's main process (prefork pool, concurrency 1)
          +- pool child     runs the task: ledger checks, heartbeat thread, promotion
              +- python -m blender_jobs   own session; dies with the pool child
+                                         (one per job; with --blender-session one
+                                         --serve process for the render jobs in turn)
 
 The housekeeping lives in the parent rather than inside Celery's main process so that
 no thread exists in the process Celery forks its pool children from, and so that one
@@ -166,6 +168,7 @@ def _register(
             "concurrency": concurrency,
             "queue": settings.queue,
             "stages": worker.stages,
+            "blender_session": int(worker.blender_session),
             "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES", ""),
             "probe": "" if probe is None else f"{probe.device} ({probe.seconds:.1f} s)",
             "version_farm": _farm_version(),

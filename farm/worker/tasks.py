@@ -41,6 +41,7 @@ def processor() -> JobProcessor:
             threads=ws.threads,
             work_root=Path(ws.work_root) if ws.work_root else None,
             stages=ws.stages,
+            blender_session=ws.blender_session,
         )
         publish = JobPublisher(
             app,
