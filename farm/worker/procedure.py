@@ -485,14 +485,7 @@ class JobProcessor:
         if problem is None:
             return None
         log.error("%s: pausing, %s", self.identity.name, problem)
-        self.publish([rec.id])
-        self.ledger.note(
-            rec.run,
-            rec.id,
-            "dropped",
-            reason=f"worker paused: {problem}",
-            worker=self.identity.name,
-        )
+        self._send_back(rec, "dropped", f"worker paused: {problem}")
         self._set_worker_state("paused", problem)
         while problem is not None and not shutdown.requested:
             cancel.wait(self.settings.disk_check_interval_s)
@@ -507,19 +500,19 @@ class JobProcessor:
         with contextlib.suppress(LookupError, StorageError, OSError):
             self.disks.ran_out(self._work_folders(self._run(run)))
 
+    def _send_back(self, rec: JobRecord, event: str, reason: str) -> None:
+        """Publish the job's message again, unrun (the ledger routes it to its stage's
+        queue), and note why in the run's events."""
+        self.publish([rec.id])
+        self.ledger.note(rec.run, rec.id, event, reason=reason, worker=self.identity.name)
+
     def _reroute(self, rec: JobRecord) -> JobOutcome:
         """A job of a stage this worker does not run (a message published to the wrong
         queue: by hand, by an older farm, by a publisher without the ledger's routes)
         goes to its own stage's queue instead of being run here: a render worker must
         not simulate on a GPU node, nor a CPU simulation worker render."""
-        self.publish([rec.id])  # routed by the ledger to the queue of the job's stage
-        self.ledger.note(
-            rec.run,
-            rec.id,
-            "rerouted",
-            reason=f"a {rec.spec.stage.value} job; this worker runs {self.identity.stages}",
-            worker=self.identity.name,
-        )
+        stage = rec.spec.stage.value
+        self._send_back(rec, "rerouted", f"a {stage} job; this worker runs {self.identity.stages}")
         log.info("job %s: a %s job, sent to its own queue", rec.id, rec.spec.stage.value)
         return JobOutcome(rec.id, Outcome.DROPPED, "rerouted")
 
