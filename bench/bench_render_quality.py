@@ -54,6 +54,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 from farm_jobs import (
+    FULL_H,
+    FULL_W,
     SEQUENCE,
     SSIM_IMPL,
     VIDEO,
@@ -79,8 +81,6 @@ from farm.render.compositing import FRAME_NAME, MASK_DIR, MASK_NAME
 from farm.sample.defaults import DEFAULT_HEIGHT, DEFAULT_WIDTH
 from farm.scheduler.run_config import load_run_config
 
-#: 3DPW's frames (portrait), for --full-size.
-FULL_W, FULL_H = 1080, 1920
 #: The goal: this many times less render time per frame than ``paper`` ...
 GOAL_SPEEDUP = 20.0
 #: ... at this mean SSIM against the reference, or better.

@@ -42,6 +42,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 from farm_jobs import (
+    FULL_H,
+    FULL_W,
     SEQUENCE,
     VIDEO,
     cloth_toml,
@@ -267,6 +269,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1, help="the job's seed (variant 0's too)")
     ap.add_argument("--device", default="cpu", choices=("cpu", "cuda", "optix"))
     ap.add_argument("--sample", type=Path, help="an existing sample root (default: write one)")
+    ap.add_argument(
+        "--full-size", action="store_true", help=f"a {FULL_W} x {FULL_H} sample (3DPW's size)"
+    )
     ap.add_argument("--format-grid", type=int, default=64, help="grid of the format comparison")
     ap.add_argument("--format-frames", type=int, default=500, help="frames of that track")
     ap.add_argument("--out", type=Path, help="work in this folder and keep it")
@@ -278,8 +283,10 @@ def main() -> None:
     console = Console(width=200)
     farm = farm_cmd()
     with work_folder(args.out, "bench_stages_", console) as work:
-        root = args.sample or work / f"sample-{max(8, args.frames)}"
-        ensure_sample(farm, root, max(8, args.frames), work / "logs" / "sample.log")
+        size = (FULL_W, FULL_H) if args.full_size else None
+        tag = f"-{FULL_W}x{FULL_H}" if args.full_size else ""
+        root = args.sample or work / f"sample-{max(8, args.frames)}{tag}"
+        ensure_sample(farm, root, max(8, args.frames), work / "logs" / "sample.log", size)
 
         cfg = work / "cloth.toml"
         cfg.write_text(cloth_toml(args.settle, args.settle_max))
@@ -340,8 +347,10 @@ def main() -> None:
 
         # -- the table: one column per path ------------------------------------------------
         n_sim = max(1, sim.frames)
+        size = "1080 x 1920" if args.full_size else "sample size"
         console.print(
-            f"[bold]Stages[/bold]: {SEQUENCE} subject 0, seed {args.seed}, grid {args.grid},"
+            f"[bold]Stages[/bold]: {SEQUENCE} subject 0, {size},"
+            f" seed {args.seed}, grid {args.grid},"
             f" {combined.frames} output frames, profile {args.profile}, device {args.device},"
             f" {os.cpu_count()} CPU cores; worker-seconds = wall-clock of the farm job"
             " processes"

@@ -40,6 +40,8 @@ from farm.storage.layout import read_manifest
 
 #: The sample's sequence and split the benches' job runs on (``farm sample`` writes it).
 SEQUENCE = "courtyard_pair_00"
+#: 3DPW's frames (portrait), for the benches' --full-size.
+FULL_W, FULL_H = 1080, 1920
 SPLIT = "test"
 #: The video of that job (subject 0, from frame 0).
 VIDEO = f"{SEQUENCE}_s0_f00000"
