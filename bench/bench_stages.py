@@ -347,9 +347,9 @@ def main() -> None:
 
         # -- the table: one column per path ------------------------------------------------
         n_sim = max(1, sim.frames)
-        size = "1080 x 1920" if args.full_size else "sample size"
+        size_label = "1080 x 1920" if args.full_size else "sample size"
         console.print(
-            f"[bold]Stages[/bold]: {SEQUENCE} subject 0, {size},"
+            f"[bold]Stages[/bold]: {SEQUENCE} subject 0, {size_label},"
             f" seed {args.seed}, grid {args.grid},"
             f" {combined.frames} output frames, profile {args.profile}, device {args.device},"
             f" {os.cpu_count()} CPU cores; worker-seconds = wall-clock of the farm job"
