@@ -220,8 +220,8 @@ def _body_cache(spec: JobSpec) -> JobInputs | None:
     render needs no torch, SMPL model or sequence file; None for other stages and for a
     track without one (version 1). A bad track is a DataError here, as in the render.
     The cached image paths must lie under this spec's dataset root (they are read, and
-    came from a file); a track of the same video made from a dataset elsewhere is not
-    used (the inputs are computed from this one)."""
+    came from a file: no '..' out of it); a track of the same video made from a dataset
+    elsewhere is not used (the inputs are computed from this one)."""
     from farm.contract import JobStage
     from farm.render.cloth_track import read_track
 
@@ -231,8 +231,10 @@ def _body_cache(spec: JobSpec) -> JobInputs | None:
     inputs = track.inputs
     if inputs is None:
         return None
-    root = spec.dataset_root.resolve()
-    if not all(Path(p).resolve().is_relative_to(root) for p in inputs.image_paths):
+    # Lexically ('..' folded, symlinks not followed): a dataset whose image folders are
+    # links to other storage is still the dataset.
+    root = Path(os.path.normpath(spec.dataset_root.absolute()))
+    if not all(Path(os.path.normpath(p)).is_relative_to(root) for p in inputs.image_paths):
         return None
     return inputs
 

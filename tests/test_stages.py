@@ -13,6 +13,7 @@ The track file itself (checksummed ``.npz``) is tested without Blender.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -275,3 +276,34 @@ def test_a_render_needs_neither_the_sequence_file_nor_the_body_model(tmp_path: P
     assert all((work / f"render_{f:05d}.png").is_file() for f in track.frames)
     imported = {line.split("|")[-1].strip() for line in done.stderr.splitlines() if "|" in line}
     assert "torch" not in imported and "smplx" not in imported
+
+
+def test_a_body_cache_is_used_only_with_images_under_the_dataset_root(tmp_path: Path) -> None:
+    """The cached image paths come from a file and are read: one that leaves the spec's
+    dataset root (``..``) makes the render compute its inputs instead; a dataset whose
+    image folder is a link to other storage still uses its cache."""
+    from blender_jobs.__main__ import _body_cache as cache_of
+
+    data = tmp_path / "data"
+    (data / "imageFiles").mkdir(parents=True)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (data / "imageFiles" / "seq").symlink_to(elsewhere)
+    track = _track()
+    track.inputs = _body_cache(data / "imageFiles" / "seq", [10, 11, 12])
+    path = tmp_path / "track.npz"
+    write_track(path, track)
+    spec = JobSpec(
+        dataset_root=data, smpl_dir=tmp_path, split="test", sequence="seq", subject=0,
+        start_frame=10, seed=1, output_dir=tmp_path / "o", stage=JobStage.RENDER,
+        cloth_track=path,
+    )  # fmt: skip
+    cached = cache_of(spec)
+    assert cached is not None and cached.image_paths == track.inputs.image_paths
+    outside = [
+        str(data / "imageFiles" / ".." / ".." / "x" / f"image_{f:05d}.jpg") for f in (10, 11, 12)
+    ]
+    track.inputs = dataclasses.replace(track.inputs, image_paths=tuple(outside))
+    write_track(path, track)
+    assert cache_of(spec) is None
+    assert cache_of(spec.model_copy(update={"stage": JobStage.ALL})) is None
