@@ -50,6 +50,7 @@ import cv2
 import numpy as np
 from farm_jobs import (
     VIDEO,
+    add_job_bench_options,
     cloth_toml,
     ensure_sample,
     farm_cmd,
@@ -194,10 +195,7 @@ def main() -> None:
     ap.add_argument("--scale", type=float, help="render resolution scale (default: the profile's)")
     ap.add_argument("--settle", type=int, default=6, help="settle frames of the simulation")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--device", default="cpu", choices=("cpu", "cuda", "optix"))
-    ap.add_argument("--sample", type=Path, help="an existing sample root (default: write one)")
-    ap.add_argument("--out", type=Path, help="work in this folder and keep it")
-    ap.add_argument("--json", type=Path, help="write the figures to this file")
+    add_job_bench_options(ap)
     args = ap.parse_args()
     if args.jobs < 2:
         raise SystemExit("--jobs must be at least 2 (a session's first job starts it)")

@@ -59,6 +59,7 @@ from farm_jobs import (
     SEQUENCE,
     SSIM_IMPL,
     VIDEO,
+    add_job_bench_options,
     blanket_box,
     cloth_toml,
     ensure_sample,
@@ -221,21 +222,18 @@ def main() -> None:
     ap.add_argument(
         "--full-size", action="store_true", help=f"a {FULL_W} x {FULL_H} sample (3DPW's size)"
     )
-    ap.add_argument("--sample", type=Path, help="an existing sample root (default: write one)")
     ap.add_argument("--settle", type=int, help="settle frames, at least (default: the paper's 24)")
     ap.add_argument("--settle-max", type=int, help="settle frames, at most (default 72)")
     ap.add_argument("--seed", type=int, default=1, help="the job's seed (blanket colour)")
-    ap.add_argument("--device", default="cpu", choices=("cpu", "cuda", "optix"))
     ap.add_argument(
         "--margin", type=int, help="pixels around the blanket's box (default: 3%% of the width)"
     )
-    ap.add_argument("--out", type=Path, help="work in this folder and keep it")
-    ap.add_argument("--json", type=Path, help="write the figures to this file")
     ap.add_argument(
         "--reuse",
         action="store_true",
         help="with --out: keep the track and every render whose inputs are unchanged",
     )
+    add_job_bench_options(ap)
     args = ap.parse_args()
     if args.reuse and not args.out:
         raise SystemExit("--reuse needs --out DIR (the folder an earlier run kept)")

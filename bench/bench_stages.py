@@ -46,6 +46,7 @@ from farm_jobs import (
     FULL_W,
     SEQUENCE,
     VIDEO,
+    add_job_bench_options,
     cloth_toml,
     ensure_sample,
     farm_cmd,
@@ -267,15 +268,12 @@ def main() -> None:
     ap.add_argument("--settle", type=int, help="settle frames, at least (default: the paper's 24)")
     ap.add_argument("--settle-max", type=int, help="settle frames, at most (default 72)")
     ap.add_argument("--seed", type=int, default=1, help="the job's seed (variant 0's too)")
-    ap.add_argument("--device", default="cpu", choices=("cpu", "cuda", "optix"))
-    ap.add_argument("--sample", type=Path, help="an existing sample root (default: write one)")
     ap.add_argument(
         "--full-size", action="store_true", help=f"a {FULL_W} x {FULL_H} sample (3DPW's size)"
     )
     ap.add_argument("--format-grid", type=int, default=64, help="grid of the format comparison")
     ap.add_argument("--format-frames", type=int, default=500, help="frames of that track")
-    ap.add_argument("--out", type=Path, help="work in this folder and keep it")
-    ap.add_argument("--json", type=Path, help="write the figures to this file")
+    add_job_bench_options(ap)
     args = ap.parse_args()
     if args.variants < 1:
         raise SystemExit("--variants must be at least 1")

@@ -19,6 +19,7 @@ import it as a sibling (``python bench/NAME.py`` puts ``bench/`` on ``sys.path``
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
@@ -120,6 +121,15 @@ def blanket_box(mask: np.ndarray, margin: int) -> tuple[int, int, int, int] | No
 
 
 # -- farm sample, farm job -----------------------------------------------------------------
+
+
+def add_job_bench_options(ap: argparse.ArgumentParser) -> None:
+    """The options every bench of farm jobs takes: the render device, an existing
+    sample, a work folder to keep, a JSON file for the figures."""
+    ap.add_argument("--device", default="cpu", choices=("cpu", "cuda", "optix"))
+    ap.add_argument("--sample", type=Path, help="an existing sample root (default: write one)")
+    ap.add_argument("--out", type=Path, help="work in this folder and keep it")
+    ap.add_argument("--json", type=Path, help="write the figures to this file")
 
 
 def farm_cmd() -> list[str]:
