@@ -319,7 +319,10 @@ def test_a_worker_whose_ack_failed_works_again(sample: SampleInfo, tmp_path: Pat
     settings = FAST.model_copy(update={"consumer_stuck_s": 10.0})
     srv = EmbeddedRedis(tmp_path / "redis", password="old-secret").start()
     led, app = _connect(srv, settings)
-    first = _run("ack", sample, tmp_path / "out")
+    # The job must end, and so its ack fail, while the password is wrong: its last
+    # frames and then the worker's patience with an unreachable ledger (up to a lease,
+    # then its retries: about 7.5 s with FAST) must fit in the outage below.
+    first = _run("ack", sample, tmp_path / "out", frame_limit=4)
     _submit(led, app, first, settings)
     job = JOB.format(run="ack")
     w = start_local_worker(srv.url, "ack-w", settings, tmp_path / "logs")
@@ -346,7 +349,7 @@ def test_a_worker_whose_ack_failed_works_again(sample: SampleInfo, tmp_path: Pat
         # the worker's reconnects (its ack among them) fail until it is restored.
         admin.config_set("requirepass", "new-secret")
         admin.execute_command("CLIENT", "KILL", "TYPE", "normal", "SKIPME", "yes")
-        time.sleep(12)
+        time.sleep(22)
         admin.config_set("requirepass", "old-secret")
         wait_for(lambda: (r := led.job(job)) and r.terminal, 300, f"the job (log {w.log_path})")
         # New work: the worker must take it.
