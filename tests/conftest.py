@@ -1,22 +1,81 @@
-"""Shared fixtures: one small generated sample (3DPW layout + SMPL models) per session.
+"""Shared fixtures and the suite's shape.
 
-``sample_root`` is what other tests build on: it writes the sample once with
-:func:`farm.sample.write_sample` into a temporary folder and returns its
-:class:`~farm.sample.SampleInfo` (``dataset_root``, ``smpl_dir``, the sequences).
-Treat it as read-only; copy files before damaging them.
+Fixtures (what is expensive and read-only is made once per pytest process):
+
+- ``sample_root``: one small generated sample (3DPW layout + SMPL models), written once
+  with :func:`farm.sample.write_sample`; its :class:`~farm.sample.SampleInfo` has
+  ``dataset_root``, ``smpl_dir`` and the sequences. Read-only: copy files before
+  damaging them.
+- ``sample60``: the same sample with 60 frames, long enough for the 48-frame restart
+  rule's follow-up jobs (the farm-run, fault, S3 and shutdown tests share it).
+- ``redis_server``: a real redis-server of the test's own (an embedded one on a unix
+  socket under the test's tmp folder: about 10 ms to start, nothing shared between
+  tests, so no test sees another's keys or workers).
+
+The suite runs in parallel (pytest-xdist, ``-n`` and ``--dist loadfile`` in
+pyproject.toml): each test file runs whole in one pytest process, so a module fixture
+(a finished farm run that many tests read) is made once. Every port (``free_port``),
+socket and folder (``tmp_path``) is per test, so files never collide. The heaviest
+files are handed out first (:data:`HEAVY_FIRST`), so that the run does not end with
+one long file on one process while the others idle.
+
+Markers say what a test needs (pyproject.toml lists them): ``blender``, ``redis``,
+``browser``, ``cluster``, ``slow``; ``smoke`` marks the few real end-to-end tests the
+quick tier keeps (README: "The quick tier").
 """
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+# Every worker the suite starts (in-process settings, `farm run`, `farm worker`) skips
+# the start-up device probe unless its test turns it on (test_device_probe.py and the
+# probe fault in test_faults.py do): the probe is a Blender start and a Cycles render
+# per worker, and forty-odd places start one.
+os.environ.setdefault("FARM_DEVICE_PROBE", "0")
 
 #: Small enough to be cheap (a few seconds), long enough for the 6-frame invalid stretch
 #: in the middle of the two-subject sequence; 3DPW's portrait aspect ratio.
 SAMPLE_FRAMES = 40
 SAMPLE_WIDTH = 180
 SAMPLE_HEIGHT = 320
+
+#: Test files by their measured wall time, longest first (`pytest --durations`): xdist
+#: hands files out in collection order, and longest-first keeps the tail short.
+HEAVY_FIRST = (
+    "test_storage_s3.py",
+    "test_dashboard_ledger.py",
+    "test_faults.py",
+    "test_farm_run.py",
+    "test_blanket_fidelity.py",
+    "test_dashboard.py",
+    "test_dashboard_live.py",
+    "test_job_faults.py",
+    "test_export.py",
+    "test_split_stages.py",
+    "test_blender_session.py",
+    "test_deploy_files.py",
+    "test_metrics.py",
+    "test_worker_sigterm.py",
+    "test_run_control.py",
+    "test_blender_job.py",
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark the tests that use the Chromium fixtures ``browser``; order the files
+    longest first (:data:`HEAVY_FIRST`), keeping each file's own order (the same order
+    in every xdist process, as xdist requires)."""
+    for item in items:
+        if {"page", "browser"} & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.browser)  # the dashboard's Chromium fixtures
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    order = {id(item): n for n, item in enumerate(items)}
+    items.sort(key=lambda it: (rank.get(Path(str(it.fspath)).name, len(rank)), order[id(it)]))
 
 
 @pytest.fixture(scope="session")
@@ -31,6 +90,26 @@ def sample_root(tmp_path_factory: pytest.TempPathFactory):
 
 
 @pytest.fixture(scope="session")
+def sample60(tmp_path_factory: pytest.TempPathFactory):
+    """The sample with 60 frames: long enough for 48-frame follow-ups. Read-only."""
+    from farm.sample import write_sample
+
+    return write_sample(
+        tmp_path_factory.mktemp("sample60"), n_frames=60, width=SAMPLE_WIDTH, height=SAMPLE_HEIGHT
+    )
+
+
+@pytest.fixture(scope="session")
 def smpl_dir(sample_root) -> Path:
     """The sample's generated SMPL models (SMPL_{NEUTRAL,MALE,FEMALE}.pkl, H36M regressor)."""
     return sample_root.smpl_dir
+
+
+@pytest.fixture
+def redis_server(tmp_path: Path) -> Iterator[object]:
+    """A real redis-server of this test's own (``EmbeddedRedis``, unix socket)."""
+    from farm_testing import start_redis
+
+    srv = start_redis(tmp_path / "redis")
+    yield srv
+    srv.close()

@@ -21,18 +21,16 @@ import http.server
 import os
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from farm_testing import free_port, start_redis
+from farm_testing import FARM, free_port, start_redis
 
 pytestmark = pytest.mark.redis
 
-FARM = [sys.executable, "-c", "from farm.cli import app; app(prog_name='farm')"]
 PASSWORD = "s3cret-pw-" + "x" * 8
 #: What a command may take, start-up included, against a listener that never answers
 #: (the connect and read timeouts of an operator command are a few seconds).

@@ -31,7 +31,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from farm_testing import free_port, wait_for
+from farm_testing import FARM, free_port, wait_for
 
 from farm.broker.celery_app import broker_job_ids
 from farm.broker.connection import parse_redis_url
@@ -61,7 +61,6 @@ BROKEN = "broken_seq_00"
 DISPLACED = "outdoors_solo_00"
 DISPLACED_FRAMES = range(0, 20)
 DISPLACE_GT = f"{DISPLACED}:0:{DISPLACED_FRAMES[0]}-{DISPLACED_FRAMES[-1]}:0.3,0,0"
-FARM = [sys.executable, "-c", "from farm.cli import app; app(prog_name='farm')"]
 
 
 @pytest.fixture(scope="module")

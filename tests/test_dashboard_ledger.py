@@ -10,7 +10,7 @@ later, again and again, each time on a new socket path that ``farm logs`` and at
 clients had never heard of.
 
 - The first test keeps asking for a job's page and its log, in bursts that make the
-  pool start and retire threads, for five minutes, with the run's overview left open
+  pool start and retire threads, round after round, with the run's overview left open
   in Chromium all along, and checks that the server (its pid, its socket) never
   changes and that ``farm logs`` finds it; at the end the page left open is still
   live, and the job's page and its whole log open from it. Then it kills the
@@ -31,7 +31,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -46,7 +45,8 @@ import httpx
 import numpy as np
 import psutil
 import pytest
-from farm_testing import free_port, start_redis, wait_for
+from anyio._backends._asyncio import WorkerThread
+from farm_testing import FARM, free_port, start_redis, wait_for
 
 from farm.broker.embedded_redis import EmbeddedRedis, EmbeddedRedisError
 from farm.contract import FailureClass, JobResult, StopReason
@@ -57,16 +57,18 @@ from farm.storage.layout import ManifestFrame, write_manifest
 
 pytestmark = pytest.mark.redis
 
-FARM = [sys.executable, "-c", "from farm.cli import app; app(prog_name='farm')"]
 RUN = "watched"
 SEQUENCE = "outdoors_solo_00"
 JOB = f"{RUN}/train/{SEQUENCE}_s0_f00000"
 TOKEN = "test-token-" + uuid.uuid4().hex
-#: How long the dashboard is watched after the run ended (the issue's five minutes).
-#: anyio retires a pool thread after 10 s idle, and every round below leaves the pool
-#: idle for longer than that.
-WATCH_S = 300.0
-ROUND_PAUSE_S = 12.0
+#: anyio retires a worker thread of the web server's pool once it has been idle this
+#: long (10 s): every round below leaves the pool idle for longer than that, so the
+#: threads of each burst, the one that started the dashboard's Redis among them, exit
+#: before the next (the test checks that the thread count falls). The server dying with
+#: such a thread is what it guards against; rounds, not minutes, are what count.
+POOL_IDLE_S = float(WorkerThread.MAX_IDLE_TIME)
+ROUND_PAUSE_S = POOL_IDLE_S + 2.0
+ROUNDS = 4
 BURST = 6
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run"]
@@ -195,6 +197,8 @@ def _burst(dash: Dash, paths: list[str]) -> list[httpx.Response]:
 
 
 @pytest.mark.blender
+@pytest.mark.browser
+@pytest.mark.slow
 def test_the_dashboard_keeps_one_redis_for_the_ended_run_and_it_dies_with_it(
     watched: Watched,
 ) -> None:
@@ -226,7 +230,8 @@ def test_the_dashboard_keeps_one_redis_for_the_ended_run_and_it_dies_with_it(
 def _watch(
     dash: Dash, out: Path, paths: list[str], server_pid: int, sock: str, info: dict, browser
 ) -> None:  # noqa: ANN001 - a playwright Browser
-    """Ask for the pages in bursts for WATCH_S, with a job page left open in Chromium
+    """Ask for the pages in ROUNDS bursts, each followed by a pause that lets the pool
+    retire its threads, with a job page left open in Chromium
     all along (its live region polling); the server must never change, and the page
     and the log are still served at the end."""
     errors: list[str] = []
@@ -236,17 +241,19 @@ def _watch(
     pg.goto(f"{dash.url}/login?token={TOKEN}")
     pg.goto(f"{dash.url}/runs/{RUN}")  # the overview polls its fragment all along
     pg.evaluate("window.__leftOpen = true")
-    started, rounds = time.monotonic(), 0
-    while time.monotonic() - started < WATCH_S:
+    started, retired = time.monotonic(), 0
+    dashboard = psutil.Process(dash.proc.pid)
+    for rounds in range(ROUNDS):
         for r in _burst(dash, paths):
             assert r.status_code == 200, f"{r.url}: {r.status_code} {r.text[:300]}"
+        busy = dashboard.num_threads()
         assert psutil.Process(server_pid).is_running() and not _gone(server_pid)
         now = _info(out)
         assert (now["pid"], now["socket"]) == (server_pid, sock), (
             f"after {time.monotonic() - started:.0f} s the dashboard's Redis changed:"
             f" {info} -> {now}"
         )
-        if rounds == 3:
+        if rounds == ROUNDS // 2:
             # Another operator command finds the same server, at the same address.
             res = subprocess.run(
                 [*FARM, "logs", JOB, "--farm-out", str(out)],
@@ -255,10 +262,10 @@ def _watch(
             assert res.returncode == 0, res.stdout + res.stderr
             assert "BLANKETGEN_PROGRESS" in res.stdout
             assert _info(out)["pid"] == server_pid
-        rounds += 1
         time.sleep(ROUND_PAUSE_S)
-    assert rounds >= 15
-    # The overview left open for five minutes is still the same page, still live...
+        retired += dashboard.num_threads() < busy  # the pool let the burst's threads go
+    assert retired >= ROUNDS - 1, f"the pool retired its threads in {retired} of {ROUNDS} rounds"
+    # The overview left open all along is still the same page, still live...
     assert pg.evaluate("window.__leftOpen === true")
     with pg.expect_response(lambda r: "/partial/overview" in r.url and r.status in (200, 304)):
         pass
@@ -376,6 +383,7 @@ def _claim(led: Ledger, job_id: str) -> str:
     return tok
 
 
+@pytest.mark.browser
 def test_a_failed_jobs_page_does_not_show_another_runs_video(tmp_path: Path) -> None:
     out = tmp_path / "out"
     out.mkdir()

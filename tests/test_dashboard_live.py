@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import os
 import subprocess
-import sys
 import time
 import uuid
 from collections.abc import Iterator
@@ -30,7 +29,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from farm_testing import FAST, blender_processes, free_port, small_run, stop_workers, wait_for
+from farm_testing import FARM, FAST, blender_processes, free_port, small_run, stop_workers, wait_for
 
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.local.run import start_local_worker
@@ -38,11 +37,10 @@ from farm.scheduler.connection import connect
 from farm.scheduler.ledger import JobState
 from farm.scheduler.submit import submit_run
 
-pytestmark = [pytest.mark.redis, pytest.mark.blender]
+pytestmark = [pytest.mark.redis, pytest.mark.blender, pytest.mark.browser]
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run"]
-FARM = [sys.executable, "-c", "from farm.cli import app; app(prog_name='farm')"]
 TOKEN = "test-token-" + uuid.uuid4().hex
 RUN = "live"
 SCREENSHOTS = Path(__file__).resolve().parents[1] / "test-artifacts" / "screenshots"

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import psutil
 import pytest
-from farm_testing import FAST, kill_worker, small_run, stop_workers, wait_for
+from farm_testing import FAST, kill_worker, small_run, stop_workers, submit, wait_for
 
 from farm.broker.celery_app import make_celery, publish_jobs
 from farm.broker.connection import parse_redis_url
@@ -32,24 +32,15 @@ from farm.broker.embedded_redis import EmbeddedRedis
 from farm.contract import MIN_RESTART_GAP
 from farm.dataset.safe_pickle import load_restricted_pickle
 from farm.local.run import LocalRunReport, run_local, start_local_worker
-from farm.sample import SampleInfo, write_sample
+from farm.sample import SampleInfo
 from farm.scheduler.ledger import JobRecord, JobState, Ledger
 from farm.scheduler.plan import RunSettings, next_start
 from farm.scheduler.submit import submit_run
-from farm.settings import FarmSettings
 from farm.storage.layout import STAGING, read_manifest, verify_checksums
 
 pytestmark = [pytest.mark.redis, pytest.mark.blender]
 
 N_FRAMES = 60
-
-
-@pytest.fixture(scope="module")
-def sample(tmp_path_factory: pytest.TempPathFactory) -> SampleInfo:
-    """The sample with 60 frames: long enough for 48-frame follow-ups."""
-    return write_sample(
-        tmp_path_factory.mktemp("farm-sample"), n_frames=N_FRAMES, width=180, height=320
-    )
 
 
 def _records(led: Ledger, run: str) -> list[JobRecord]:
@@ -89,10 +80,10 @@ def _blender_processes(marker: str) -> list[psutil.Process]:
 
 @pytest.fixture(scope="module")
 def local_run(
-    sample: SampleInfo, tmp_path_factory: pytest.TempPathFactory
+    sample60: SampleInfo, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[tuple[LocalRunReport, Ledger, RunSettings, Path]]:
     out = tmp_path_factory.mktemp("local-run") / "out"
-    run = small_run("sample", sample.dataset_root, sample.smpl_dir, out, frame_limit=2)
+    run = small_run("sample", sample60.dataset_root, sample60.smpl_dir, out, frame_limit=2)
     report = run_local(run, workers=2, settings=FAST, show_progress=False)
     # The run is over and its Redis shut down; start it again on the same files to
     # read what it persisted.
@@ -209,24 +200,16 @@ def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Embedded
     srv.close()
 
 
-def _submit(srv: EmbeddedRedis, run: RunSettings, settings: FarmSettings = FAST) -> Ledger:
-    target = parse_redis_url(srv.url)
-    led = Ledger(target.client(), settings)
-    app = make_celery(target, settings)
-    submit_run(led, run, lambda ids: publish_jobs(app, ids, settings.queue))
-    return led
-
-
 def test_sigkill_of_a_worker_mid_job_another_worker_finishes_it(
-    sample: SampleInfo, cluster: tuple[EmbeddedRedis, Path]
+    sample60: SampleInfo, cluster: tuple[EmbeddedRedis, Path]
 ) -> None:
     srv, base = cluster
     out = base / "kill-out"
     run = small_run(
-        "kill", sample.dataset_root, sample.smpl_dir, out, frame_limit=16,
+        "kill", sample60.dataset_root, sample60.smpl_dir, out, frame_limit=16,
         sequences=("outdoors_solo_00",), resolution_scale=0.5,
     )  # fmt: skip
-    led = _submit(srv, run)
+    led = submit(srv.url, run)
     first = "kill/train/outdoors_solo_00_s0_f00000"
     a = start_local_worker(srv.url, "kill-a", FAST, base / "logs")
     b = None
@@ -277,19 +260,19 @@ def test_sigkill_of_a_worker_mid_job_another_worker_finishes_it(
 
 
 def test_a_duplicate_delivery_of_a_running_job_renders_nothing_twice(
-    sample: SampleInfo, cluster: tuple[EmbeddedRedis, Path]
+    sample60: SampleInfo, cluster: tuple[EmbeddedRedis, Path]
 ) -> None:
     srv, base = cluster
     out = base / "dup-out"
     run = small_run(
-        "dup", sample.dataset_root, sample.smpl_dir, out, frame_limit=6,
+        "dup", sample60.dataset_root, sample60.smpl_dir, out, frame_limit=6,
         sequences=("outdoors_solo_00",),
     )  # fmt: skip
     a = start_local_worker(srv.url, "dup-a", FAST, base / "logs")
     b = start_local_worker(srv.url, "dup-b", FAST, base / "logs")
     job = "dup/train/outdoors_solo_00_s0_f00000"
     try:
-        led = _submit(srv, run)
+        led = submit(srv.url, run)
         rec = wait_for(
             lambda: (r := led.job(job)) and r.state is JobState.RUNNING and r,
             120,
@@ -318,15 +301,15 @@ def test_a_duplicate_delivery_of_a_running_job_renders_nothing_twice(
 
 
 def test_sigterm_hands_the_running_job_back_at_once(
-    sample: SampleInfo, cluster: tuple[EmbeddedRedis, Path]
+    sample60: SampleInfo, cluster: tuple[EmbeddedRedis, Path]
 ) -> None:
     srv, base = cluster
     out = base / "term-out"
     run = small_run(
-        "term", sample.dataset_root, sample.smpl_dir, out, frame_limit=16,
+        "term", sample60.dataset_root, sample60.smpl_dir, out, frame_limit=16,
         sequences=("outdoors_solo_00",), resolution_scale=0.5,
     )  # fmt: skip
-    led = _submit(srv, run)
+    led = submit(srv.url, run)
     job = "term/train/outdoors_solo_00_s0_f00000"
     a = start_local_worker(srv.url, "term-a", FAST, base / "logs")
     b = None
@@ -367,13 +350,13 @@ def test_sigterm_hands_the_running_job_back_at_once(
 # -- a Redis restart ----------------------------------------------------------------------
 
 
-def test_redis_restarted_during_a_run_loses_no_job(sample: SampleInfo, tmp_path: Path) -> None:
+def test_redis_restarted_during_a_run_loses_no_job(sample60: SampleInfo, tmp_path: Path) -> None:
     srv = EmbeddedRedis(tmp_path / "redis", appendfsync="everysec").start()
     out = tmp_path / "out"
-    run = small_run("restart", sample.dataset_root, sample.smpl_dir, out, frame_limit=2)
+    run = small_run("restart", sample60.dataset_root, sample60.smpl_dir, out, frame_limit=2)
     workers = []
     try:
-        led = _submit(srv, run)
+        led = submit(srv.url, run)
         planned = led.summary("restart").total
         workers = [start_local_worker(srv.url, f"rs-{i}", FAST, tmp_path / "logs") for i in (1, 2)]
         wait_for(
@@ -403,12 +386,12 @@ def test_redis_restarted_during_a_run_loses_no_job(sample: SampleInfo, tmp_path:
 
 
 def test_an_interrupted_local_run_resumes_where_it_stopped(
-    sample: SampleInfo, tmp_path: Path
+    sample60: SampleInfo, tmp_path: Path
 ) -> None:
     out = tmp_path / "out"
     cmd = [
         sys.executable, "-c", "from farm.cli import app; app(prog_name='farm')", "run",
-        str(sample.dataset_root), "--smpl", str(sample.smpl_dir), "--out", str(out),
+        str(sample60.dataset_root), "--smpl", str(sample60.smpl_dir), "--out", str(out),
         "--run", "resume", "--profile", "fast", "--frames", "2", "--grid", "16", "--settle", "6",
         "--settle-max", "6", "--scale", "0.25", "--samples", "8",
     ]  # fmt: skip
@@ -451,15 +434,15 @@ def test_an_interrupted_local_run_resumes_where_it_stopped(
 # -- a malformed sequence -------------------------------------------------------------
 
 
-def _dataset_with_a_broken_sequence(sample: SampleInfo, root: Path) -> Path:
+def _dataset_with_a_broken_sequence(sample60: SampleInfo, root: Path) -> Path:
     """A root with the sample's solo sequence and a copy of it whose poses are broken."""
     seqs = root / "sequenceFiles" / "train"
     seqs.mkdir(parents=True)
     (root / "imageFiles").mkdir()
-    good = sample.dataset_root / "sequenceFiles" / "train" / "outdoors_solo_00.pkl"
+    good = sample60.dataset_root / "sequenceFiles" / "train" / "outdoors_solo_00.pkl"
     (seqs / good.name).symlink_to(good)
     (root / "imageFiles" / "outdoors_solo_00").symlink_to(
-        sample.dataset_root / "imageFiles" / "outdoors_solo_00"
+        sample60.dataset_root / "imageFiles" / "outdoors_solo_00"
     )
     raw = load_restricted_pickle(good)
     raw["sequence"] = "broken_walk_00"
@@ -467,19 +450,19 @@ def _dataset_with_a_broken_sequence(sample: SampleInfo, root: Path) -> Path:
     with (seqs / "broken_walk_00.pkl").open("wb") as fh:
         pickle.dump(raw, fh, protocol=2)
     (root / "imageFiles" / "broken_walk_00").symlink_to(
-        sample.dataset_root / "imageFiles" / "outdoors_solo_00"
+        sample60.dataset_root / "imageFiles" / "outdoors_solo_00"
     )
     return root
 
 
 def test_a_malformed_sequence_fails_its_job_and_the_rest_succeed(
-    sample: SampleInfo, tmp_path: Path
+    sample60: SampleInfo, tmp_path: Path
 ) -> None:
-    root = _dataset_with_a_broken_sequence(sample, tmp_path / "3DPW")
+    root = _dataset_with_a_broken_sequence(sample60, tmp_path / "3DPW")
     out = tmp_path / "out"
     cmd = [
         sys.executable, "-c", "from farm.cli import app; app(prog_name='farm')", "run", str(root),
-        "--smpl", str(sample.smpl_dir), "--out", str(out), "--run", "bad", "--profile", "fast",
+        "--smpl", str(sample60.smpl_dir), "--out", str(out), "--run", "bad", "--profile", "fast",
         "--frames", "1", "--grid", "16", "--settle", "6", "--settle-max", "6", "--scale", "0.25",
         "--samples", "8",
     ]  # fmt: skip

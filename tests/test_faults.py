@@ -35,7 +35,7 @@ from farm.broker.connection import parse_redis_url
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.errors import StorageError
 from farm.local.run import start_local_worker
-from farm.sample import SampleInfo, write_sample
+from farm.sample import SampleInfo
 from farm.scheduler.ledger import JobState, Ledger, LedgerError
 from farm.scheduler.plan import RunSettings
 from farm.scheduler.submit import submit_run
@@ -55,20 +55,6 @@ SEQ = "outdoors_solo_00"
 JOB = f"{{run}}/train/{SEQ}_s0_f00000"
 
 
-@pytest.fixture(scope="module")
-def sample(tmp_path_factory: pytest.TempPathFactory) -> SampleInfo:
-    return write_sample(
-        tmp_path_factory.mktemp("faults-sample"), n_frames=60, width=180, height=320
-    )
-
-
-@pytest.fixture
-def redis_server(tmp_path: Path) -> Iterator[EmbeddedRedis]:
-    srv = EmbeddedRedis(tmp_path / "redis").start()
-    yield srv
-    srv.close()
-
-
 def _connect(srv: EmbeddedRedis, settings: FarmSettings) -> tuple[Ledger, object]:
     target = parse_redis_url(srv.url)
     led = Ledger(target.client(), settings)
@@ -81,10 +67,10 @@ def _submit(led: Ledger, app: object, run: RunSettings, settings: FarmSettings) 
     return res.added
 
 
-def _run(name: str, sample: SampleInfo, out: Path, **kw: object) -> RunSettings:
+def _run(name: str, sample60: SampleInfo, out: Path, **kw: object) -> RunSettings:
     base: dict[str, object] = {"frame_limit": 6, "sequences": (SEQ,), "resolution_scale": 0.5}
     base.update(kw)
-    return small_run(name, sample.dataset_root, sample.smpl_dir, out, **base)
+    return small_run(name, sample60.dataset_root, sample60.smpl_dir, out, **base)
 
 
 def _log(w: object) -> str:
@@ -95,32 +81,32 @@ def _log(w: object) -> str:
 
 
 def test_a_second_run_writing_the_same_videos_into_one_output_root_is_refused(
-    sample: SampleInfo, redis_server: EmbeddedRedis, tmp_path: Path
+    sample60: SampleInfo, redis_server: EmbeddedRedis, tmp_path: Path
 ) -> None:
     led, app = _connect(redis_server, FAST)
     out = tmp_path / "out"
-    first = _submit(led, app, _run("first", sample, out), FAST)
+    first = _submit(led, app, _run("first", sample60, out), FAST)
     assert first
     with pytest.raises(LedgerError) as err:
-        _submit(led, app, _run("second", sample, out), FAST)
+        _submit(led, app, _run("second", sample60, out), FAST)
     msg = str(err.value)
     assert "first" in msg and str(out) in msg and "--out" in msg and f"train/{SEQ}_s0" in msg
     assert "second" not in led.runs(), "a refused run leaves nothing in the ledger"
     # The same run again is a resubmission (idempotent), and another root is fine.
-    assert _submit(led, app, _run("first", sample, out), FAST) == []
-    assert _submit(led, app, _run("second", sample, tmp_path / "elsewhere"), FAST)
+    assert _submit(led, app, _run("first", sample60, out), FAST) == []
+    assert _submit(led, app, _run("second", sample60, tmp_path / "elsewhere"), FAST)
 
 
 @pytest.mark.blender
 def test_an_attempt_removes_only_its_own_jobs_leftovers_and_is_promoted_complete(
-    sample: SampleInfo, redis_server: EmbeddedRedis, tmp_path: Path
+    sample60: SampleInfo, redis_server: EmbeddedRedis, tmp_path: Path
 ) -> None:
     """Leftovers of dead attempts of this job go; another run's folders for a video of
     the same name (beside it in the old, unscoped layout too) stay; and the promoted
     video has every frame its result lists, checksummed."""
     led, app = _connect(redis_server, FAST)
     out = tmp_path / "out"
-    run = _run("iso", sample, out)
+    run = _run("iso", sample60, out)
     video = f"{SEQ}_s0_f00000"
     other_old = out / STAGING / f"{video}.deadbeef"  # the layout before runs had folders
     other_new = out / STAGING / "other" / f"{video}.attempt1.deadbeef"
@@ -208,14 +194,14 @@ def _fill(disk: Path) -> Path:
 
 @pytest.mark.blender
 def test_a_full_disk_pauses_the_worker_and_the_job_is_retried_once_space_is_back(
-    sample: SampleInfo, redis_server: EmbeddedRedis, tmp_path: Path, small_disk: Path
+    sample60: SampleInfo, redis_server: EmbeddedRedis, tmp_path: Path, small_disk: Path
 ) -> None:
     settings = FAST.model_copy(
         update={"retry_backoff_s": 1.0, "min_free_mb": 4.0, "disk_check_interval_s": 0.5}
     )
     led, app = _connect(redis_server, settings)
     out = small_disk / "out"  # the output root, its work dirs and logs: all on the tmpfs
-    run = _run("disk", sample, out, frame_limit=12)
+    run = _run("disk", sample60, out, frame_limit=12)
     job = JOB.format(run="disk")
     _submit(led, app, run, settings)
     w = start_local_worker(redis_server.url, "disk-w", settings, tmp_path / "logs")
@@ -271,11 +257,11 @@ def test_a_full_disk_pauses_the_worker_and_the_job_is_retried_once_space_is_back
 
 @pytest.mark.blender
 def test_a_redis_outage_longer_than_the_lease_cancels_no_render(
-    sample: SampleInfo, tmp_path: Path
+    sample60: SampleInfo, tmp_path: Path
 ) -> None:
     srv = EmbeddedRedis(tmp_path / "redis").start()
     led, app = _connect(srv, FAST)
-    run = _run("outage", sample, tmp_path / "out", frame_limit=24)
+    run = _run("outage", sample60, tmp_path / "out", frame_limit=24)
     job = JOB.format(run="outage")
     _submit(led, app, run, FAST)
     w = start_local_worker(srv.url, "outage-w", FAST, tmp_path / "logs")
@@ -315,14 +301,15 @@ def test_a_redis_outage_longer_than_the_lease_cancels_no_render(
 
 
 @pytest.mark.blender
-def test_a_worker_whose_ack_failed_works_again(sample: SampleInfo, tmp_path: Path) -> None:
+def test_a_worker_whose_ack_failed_works_again(sample60: SampleInfo, tmp_path: Path) -> None:
     settings = FAST.model_copy(update={"consumer_stuck_s": 10.0})
     srv = EmbeddedRedis(tmp_path / "redis", password="old-secret").start()
     led, app = _connect(srv, settings)
-    # The job must end, and so its ack fail, while the password is wrong: its last
-    # frames and then the worker's patience with an unreachable ledger (up to a lease,
-    # then its retries: about 7.5 s with FAST) must fit in the outage below.
-    first = _run("ack", sample, tmp_path / "out", frame_limit=4)
+    # The job must end, and so its ack fail, while the password is wrong: the outage
+    # below lasts until the worker's log shows the failed acknowledgement (its last
+    # frames, then its patience with an unreachable ledger: a lease, then retries), so
+    # a loaded machine makes it longer, never too short.
+    first = _run("ack", sample60, tmp_path / "out", frame_limit=4)
     _submit(led, app, first, settings)
     job = JOB.format(run="ack")
     w = start_local_worker(srv.url, "ack-w", settings, tmp_path / "logs")
@@ -349,11 +336,16 @@ def test_a_worker_whose_ack_failed_works_again(sample: SampleInfo, tmp_path: Pat
         # the worker's reconnects (its ack among them) fail until it is restored.
         admin.config_set("requirepass", "new-secret")
         admin.execute_command("CLIENT", "KILL", "TYPE", "normal", "SKIPME", "yes")
-        time.sleep(22)
+        wait_for(
+            lambda: "Couldn't ack" in Path(w.log_path).read_text(errors="replace"),
+            300,
+            f"the acknowledgement to fail (log {w.log_path})",
+            poll=0.5,
+        )
         admin.config_set("requirepass", "old-secret")
         wait_for(lambda: (r := led.job(job)) and r.terminal, 300, f"the job (log {w.log_path})")
         # New work: the worker must take it.
-        second = _run("ack2", sample, tmp_path / "out2")
+        second = _run("ack2", sample60, tmp_path / "out2")
         _submit(led, app, second, settings)
         job2 = JOB.format(run="ack2")
         wait_for(
@@ -384,7 +376,8 @@ def test_a_worker_whose_ack_failed_works_again(sample: SampleInfo, tmp_path: Pat
 def test_a_worker_whose_device_fails_its_probe_exits_with_the_reason(
     redis_server: EmbeddedRedis, tmp_path: Path
 ) -> None:
-    w = start_local_worker(redis_server.url, "nogpu", FAST, tmp_path / "logs", device="cuda")
+    probed = FAST.model_copy(update={"device_probe": True})  # the probe is what is tested
+    w = start_local_worker(redis_server.url, "nogpu", probed, tmp_path / "logs", device="cuda")
     rc = w.proc.wait(timeout=120)
     log = Path(w.log_path).read_text(errors="replace")
     assert rc == 2, log[-3000:]
@@ -395,16 +388,19 @@ def test_a_worker_whose_device_fails_its_probe_exits_with_the_reason(
 
 @pytest.mark.blender
 def test_a_device_that_fails_after_start_quarantines_the_worker(
-    sample: SampleInfo, redis_server: EmbeddedRedis, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    sample60: SampleInfo,
+    redis_server: EmbeddedRedis,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    settings = FAST.model_copy(update={"device_failures_to_quarantine": 2})
+    settings = FAST.model_copy(update={"device_failures_to_quarantine": 2, "device_probe": True})
     fault = tmp_path / "gpu-fell-off-the-bus"
     monkeypatch.setenv("FARM_INJECT_DEVICE_FAULT", str(fault))
     led, app = _connect(redis_server, settings)
     w = start_local_worker(redis_server.url, "sick", settings, tmp_path / "logs")
     wait_for(lambda: any(x.name == "sick" for x in led.workers()), 120, "the probe to pass")
     fault.touch()  # the device fails from now on
-    run = _run("sick", sample, tmp_path / "out", sequences=(SEQ, "courtyard_pair_00"))
+    run = _run("sick", sample60, tmp_path / "out", sequences=(SEQ, "courtyard_pair_00"))
     ids = _submit(led, app, run, settings)
     healthy = None
     try:

@@ -15,14 +15,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import uuid
-from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 import orjson
 import pytest
-from farm_testing import copy_dataset_root, raw_sequence, start_redis, tiny_run
+from farm_testing import copy_dataset_root, raw_sequence, tiny_run
 from typer.testing import CliRunner
 
 from farm.contract import GroundTruthCheck, JobResult, StopReason
@@ -336,13 +335,6 @@ def test_labels_file_of_an_older_version_is_recomputed(intact_job, tmp_path) -> 
 
 
 # --- the ledger and farm status ---------------------------------------------------------------
-
-
-@pytest.fixture()
-def redis_server(tmp_path: Path) -> Iterator[object]:
-    srv = start_redis(tmp_path / "redis")
-    yield srv
-    srv.close()
 
 
 def _result(spec, errors: list[float]) -> JobResult:

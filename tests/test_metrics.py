@@ -96,13 +96,6 @@ def scrape(client: TestClient) -> Scrape:
 
 
 @pytest.fixture
-def redis_server(tmp_path: Path) -> Iterator[EmbeddedRedis]:
-    srv = EmbeddedRedis(tmp_path / "redis").start()
-    yield srv
-    srv.close()
-
-
-@pytest.fixture
 def served(redis_server: EmbeddedRedis) -> Iterator[tuple[Dashboard, TestClient]]:
     """The real dashboard app over the real server, as ``farm dashboard --redis`` builds it."""
     conn = connect(redis_server.url, settings=FAST)

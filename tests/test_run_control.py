@@ -18,7 +18,7 @@ from farm.broker.celery_app import make_celery, publish_jobs
 from farm.broker.connection import parse_redis_url
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.local.run import start_local_worker
-from farm.sample import write_sample
+from farm.sample import SampleInfo
 from farm.scheduler.ledger import JobState, Ledger
 from farm.scheduler.submit import submit_run
 
@@ -33,8 +33,10 @@ def _farm(url: str, *args: str) -> subprocess.CompletedProcess[str]:
     )  # fmt: skip
 
 
-def test_a_paused_run_starts_nothing_until_it_is_resumed(tmp_path: Path) -> None:
-    sample = write_sample(tmp_path / "sample", n_frames=60, width=180, height=320)
+def test_a_paused_run_starts_nothing_until_it_is_resumed(
+    tmp_path: Path, sample60: SampleInfo
+) -> None:
+    sample = sample60
     srv = EmbeddedRedis(tmp_path / "redis").start()
     target = parse_redis_url(srv.url)
     led = Ledger(target.client(), FAST)
@@ -84,8 +86,10 @@ def test_a_paused_run_starts_nothing_until_it_is_resumed(tmp_path: Path) -> None
         srv.close()
 
 
-def test_a_cancelled_running_job_stops_at_once_and_can_be_requeued(tmp_path: Path) -> None:
-    sample = write_sample(tmp_path / "sample", n_frames=60, width=180, height=320)
+def test_a_cancelled_running_job_stops_at_once_and_can_be_requeued(
+    tmp_path: Path, sample60: SampleInfo
+) -> None:
+    sample = sample60
     srv = EmbeddedRedis(tmp_path / "redis").start()
     target = parse_redis_url(srv.url)
     led = Ledger(target.client(), FAST)

@@ -41,24 +41,24 @@ from pathlib import Path
 import numpy as np
 import pytest
 from farm_testing import (
+    FARM,
     FAST,
     free_port,
     kill_worker,
     small_run,
     start_worker,
     stop_workers,
+    submit,
     wait_for,
 )
 from pydantic import SecretStr
 
-from farm.broker.celery_app import make_celery, publish_jobs
-from farm.broker.connection import parse_redis_url
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.contract import JobResult, JobSpec, JobStage, StopReason
 from farm.errors import DataError, SettingsError
 from farm.local.run import LocalWorker, start_local_worker
 from farm.render.cloth_track import ClothTrack, read_track, write_track
-from farm.sample import SampleInfo, write_sample
+from farm.sample import SampleInfo
 from farm.scheduler.connection import connect
 from farm.scheduler.ledger import JobRecord, JobState, Ledger
 from farm.scheduler.plan import RunSettings, is_simulation, make_job
@@ -76,7 +76,6 @@ from farm.storage.roots import (
 from farm.util.child_process import child_preexec
 
 KEY, SECRET = "farmtestkey", "farmtestsecret-0123456789"
-FARM = [sys.executable, "-c", "from farm.cli import app; app(prog_name='farm')"]
 BUCKET = "renders"
 
 
@@ -444,12 +443,12 @@ def test_a_missing_server_or_wrong_credentials_are_storage_errors(
 
 @pytest.fixture
 def ledger_with_a_job(
-    s3: S3Server, sample: SampleInfo, tmp_path: Path
+    s3: S3Server, sample60: SampleInfo, tmp_path: Path
 ) -> Iterator[tuple[Ledger, JobRecord, str]]:
     """A real Redis ledger holding one queued job of a run whose output root is in S3."""
     prefix = f"procedure/{tmp_path.name}"
     run = small_run(
-        "proc", sample.dataset_root, sample.smpl_dir, f"s3://{BUCKET}/{prefix}",  # type: ignore[arg-type]
+        "proc", sample60.dataset_root, sample60.smpl_dir, f"s3://{BUCKET}/{prefix}",  # type: ignore[arg-type]
         frame_limit=2, sequences=("outdoors_solo_00",),
     )  # fmt: skip
     srv = EmbeddedRedis(tmp_path / "redis").start()
@@ -564,19 +563,6 @@ def test_an_unreachable_store_is_an_infrastructure_failure_and_the_job_is_retrie
 # -- the farm writing to the object store ----------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def sample(tmp_path_factory: pytest.TempPathFactory) -> SampleInfo:
-    return write_sample(tmp_path_factory.mktemp("s3-sample"), n_frames=60, width=180, height=320)
-
-
-def _submit(srv: EmbeddedRedis, run: RunSettings, settings: FarmSettings) -> Ledger:
-    target = parse_redis_url(srv.url)
-    led = Ledger(target.client(), settings)
-    app = make_celery(target, settings)
-    submit_run(led, run, lambda ids: publish_jobs(app, ids, settings.queue))
-    return led
-
-
 def _records(led: Ledger, run: str) -> list[JobRecord]:
     return led.jobs(list(led.iter_jobs(run)))
 
@@ -600,16 +586,16 @@ class S3Run:
 
 @pytest.fixture(scope="module")
 def s3_run(
-    s3: S3Server, sample: SampleInfo, tmp_path_factory: pytest.TempPathFactory
+    s3: S3Server, sample60: SampleInfo, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[S3Run]:
     base = tmp_path_factory.mktemp("s3-run")
     settings = s3.settings(FAST)
     url = f"s3://{BUCKET}/runs/sample"
-    run = small_run("s3run", sample.dataset_root, sample.smpl_dir, url, frame_limit=2)  # type: ignore[arg-type]
+    run = small_run("s3run", sample60.dataset_root, sample60.smpl_dir, url, frame_limit=2)  # type: ignore[arg-type]
     srv = EmbeddedRedis(base / "redis").start()
     workers: list[LocalWorker] = []
     try:
-        led = _submit(srv, run, settings)
+        led = submit(srv.url, run, settings)
         workers = [
             start_worker(srv.url, f"s3w{i}", settings, base / "logs", work_root=base / "work")
             for i in (1, 2)
@@ -625,8 +611,9 @@ def s3_run(
         srv.close()
 
 
+@pytest.mark.blender
 def test_a_farm_run_of_the_sample_writes_its_videos_to_the_object_store(
-    s3_run: S3Run, sample: SampleInfo
+    s3_run: S3Run, sample60: SampleInfo
 ) -> None:
     recs, root, url = s3_run.recs, s3_run.root, s3_run.url
     assert recs and all(r.state is JobState.SUCCEEDED for r in recs), [
@@ -649,9 +636,10 @@ def test_a_farm_run_of_the_sample_writes_its_videos_to_the_object_store(
         assert root.exists(r.raw["log"][len(url) + 1 :])
     assert not _staging_files(s3_run.base), "local staging left behind"
     assert not [p for p in s3_run.base.glob("work/*/.logs/**/*") if p.is_file()], "local logs"
-    assert not list(sample.root.rglob(".staging")), "nothing is written next to the data"
+    assert not list(sample60.root.rglob(".staging")), "nothing is written next to the data"
 
 
+@pytest.mark.blender
 def test_the_export_reads_the_videos_from_the_object_store(
     s3_run: S3Run, s3: S3Server, tmp_path: Path
 ) -> None:
@@ -693,6 +681,7 @@ def test_the_export_reads_the_videos_from_the_object_store(
     assert sorted(index["videos"]) == sorted(report.written)
 
 
+@pytest.mark.blender
 def test_farm_logs_tails_the_log_the_worker_uploaded(s3_run: S3Run, s3: S3Server) -> None:
     rec = s3_run.recs[0]
     env = {k: v for k, v in os.environ.items() if k != "FARM_REDIS_URL"}
@@ -707,6 +696,7 @@ def test_farm_logs_tails_the_log_the_worker_uploaded(s3_run: S3Run, s3: S3Server
     assert doc["log_attempt"] == 1 and doc["log_tail"] == expected and expected
 
 
+@pytest.mark.blender
 def test_the_dashboard_serves_complete_videos_from_the_object_store(
     s3_run: S3Run, s3: S3Server, tmp_path: Path
 ) -> None:
@@ -773,15 +763,17 @@ def test_the_dashboard_serves_complete_videos_from_the_object_store(
         root.fs.rm(f"{BUCKET}/runs/sample/{half.rel}", recursive=True)
 
 
+@pytest.mark.blender
+@pytest.mark.slow
 def test_a_worker_killed_during_its_upload_leaves_no_manifest_and_the_job_is_redone(
-    sample: SampleInfo, tmp_path: Path
+    sample60: SampleInfo, tmp_path: Path
 ) -> None:
     server = S3Server(tmp_path / "slow", bwlimit="60k").start()
     settings = server.settings(FAST)
     prefix = "runs/kill"
     url = f"s3://{BUCKET}/{prefix}"
     run = small_run(
-        "s3kill", sample.dataset_root, sample.smpl_dir, url, frame_limit=12,  # type: ignore[arg-type]
+        "s3kill", sample60.dataset_root, sample60.smpl_dir, url, frame_limit=12,  # type: ignore[arg-type]
         sequences=("outdoors_solo_00",),
     )  # fmt: skip
     job = "s3kill/train/outdoors_solo_00_s0_f00000"
@@ -790,7 +782,7 @@ def test_a_worker_killed_during_its_upload_leaves_no_manifest_and_the_job_is_red
     srv = EmbeddedRedis(tmp_path / "redis").start()
     a = b = None
     try:
-        led = _submit(srv, run, settings)
+        led = submit(srv.url, run, settings)
         a = start_worker(
             srv.url, "s3kill-a", settings, tmp_path / "logs", work_root=tmp_path / "work"
         )
@@ -853,12 +845,12 @@ def _track_rel(run: str, video: str) -> str:
 
 @contextlib.contextmanager
 def _split_ledger(
-    server: S3Server, sample: SampleInfo, tmp_path: Path, prefix: str
+    server: S3Server, sample60: SampleInfo, tmp_path: Path, prefix: str
 ) -> Iterator[tuple[Ledger, JobRecord]]:
     """A real Redis ledger holding the one queued simulation of a two-variant run whose
     output root is ``s3://renders/<prefix>``."""
     run = small_run(
-        TRACK_RUN, sample.dataset_root, sample.smpl_dir, f"s3://{BUCKET}/{prefix}",  # type: ignore[arg-type]
+        TRACK_RUN, sample60.dataset_root, sample60.smpl_dir, f"s3://{BUCKET}/{prefix}",  # type: ignore[arg-type]
         frame_limit=2, sequences=(TRACK_SEQ,), variants=2,
     )  # fmt: skip
     srv = EmbeddedRedis(tmp_path / "redis").start()
@@ -929,8 +921,9 @@ def test_both_kinds_of_root_keep_a_track_under_the_same_key(s3: S3Server, tmp_pa
     assert not list((tmp_path / "got").glob(".*.fetch")), "a partial download stayed"
 
 
+@pytest.mark.blender
 def test_a_render_whose_track_object_was_deleted_fails_naming_the_track(
-    s3: S3Server, sample: SampleInfo, tmp_path: Path
+    s3: S3Server, sample60: SampleInfo, tmp_path: Path
 ) -> None:
     """The simulation uploads its track and only then creates its renders; a render
     whose track object has gone since fails at once (``bad_input``: rendering again
@@ -940,7 +933,7 @@ def test_a_render_whose_track_object_was_deleted_fails_naming_the_track(
     root = _root(s3, prefix)
     video = f"{TRACK_SEQ}_s0_f00000"
     rel = _track_rel(TRACK_RUN, video)
-    with _split_ledger(s3, sample, tmp_path, prefix) as (led, sim):
+    with _split_ledger(s3, sample60, tmp_path, prefix) as (led, sim):
         published: list[str] = []
         out = _processor(led, tmp_path, published, _simulate_without_blender).process(sim.id)
         assert out.outcome == "succeeded", out
@@ -977,8 +970,9 @@ def test_a_render_whose_track_object_was_deleted_fails_naming_the_track(
     assert not list((tmp_path / "work").rglob("*.npz")), "a local track copy stayed"
 
 
+@pytest.mark.blender
 def test_a_track_upload_that_fails_completes_nothing_and_the_simulation_is_retried(
-    sample: SampleInfo, tmp_path: Path
+    sample60: SampleInfo, tmp_path: Path
 ) -> None:
     """Real Blender simulates; the store stops answering before the worker uploads the
     track: a storage failure naming the track, retried after its back-off, with no render
@@ -998,7 +992,7 @@ def test_a_track_upload_that_fails_completes_nothing_and_the_simulation_is_retri
         return result
 
     try:
-        with _split_ledger(server, sample, tmp_path, prefix) as (led, sim):
+        with _split_ledger(server, sample60, tmp_path, prefix) as (led, sim):
             published: list[str] = []
             proc = _processor(led, tmp_path, published, simulate_then_stop_the_store)
             out = proc.process(sim.id)
@@ -1022,8 +1016,9 @@ def test_a_track_upload_that_fails_completes_nothing_and_the_simulation_is_retri
         server.stop()
 
 
+@pytest.mark.blender
 def test_a_split_run_of_two_variants_keeps_its_tracks_and_videos_in_the_object_store(
-    s3: S3Server, sample: SampleInfo, tmp_path: Path
+    s3: S3Server, sample60: SampleInfo, tmp_path: Path
 ) -> None:
     """``--variants 2`` on ``s3://``: a ``--stages simulate`` worker uploads each
     simulation's track to ``.farm/tracks/``, a ``--stages render`` worker downloads it
@@ -1033,7 +1028,7 @@ def test_a_split_run_of_two_variants_keeps_its_tracks_and_videos_in_the_object_s
     url = f"s3://{BUCKET}/{prefix}"
     name = "s3split"
     run = small_run(
-        name, sample.dataset_root, sample.smpl_dir, url, frame_limit=2,  # type: ignore[arg-type]
+        name, sample60.dataset_root, sample60.smpl_dir, url, frame_limit=2,  # type: ignore[arg-type]
         sequences=(TRACK_SEQ,), variants=2,
     )  # fmt: skip
     srv = EmbeddedRedis(tmp_path / "redis").start()
@@ -1100,5 +1095,5 @@ def test_a_split_run_of_two_variants_keeps_its_tracks_and_videos_in_the_object_s
     # Nothing on a local disk: no track, no staging, no output root of a mangled URL.
     assert not list(tmp_path.rglob("*.npz")), "a local cloth track stayed"
     assert not _staging_files(tmp_path)
-    assert not list(sample.root.rglob(".farm")) and not (Path.cwd() / "s3:").exists()
+    assert not list(sample60.root.rglob(".farm")) and not (Path.cwd() / "s3:").exists()
     assert not any("s3:/" + BUCKET in r.spec_json for r in recs)

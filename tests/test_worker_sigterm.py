@@ -13,21 +13,16 @@ from __future__ import annotations
 import os
 import signal
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import psutil
 import pytest
-from farm_testing import small_run, stop_workers, wait_for
+from farm_testing import small_run, stop_workers, submit, wait_for
 
-from farm.broker.celery_app import make_celery, publish_jobs
-from farm.broker.connection import parse_redis_url
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.local.run import start_local_worker
-from farm.sample import SampleInfo, write_sample
-from farm.scheduler.ledger import JobState, Ledger
-from farm.scheduler.plan import RunSettings
-from farm.scheduler.submit import submit_run
+from farm.sample import SampleInfo
+from farm.scheduler.ledger import JobState
 from farm.settings import FarmSettings
 from farm.storage.layout import STAGING, read_manifest, verify_checksums
 
@@ -45,18 +40,6 @@ LONG = FarmSettings(
 STOP_WITHIN_S = 60.0
 
 
-@pytest.fixture(scope="module")
-def sample(tmp_path_factory: pytest.TempPathFactory) -> SampleInfo:
-    return write_sample(tmp_path_factory.mktemp("term-sample"), n_frames=60, width=180, height=320)
-
-
-@pytest.fixture
-def redis_server(tmp_path: Path) -> Iterator[EmbeddedRedis]:
-    srv = EmbeddedRedis(tmp_path / "redis").start()
-    yield srv
-    srv.close()
-
-
 def _blender_processes(marker: str) -> list[psutil.Process]:
     """Blender job processes whose command line names ``marker`` (an attempt token)."""
     out = []
@@ -67,25 +50,17 @@ def _blender_processes(marker: str) -> list[psutil.Process]:
     return out
 
 
-def _submit(srv: EmbeddedRedis, run: RunSettings) -> Ledger:
-    target = parse_redis_url(srv.url)
-    led = Ledger(target.client(), LONG)
-    app = make_celery(target, LONG)
-    submit_run(led, run, lambda ids: publish_jobs(app, ids, LONG.queue))
-    return led
-
-
 def test_sigterm_mid_job_releases_it_and_another_worker_finishes_it_at_once(
-    sample: SampleInfo, redis_server: EmbeddedRedis, tmp_path: Path
+    sample60: SampleInfo, redis_server: EmbeddedRedis, tmp_path: Path
 ) -> None:
     srv = redis_server
     out = tmp_path / "out"
     run = small_run(
-        "term", sample.dataset_root, sample.smpl_dir, out, frame_limit=16,
+        "term", sample60.dataset_root, sample60.smpl_dir, out, frame_limit=16,
         sequences=("outdoors_solo_00",), resolution_scale=0.5,
     )  # fmt: skip
     job = "term/train/outdoors_solo_00_s0_f00000"
-    led = _submit(srv, run)
+    led = submit(srv.url, run, LONG)
     logs = tmp_path / "logs"
     a = start_local_worker(srv.url, "term-a", LONG, logs)
     b = None
