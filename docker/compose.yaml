@@ -93,7 +93,7 @@ services:
         umask 077 &&
         printf 'include /usr/local/etc/redis/redis.conf\nrequirepass %s\n' "$$(cat /run/secrets/redis_password)" > /tmp/redis.conf &&
         chown redis /tmp/redis.conf &&
-        exec docker-entrypoint.sh redis-server /tmp/redis.conf
+        exec docker-entrypoint.sh redis-server /tmp/redis.conf --dir /data
     secrets:
       - redis_password
     configs:

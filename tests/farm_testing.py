@@ -185,3 +185,40 @@ def blender_processes(token: str) -> list:
         if "blender_jobs" in cmd and any(token in c for c in cmd):
             out.append(p)
     return out
+
+
+#: The Slurm how-to, whose shell blocks the Slurm tests run as written.
+SLURM_HOWTO = Path(__file__).resolve().parents[1] / "deploy" / "slurm" / "README.md"
+
+
+def howto_block(needle: str, howto: Path = SLURM_HOWTO) -> str:
+    """The one indented code block of ``howto`` that contains ``needle``, as shell text.
+
+    Tests run the how-to's own commands rather than a copy of them, so that a step
+    that does not work as documented fails the test instead of drifting from it."""
+    lines = howto.read_text().splitlines()
+    blocks: list[str] = []
+    i = 0
+    while i < len(lines):
+        if lines[i].startswith("    ") and (i == 0 or not lines[i - 1].strip()):
+            j = i
+            while j < len(lines) and (lines[j].startswith("    ") or not lines[j].strip()):
+                j += 1
+            blocks.append("\n".join(line[4:] for line in lines[i:j]).strip() + "\n")
+            i = j
+        else:
+            i += 1
+    found = [b for b in blocks if needle in b]
+    assert len(found) == 1, f"{howto}: {len(found)} code blocks contain {needle!r}"
+    return found[0]
+
+
+def howto_line(needle: str, howto: Path = SLURM_HOWTO) -> str:
+    """The one command line of the how-to's code blocks that contains ``needle``."""
+    lines = [
+        line
+        for line in howto_block(needle, howto).splitlines()
+        if needle in line and not line.lstrip().startswith("#")
+    ]
+    assert len(lines) == 1, f"{howto}: {len(lines)} lines contain {needle!r}"
+    return lines[0]

@@ -36,6 +36,7 @@ from typing import Any
 
 import pytest
 import yaml
+from farm_testing import howto_block, howto_line
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -579,7 +580,9 @@ def redis_servers() -> list[Any]:
 @pytest.mark.redis
 @pytest.mark.parametrize("server", redis_servers())
 def test_redis_conf_is_accepted_by_redis_server(tmp_path: Path, server: str | None) -> None:
-    """docker/redis.conf, started the way compose and Kubernetes start it."""
+    """docker/redis.conf as shipped, started the way compose and Kubernetes start it:
+    included by a file that adds the password, the data directory (their /data volume)
+    given on the command line with --dir."""
     import redis
     from redis.backoff import NoBackoff
     from redis.retry import Retry
@@ -589,17 +592,16 @@ def test_redis_conf_is_accepted_by_redis_server(tmp_path: Path, server: str | No
             "redis-server is not installed (scripts/setup.sh installs Debian's redis-server)"
         )
     port = free_port()
-    # The file as shipped, but for its data directory (the /data volume in the
-    # containers, which redis-server checks exists while reading the file).
-    conf = (DOCKER / "redis.conf").read_text()
-    assert conf.count("\ndir /data\n") == 1
-    (tmp_path / "shipped.conf").write_text(conf.replace("\ndir /data\n", f"\ndir {tmp_path}\n"))
     # The same include + requirepass as the start commands; port moved to the test's.
     main = tmp_path / "redis.conf"
     main.write_text(
-        f"include {tmp_path / 'shipped.conf'}\nrequirepass s3cret\nport {port}\nbind 127.0.0.1\n"
+        f"include {DOCKER / 'redis.conf'}\nrequirepass s3cret\nport {port}\nbind 127.0.0.1\n"
     )
-    proc = subprocess.Popen([server, str(main)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [server, str(main), "--dir", str(tmp_path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
     try:
         # No retries: a refused command must fail at once, not after back-off.
         no_retry = Retry(NoBackoff(), 0)
@@ -617,6 +619,7 @@ def test_redis_conf_is_accepted_by_redis_server(tmp_path: Path, server: str | No
         assert client.config_get("appendonly") == {"appendonly": "yes"}
         assert client.config_get("appendfsync") == {"appendfsync": "everysec"}
         assert client.config_get("maxmemory-policy") == {"maxmemory-policy": "noeviction"}
+        assert client.config_get("dir") == {"dir": str(tmp_path)}
         with pytest.raises(redis.AuthenticationError):
             redis.Redis(port=port, retry=no_retry).ping()
         client.set("k", "v")
@@ -630,6 +633,88 @@ def test_redis_conf_is_accepted_by_redis_server(tmp_path: Path, server: str | No
         list(tmp_path.glob("appendonlydir/appendonly.aof.*"))
         or (tmp_path / "appendonly.aof").exists()
     ), "no append-only file written"
+
+
+def test_redis_conf_leaves_the_data_directory_to_who_starts_it() -> None:
+    """Redis applies a `dir` while it reads the file and exits when the directory is
+    missing, before a later `dir` can replace it. docker/redis.conf is shared by hosts
+    with a /data volume (compose, Kubernetes) and hosts without (the Slurm how-to), so
+    the directory is named by each start command, after the shared file."""
+    assert "dir" not in {name for name, _ in redis_directives((DOCKER / "redis.conf").read_text())}
+    compose_doc = yaml.safe_load(COMPOSE.read_text())
+    compose_start = " ".join(compose_doc["services"]["redis"]["entrypoint"])
+    pod = k8s_object("StatefulSet", "farm-redis")["spec"]["template"]["spec"]
+    (container,) = pod["containers"]
+    k8s_start = " ".join(container["command"])
+    for where, start in (("compose", compose_start), ("kubernetes", k8s_start)):
+        assert re.search(r"redis-server /tmp/redis\.conf --dir /data$", start), (where, start)
+    assert re.search(r"^dir ", howto_block("redis-server ~/.config"), re.M) is None, (
+        "the how-to writes its `dir` line with printf, after the include"
+    )
+
+
+@pytest.mark.redis
+@pytest.mark.parametrize("server", redis_servers())
+def test_slurm_howto_redis_starts_with_the_shipped_config(
+    tmp_path: Path, server: str | None
+) -> None:
+    """The how-to's Redis step, run as written (its shell block, verbatim) with the
+    shipped docker/redis.conf, on a host without /data: Redis comes up with the data
+    directory the how-to names, the password from the 0600 file, and the how-to's
+    stop command shuts it down with its append-only file written."""
+    import redis
+
+    if server is None:
+        pytest.fail("redis-server is not installed (scripts/setup.sh installs it)")
+    home, shared = tmp_path / "home", tmp_path / "shared"
+    home.mkdir()
+    shared.mkdir()
+    (shared / "blanketgen-farm").symlink_to(ROOT)
+    port = free_port()
+    env = {
+        **os.environ,
+        "HOME": str(home),
+        "SHARED": str(shared),
+        "FARM_REDIS_HOST": "127.0.0.1",
+        "FARM_REDIS_PORT": str(port),
+        # The how-to calls `redis-server`: the one under test comes first on PATH.
+        "PATH": f"{Path(server).parent}{os.pathsep}{os.environ['PATH']}",
+    }
+    start = howto_block("redis-server ~/.config")
+    result = run(["bash", "-euo", "pipefail", "-c", start], env=env)
+    log = shared / "redis" / "redis.log"
+    assert result.returncode == 0, result.stderr + (log.read_text() if log.exists() else "")
+    password_file = home / ".config" / "blanketgen-farm" / "redis_password"
+    assert password_file.stat().st_mode & 0o077 == 0, "the password file is yours alone"
+    assert (home / ".config" / "blanketgen-farm" / "redis.conf").stat().st_mode & 0o077 == 0
+    password = password_file.read_text().strip()
+    client = redis.Redis(port=port, password=password, decode_responses=True)
+    try:
+        deadline = time.monotonic() + 20
+        while True:
+            try:
+                client.ping()
+                break
+            except redis.ConnectionError:
+                if time.monotonic() > deadline:
+                    raise AssertionError(f"Redis did not come up:\n{log.read_text()}") from None
+                time.sleep(0.1)
+        assert client.config_get("dir") == {"dir": str(shared / "redis")}
+        assert client.config_get("appendonly") == {"appendonly": "yes"}
+        assert client.config_get("maxmemory-policy") == {"maxmemory-policy": "noeviction"}
+        with pytest.raises(redis.AuthenticationError):
+            redis.Redis(port=port).ping()
+        client.set("k", "v")
+    finally:
+        stop = howto_line("redis-cli -h $FARM_REDIS_HOST")
+        stopped = run(["bash", "-c", stop], env=env)
+        if stopped.returncode != 0 and (shared / "redis" / "redis.pid").exists():
+            os.kill(int((shared / "redis" / "redis.pid").read_text()), signal.SIGKILL)
+    assert stopped.returncode == 0, stopped.stderr
+    assert (
+        list((shared / "redis").glob("appendonlydir/appendonly.aof.*"))
+        or (shared / "redis" / "appendonly.aof").exists()
+    ), "no append-only file in the how-to's data directory"
 
 
 # --------------------------------------------------------------------------------------

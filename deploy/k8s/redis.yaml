@@ -39,7 +39,13 @@ data:
     # Append-only persistence: a lost push is a lost task and a lost ack a finished job
     # delivered again; `everysec` loses at most about a second on a crash. RDB snapshots
     # stay on as a compact backup.
-    dir /data
+    #
+    # No `dir` line: whoever starts Redis names its data directory after this file,
+    # compose and Kubernetes with `--dir /data` (their volume) on the command line, the
+    # Slurm how-to with a `dir` line after its `include`. A `dir` here would be applied
+    # while the file is read, and Redis exits on a missing directory (`FATAL CONFIG FILE
+    # ERROR ... 'dir /data' No such file or directory`) before a later `dir` can
+    # replace it: on a Slurm service host, which has no /data.
     appendonly yes
     appendfsync everysec
     appendfilename "appendonly.aof"
@@ -129,7 +135,7 @@ spec:
               umask 077 &&
               printf 'include /usr/local/etc/redis/redis.conf\nmaxmemory 3gb\nrequirepass %s\n'
               "$$(cat /run/secrets/farm-redis/password)" > /tmp/redis.conf &&
-              exec redis-server /tmp/redis.conf
+              exec redis-server /tmp/redis.conf --dir /data
           ports:
             - name: redis
               containerPort: 6379
