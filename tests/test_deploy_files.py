@@ -1969,6 +1969,40 @@ def test_sbatch_hands_apptainer_the_url_in_the_environment(tmp_path: Path, stub:
     assert SBATCH_PASSWORD not in log
 
 
+def test_sbatch_runs_a_cpu_render_worker_without_a_gpu(tmp_path: Path, stub: Stub) -> None:
+    """FARM_DEVICE=cpu (CPU nodes, `sbatch --gres=none`): the render worker names no
+    GPU and sees none, whatever CUDA_VISIBLE_DEVICES the node had."""
+    env = sbatch_env(tmp_path, stub)
+    env.update(FARM_DEVICE="cpu", FARM_WORKER_STAGES="all", FARM_SIM_WORKERS_PER_GPU="0")
+    rc, log = run_sbatch(stub, env, 1)
+    assert rc == 0, log
+    render, sims = by_stage(stub.records())
+    assert not sims
+    argv = render["argv"]
+    assert argv[argv.index("--device") + 1] == "cpu" and "--gpu" not in argv, argv
+    assert argv[argv.index("--stages") + 1] == "all"
+    assert render["env"]["CUDA_VISIBLE_DEVICES"] == ""
+
+
+def test_sbatch_refuses_a_url_with_a_password_from_the_environment(
+    tmp_path: Path, stub: Stub
+) -> None:
+    """A URL with a password in the job's environment came through sbatch, which
+    Slurm stores with the job: refused, so that the mistake is not repeated quietly.
+    A URL without a password is still taken."""
+    env = sbatch_env(tmp_path, stub)
+    env["FARM_REDIS_URL"] = SBATCH_URL
+    result = run(["bash", str(SBATCH)], env=env)
+    assert result.returncode == 64
+    assert "env -u FARM_REDIS_URL sbatch" in result.stderr
+    assert SBATCH_PASSWORD not in result.stderr
+    assert not stub.records()
+    env["FARM_REDIS_URL"] = "rediss://redis.cluster.internal:6380/0"
+    rc, log = run_sbatch(stub, env, 3)
+    assert rc == 0, log
+    assert {r["env"]["FARM_REDIS_URL"] for r in stub.records()} == {env["FARM_REDIS_URL"]}
+
+
 def test_sbatch_refuses_a_password_file_others_can_read(tmp_path: Path, stub: Stub) -> None:
     result = run(["bash", str(SBATCH)], env=sbatch_env(tmp_path, stub, mode=0o644))
     assert result.returncode == 64

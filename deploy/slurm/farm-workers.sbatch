@@ -8,9 +8,12 @@
 # shared filesystem, where any render worker reads them). See deploy/slurm/README.md
 # for a run end to end.
 #
-#   sbatch --array=0-7 deploy/slurm/farm-workers.sbatch      # 8 GPUs: 8 + 16 workers
+#   env -u FARM_REDIS_URL sbatch --array=0-7 deploy/slurm/farm-workers.sbatch   # 8 GPUs: 8 + 16 workers
 #
-# Settings (environment variables; sbatch passes the submitting shell's along):
+# Settings (environment variables; sbatch passes the submitting shell's along, and
+# slurmctld stores that environment with the job, on its state disk, where the Slurm
+# admins can read it: so no password travels that way. The script reads the Redis
+# password from your 0600 file here, inside the job):
 #   FARM_HOME        the project checkout on the shared filesystem (default: the
 #                    directory sbatch was run from)
 #   FARM_VENV        its virtual environment (default: $FARM_HOME/.venv), made by
@@ -19,11 +22,14 @@
 #                    set, the workers run inside it (`apptainer exec`, with `--nv`
 #                    for the render worker only)
 #   FARM_BIND        with FARM_SIF: the shared paths to bind (dataset, SMPL, output)
-#   FARM_REDIS_URL   redis[s]://:PASSWORD@HOST:PORT/DB, or instead:
-#   FARM_REDIS_HOST  with FARM_REDIS_PORT (6379), FARM_REDIS_DB (0) and
-#   FARM_REDIS_PASSWORD_FILE (default ~/.config/blanketgen-farm/redis_password,
-#                    readable by you only)
-#   FARM_DEVICE      optix (default) | cuda | cpu: the render worker's device
+#   FARM_REDIS_HOST  the Redis host, with FARM_REDIS_PORT (6379), FARM_REDIS_DB (0)
+#                    and FARM_REDIS_PASSWORD_FILE (default
+#                    ~/.config/blanketgen-farm/redis_password, readable by you only)
+#   FARM_REDIS_URL   only a URL without a password (redis[s]://HOST:PORT/DB); one with
+#                    a password is refused, as Slurm has stored it with the job: submit
+#                    with `env -u FARM_REDIS_URL sbatch ...`
+#   FARM_DEVICE      optix (default) | cuda | cpu: the render worker's device; cpu
+#                    for CPU nodes (with `sbatch --gres=none`): no --gpu, no GPU seen
 #   FARM_WORKER_STAGES  the GPU worker's stages: render (default: render jobs and
 #                    the combined jobs of unsplit runs) | all (the simulations too)
 #   FARM_SIM_WORKERS_PER_GPU  simulation workers beside each render worker (default
@@ -82,6 +88,15 @@ if [ -z "$sim_threads" ]; then
 fi
 
 # --- the Redis URL ---------------------------------------------------------------
+case "${FARM_REDIS_URL:-}" in
+*://*@*)
+    # Whatever came in the job's environment, slurmctld has stored with the job.
+    die "FARM_REDIS_URL with a password came through sbatch's environment, which Slurm" \
+        "stores with the job (readable by its admins): submit with" \
+        "\`env -u FARM_REDIS_URL sbatch ...\` and FARM_REDIS_HOST set; the script reads" \
+        "the password from FARM_REDIS_PASSWORD_FILE itself (and think of changing the password)"
+    ;;
+esac
 if [ -z "${FARM_REDIS_URL:-}" ]; then
     [ -n "${FARM_REDIS_HOST:-}" ] || die "set FARM_REDIS_URL, or FARM_REDIS_HOST and a password file"
     password_file=${FARM_REDIS_PASSWORD_FILE:-$HOME/.config/blanketgen-farm/redis_password}
@@ -114,8 +129,17 @@ export TMPDIR
 export FARM_HEARTBEAT_FILE="$TMPDIR/farm-heartbeat"
 trap 'rm -rf "$TMPDIR"' EXIT
 
-# Slurm exposes the allotted GPU alone (CUDA_VISIBLE_DEVICES), so it is GPU 0 here.
+# Slurm exposes the allotted GPU alone (CUDA_VISIBLE_DEVICES), so it is GPU 0 here. A
+# CPU render worker (FARM_DEVICE=cpu, on a CPU node) names no GPU and sees none.
 export CUDA_DEVICE_ORDER=PCI_BUS_ID
+gpu_args=(--gpu 0)
+nv_args=(--nv)
+if [ "$FARM_DEVICE" = cpu ]; then
+    gpu_args=()
+    nv_args=()
+    CUDA_VISIBLE_DEVICES=''
+    export CUDA_VISIBLE_DEVICES
+fi
 echo "farm-workers.sbatch: task ${SLURM_ARRAY_TASK_ID:-0} of job ${SLURM_ARRAY_JOB_ID:-?} on $(hostname)," \
     "render worker ($render_stages) on device $FARM_DEVICE, CUDA_VISIBLE_DEVICES=${CUDA_VISIBLE_DEVICES:-unset};" \
     "$sim_workers simulation workers on the CPU, threads $sim_threads each" >&2
@@ -151,8 +175,8 @@ if [ -n "${FARM_SIF:-}" ]; then
     export APPTAINERENV_FARM_REDIS_URL="$FARM_REDIS_URL"
     export APPTAINERENV_FARM_HEARTBEAT_FILE="$FARM_HEARTBEAT_FILE"
     export APPTAINERENV_TMPDIR="$TMPDIR"
-    apptainer exec --nv --bind "$TMPDIR" ${FARM_BIND:+--bind "$FARM_BIND"} "$FARM_SIF" \
-        farm worker --stages "$render_stages" --device "$FARM_DEVICE" --gpu 0 \
+    apptainer exec ${nv_args[@]+"${nv_args[@]}"} --bind "$TMPDIR" ${FARM_BIND:+--bind "$FARM_BIND"} "$FARM_SIF" \
+        farm worker --stages "$render_stages" --device "$FARM_DEVICE" ${gpu_args[@]+"${gpu_args[@]}"} \
         --name "$worker_name" --work-dir "$TMPDIR/work" &
     pids+=("$!")
     for ((i = 1; i <= sim_workers; i++)); do
@@ -165,7 +189,7 @@ if [ -n "${FARM_SIF:-}" ]; then
     done
 else
     [ -x "$FARM_VENV/bin/farm" ] || die "no farm in $FARM_VENV (run deploy/slurm/install.sh in $FARM_HOME, or set FARM_VENV)"
-    "$FARM_VENV/bin/farm" worker --stages "$render_stages" --device "$FARM_DEVICE" --gpu 0 \
+    "$FARM_VENV/bin/farm" worker --stages "$render_stages" --device "$FARM_DEVICE" ${gpu_args[@]+"${gpu_args[@]}"} \
         --name "$worker_name" --work-dir "$TMPDIR/work" &
     pids+=("$!")
     for ((i = 1; i <= sim_workers; i++)); do
