@@ -183,8 +183,19 @@ def slurm(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SlurmCluster]:
         wait_for(node_idle, 60, f"the node to be idle (logs in {tmp / 'log'})", poll=0.2)
         yield cluster
     finally:
+        # Jobs first (their workers hand back and exit), so no worker outlives slurmd.
         subprocess.run(["scancel", "--full", "--user=root"], env=env, check=False, timeout=30)
-        _stop(procs)
+
+        def no_jobs() -> bool:
+            out = subprocess.run(
+                ["squeue", "-h", "-o", "%i"], env=env, capture_output=True, text=True, check=False
+            )
+            return out.returncode != 0 or not out.stdout.strip()
+
+        try:
+            wait_for(no_jobs, 60, "the jobs to end")
+        finally:
+            _stop(procs)
 
 
 @dataclass

@@ -132,10 +132,11 @@ trap 'rm -rf "$TMPDIR"' EXIT
 # Slurm exposes the allotted GPU alone (CUDA_VISIBLE_DEVICES), so it is GPU 0 here. A
 # CPU render worker (FARM_DEVICE=cpu, on a CPU node) names no GPU and sees none.
 export CUDA_DEVICE_ORDER=PCI_BUS_ID
-gpu_args=(--gpu 0)
+# The render worker's GPU flag is the script's positional arguments ("$@").
+set -- --gpu 0
 nv_args=(--nv)
 if [ "$FARM_DEVICE" = cpu ]; then
-    gpu_args=()
+    set --
     nv_args=()
     CUDA_VISIBLE_DEVICES=''
     export CUDA_VISIBLE_DEVICES
@@ -176,7 +177,7 @@ if [ -n "${FARM_SIF:-}" ]; then
     export APPTAINERENV_FARM_HEARTBEAT_FILE="$FARM_HEARTBEAT_FILE"
     export APPTAINERENV_TMPDIR="$TMPDIR"
     apptainer exec ${nv_args[@]+"${nv_args[@]}"} --bind "$TMPDIR" ${FARM_BIND:+--bind "$FARM_BIND"} "$FARM_SIF" \
-        farm worker --stages "$render_stages" --device "$FARM_DEVICE" ${gpu_args[@]+"${gpu_args[@]}"} \
+        farm worker --stages "$render_stages" --device "$FARM_DEVICE" "$@" \
         --name "$worker_name" --work-dir "$TMPDIR/work" &
     pids+=("$!")
     for ((i = 1; i <= sim_workers; i++)); do
@@ -189,7 +190,7 @@ if [ -n "${FARM_SIF:-}" ]; then
     done
 else
     [ -x "$FARM_VENV/bin/farm" ] || die "no farm in $FARM_VENV (run deploy/slurm/install.sh in $FARM_HOME, or set FARM_VENV)"
-    "$FARM_VENV/bin/farm" worker --stages "$render_stages" --device "$FARM_DEVICE" ${gpu_args[@]+"${gpu_args[@]}"} \
+    "$FARM_VENV/bin/farm" worker --stages "$render_stages" --device "$FARM_DEVICE" "$@" \
         --name "$worker_name" --work-dir "$TMPDIR/work" &
     pids+=("$!")
     for ((i = 1; i <= sim_workers; i++)); do
