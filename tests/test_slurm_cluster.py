@@ -268,7 +268,13 @@ def howto(
     try:
         yield session
     finally:
-        session.bash(howto_line("redis-cli -h $FARM_REDIS_HOST"))
+        try:
+            session.bash(howto_line("redis-cli -h $FARM_REDIS_HOST"))
+        finally:
+            # Should the how-to's stop fail, its Redis must not outlive the test.
+            pid_file = shared / "redis" / "redis.pid"
+            if pid_file.exists() and psutil.pid_exists(pid := int(pid_file.read_text())):
+                os.kill(pid, signal.SIGKILL)
 
 
 def _worker_names(job: str) -> tuple[str, str]:
