@@ -8,15 +8,19 @@
 #   docker build -f docker/control.Dockerfile -t blanketgen-farm/control:0.1.0 .
 #
 # No GPU and no Blender: bpy is imported only in the per-job Blender process of a
-# worker, so this image installs every runtime dependency of the project except the
-# bpy wheel (read from pyproject.toml by control_requirements.py, so the two images
-# cannot drift), on a slim Debian Python 3.11. torch stays (CPU build): the export
-# computes SMPL joints with smplx.
-ARG PYTHON_IMAGE=python:3.11-slim-bookworm
+# worker, so this image installs docker/requirements/control.lock.txt, which is the
+# worker's lock without bpy and the packages only bpy needs (both locks are made from
+# pyproject.toml by docker/lock_requirements.py, the control one with the worker's
+# versions as constraints, so the two images cannot drift). torch stays (CPU build):
+# the export computes SMPL joints with smplx. That also means this image is not
+# several times smaller than the worker: torch (about 750 MB installed), scipy,
+# OpenCV, sympy and numpy make up most of both; the worker adds bpy (about 820 MB
+# installed) and the X11/GL client libraries.
+#
+# The same base as the worker image, pinned by digest (see worker.Dockerfile for how
+# to override it and where the digest comes from).
+ARG PYTHON_IMAGE=python:3.11.9-slim-bookworm@sha256:dad770592ab3582ab2dabcf0e18a863df9d86bd9d23efcfa614110ce49ac20e4
 FROM ${PYTHON_IMAGE}
-
-ARG TORCH_VERSION=2.13.0
-ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 
 ENV LANG=C.UTF-8 \
     PYTHONUNBUFFERED=1 \
@@ -36,19 +40,20 @@ RUN python -m venv /opt/venv
 ENV VIRTUAL_ENV=/opt/venv \
     PATH=/opt/venv/bin:$PATH
 
-RUN pip install --no-cache-dir "torch==${TORCH_VERSION}" --index-url "${TORCH_INDEX_URL}"
+# Every dependency from the lock: exact versions, sha256-checked, nothing resolved or
+# built by pip at build time (see worker.Dockerfile).
+COPY docker/requirements/control.lock.txt /tmp/control.lock.txt
+RUN pip install --no-cache-dir --require-hashes --no-deps --only-binary=:all: \
+        -r /tmp/control.lock.txt \
+    && rm /tmp/control.lock.txt
 
 WORKDIR /opt/blanketgen-farm
 COPY pyproject.toml README.md ./
-COPY docker/control_requirements.py /tmp/control_requirements.py
-RUN python /tmp/control_requirements.py pyproject.toml > /tmp/control-requirements.txt \
-    && pip install --no-cache-dir -r /tmp/control-requirements.txt \
-    && rm /tmp/control_requirements.py /tmp/control-requirements.txt
-
 COPY farm ./farm
 COPY blender_jobs ./blender_jobs
-# --no-deps: the dependencies are in place, and bpy is left out on purpose.
-RUN pip install --no-cache-dir --no-deps . \
+# --no-deps: the dependencies are in place, and bpy is left out on purpose (so no
+# `pip check` here: it would report the missing bpy).
+RUN pip install --no-cache-dir --no-deps --no-build-isolation . \
     && python -c "import farm.cli"
 
 COPY --chmod=0755 docker/farm-entrypoint.sh /usr/local/bin/farm-entrypoint.sh

@@ -130,35 +130,318 @@ def dockerfile_arg(path: Path, name: str) -> str:
     raise AssertionError(f"{path.name}: no ARG {name}=...")
 
 
-def test_worker_image_matches_the_project_pins() -> None:
-    """The images install what pyproject.toml and scripts/setup.sh install."""
+def test_worker_image_is_python_311_with_the_driver_capabilities() -> None:
+    """Python comes from the official image, CUDA/OptiX from the host's driver."""
     worker = DOCKER / "worker.Dockerfile"
-    assert dockerfile_arg(worker, "BPY_VERSION") == pyproject_pin("bpy")
-    setup = (ROOT / "scripts" / "setup.sh").read_text()
-    for dockerfile in DOCKERFILES:
-        torch = dockerfile_arg(dockerfile, "TORCH_VERSION")
-        assert torch == pyproject_pin("torch"), dockerfile.name
-        assert f"torch=={torch}" in setup, "scripts/setup.sh installs another torch"
-        assert dockerfile_arg(dockerfile, "TORCH_INDEX_URL").endswith("/whl/cpu"), dockerfile.name
-
-
-def test_worker_image_is_a_cuda_runtime_with_python_311() -> None:
-    worker = DOCKER / "worker.Dockerfile"
-    base = dockerfile_arg(worker, "CUDA_IMAGE")
-    assert re.fullmatch(r"nvidia/cuda:\d+\.\d+\.\d+-runtime-ubuntu\d+\.\d+", base), base
+    base = dockerfile_arg(worker, "PYTHON_IMAGE")
+    assert re.fullmatch(r"python:3\.11(\.\d+)?-slim-bookworm@sha256:[0-9a-f]{64}", base), base
     instr = dockerfile_instructions(worker)
     runs = " ".join(rest for word, rest in instr if word == "RUN")
-    assert "python3.11 -m venv" in runs
+    assert "python -m venv /opt/venv" in runs
     env = " ".join(rest for word, rest in instr if word == "ENV")
     caps = re.search(r"NVIDIA_DRIVER_CAPABILITIES=(\S+)", env)
     assert caps, "NVIDIA_DRIVER_CAPABILITIES not set"
-    # OptiX needs libnvoptix, which the container toolkit injects only for `graphics`.
+    # Cycles loads the driver's libcuda (`compute`) and libnvoptix (`graphics`), which
+    # the container toolkit mounts only for those capabilities; nvidia-smi is `utility`.
     assert {"compute", "utility", "graphics"} <= set(caps.group(1).split(","))
     assert "FARM_DEVICE=optix" in env and "FARM_GPU=0" in env
-    # The README's install order: CPU torch, then the project.
-    torch_at = runs.index("torch==")
-    project_at = runs.index("pip install --no-cache-dir . ")
-    assert torch_at < project_at
+    # The lock (CPU torch, bpy and the rest) first, then the project.
+    assert runs.index("-r /tmp/worker.lock.txt") < runs.index("--no-build-isolation .")
+
+
+# --------------------------------------------------------------------------------------
+# Reproducible builds: digests, hash-locked requirements, no PPA
+# --------------------------------------------------------------------------------------
+
+LOCK_DIR = DOCKER / "requirements"
+LOCKS = {"worker": LOCK_DIR / "worker.lock.txt", "control": LOCK_DIR / "control.lock.txt"}
+#: Distributions only the worker image has (control.lock.txt leaves them out).
+RENDER_ONLY = {"bpy"}
+DIGEST_REF = re.compile(r"[a-z0-9][a-z0-9._/-]*:[A-Za-z0-9][A-Za-z0-9._-]*@sha256:[0-9a-f]{64}")
+
+
+def canonical(name: str) -> str:
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+@dataclass
+class Locked:
+    """One requirement of a lock file: ``name==version`` or ``name @ url``."""
+
+    name: str
+    version: str
+    url: str | None
+    hashes: list[str]
+
+
+def parse_lock(text: str) -> tuple[dict[str, Locked], list[str]]:
+    """The requirements of a ``--generate-hashes`` lock, and what is wrong with its form:
+    a line that belongs to no requirement, a requirement without a sha256 --hash, a
+    requirement that is neither pinned with == nor a URL to a wheel."""
+    entries: dict[str, Locked] = {}
+    problems: list[str] = []
+    current: Locked | None = None
+    for number, raw in enumerate(text.splitlines(), 1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        body = line.removesuffix("\\").strip()
+        if not raw[0].isspace():
+            pinned = re.fullmatch(r"([A-Za-z0-9][A-Za-z0-9._-]*)==([^\s;]+)", body)
+            url = re.fullmatch(r"([A-Za-z0-9][A-Za-z0-9._-]*) @ (https://\S+\.whl)", body)
+            if pinned:
+                current = Locked(canonical(pinned[1]), pinned[2], None, [])
+            elif url:
+                file_version = url[2].rsplit("/", 1)[1].split("-")[1].replace("%2B", "+")
+                current = Locked(canonical(url[1]), file_version, url[2], [])
+            else:
+                problems.append(f"line {number}: neither NAME==VERSION nor NAME @ URL: {line}")
+                current = None
+                continue
+            if current.name in entries:
+                problems.append(f"line {number}: {current.name} locked twice")
+            entries[current.name] = current
+        elif re.fullmatch(r"--hash=sha256:[0-9a-f]{64}", body) and current is not None:
+            current.hashes.append(body.split(":", 1)[1])
+        else:
+            problems.append(f"line {number}: not a --hash=sha256 of a requirement: {line}")
+    problems += [f"{e.name}: no --hash" for e in entries.values() if not e.hashes]
+    return entries, problems
+
+
+def pyproject_requirements() -> tuple[list[str], list[str]]:
+    import tomllib
+
+    data = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    return data["project"]["dependencies"], data["build-system"]["requires"]
+
+
+def lock_problems(text: str, image: str) -> list[str]:
+    """Why a lock does not install pyproject.toml's dependencies for ``image``: a
+    declared dependency missing or locked at a version outside its range, torch not
+    the CPU wheel of the pinned version, a CUDA wheel, bpy in the control lock."""
+    from packaging.requirements import Requirement
+
+    entries, problems = parse_lock(text)
+    dependencies, build_requires = pyproject_requirements()
+    for spec in [*dependencies, *build_requires]:
+        req = Requirement(spec)
+        name = canonical(req.name)
+        if image == "control" and name in RENDER_ONLY:
+            if name in entries:
+                problems.append(f"{name} is render-only, but the control lock has it")
+            continue
+        if name not in entries:
+            problems.append(f"{spec}: not in the lock")
+        elif not req.specifier.contains(entries[name].version, prereleases=True):
+            problems.append(f"{spec}: the lock has {name} {entries[name].version}")
+    torch = entries.get("torch")
+    if torch is not None:
+        cpu_wheel = f"{CPU_TORCH_INDEX}/torch-{pyproject_pin('torch')}%2Bcpu-cp311-cp311-"
+        if not (torch.url or "").startswith(cpu_wheel) or len(torch.hashes) != 1:
+            problems.append(f"torch is not the CPU wheel {cpu_wheel}... with one hash: {torch}")
+    problems += [f"{n}: a CUDA wheel" for n in entries if n.startswith("nvidia-")]
+    return problems
+
+
+@pytest.mark.parametrize("image", sorted(LOCKS))
+def test_lock_agrees_with_pyproject(image: str) -> None:
+    """Every declared dependency is locked, in its range and with a sha256 --hash."""
+    assert LOCKS[image].is_file(), f"no {LOCKS[image].relative_to(ROOT)}"
+    text = LOCKS[image].read_text()
+    assert not lock_problems(text, image), "\n".join(lock_problems(text, image))
+    assert "python docker/lock_requirements.py" in text, "the lock does not say how it is made"
+
+
+def test_control_lock_is_the_worker_lock_without_bpy() -> None:
+    worker, _ = parse_lock(LOCKS["worker"].read_text())
+    control, _ = parse_lock(LOCKS["control"].read_text())
+    assert set(worker) >= RENDER_ONLY and not RENDER_ONLY & set(control)
+    assert set(control) < set(worker), set(control) - set(worker)
+    for name, entry in control.items():
+        assert (entry.version, entry.url) == (worker[name].version, worker[name].url), name
+    # The export computes SMPL joints with smplx, on torch.
+    assert {"smplx", "torch"} <= set(control)
+    setup = (ROOT / "scripts" / "setup.sh").read_text()
+    assert f"torch=={pyproject_pin('torch')}" in setup, "scripts/setup.sh installs another torch"
+
+
+def test_the_lock_check_really_checks() -> None:
+    """A lock that misses a hash, a dependency or a range, or has PyPI's torch, fails."""
+    good = LOCKS["control"].read_text()
+    assert not lock_problems(good, "control")
+    unhashed = re.sub(r"^(celery==\S+) \\\n(    --hash=\S+( \\)?\n)+", r"\1\n", good, flags=re.M)
+    assert any("celery: no --hash" in p for p in lock_problems(unhashed, "control"))
+    missing = re.sub(r"^redis==\S+ \\\n(    --hash=\S+( \\)?\n)+", "", good, flags=re.M)
+    assert any(p.startswith("redis>=") for p in lock_problems(missing, "control"))
+    old = re.sub(r"^numpy==\S+", "numpy==2.1.0", good, flags=re.M)
+    assert any("the lock has numpy 2.1.0" in p for p in lock_problems(old, "control"))
+    cuda = re.sub(r"^torch @ \S+", "torch==2.13.0", good, flags=re.M)
+    assert any("not the CPU wheel" in p for p in lock_problems(cuda, "control"))
+    with_bpy = good + "bpy==5.0.1 \\\n    --hash=sha256:" + "0" * 64 + "\n"
+    assert any("render-only" in p for p in lock_problems(with_bpy, "control"))
+    loose = good + "rich>=13\n"
+    assert any("neither NAME==VERSION" in p for p in lock_problems(loose, "control"))
+
+
+def load_lock_script() -> Any:
+    spec = importlib.util.spec_from_file_location(
+        "lock_requirements", DOCKER / "lock_requirements.py"
+    )
+    assert spec and spec.loader
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def fake_torch_wheel(where: Path, version: str, requires: list[str]) -> Path:
+    import zipfile
+
+    wheel = where / f"torch-{version}+cpu-cp311-cp311-manylinux_2_28_x86_64.whl"
+    with zipfile.ZipFile(wheel, "w") as zf:
+        metadata = "".join(f"Requires-Dist: {r}\n" for r in requires)
+        zf.writestr(f"torch-{version}+cpu.dist-info/METADATA", f"Name: torch\n{metadata}")
+    return wheel
+
+
+def test_lock_script_takes_only_the_cpu_torch(tmp_path: Path) -> None:
+    """lock_requirements.py refuses a CUDA wheel and publishes torch by its CPU-index URL."""
+    module = load_lock_script()
+    version = pyproject_pin("torch")
+    cpu = fake_torch_wheel(tmp_path, version, ["filelock", "sympy>=1.13.3"])
+    module.check_cpu_wheel(cpu, version)
+    (tmp_path / "cuda").mkdir()
+    cuda = fake_torch_wheel(tmp_path / "cuda", version, ["nvidia-cublas-cu12; extra == 'x'"])
+    with pytest.raises(SystemExit, match="not a CPU build"):
+        module.check_cpu_wheel(cuda, version)
+    with pytest.raises(SystemExit, match="expected torch-"):
+        module.check_cpu_wheel(cpu, "0.0.1")
+    sha = "a" * 64
+    uv_out = f"torch @ {cpu.as_uri()} \\\n    --hash=sha256:{sha}\n    # via -r worker.in\n"
+    published = module.publish(uv_out, cpu, "worker", sha)
+    entries, problems = parse_lock(published)
+    assert not problems
+    assert entries["torch"].url == f"{CPU_TORCH_INDEX}/torch-{version}%2Bcpu-{cpu.name[-37:]}"
+    assert "# via pyproject.toml" in published and "file:" not in published
+
+
+def test_lock_script_names_the_broken_pyproject(tmp_path: Path) -> None:
+    module = load_lock_script()
+    bad = tmp_path / "pyproject.toml"
+    bad.write_text("[project]\nname = 'x'\n")
+    with pytest.raises(SystemExit, match=r"pyproject\.toml: cannot read \[project\]\.dependencies"):
+        module.read_pyproject(bad)
+
+
+def resolved_froms(path: Path) -> list[str]:
+    """Each FROM's image, with ${ARG} replaced by the ARG's default."""
+    args: dict[str, str] = {}
+    froms = []
+    for word, rest in dockerfile_instructions(path):
+        if word == "ARG" and "=" in rest:
+            name, value = rest.split("=", 1)
+            args[name] = value.strip("\"'")
+        elif word == "FROM":
+            image = rest.split()[0]
+            froms.append(re.sub(r"\$\{?(\w+)\}?", lambda m: args.get(m[1], m[0]), image))
+    return froms
+
+
+@pytest.mark.parametrize("dockerfile", DOCKERFILES, ids=lambda p: p.name)
+def test_dockerfile_bases_are_pinned_by_digest(dockerfile: Path) -> None:
+    """FROM name:tag@sha256:..., from an ARG an operator can override; the tag stays
+    for people, the digest makes the build."""
+    froms = resolved_froms(dockerfile)
+    assert froms
+    for image in froms:
+        assert DIGEST_REF.fullmatch(image), f"{dockerfile.name}: FROM {image} has no digest"
+    raw_froms = [rest for word, rest in dockerfile_instructions(dockerfile) if word == "FROM"]
+    assert all(r.startswith("${") for r in raw_froms), "the base must be a build ARG"
+
+
+def test_the_digest_check_really_checks(tmp_path: Path) -> None:
+    bad = tmp_path / "Dockerfile"
+    bad.write_text("ARG BASE=python:3.11-slim-bookworm\nFROM ${BASE}\n")
+    assert not DIGEST_REF.fullmatch(resolved_froms(bad)[0])
+    bad.write_text("FROM python@sha256:" + "0" * 64 + "\n")
+    assert not DIGEST_REF.fullmatch(resolved_froms(bad)[0]), "a digest without its tag"
+
+
+def pip_install_problems(path: Path) -> list[str]:
+    """Each `pip install` in a Dockerfile's RUNs must install a COPYed lock with
+    --require-hashes --no-deps, or the project itself (`.`) with --no-deps
+    --no-build-isolation after a lock; nothing else may be resolved or fetched."""
+    problems = []
+    copied: set[str] = set()
+    locked = False
+    for word, rest in dockerfile_instructions(path):
+        if word == "COPY":
+            parts = [p for p in rest.split() if not p.startswith("--")]
+            if len(parts) == 2 and parts[0].startswith("docker/requirements/"):
+                copied.add(parts[1])
+        if word != "RUN":
+            continue
+        for command in re.split(r"&&|\|\||;", rest):
+            args = shlex.split(command)
+            if "pip" not in args[:3] or "install" not in args:
+                continue
+            where = f"{path.name}: {command.strip()}"
+            if any(a.startswith(("--index-url", "--extra-index-url", "-i", "-f")) for a in args):
+                problems.append(f"{where}: names an index")
+            targets = [a for a in args[args.index("install") + 1 :] if not a.startswith("-")]
+            lock = [args[i + 1] for i, a in enumerate(args[:-1]) if a in ("-r", "--requirement")]
+            if lock:
+                if not all(f in copied and f.endswith(".lock.txt") for f in lock):
+                    problems.append(f"{where}: -r of a file that is not a COPYed lock")
+                if not {"--require-hashes", "--no-deps"} <= set(args):
+                    problems.append(f"{where}: without --require-hashes --no-deps")
+                if set(targets) - set(lock):
+                    problems.append(f"{where}: installs {set(targets) - set(lock)} besides")
+                locked = True
+            elif targets == ["."]:
+                if not {"--no-deps", "--no-build-isolation"} <= set(args) or not locked:
+                    problems.append(
+                        f"{where}: the project without --no-deps "
+                        "--no-build-isolation after the lock"
+                    )
+            else:
+                problems.append(f"{where}: not from the lock")
+    if not locked:
+        problems.append(f"{path.name}: installs no lock")
+    return problems
+
+
+@pytest.mark.parametrize("dockerfile", DOCKERFILES, ids=lambda p: p.name)
+def test_dockerfile_pip_installs_only_the_lock(dockerfile: Path) -> None:
+    problems = pip_install_problems(dockerfile)
+    assert not problems, "\n".join(problems)
+    image = dockerfile.name.split(".")[0]
+    assert f"docker/requirements/{image}.lock.txt" in dockerfile.read_text()
+
+
+def test_the_pip_install_check_really_checks(tmp_path: Path) -> None:
+    bad = tmp_path / "Dockerfile"
+    for body in [
+        'RUN pip install "torch==2.13.0" --index-url https://download.pytorch.org/whl/cpu',
+        "RUN pip install --no-cache-dir .",
+        "COPY docker/requirements/w.lock.txt /tmp/w.lock.txt\n"
+        "RUN pip install --no-deps -r /tmp/w.lock.txt",
+        "RUN pip install --require-hashes --no-deps -r requirements.txt",
+        "COPY docker/requirements/w.lock.txt /tmp/w.lock.txt\n"
+        "RUN pip install --require-hashes --no-deps -r /tmp/w.lock.txt rich",
+    ]:
+        bad.write_text(f"FROM x\n{body}\n")
+        assert pip_install_problems(bad), body
+
+
+@pytest.mark.parametrize("dockerfile", DOCKERFILES, ids=lambda p: p.name)
+def test_dockerfile_adds_no_apt_repository(dockerfile: Path) -> None:
+    """Debian's own archive only: a PPA (add-apt-repository, deadsnakes) is a moving,
+    third-party source that two builds of one tag may see differently."""
+    runs = " ".join(r for w, r in dockerfile_instructions(dockerfile) if w == "RUN")
+    for needle in ("add-apt-repository", "ppa:", "software-properties-common",
+                   "sources.list", "apt-key", "deadsnakes"):  # fmt: skip
+        assert needle not in runs, f"{dockerfile.name}: {needle}"
 
 
 def exec_form(args: str) -> list[str]:
@@ -185,37 +468,8 @@ def test_images_start_the_entrypoint(dockerfile: Path, mode: str) -> None:
 
 
 # --------------------------------------------------------------------------------------
-# The control image's requirements
+# The control image has no Blender
 # --------------------------------------------------------------------------------------
-
-
-def load_control_requirements() -> Any:
-    spec = importlib.util.spec_from_file_location(
-        "control_requirements", DOCKER / "control_requirements.py"
-    )
-    assert spec and spec.loader
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_control_requirements_leave_out_only_bpy() -> None:
-    import tomllib
-
-    module = load_control_requirements()
-    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
-    got = module.control_requirements(ROOT / "pyproject.toml")
-    assert not [d for d in got if d.lower().startswith("bpy")]
-    assert [d for d in deps if not d.lower().startswith("bpy")] == got
-    assert any(d.startswith("torch") for d in got), "the export needs smplx and torch"
-
-
-def test_control_requirements_name_the_broken_file(tmp_path: Path) -> None:
-    module = load_control_requirements()
-    bad = tmp_path / "pyproject.toml"
-    bad.write_text("[project]\nname = 'x'\n")
-    with pytest.raises(SystemExit, match=r"pyproject\.toml: cannot read \[project\]\.dependencies"):
-        module.control_requirements(bad)
 
 
 BLOCK_BPY = textwrap.dedent(
