@@ -13,9 +13,10 @@
 # pyproject.toml by docker/lock_requirements.py, the control one with the worker's
 # versions as constraints, so the two images cannot drift). torch stays (CPU build):
 # the export computes SMPL joints with smplx. That also means this image is not
-# several times smaller than the worker: torch (about 750 MB installed), scipy,
-# OpenCV, sympy and numpy make up most of both; the worker adds bpy (about 820 MB
-# installed) and the X11/GL client libraries.
+# several times smaller than the worker, only about 1 GB: torch (about 750 MB
+# installed), scipy, OpenCV, sympy and numpy (about 450 MB) are in both; the worker
+# adds bpy (about 820 MB installed) and the X11/GL client libraries (about 200 MB with
+# the Mesa drivers and LLVM that Debian's libgl1/libegl1 pull in).
 #
 # The same base as the worker image, pinned by digest (see worker.Dockerfile for how
 # to override it and where the digest comes from).

@@ -249,7 +249,8 @@ def test_lock_agrees_with_pyproject(image: str) -> None:
     """Every declared dependency is locked, in its range and with a sha256 --hash."""
     assert LOCKS[image].is_file(), f"no {LOCKS[image].relative_to(ROOT)}"
     text = LOCKS[image].read_text()
-    assert not lock_problems(text, image), "\n".join(lock_problems(text, image))
+    problems = lock_problems(text, image)
+    assert not problems, "\n".join(problems)
     assert "python docker/lock_requirements.py" in text, "the lock does not say how it is made"
 
 
