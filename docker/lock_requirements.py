@@ -74,7 +74,8 @@ def read_pyproject(path: Path) -> tuple[list[str], list[str]]:
         dependencies = data["project"]["dependencies"]
         build_requires = data["build-system"]["requires"]
     except (OSError, tomllib.TOMLDecodeError, KeyError) as e:
-        raise SystemExit(f"{path}: cannot read [project].dependencies or [build-system].requires ({e})") from None
+        what = "[project].dependencies or [build-system].requires"
+        raise SystemExit(f"{path}: cannot read {what} ({e})") from None
     for value in (dependencies, build_requires):
         if not isinstance(value, list) or not all(isinstance(d, str) for d in value):
             raise SystemExit(f"{path}: dependencies must be lists of strings")
