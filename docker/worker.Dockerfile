@@ -22,7 +22,10 @@
 # list of libraries per capability), hence NVIDIA_DRIVER_CAPABILITIES below. The host
 # driver must be R535 or newer for OptiX. torch is the CPU build and needs no CUDA.
 #
-# Override the base with --build-arg PYTHON_IMAGE=python:<tag>@sha256:<digest>; a new
+# The digest is that of the multi-arch image index Docker Hub served for
+# python:3.11.9-slim-bookworm (Python 3.11.9, built 10 April 2024), as Renovate and
+# `docker pull` logs recorded it in public repositories. Override the base with
+# --build-arg PYTHON_IMAGE=python:<tag>@sha256:<digest>; a new
 # digest is read with `docker buildx imagetools inspect python:<tag>`. It must stay a
 # CPython 3.11 on glibc >= 2.28: the lock (docker/requirements/worker.lock.txt) is
 # resolved for cp311 manylinux_2_28 x86_64 wheels.
