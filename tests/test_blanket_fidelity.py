@@ -143,6 +143,7 @@ def test_a_blanket_beside_the_body_stops_the_video_with_low_coverage(sample_root
     assert max(kept.coverage) < 0.15
 
 
+@pytest.mark.slow
 def test_calm_subject_square_to_the_camera_keeps_the_blanket(calm_sample, tmp_path) -> None:
     """The paper's cloth (75 x 75, 15 / 10 steps, 0.5 mm) with the defaults: 24 settle
     frames or more, then at least 48 of 60 frames with the blanket on the body, hiding

@@ -530,6 +530,7 @@ def test_cancel_kills_the_job(sample_root, main_run: Run, tmp_path: Path) -> Non
 # --- the command line ----------------------------------------------------------------
 
 
+@pytest.mark.smoke
 def test_farm_job_command_promotes_a_video(sample_root, tmp_path: Path) -> None:
     """``farm job`` finds the split, renders at half size, composites at full size.
 

@@ -384,6 +384,7 @@ def _claim(led: Ledger, job_id: str) -> str:
 
 
 @pytest.mark.browser
+@pytest.mark.smoke
 def test_a_failed_jobs_page_does_not_show_another_runs_video(tmp_path: Path) -> None:
     out = tmp_path / "out"
     out.mkdir()

@@ -79,6 +79,7 @@ def dashboard(tmp_path: Path) -> Iterator[tuple[str, str]]:
         srv.close()
 
 
+@pytest.mark.slow
 def test_the_pages_follow_a_real_run_and_control_it(
     sample_root, dashboard: tuple[str, str], tmp_path: Path
 ) -> None:

@@ -455,6 +455,7 @@ def _dataset_with_a_broken_sequence(sample60: SampleInfo, root: Path) -> Path:
     return root
 
 
+@pytest.mark.smoke
 def test_a_malformed_sequence_fails_its_job_and_the_rest_succeed(
     sample60: SampleInfo, tmp_path: Path
 ) -> None:

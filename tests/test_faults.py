@@ -301,6 +301,7 @@ def test_a_redis_outage_longer_than_the_lease_cancels_no_render(
 
 
 @pytest.mark.blender
+@pytest.mark.slow
 def test_a_worker_whose_ack_failed_works_again(sample60: SampleInfo, tmp_path: Path) -> None:
     settings = FAST.model_copy(update={"consumer_stuck_s": 10.0})
     srv = EmbeddedRedis(tmp_path / "redis", password="old-secret").start()
