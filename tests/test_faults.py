@@ -104,7 +104,10 @@ def test_an_attempt_removes_only_its_own_jobs_leftovers_and_is_promoted_complete
     """Leftovers of dead attempts of this job go; another run's folders for a video of
     the same name (beside it in the old, unscoped layout too) stay; and the promoted
     video has every frame its result lists, checksummed."""
-    led, app = _connect(redis_server, FAST)
+    # The worker's registry entry names its Blender from the start-up probe, which
+    # this test checks too.
+    probed = FAST.model_copy(update={"device_probe": True})
+    led, app = _connect(redis_server, probed)
     out = tmp_path / "out"
     run = _run("iso", sample60, out)
     video = f"{SEQ}_s0_f00000"
@@ -116,7 +119,7 @@ def test_an_attempt_removes_only_its_own_jobs_leftovers_and_is_promoted_complete
         d.mkdir(parents=True)
         (d / "frame.jpg").write_bytes(b"somebody's frame")
     _submit(led, app, run, FAST)
-    w = start_local_worker(redis_server.url, "iso-w", FAST, tmp_path / "logs")
+    w = start_local_worker(redis_server.url, "iso-w", probed, tmp_path / "logs")
     try:
         rec = wait_for(
             lambda: (r := led.job(JOB.format(run="iso"))) and r.terminal and r,

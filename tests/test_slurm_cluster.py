@@ -356,8 +356,13 @@ def test_the_howto_runs_on_a_slurm_cluster(slurm: SlurmCluster, howto: HowTo) ->
             60,
             f"both array tasks to run ({slurm.log_dir})",
         )
-        # slurmd's copies (the spool) exist now that the tasks run.
-        assert list(slurm.spool_dir.rglob("slurm_script")), "slurmd spooled no job to check"
+        # slurmd's copies (the spool) appear once the tasks run (slurmctld may call a
+        # task running a moment before slurmd has written its script).
+        wait_for(
+            lambda: list(slurm.spool_dir.rglob("slurm_script")),
+            60,
+            f"slurmd to spool the job ({slurm.log_dir})",
+        )
         _assert_no_password_stored(slurm, job, howto.password)
 
         # Step 5: `farm status` shows both workers, named after their array tasks.
