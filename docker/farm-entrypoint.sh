@@ -31,6 +31,9 @@
 #      (default 1) is how many jobs a GPU worker runs at once on its one GPU
 #      (`--concurrency`): several render processes can keep a GPU busy while each does
 #      its CPU part (scene build, compositing); `bench/gpu_check.sh` measures 1 to 3.
+#   5. FARM_DEVICE=cpu makes a render worker of the CPU (a box or node pool without
+#      GPUs): `--device cpu` and no --gpu (the renderer refuses a GPU index with the
+#      CPU device), no GPU claimed and none visible, whatever FARM_GPU says.
 #
 # Usage: farm-entrypoint.sh worker | dashboard | <any farm subcommand and flags>
 set -eu
@@ -126,22 +129,31 @@ worker)
         # No --redis: farm reads FARM_REDIS_URL (exported above) from the environment.
         exec farm worker --stages simulate --device cpu --work-dir "$work_dir" "$@"
     fi
+    device=${FARM_DEVICE:-optix}
+    if [ "$concurrency" != 1 ]; then
+        set -- --concurrency "$concurrency" "$@"
+    fi
+    if [ "$device" = cpu ]; then
+        # A CPU render worker (FARM_DEVICE=cpu: a box or a node pool without GPUs). The
+        # renderer refuses a CPU device with a GPU index, so no --gpu, whatever FARM_GPU
+        # says (workers.yaml sets "0" for every pod), no GPU claim and no GPU in sight.
+        CUDA_VISIBLE_DEVICES=
+        export CUDA_VISIBLE_DEVICES
+        echo "farm-entrypoint: worker for stages $stages on the CPU (FARM_GPU=${FARM_GPU:-unset} does not apply), threads ${threads:-auto}, work dir $work_dir" >&2
+        # No --redis: farm reads FARM_REDIS_URL (exported above) from the environment.
+        exec farm worker --stages "$stages" --device cpu --work-dir "$work_dir" "$@"
+    fi
     gpu=${FARM_GPU:-0}
-    if [ "$gpu" = auto ] && [ "${FARM_DEVICE:-optix}" = cpu ]; then
-        gpu=0 # a CPU worker claims no GPU
-    elif [ "$gpu" = auto ]; then
+    if [ "$gpu" = auto ]; then
         claim_gpu
         CUDA_VISIBLE_DEVICES=$FARM_GPU_CLAIMED
         export CUDA_VISIBLE_DEVICES
         export FARM_GPU_CLAIMED
         gpu=0
     fi
-    echo "farm-entrypoint: worker for stages $stages on device ${FARM_DEVICE:-optix}, gpu $gpu (CUDA_VISIBLE_DEVICES=${CUDA_VISIBLE_DEVICES:-all}), work dir $work_dir" >&2
+    echo "farm-entrypoint: worker for stages $stages on device $device, gpu $gpu (CUDA_VISIBLE_DEVICES=${CUDA_VISIBLE_DEVICES:-all}), work dir $work_dir" >&2
     # No --redis: farm reads FARM_REDIS_URL (exported above) from the environment.
-    if [ "$concurrency" != 1 ]; then
-        set -- --concurrency "$concurrency" "$@"
-    fi
-    exec farm worker --stages "$stages" --device "${FARM_DEVICE:-optix}" --gpu "$gpu" --work-dir "$work_dir" "$@"
+    exec farm worker --stages "$stages" --device "$device" --gpu "$gpu" --work-dir "$work_dir" "$@"
     ;;
 dashboard)
     shift
