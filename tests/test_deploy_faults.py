@@ -16,7 +16,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -115,8 +114,9 @@ def test_entrypoint_cpu_render_worker_renders_a_job(
     w = start_entrypoint_worker("cpu-render", tmp_path / "logs", env)
     try:
         wait_for(
-            lambda: conn.ledger.state(_job("cpu")) is JobState.SUCCEEDED
-            or w.proc.poll() is not None,
+            lambda: (
+                conn.ledger.state(_job("cpu")) is JobState.SUCCEEDED or w.proc.poll() is not None
+            ),
             300,
             f"the CPU render worker's job (log {w.log_path})",
             poll=0.5,
@@ -129,3 +129,107 @@ def test_entrypoint_cpu_render_worker_renders_a_job(
     assert "--gpu" not in log and "on the CPU" in log, log
     video = _video(out)
     assert verify_checksums(video) == [] and len(read_manifest(video).frames) == 3
+
+
+# --- 4. the dashboard prints only a token it made itself -----------------------------------
+
+#: Distinctive, so that a leak anywhere in the output is found by a substring search.
+OPERATOR_TOKEN = "Operator-Token-9fQ2xL7mZp4Kw8"
+
+
+def _serve_dashboard(cmd: list[str], env: dict[str, str], port: int, log: Path) -> str:
+    """Run a dashboard until it answers, check that the operator's token (and no other)
+    is the one in force, stop it with SIGTERM as Docker would; return all it wrote."""
+    import httpx
+
+    with log.open("wb") as fh:
+        proc = subprocess.Popen(
+            cmd, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT, env=env
+        )
+    try:
+
+        def answers() -> bool:
+            if proc.poll() is not None:
+                raise AssertionError(f"the dashboard exited:\n{log.read_text(errors='replace')}")
+            return _answers(port)
+
+        wait_for(answers, 60, "the dashboard to answer", poll=0.2)
+        base = f"http://127.0.0.1:{port}"
+        ok = httpx.get(f"{base}/login", params={"token": OPERATOR_TOKEN}, timeout=5)
+        wrong = httpx.get(f"{base}/login", params={"token": "x" * 24}, timeout=5)
+        assert ok.status_code == 303 and wrong.status_code == 403, (ok, wrong)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+    return log.read_text(errors="replace")
+
+
+@pytest.mark.redis
+@pytest.mark.parametrize("given", ["variable", "file"])
+def test_dashboard_never_prints_a_token_it_was_given(
+    given: str, ledger: tuple[EmbeddedRedis, LedgerConnection], tmp_path: Path
+) -> None:
+    """A token given by FARM_DASHBOARD_TOKEN (`farm dashboard` itself) or by
+    FARM_DASHBOARD_TOKEN_FILE (the image's entry point, as compose and the Kubernetes
+    Deployment give it) is in force but never in the output, which lands in `docker
+    logs` / `kubectl logs`; the output still says how to log in."""
+    srv, _ = ledger
+    port = free_port()
+    if given == "variable":
+        env = _farm_env(FARM_REDIS_URL=srv.url, FARM_DASHBOARD_TOKEN=OPERATOR_TOKEN)
+        cmd = ["farm", "dashboard", "--port", str(port)]
+    else:
+        secret = tmp_path / "dashboard_token"
+        secret.write_text(OPERATOR_TOKEN + "\n")
+        secret.chmod(0o600)
+        env = _farm_env(
+            FARM_REDIS_URL=srv.url,
+            FARM_DASHBOARD_TOKEN_FILE=str(secret),
+            FARM_DASHBOARD_HOST="127.0.0.1",
+            FARM_DASHBOARD_PORT=str(port),
+        )
+        cmd = [str(ENTRYPOINT), "dashboard"]
+    out = _serve_dashboard(cmd, env, port, tmp_path / "dashboard.log")
+    assert f"http://127.0.0.1:{port}/" in out, out  # it did start and say where
+    assert OPERATOR_TOKEN not in out, out
+    assert "login?token=<your token>" in out, out
+
+
+@pytest.mark.redis
+def test_dashboard_prints_the_token_it_generated(
+    ledger: tuple[EmbeddedRedis, LedgerConnection], tmp_path: Path
+) -> None:
+    """Without a token the dashboard makes one, and then the login link is the only way
+    to it: that one is printed, and it works."""
+    import httpx
+
+    srv, _ = ledger
+    port = free_port()
+    log = tmp_path / "dashboard.log"
+    env = _farm_env(FARM_REDIS_URL=srv.url)
+    with log.open("wb") as fh:
+        proc = subprocess.Popen(
+            ["farm", "dashboard", "--port", str(port)],
+            stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT, env=env,
+        )  # fmt: skip
+    try:
+        link = wait_for(
+            lambda: next((w for w in log.read_text().split() if "/login?token=" in w), None),
+            60,
+            "the login link",
+        )
+        wait_for(lambda: _answers(port), 60, "the dashboard to answer")
+        assert httpx.get(str(link), timeout=5).status_code == 303
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+
+
+def _answers(port: int) -> bool:
+    import httpx
+
+    try:
+        return httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=2).status_code == 200
+    except httpx.HTTPError:
+        return False

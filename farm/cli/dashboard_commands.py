@@ -113,7 +113,10 @@ def dashboard_command(
     from farm.scheduler.connection import connect
 
     token = token or os.environ.get(auth.TOKEN_ENV) or None
-    printed = token is None
+    # Only a token made here is printed. One the operator gave (--token, the variable,
+    # or a file the image's entry point read into it) is already theirs, and printing
+    # it would copy a secret into `docker logs`, `kubectl logs` and log shippers.
+    generated = token is None
     token = token or auth.new_token()
     try:
         auth.check_token_strength(token)
@@ -143,14 +146,15 @@ def dashboard_command(
                 f"[yellow]warning:[/yellow] listening on {host}: anyone who reaches this port"
                 " can read the run (actions still need the token)"
             )
-        login = f"http://{shown}:{port}/login?token={token}"
-        console.print(
-            f"dashboard: http://{shown}:{port}/\n"
-            f"open this link once to enable actions: {login}"
-            + ("" if printed else " (the token you set)"),
-            highlight=False,
-            soft_wrap=True,
-        )
+        if generated:
+            login = f"http://{shown}:{port}/login?token={token}"
+            how = f"open this link once to enable actions: {login}"
+        else:
+            how = (
+                f"to enable actions, open http://{shown}:{port}/login?token=<your token>"
+                " once, with the token you set"
+            )
+        console.print(f"dashboard: http://{shown}:{port}/\n{how}", highlight=False, soft_wrap=True)
         # uvicorn re-raises SIGTERM once it has shut down; turn that into an exit that
         # runs the clean-up below (stop a Redis we started, remove its redis.json).
         signal.signal(signal.SIGTERM, _exit_on_sigterm)
