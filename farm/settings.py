@@ -103,7 +103,10 @@ class FarmSettings(BaseSettings):
         " holds some has a stuck consumer: its Celery process is restarted.",
     )
     heartbeat_file: str | None = Field(
-        None, description="Touched by `farm worker` on each registry heartbeat (liveness probes)."
+        None,
+        description="Rewritten by `farm worker` at each beat of its loop, `ok` or `degraded`"
+        " (Redis unreachable) first: its age is liveness, its state readiness"
+        " (docker/farm-healthcheck.sh).",
     )
     keep_work_dirs: bool = Field(
         False, description="Keep each attempt's Blender work dir (renders, logs) for debugging."

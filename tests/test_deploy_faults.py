@@ -16,11 +16,20 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from farm_testing import FAST, free_port, start_redis, stop_workers, tiny_run, wait_for
+from farm_testing import (
+    FAST,
+    free_port,
+    start_redis,
+    start_worker,
+    stop_workers,
+    tiny_run,
+    wait_for,
+)
 
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.local.run import LocalWorker
@@ -233,3 +242,97 @@ def _answers(port: int) -> bool:
         return httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=2).status_code == 200
     except httpx.HTTPError:
         return False
+
+
+# --- 2. a Redis outage: the worker stays live, shows degraded, and its job completes -------
+
+#: How long Redis is away: longer than the old 120 s health file limit by far.
+OUTAGE_S = 180.0
+
+
+def _healthcheck(heartbeat: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "FARM_HEARTBEAT_FILE": str(heartbeat)}
+    return subprocess.run(
+        [str(HEALTHCHECK), *args], env=env, capture_output=True, text=True, timeout=30
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.redis
+@pytest.mark.blender
+def test_a_redis_outage_keeps_the_worker_live_and_its_render_completes(
+    sample_root, tmp_path: Path
+) -> None:
+    """Redis stopped for three minutes under a rendering worker: the shipped health check
+    (the compose HEALTHCHECK and the Kubernetes liveness probe) passes at every poll, the
+    readiness check (--ready) reports the worker degraded while Redis is away and ready
+    once it is back (restarted on its append-only file), and the job completes in its
+    first attempt with the video whole. The health file used to be touched only after a
+    ledger heartbeat, so liveness failed after 120 s and an orchestrator restarted every
+    worker mid-render.
+
+    The lease is longer than the outage so that a render that ends while Redis is away
+    is recorded when it is back (``_patient``) rather than rendered again: the point is
+    the health check and that the job survives, not the re-render path."""
+    import shutil
+
+    heartbeat = tmp_path / "farm-heartbeat"
+    settings = FAST.model_copy(
+        update={"heartbeat_file": str(heartbeat), "lease_s": OUTAGE_S + 120.0}
+    )
+    debian = shutil.which("redis-server")
+    srv = start_redis(tmp_path / "redis", **({"executable": debian} if debian else {}))
+    conn = connect(srv.url, settings=settings)
+    out = tmp_path / "out"
+    run = tiny_run(
+        "outage", sample_root.dataset_root, sample_root.smpl_dir, out,
+        sequences=(SOLO,), frame_limit=8,
+    )  # fmt: skip
+    job = _job("outage")
+    submit_run(conn.ledger, run, conn.publisher)
+    w = start_worker(srv.url, "outage-w", settings, tmp_path / "logs")
+    live_failures: list[str] = []
+    degraded_seen: list[str] = []
+    try:
+        wait_for(
+            lambda: (r := conn.ledger.job(job)) and r.state is JobState.RUNNING
+            and r.frames_done >= 1,
+            300, f"the first frame (log {w.log_path})", poll=0.1,
+        )  # fmt: skip
+        assert _healthcheck(heartbeat, "--ready").returncode == 0
+        srv.stop()
+        down_until = time.monotonic() + OUTAGE_S
+        while time.monotonic() < down_until:
+            assert w.proc.poll() is None, f"the worker exited:\n{_log(w)}"
+            live = _healthcheck(heartbeat)
+            if live.returncode != 0:
+                live_failures.append(live.stderr.strip())
+            ready = _healthcheck(heartbeat, "--ready")
+            if ready.returncode != 0:
+                degraded_seen.append(ready.stderr.strip())
+            time.sleep(3)
+        assert (srv.data_dir / "appendonly.aof").exists() or any(
+            srv.data_dir.glob("appendonlydir/*")
+        ), "Redis runs without its append-only file"
+        srv.start()
+        done = wait_for(
+            lambda: (r := conn.ledger.job(job)) and r.terminal and r,
+            300, f"the job after the outage (log {w.log_path})",
+        )  # fmt: skip
+        wait_for(
+            lambda: _healthcheck(heartbeat, "--ready").returncode == 0,
+            60, "the worker to be ready again",
+        )  # fmt: skip
+        assert _healthcheck(heartbeat).returncode == 0
+        attempts = conn.ledger.attempts(job)
+    finally:
+        stop_workers(w)
+        conn.close()
+        srv.close()
+    assert not live_failures, live_failures[:3]
+    assert degraded_seen and "degraded redis-unreachable" in degraded_seen[-1], degraded_seen[-3:]
+    assert done.state is JobState.SUCCEEDED, _log(w)  # type: ignore[union-attr]
+    assert len(attempts) == 1 and attempts[0].outcome == "succeeded", attempts
+    video = _video(out)
+    assert verify_checksums(video) == [] and len(read_manifest(video).frames) == 8
+

@@ -92,13 +92,24 @@ spec:
               command: ["/usr/local/bin/farm-healthcheck.sh", "120"]
             periodSeconds: 15
             failureThreshold: 40
-          # Restart a worker whose heartbeat is older than 2 minutes.
+          # Liveness: the worker's loop is alive (its health file is younger than 2
+          # minutes). A Redis outage does not fail it: the worker rides it out and a
+          # render in progress goes on, so Redis restarting never restarts the workers.
           livenessProbe:
             exec:
               command: ["/usr/local/bin/farm-healthcheck.sh", "120"]
             periodSeconds: 30
             timeoutSeconds: 5
             failureThreshold: 3
+          # Readiness: alive AND its ledger heartbeat went through. While Redis is
+          # unreachable the health file says `degraded` and the pod shows not ready
+          # (kubectl get pods, rollouts wait for it) without being restarted.
+          readinessProbe:
+            exec:
+              command: ["/usr/local/bin/farm-healthcheck.sh", "--ready", "120"]
+            periodSeconds: 15
+            timeoutSeconds: 5
+            failureThreshold: 2
           lifecycle:
             preStop:
               exec:

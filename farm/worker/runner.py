@@ -67,6 +67,10 @@ log = logging.getLogger("farm.worker")
 _REGISTRY_BEAT_S = 5.0
 # How long a cold shutdown may take before the worker's tree is killed.
 _COLD_SHUTDOWN_S = 15
+#: The first word of the health file (FARM_HEARTBEAT_FILE, docker/farm-healthcheck.sh):
+#: ready to take work, or alive but cut off from the ledger (Redis unreachable).
+HEALTH_OK = "ok"
+HEALTH_DEGRADED = "degraded"
 
 
 def default_worker_name(device: str, gpu: int | None) -> str:
@@ -254,6 +258,7 @@ class _Supervisor:
         self.ledger = ledger
         self.maint = maint
         self.heartbeat_file = Path(settings.heartbeat_file) if settings.heartbeat_file else None
+        self.redis_lost_since: float | None = None  # wall clock, for the health file
         self.stopping_since: float | None = None
         self.last_beat = 0.0
         self.escalated = 0  # 0: warm shutdown asked; 1: cold shutdown; 2: killed
@@ -284,7 +289,7 @@ class _Supervisor:
 
     def _housekeeping(self) -> None:
         """Reaping and reconciliation, and the registry's heartbeat; a Redis that is away
-        is waited out (the worker keeps running)."""
+        is waited out (the worker keeps running, and its health file says so)."""
         try:
             self.maint.tick()
             now = time.monotonic()
@@ -297,10 +302,31 @@ class _Supervisor:
                     self._restart_consumer()
                     return  # healthy again only once the new consumer takes work
                 self.ledger.worker_heartbeat(self.worker.name, celery_pid=self.proc.pid)
-                if self.heartbeat_file is not None:
-                    self.heartbeat_file.touch()
+                self.redis_lost_since = None
+                self._write_health(HEALTH_OK, "ledger heartbeat written")
         except redis.RedisError as exc:
             log.warning("%s: Redis unavailable (%s); still trying", self.worker.name, exc)
+            if self.redis_lost_since is None:
+                self.redis_lost_since = time.time()
+            # Still alive: a render in progress goes on through an outage (its lease is
+            # held for it: reap.lua), so liveness must pass; readiness must not.
+            since = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self.redis_lost_since))
+            self._write_health(HEALTH_DEGRADED, f"redis-unreachable since {since}: {exc}")
+
+    def _write_health(self, state: str, detail: str) -> None:
+        """The health file (FARM_HEARTBEAT_FILE): its age says this loop is alive
+        (liveness), its first word whether the worker can take work (readiness): ``ok``,
+        or ``degraded`` while the ledger is unreachable. Replaced whole (a probe never
+        reads half a line), and a full or read-only disk never stops the worker."""
+        if self.heartbeat_file is None:
+            return
+        line = f"{state} {detail}".replace("\n", " ")[:500] + "\n"
+        tmp = self.heartbeat_file.with_name(f".{self.heartbeat_file.name}.{os.getpid()}.tmp")
+        try:
+            tmp.write_text(line)
+            os.replace(tmp, self.heartbeat_file)
+        except OSError as exc:
+            log.warning("%s: cannot write %s: %s", self.worker.name, self.heartbeat_file, exc)
 
     def _consumer_stuck(self) -> bool:
         """Has this worker taken no message for too long while the queue holds some?"""
