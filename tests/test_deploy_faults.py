@@ -336,3 +336,75 @@ def test_a_redis_outage_keeps_the_worker_live_and_its_render_completes(
     video = _video(out)
     assert verify_checksums(video) == [] and len(read_manifest(video).frames) == 8
 
+
+# --- 3. the README's image override reaches every pod, the submit Job's too ---------------
+
+REGISTRY = "registry.example.org"
+
+
+def _kustomize(folder: Path) -> list[dict]:
+    """``kubectl kustomize`` (kustomize built into kubectl) of a folder, as documents."""
+    import shutil
+
+    import yaml
+
+    kubectl = shutil.which("kubectl")
+    if kubectl is None:
+        pytest.fail("kubectl is not installed (apt-get install kubectl): it builds the manifests")
+    res = subprocess.run(
+        [kubectl, "kustomize", str(folder)], capture_output=True, text=True, timeout=120
+    )
+    assert res.returncode == 0, f"kubectl kustomize {folder}: {res.stderr}"
+    return [d for d in yaml.safe_load_all(res.stdout) if d]
+
+
+def _pod_specs(doc: dict) -> list[dict]:
+    spec = doc.get("spec", {})
+    if doc["kind"] == "CronJob":
+        return [spec["jobTemplate"]["spec"]["template"]["spec"]]
+    if "template" in spec:
+        return [spec["template"]["spec"]]
+    return [spec] if doc["kind"] == "Pod" else []
+
+
+def test_kustomize_set_image_reaches_the_submit_job(tmp_path: Path) -> None:
+    """`kustomize edit set image blanketgen-farm/...=registry/...` (the README's step
+    before `kubectl apply -k`) writes an `images:` list into kustomization.yaml; every
+    farm container of the build, the submit Job's template included, must then pull from
+    the registry. The submit Job used to be a file outside the kustomization, which went
+    on pulling the unqualified name (no such image on a cluster that pulls from a
+    registry)."""
+    import shutil
+
+    import yaml
+
+    k8s = tmp_path / "k8s"
+    shutil.copytree(K8S, k8s)
+    kust_file = k8s / "kustomization.yaml"
+    kust = yaml.safe_load(kust_file.read_text())
+    # What `kustomize edit set image OLD=NEW:TAG` records, field for field.
+    kust["images"] = [
+        {"name": f"blanketgen-farm/{n}", "newName": f"{REGISTRY}/blanketgen-farm/{n}",
+         "newTag": "0.1.0"}
+        for n in ("worker", "control")
+    ]  # fmt: skip
+    kust_file.write_text(yaml.safe_dump(kust, sort_keys=False))
+    images: dict[str, list[str]] = {}
+    for doc in _kustomize(k8s):
+        for pod in _pod_specs(doc):
+            for c in [*pod.get("initContainers", []), *pod["containers"]]:
+                images.setdefault(f"{doc['kind']}/{doc['metadata']['name']}", []).append(c["image"])
+    farm = {k: v for k, v in images.items() if any("blanketgen-farm/" in i for i in v)}
+    assert "CronJob/farm-submit" in farm, f"no submit Job template in the build: {sorted(images)}"
+    for where, used in farm.items():
+        for image in used:
+            assert image.startswith(f"{REGISTRY}/blanketgen-farm/"), f"{where} pulls {image}"
+    # Nothing else in deploy/k8s names a farm image that the build would not rewrite.
+    outside = [
+        p.relative_to(K8S)
+        for p in K8S.rglob("*.yaml")
+        if p.parent != K8S
+        and "blanketgen-farm/" in p.read_text().split("image:", 1)[-1][:80]
+        and "image:" in p.read_text()
+    ]
+    assert not outside, f"manifests outside the kustomization with a farm image: {outside}"

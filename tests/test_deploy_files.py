@@ -882,7 +882,7 @@ def test_workloads_are_all_found() -> None:
         "Deployment/farm-sim-workers",
         "Deployment/farm-dashboard",
         "StatefulSet/farm-redis",
-        "Job/farm-submit-",
+        "CronJob/farm-submit",
         "Pod/farm-data-loader",
     } <= names, names
 
@@ -1026,7 +1026,7 @@ def test_k8s_farm_pods_mount_the_dataset_read_only() -> None:
         )
         (readers if read_only else writers).append(k8s_name(w.doc))
     assert writers == ["farm-data-loader"], f"pods that may write the dataset: {writers}"
-    assert {"farm-worker", "farm-sim-workers", "farm-submit-"} <= set(readers), readers
+    assert {"farm-worker", "farm-sim-workers", "farm-submit"} <= set(readers), readers
 
 
 # The submit Job and the shared settings -----------------------------------------------
@@ -1049,7 +1049,7 @@ def test_k8s_settings_reach_every_farm_pod_whole() -> None:
         "farm-worker",
         "farm-sim-workers",
         "farm-dashboard",
-        "farm-submit-",
+        "farm-submit",
     }
     for w in farm_workloads():
         for c in w.pod["containers"]:
@@ -1060,11 +1060,11 @@ def test_k8s_settings_reach_every_farm_pod_whole() -> None:
 
 
 def test_k8s_submit_job_plans_like_the_workers() -> None:
-    job = k8s_object("Job", "farm-submit-")
-    meta = job["metadata"]
-    # A fixed name would collide with the last submit for ttlSecondsAfterFinished.
-    assert "name" not in meta and meta["generateName"] == "farm-submit-"
-    assert job["spec"]["ttlSecondsAfterFinished"] > 0
+    cron = k8s_object("CronJob", "farm-submit")
+    # A template only: never started on its schedule, one Job per `create job --from`.
+    assert cron["spec"]["suspend"] is True
+    job = cron["spec"]["jobTemplate"]
+    assert job["spec"]["ttlSecondsAfterFinished"] > 0 and job["spec"]["backoffLimit"] == 0
     (submit,) = job["spec"]["template"]["spec"]["containers"]
     (worker,) = pod_spec("Deployment", "farm-worker")["containers"]
     assert submit["args"][0] == "submit"
@@ -1081,15 +1081,14 @@ def test_k8s_submit_job_plans_like_the_workers() -> None:
     assert {m["mountPath"] for m in worker["volumeMounts"] if m["mountPath"] != "/tmp"} <= mounts
 
 
-def test_submit_job_is_documented_with_kubectl_create() -> None:
-    """`kubectl apply` refuses an object with a generateName and no name."""
+def test_submit_job_is_documented_with_create_job_from_the_template() -> None:
+    """Each submit is a Job of its own, made from the template with `kubectl create job
+    --from`: the old one-off Job file (outside the kustomization) is gone from the docs."""
     section, _ = readme_deployment_section()
-    job_file = "deploy/k8s/examples/submit-job.yaml"
-    texts = {"README.md": section, job_file: (ROOT / job_file).read_text()}
+    texts = {"README.md": section, "deploy/k8s/submit.yaml": (K8S / "submit.yaml").read_text()}
     for where, text in texts.items():
-        assert re.search(rf"kubectl .*create -f {re.escape(job_file)}", text), where
-        assert not re.search(rf"kubectl .*apply -f {re.escape(job_file)}", text), where
-        assert "job/farm-submit " not in text and "job/farm-submit\n" not in text, where
+        assert re.search(r"kubectl .*create job \S+ --from=cronjob/farm-submit", text), where
+        assert "examples/submit-job.yaml" not in text, where
 
 
 # NetworkPolicy ------------------------------------------------------------------------

@@ -22,4 +22,6 @@ resources:
   - dashboard.yaml
   - workers.yaml
   - sim-workers.yaml
+  # The submit Job's template (a suspended CronJob), so that its image is rewritten too.
+  - submit.yaml
   - networkpolicy.yaml

@@ -22,7 +22,7 @@ spec:
 ---
 # Redis, on its port only, from the pods that hold its password: the render and the
 # simulation workers (farm-worker, farm-sim-workers), the dashboard and the submit Job
-# (deploy/k8s/examples/submit-job.yaml). A pod of another namespace never matches (a
+# (deploy/k8s/submit.yaml). A pod of another namespace never matches (a
 # podSelector alone selects in this namespace only).
 apiVersion: networking.k8s.io/v1
 kind: NetworkPolicy
