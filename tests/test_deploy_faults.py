@@ -408,3 +408,51 @@ def test_kustomize_set_image_reaches_the_submit_job(tmp_path: Path) -> None:
         and "image:" in p.read_text()
     ]
     assert not outside, f"manifests outside the kustomization with a farm image: {outside}"
+
+
+# --- 5. tearing the farm down keeps its data ------------------------------------------------
+
+
+def test_kubectl_delete_k_keeps_the_namespace_and_the_claims() -> None:
+    """What `kubectl delete -k deploy/k8s` deletes is what `kubectl kustomize deploy/k8s`
+    builds. With the Namespace in it, that was the namespace and every claim in it (the
+    outputs, the dataset, the ledger). Now the farm's build has no Namespace and no
+    claim, Redis' StatefulSet keeps its claim when deleted, the data's own
+    kustomization has the namespace and the claims, and the README warns."""
+    import re
+
+    farm = _kustomize(K8S)
+    kinds = {(d["kind"], d["metadata"]["name"]) for d in farm}
+    assert not {k for k in kinds if k[0] in ("Namespace", "PersistentVolumeClaim")}, kinds
+    (redis,) = [d for d in farm if d["kind"] == "StatefulSet"]
+    policy = redis["spec"].get("persistentVolumeClaimRetentionPolicy", {})
+    assert policy == {"whenDeleted": "Retain", "whenScaled": "Retain"}, policy
+    data = {(d["kind"], d["metadata"]["name"]) for d in _kustomize(K8S / "data")}
+    assert {
+        ("Namespace", "blanketgen-farm"),
+        ("PersistentVolumeClaim", "farm-data"),
+        ("PersistentVolumeClaim", "farm-output"),
+    } <= data, data
+    # Every claim a farm pod mounts is one the data kustomization (or Redis' template) has.
+    mounted = {
+        v["persistentVolumeClaim"]["claimName"]
+        for d in farm
+        for pod in _pod_specs(d)
+        for v in pod.get("volumes", [])
+        if "persistentVolumeClaim" in v
+    }
+    assert mounted <= {n for k, n in data if k == "PersistentVolumeClaim"}, mounted
+    readme = (ROOT / "README.md").read_text()
+    assert "kubectl apply -k deploy/k8s/data" in readme
+    assert re.search(r"\*\*Warning:\*\*[^\n]*kubectl delete -k deploy/k8s/data", readme)
+    assert "Retain" in (K8S / "data" / "storage.yaml").read_text()
+
+
+def test_namespace_enforces_the_restricted_pod_security_profile() -> None:
+    """Pod Security Admission labels: every farm pod meets `restricted`, so enforce it."""
+    import yaml
+
+    ns = yaml.safe_load((K8S / "data" / "namespace.yaml").read_text())
+    labels = ns["metadata"]["labels"]
+    for mode in ("enforce", "audit", "warn"):
+        assert labels.get(f"pod-security.kubernetes.io/{mode}") == "restricted", labels

@@ -677,9 +677,13 @@ def test_kustomization_lists_every_manifest() -> None:
         kustomization["namespace"] == k8s_object("Namespace", "blanketgen-farm")["metadata"]["name"]
     )
     listed = set(kustomization["resources"])
-    # examples/ are one-off Jobs, created by hand per run.
+    # examples/ are one-off pods, created by hand; data/ is a kustomization of its own.
     present = {p.name for p in K8S.glob("*.yaml") if p.name != "kustomization.yaml"}
     assert listed == present
+    data = yaml.safe_load((K8S / "data" / "kustomization.yaml").read_text())
+    assert set(data["resources"]) == {
+        p.name for p in (K8S / "data").glob("*.yaml") if p.name != "kustomization.yaml"
+    }
 
 
 def pod_spec(kind: str, name: str) -> dict[str, Any]:

@@ -1,4 +1,12 @@
-# kubectl apply -k deploy/k8s
+# kubectl apply -k deploy/k8s/data   # once: the namespace and the data's claims
+# kubectl apply -k deploy/k8s        # the farm
+#
+# The namespace and the claims that hold the dataset and the output (data/) are not in
+# this kustomization, on purpose: `kubectl delete -k deploy/k8s` deletes what is listed
+# here, and with the Namespace listed it deleted the namespace and with it every claim in
+# it (the outputs, the dataset, the ledger), whose volumes a default storage class then
+# deletes too. So tearing the farm down with `kubectl delete -k deploy/k8s` keeps the
+# data; deleting it is a separate, explicit step (see the README).
 # The manifests pin the farm images to the project's version (pyproject.toml) and
 # Redis to an exact release; never `latest`, so that every pod runs the same code and
 # an upgrade is a change in this folder. Point the images at your registry first, for
@@ -15,9 +23,7 @@ apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 namespace: blanketgen-farm
 resources:
-  - namespace.yaml
   - settings.yaml
-  - storage.yaml
   - redis.yaml
   - dashboard.yaml
   - workers.yaml

@@ -93,6 +93,11 @@ metadata:
     app.kubernetes.io/part-of: blanketgen-farm
 spec:
   serviceName: farm-redis-headless
+  # The ledger's claim outlives the StatefulSet (deleted or scaled to 0): `kubectl
+  # delete -k deploy/k8s` keeps the ledger, and applying again finds it.
+  persistentVolumeClaimRetentionPolicy:
+    whenDeleted: Retain
+    whenScaled: Retain
   replicas: 1
   selector:
     matchLabels:

@@ -92,7 +92,7 @@ spec:
                 capabilities:
                   drop: ["ALL"]
               volumeMounts:
-                # The dataset is read-only for the farm (see storage.yaml).
+                # The dataset is read-only for the farm (see data/storage.yaml).
                 - name: data
                   mountPath: /data/3dpw
                   subPath: 3dpw

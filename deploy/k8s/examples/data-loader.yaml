@@ -1,5 +1,5 @@
 # The one pod that mounts farm-data read-write: fill the dataset volume once, then
-# delete it. Every farm pod mounts farm-data read-only (see storage.yaml).
+# delete it. Every farm pod mounts farm-data read-only (see data/storage.yaml).
 #   kubectl -n blanketgen-farm create -f deploy/k8s/examples/data-loader.yaml
 #   kubectl -n blanketgen-farm wait --for=condition=Ready pod/farm-data-loader
 #   kubectl -n blanketgen-farm cp ./3dpw farm-data-loader:/data/3dpw

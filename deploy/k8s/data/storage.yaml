@@ -6,6 +6,19 @@
 # bind them to PersistentVolumes you created for an existing export (below). Most
 # clusters' default class is ReadWriteOnce only and will leave these claims Pending.
 #
+# Keep the data when a claim goes: give the claims a storage class whose
+# reclaimPolicy is Retain (most default classes say Delete, which deletes the volume
+# and its files with the claim), e.g.
+#   apiVersion: storage.k8s.io/v1
+#   kind: StorageClass
+#   metadata: {name: farm-rwx-retain}
+#   provisioner: <your RWX provisioner, e.g. efs.csi.aws.com, nfs.csi.k8s.io>
+#   reclaimPolicy: Retain
+# or set `persistentVolumeReclaimPolicy: Retain` on the bound volumes
+# (`kubectl patch pv <name> -p '{"spec":{"persistentVolumeReclaimPolicy":"Retain"}}'`).
+# These claims are in deploy/k8s/data/, not in deploy/k8s/kustomization.yaml, so that
+# `kubectl delete -k deploy/k8s` (tearing the farm down) leaves them alone.
+#
 # farm-data holds the dataset and the SMPL models:
 #   <volume>/3dpw/{sequenceFiles,imageFiles}   <volume>/smpl/SMPL_*.pkl
 # It is ReadWriteMany, not ReadOnlyMany, on purpose: a dynamically provisioned volume
