@@ -61,7 +61,13 @@ x-worker: &worker-base
   depends_on:
     redis:
       condition: service_healthy
-  restart: unless-stopped
+  # on-failure, not unless-stopped: a crash or a failed device probe (exit 2) is
+  # restarted, with Docker's growing back-off; a worker that ends on purpose exits 0
+  # and stays stopped: a GPU worker replica beyond the box's GPUs (farm-entrypoint.sh:
+  # "all N GPUs are taken") and a worker told to stop.
+  restart: on-failure
+  security_opt:
+    - no-new-privileges:true
 
 x-data-volumes:
   - &dataset-ro
@@ -74,10 +80,15 @@ x-data-volumes:
     source: ${FARM_SMPL_DIR:?set FARM_SMPL_DIR to the folder with the SMPL model files}
     target: /data/smpl
     read_only: true
+  # The output root's host folder. Needed for a path output root (the default,
+  # /farm/out); with FARM_OUTPUT_ROOT=s3://... nothing is written there, so it defaults
+  # to an empty docker/out (created when missing) instead of refusing to start.
   - &output-rw
     type: bind
-    source: ${FARM_OUTPUT_DIR:?set FARM_OUTPUT_DIR to the host folder that holds the output root}
+    source: ${FARM_OUTPUT_DIR:-./out}
     target: /farm/out
+    bind:
+      create_host_path: true
 
 services:
   redis:
@@ -91,9 +102,17 @@ services:
       - -c
       - >-
         umask 077 &&
-        printf 'include /usr/local/etc/redis/redis.conf\nrequirepass %s\n' "$$(cat /run/secrets/redis_password)" > /tmp/redis.conf &&
+        printf 'include /usr/local/etc/redis/redis.conf\nmaxmemory %s\nrequirepass %s\n' "$${FARM_REDIS_MAXMEMORY:-3gb}" "$$(cat /run/secrets/redis_password)" > /tmp/redis.conf &&
         chown redis /tmp/redis.conf &&
         exec docker-entrypoint.sh redis-server /tmp/redis.conf
+    environment:
+      # A memory cap under the container's limit: a full Redis then refuses writes
+      # (noeviction, redis.conf) instead of being OOM-killed; without it maxmemory is 0,
+      # no limit, and noeviction never applies.
+      FARM_REDIS_MAXMEMORY: ${FARM_REDIS_MAXMEMORY:-3gb}
+    mem_limit: ${FARM_REDIS_MEM_LIMIT:-4g}
+    security_opt:
+      - no-new-privileges:true
     secrets:
       - redis_password
     configs:
@@ -121,6 +140,8 @@ services:
       context: ..
       dockerfile: docker/control.Dockerfile
     command: ["dashboard"]
+    security_opt:
+      - no-new-privileges:true
     environment:
       <<: *farm-env
       FARM_DASHBOARD_HOST: 0.0.0.0
@@ -185,9 +206,10 @@ services:
       # --gpu and no GPU claim.
       FARM_WORKER_STAGES: simulate
       FARM_DEVICE: cpu
-      # Blender's CPU threads per simulation worker (empty or 0: Blender decides);
-      # cap it so that the replicas and the render workers share the box's cores.
-      FARM_THREADS: ${FARM_SIM_THREADS:-}
+      # Blender's CPU threads per simulation worker: keep it at the CPU limit below
+      # (FARM_SIM_CPUS, both 4 by default), so the replicas and the render workers
+      # share the box's cores instead of each counting all of them.
+      FARM_THREADS: ${FARM_SIM_THREADS:-4}
       # Should Docker's default runtime be nvidia, it still hands this container no GPU.
       NVIDIA_VISIBLE_DEVICES: void
       FARM_HEARTBEAT_FILE: /tmp/farm-heartbeat
@@ -197,6 +219,10 @@ services:
       - *output-rw
     deploy:
       replicas: ${FARM_SIM_WORKERS:-2}
+      # Each replica's share of the box (the cloth solver uses every core it may run on).
+      resources:
+        limits:
+          cpus: "${FARM_SIM_CPUS:-4}"
 
   # The operator's command line: `docker compose run --rm cli <farm subcommand> ...`.
   cli:
@@ -205,6 +231,8 @@ services:
       context: ..
       dockerfile: docker/control.Dockerfile
     profiles: ["cli"]
+    security_opt:
+      - no-new-privileges:true
     environment:
       <<: *farm-env
     secrets:

@@ -99,7 +99,11 @@ claim_gpu() {
         exec 9>&-
         i=$((i + 1))
     done
-    die "FARM_GPU=auto: all $count GPUs are taken by other workers (locks in $lock_dir); scale the workers to at most $count"
+    # A replica beyond the box's GPUs has nothing to do: it stops for good, with exit
+    # status 0, which compose's `restart: on-failure` treats as final (a nonzero status
+    # would restart it forever, each time to find the same GPUs taken).
+    echo "farm-entrypoint: FARM_GPU=auto: all $count GPUs are taken by other workers (locks in $lock_dir); this replica stops; scale the workers to at most $count" >&2
+    exit 0
 }
 
 case "${1:-}" in

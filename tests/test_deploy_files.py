@@ -426,7 +426,9 @@ def test_compose_sim_worker_is_a_cpu_twin_of_the_gpu_worker(
     assert env["FARM_WORKER_STAGES"] == "simulate"
     assert env["FARM_DEVICE"] == "cpu"
     assert env["NVIDIA_VISIBLE_DEVICES"] == "void"
-    assert env["FARM_THREADS"] == ""
+    # Blender's threads follow the replica's CPU limit (FARM_SIM_CPUS, default 4).
+    assert env["FARM_THREADS"] == "4"
+    assert float(sim["deploy"]["resources"]["limits"]["cpus"]) == 4
     assert env["FARM_HEARTBEAT_FILE"] == worker["environment"]["FARM_HEARTBEAT_FILE"]
     assert "container_name" not in sim and not sim.get("ports"), "replicas need neither"
     # Two per box by default, as many as FARM_SIM_WORKERS says, none with 0.
@@ -1459,7 +1461,8 @@ def test_entrypoint_gives_each_replica_its_own_gpu(tmp_path: Path, stub: Stub) -
             gpu = rec["argv"][rec["argv"].index("--gpu") + 1]
             assert gpu == "0", "the claimed GPU is the only one visible"
         third = run([str(ENTRYPOINT), "worker"], env=env)
-        assert third.returncode == 64
+        # 0: final under compose's `restart: on-failure` (a surplus replica stops).
+        assert third.returncode == 0
         assert "all 2 GPUs are taken" in third.stderr
         # Kill the replica on GPU 0 outright: its lock goes with the process.
         victim = next(p for p in procs if gpu_of[p.pid] == "0")
@@ -1579,6 +1582,8 @@ def test_compose_workers_start_their_stages(tmp_path: Path, stub: Stub) -> None:
         "cpu",
         "--work-dir",
         "/tmp/farm-work",
+        "--threads",
+        "4",
     ]
     gpu = entrypoint_record(tmp_path, stub, "gpu", services["worker"]["environment"])
     assert gpu["argv"] == [
@@ -2290,7 +2295,8 @@ def test_worker_kind_settings_are_documented() -> None:
     for var, default in (
         ("FARM_WORKER_STAGES", "render"),
         ("FARM_SIM_WORKERS", "2"),
-        ("FARM_SIM_THREADS", ""),
+        ("FARM_SIM_THREADS", "4"),
+        ("FARM_SIM_CPUS", "4"),
     ):
         m = re.search(rf"\$\{{{var}:-([^}}]*)\}}", compose_text)
         assert m, f"compose.yaml does not read {var}"
