@@ -5,9 +5,13 @@
 # chosen by their labels. Needs a network plugin that enforces NetworkPolicy (Calico,
 # Cilium, the cloud providers' own); elsewhere these objects are accepted and ignored.
 #
-# Egress stays open: workers write to an object store and everything resolves names.
-# The kubelet's probes and `kubectl port-forward` / `kubectl exec` do not pass through
-# these rules (traffic from a pod's own node is always allowed).
+# Egress is closed too, but for what the farm's pods need: DNS, Redis (the pods that
+# hold its password), and the object store (HTTPS) for an s3:// output root. A job
+# that runs on scene data has no business opening any other connection (a token
+# exfiltrated, a pod turned into a scanner). The shared volumes (NFS, CephFS, EFS) are
+# mounted by the node, not the pod, and are not affected. The kubelet's probes and
+# `kubectl port-forward` / `kubectl exec` do not pass through these rules (traffic from
+# a pod's own node is always allowed).
 #
 # First, no ingress to any pod of this namespace unless a rule below allows it.
 apiVersion: networking.k8s.io/v1
@@ -75,3 +79,100 @@ spec:
       ports:
         - protocol: TCP
           port: 8080
+---
+# No egress from any pod of this namespace unless a rule below allows it (Redis itself,
+# and the data loader, need none).
+apiVersion: networking.k8s.io/v1
+kind: NetworkPolicy
+metadata:
+  name: farm-default-deny-egress
+  labels:
+    app.kubernetes.io/part-of: blanketgen-farm
+spec:
+  podSelector: {}
+  policyTypes: ["Egress"]
+---
+# Name lookups (farm-redis, the object store's host) from the pods that connect out:
+# the cluster DNS, on port 53 (kube-dns / CoreDNS pods are labelled k8s-app: kube-dns
+# on most distributions; with NodeLocal DNSCache add its address, e.g.
+#   - ipBlock: {cidr: 169.254.20.10/32}).
+apiVersion: networking.k8s.io/v1
+kind: NetworkPolicy
+metadata:
+  name: farm-dns-egress
+  labels:
+    app.kubernetes.io/part-of: blanketgen-farm
+spec:
+  podSelector:
+    matchLabels:
+      app.kubernetes.io/part-of: blanketgen-farm
+    matchExpressions:
+      - key: app.kubernetes.io/name
+        operator: In
+        values: ["farm-worker", "farm-sim-workers", "farm-dashboard", "farm-submit"]
+  policyTypes: ["Egress"]
+  egress:
+    - to:
+        - namespaceSelector: {}
+          podSelector:
+            matchLabels:
+              k8s-app: kube-dns
+      ports:
+        - protocol: UDP
+          port: 53
+        - protocol: TCP
+          port: 53
+---
+# Redis, from the pods that hold its password (the other side of farm-redis-ingress).
+apiVersion: networking.k8s.io/v1
+kind: NetworkPolicy
+metadata:
+  name: farm-redis-egress
+  labels:
+    app.kubernetes.io/part-of: blanketgen-farm
+spec:
+  podSelector:
+    matchLabels:
+      app.kubernetes.io/part-of: blanketgen-farm
+    matchExpressions:
+      - key: app.kubernetes.io/name
+        operator: In
+        values: ["farm-worker", "farm-sim-workers", "farm-dashboard", "farm-submit"]
+  policyTypes: ["Egress"]
+  egress:
+    - to:
+        - podSelector:
+            matchLabels:
+              app.kubernetes.io/name: farm-redis
+      ports:
+        - protocol: TCP
+          port: 6379
+---
+# The object store of an s3:// output root (FARM_S3_ENDPOINT, or AWS S3 itself), over
+# HTTPS. Its address is not known here: narrow the ipBlock to your store's range, and
+# add its port if it is not 443 (MinIO's default is 9000). With the output root on the
+# farm-output volume, this rule can be deleted.
+apiVersion: networking.k8s.io/v1
+kind: NetworkPolicy
+metadata:
+  name: farm-object-store-egress
+  labels:
+    app.kubernetes.io/part-of: blanketgen-farm
+spec:
+  podSelector:
+    matchLabels:
+      app.kubernetes.io/part-of: blanketgen-farm
+    matchExpressions:
+      - key: app.kubernetes.io/name
+        operator: In
+        values: ["farm-worker", "farm-sim-workers", "farm-dashboard", "farm-submit"]
+  policyTypes: ["Egress"]
+  egress:
+    - to:
+        - ipBlock:
+            cidr: 0.0.0.0/0
+        - ipBlock:
+            cidr: ::/0
+      ports:
+        - protocol: TCP
+          port: 443

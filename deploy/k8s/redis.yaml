@@ -110,6 +110,9 @@ spec:
     spec:
       # Redis flushes its append-only file on SIGTERM; give it time.
       terminationGracePeriodSeconds: 60
+      # No Kubernetes API token in the pod: nothing of the farm talks to the API
+      # server, and a token a compromised job could read is a token it could use.
+      automountServiceAccountToken: false
       securityContext:
         runAsNonRoot: true
         runAsUser: 999

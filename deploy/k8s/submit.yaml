@@ -46,6 +46,9 @@ spec:
             app.kubernetes.io/part-of: blanketgen-farm
         spec:
           restartPolicy: Never
+          # No Kubernetes API token in the pod: nothing of the farm talks to the API
+          # server, and a token a compromised job could read is a token it could use.
+          automountServiceAccountToken: false
           securityContext:
             runAsNonRoot: true
             runAsUser: 1000

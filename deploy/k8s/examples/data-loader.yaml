@@ -21,6 +21,9 @@ spec:
   restartPolicy: Never
   # Ends by itself after a day, should it be forgotten.
   activeDeadlineSeconds: 86400
+  # No Kubernetes API token in the pod: nothing of the farm talks to the API
+  # server, and a token a compromised job could read is a token it could use.
+  automountServiceAccountToken: false
   securityContext:
     runAsNonRoot: true
     runAsUser: 1000
