@@ -349,7 +349,9 @@ def test_grafana_dashboard_queries_only_what_metrics_exposes_and_prometheus_scra
     (job,) = config["scrape_configs"]
     assert job["metrics_path"] == "/metrics"
     targets = [t for sc in job["static_configs"] for t in sc["targets"]]
-    assert targets == ["127.0.0.1:8321"], "the dashboard's default bind address and port"
+    # The compose dashboard's published port (tests/test_deploy_faults.py checks it
+    # against docker/compose.yaml); `farm dashboard`'s own 8321 is the commented job.
+    assert targets == ["127.0.0.1:8080"], "the compose dashboard's published address and port"
     interval = float(job["scrape_interval"].removesuffix("s"))
     assert float(job["scrape_timeout"].removesuffix("s")) < interval
     readme = (MONITORING / "README.md").read_text()

@@ -20,10 +20,20 @@ scrape_configs:
     scrape_interval: 30s
     scrape_timeout: 25s
     static_configs:
-      # `farm dashboard` listens on 127.0.0.1:8321 unless --host/--port say otherwise.
-      - targets: ["127.0.0.1:8321"]
+      # The compose dashboard (docker/compose.yaml): container port 8080, published on
+      # FARM_DASHBOARD_BIND:FARM_DASHBOARD_HOST_PORT, 127.0.0.1:8080 by default.
+      - targets: ["127.0.0.1:8080"]
         labels:
           farm: blanketgen
+  # A `farm dashboard` started by hand listens on 127.0.0.1:8321 unless --host/--port
+  # say otherwise (the local mode, Slurm):
+  # - job_name: blanketgen-farm-local
+  #   metrics_path: /metrics
+  #   scrape_timeout: 25s
+  #   static_configs:
+  #     - targets: ["127.0.0.1:8321"]
+  #       labels:
+  #         farm: blanketgen
 
   # On Kubernetes (deploy/k8s/dashboard.yaml): the farm-dashboard Service on port 8080.
   # deploy/k8s/networkpolicy.yaml admits only the farm's own pods to it: add the
