@@ -28,6 +28,32 @@ if [ ! -x .venv/bin/python ]; then
     "$PYTHON" -m venv .venv
 fi
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q "torch==2.13.0"
+
+# torch alone and first, the CPU build: on Linux x86_64 PyPI resolves the pin
+# torch==2.13.0 to the multi-GB CUDA build, which the farm never uses (smplx skins on
+# the CPU; Cycles has its own GPU code). In order:
+#   1. a CPU build already in .venv: nothing to do;
+#   2. `torch==2.13.0+cpu`: the local label names the CPU build, so pip takes it only
+#      from where CPU wheels are (a wheelhouse in pip's find-links, a mirror), never
+#      PyPI's CUDA build;
+#   3. PyTorch's own CPU index (TORCH_INDEX_URL, or a local mirror of it).
+# Must match the torch pin in pyproject.toml (tests/test_deploy_faults.py checks it).
+TORCH_VERSION=2.13.0
+TORCH_INDEX_URL=${TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}
+cpu_torch() {
+    .venv/bin/python -c "import sys, torch; sys.exit(not (torch.__version__.split('+')[0] == '$TORCH_VERSION' and torch.version.cuda is None))" 2>/dev/null
+}
+if cpu_torch; then
+    echo "setup: torch $TORCH_VERSION (CPU) is installed"
+elif .venv/bin/python -m pip install -q "torch==$TORCH_VERSION+cpu"; then
+    echo "setup: torch $TORCH_VERSION+cpu from a local CPU wheel"
+else
+    echo "setup: no local CPU wheel of torch $TORCH_VERSION; using $TORCH_INDEX_URL" >&2
+    .venv/bin/python -m pip install -q "torch==$TORCH_VERSION" --index-url "$TORCH_INDEX_URL"
+fi
+cpu_torch || {
+    echo "setup: .venv has no CPU build of torch $TORCH_VERSION (a CUDA build would be gigabytes for nothing); uninstall it and run again" >&2
+    exit 1
+}
 .venv/bin/python -m pip install -q -e ".[test]"
 echo "setup: ready ($(.venv/bin/python --version))"

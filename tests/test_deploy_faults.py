@@ -456,3 +456,366 @@ def test_namespace_enforces_the_restricted_pod_security_profile() -> None:
     labels = ns["metadata"]["labels"]
     for mode in ("enforce", "audit", "warn"):
         assert labels.get(f"pod-security.kubernetes.io/{mode}") == "restricted", labels
+
+
+# --- 6. the smaller ones --------------------------------------------------------------------
+
+
+def _compose(tmp_path: Path, **extra: str) -> dict:
+    """docker/compose.yaml as Docker Compose resolves it (test_deploy_files' helper)."""
+    from test_deploy_files import compose_config
+
+    return compose_config(tmp_path, **extra)
+
+
+def test_compose_workers_restart_on_failure_and_a_surplus_gpu_replica_stays_stopped(
+    tmp_path: Path,
+) -> None:
+    """`restart: unless-stopped` restarted a GPU worker replica beyond the box's GPUs
+    forever (exit 64, each time to find every GPU taken), while the README says it
+    stops. Now the workers restart on failure only, and the surplus replica exits 0,
+    which that policy treats as final: shown with the real entry point and a GPU lock
+    held by another process, as a running replica holds it."""
+    import fcntl
+
+    services = _compose(tmp_path)["services"]
+    for name in ("worker", "sim-worker"):
+        assert services[name]["restart"] == "on-failure", (name, services[name]["restart"])
+    locks = tmp_path / "locks"
+    locks.mkdir()
+    with (locks / "gpu0.lock").open("w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # the replica on GPU 0
+        res = subprocess.run(
+            [str(ENTRYPOINT), "worker"],
+            env=_farm_env(
+                FARM_REDIS_URL="redis://127.0.0.1:1/0",
+                FARM_GPU="auto",
+                FARM_GPU_COUNT="1",
+                FARM_GPU_LOCK_DIR=str(locks),
+            ),
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+    assert res.returncode == 0, (res.returncode, res.stderr)
+    assert "all 1 GPUs are taken" in res.stderr and "this replica stops" in res.stderr
+
+
+def test_compose_sim_workers_have_a_cpu_limit_that_matches_their_threads(
+    tmp_path: Path,
+) -> None:
+    sim = _compose(tmp_path)["services"]["sim-worker"]
+    assert float(sim["deploy"]["resources"]["limits"]["cpus"]) == 4
+    assert sim["environment"]["FARM_THREADS"] == "4"
+    sized = _compose(tmp_path, FARM_SIM_CPUS="6", FARM_SIM_THREADS="6")["services"]["sim-worker"]
+    assert float(sized["deploy"]["resources"]["limits"]["cpus"]) == 6
+
+
+@pytest.mark.redis
+def test_compose_redis_has_a_memory_cap_so_noeviction_applies(tmp_path: Path) -> None:
+    """redis.conf says a full Redis refuses writes (noeviction), but with no maxmemory
+    (0, no limit) it never is full: it grows until the kernel kills it. The compose
+    start command now appends a cap; run that very command's config line through a real
+    redis-server and read the cap back."""
+    import re
+    import shutil
+
+    import redis
+
+    redis_svc = _compose(tmp_path)["services"]["redis"]
+    # `$$` is compose's escape of `$`, which the container's shell gets.
+    script = redis_svc["entrypoint"][-1].replace("$$", "$")
+    printf = re.search(r"printf (.*?) > /tmp/redis\.conf", script)
+    assert printf, script
+    secret = tmp_path / "redis_password"
+    secret.write_text("compose-test-pw")
+    line = printf.group(1).replace("/run/secrets/redis_password", str(secret))
+    env = {**os.environ, **redis_svc.get("environment", {})}
+    made = subprocess.run(
+        ["sh", "-c", f"printf {line}"], capture_output=True, text=True, env=env, timeout=30
+    )
+    assert made.returncode == 0, made.stderr
+    port = free_port()
+    # redis.conf as the container mounts it, its /data (the volume) here.
+    data = tmp_path / "data"
+    data.mkdir()
+    static = tmp_path / "static-redis.conf"
+    text = (DOCKER / "redis.conf").read_text()
+    static.write_text(text.replace("\ndir /data\n", f"\ndir {data}\n"))
+    conf = made.stdout.replace("include /usr/local/etc/redis/redis.conf", f"include {static}")
+    conf += f"port {port}\nbind 127.0.0.1\n"
+    (tmp_path / "redis.conf").write_text(conf)
+    server = shutil.which("redis-server")
+    if server is None:
+        pytest.fail("redis-server is not installed (apt-get install redis-server)")
+    proc = subprocess.Popen([server, str(tmp_path / "redis.conf")], stdout=subprocess.DEVNULL)
+    try:
+        client = redis.Redis(port=port, password="compose-test-pw")
+
+        def up() -> bool:
+            try:
+                return bool(client.ping())
+            except redis.ConnectionError:
+                return False
+
+        wait_for(up, 30, "the compose Redis config to start")
+        cap = int(client.config_get("maxmemory")["maxmemory"])
+        policy = client.config_get("maxmemory-policy")["maxmemory-policy"]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    assert cap == 3 * 1024**3 and policy == "noeviction", (cap, policy)
+
+
+def test_compose_needs_no_output_dir_for_an_object_store_root(tmp_path: Path) -> None:
+    from test_deploy_files import COMPOSE, compose_env, run, tool
+
+    env = compose_env(tmp_path, FARM_OUTPUT_ROOT="s3://renders/blanketgen")
+    del env["FARM_OUTPUT_DIR"]
+    res = run([tool("docker-compose"), "-f", str(COMPOSE), "config", "-q"], env=env)
+    assert res.returncode == 0, res.stderr
+
+
+def test_compose_services_run_with_no_new_privileges(tmp_path: Path) -> None:
+    for name, svc in _compose(tmp_path)["services"].items():
+        assert "no-new-privileges:true" in svc.get("security_opt", []), name
+
+
+def test_k8s_pods_mount_no_service_account_token() -> None:
+    import yaml
+
+    for path in K8S.rglob("*.yaml"):
+        if path.name == "kustomization.yaml":
+            continue
+        for doc in yaml.safe_load_all(path.read_text()):
+            for pod in _pod_specs(doc or {"kind": ""}) if doc else []:
+                assert pod.get("automountServiceAccountToken") is False, (
+                    f"{path.relative_to(ROOT)} {doc['kind']}/{doc['metadata']}"
+                )
+
+
+def _policies() -> list[dict]:
+    return [d for d in _kustomize(K8S) if d["kind"] == "NetworkPolicy"]
+
+
+def _egress_ports(labels: dict[str, str]) -> set[tuple[str, int]]:
+    """(peer kind, port) pairs a pod with ``labels`` may open, under the policies."""
+    from test_deploy_files import selector_matches
+
+    out: set[tuple[str, int]] = set()
+    for np in _policies():
+        spec = np["spec"]
+        if "Egress" not in spec.get("policyTypes", []) or not selector_matches(
+            spec["podSelector"], labels
+        ):
+            continue
+        for rule in spec.get("egress", []):
+            for peer in rule.get("to", [{"any": True}]):
+                kind = next(iter(peer))
+                if kind == "podSelector":
+                    kind = f"pod:{peer['podSelector']['matchLabels'].get('app.kubernetes.io/name')}"
+                elif "podSelector" in peer:
+                    kind = f"dns:{peer['podSelector']['matchLabels'].get('k8s-app')}"
+                for port in rule.get("ports", [{"port": 0}]):
+                    out.add((kind, int(port["port"])))
+    return out
+
+
+def test_k8s_egress_is_only_redis_dns_and_the_object_store() -> None:
+    deny = [
+        np for np in _policies()
+        if np["spec"]["podSelector"] == {} and np["spec"].get("policyTypes") == ["Egress"]
+        and not np["spec"].get("egress")
+    ]  # fmt: skip
+    assert deny, "no default-deny egress NetworkPolicy"
+    farm = {"app.kubernetes.io/part-of": "blanketgen-farm"}
+    expected = {
+        ("pod:farm-redis", 6379),
+        ("dns:kube-dns", 53),
+        ("ipBlock", 443),
+    }
+    for name in ("farm-worker", "farm-sim-workers", "farm-dashboard", "farm-submit"):
+        assert _egress_ports({**farm, "app.kubernetes.io/name": name}) == expected, name
+    for name in ("farm-redis", "farm-data-loader"):
+        assert _egress_ports({**farm, "app.kubernetes.io/name": name}) == set(), name
+
+
+def test_prometheus_scrapes_the_port_compose_publishes(tmp_path: Path) -> None:
+    import yaml
+
+    (job,) = [
+        j
+        for j in yaml.safe_load((ROOT / "deploy/monitoring/prometheus.yml").read_text())[
+            "scrape_configs"
+        ]
+    ]
+    targets = [t for sc in job["static_configs"] for t in sc["targets"]]
+    (published,) = _compose(tmp_path)["services"]["dashboard"]["ports"]
+    assert targets == [f"{published['host_ip']}:{published['published']}"], (targets, published)
+
+
+def test_monitoring_readme_names_every_stage() -> None:
+    """The stage histogram's `stage` label takes every stage of the worker's timings."""
+    from farm.operator.metrics import STAGES
+
+    readme = (ROOT / "deploy/monitoring/README.md").read_text()
+    row = next(line for line in readme.splitlines() if line.startswith("| `farm_stage_seconds`"))
+    missing = [s for s in STAGES if s not in row]
+    assert not missing, f"deploy/monitoring/README.md's stage list leaves out {missing}"
+
+
+def test_every_imported_distribution_is_declared() -> None:
+    """Each third-party module that farm/ and blender_jobs/ import belongs to a
+    distribution pyproject.toml declares (psutil was imported and not declared)."""
+    import ast
+    import importlib.metadata
+    import re
+    import tomllib
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    declared = {
+        re.split(r"[<>=!~\[; ]", d, maxsplit=1)[0].lower().replace("_", "-")
+        for d in project["dependencies"]
+    }
+    dists = importlib.metadata.packages_distributions()
+    ours = {"farm", "blender_jobs"}
+    missing: dict[str, str] = {}
+    for folder in ("farm", "blender_jobs"):
+        for path in (ROOT / folder).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                names = []
+                if isinstance(node, ast.Import):
+                    names = [a.name for a in node.names]
+                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    names = [node.module]
+                for name in names:
+                    top = name.split(".")[0]
+                    if top in ours or top in sys.stdlib_module_names or top not in dists:
+                        continue
+                    if not {d.lower().replace("_", "-") for d in dists[top]} & declared:
+                        missing[top] = str(path.relative_to(ROOT))
+    assert not missing, f"imported but not declared in pyproject.toml: {missing}"
+
+
+def test_dockerignore_keeps_secrets_out_of_the_build_context() -> None:
+    """Both images build from the repository root: docker/secrets (the Redis password,
+    the dashboard token, S3 keys), docker/.env and docker/export must not be sent."""
+    import fnmatch
+
+    patterns = [
+        p.strip().lstrip("/").rstrip("/")
+        for p in (ROOT / ".dockerignore").read_text().splitlines()
+        if p.strip() and not p.startswith("#")
+    ]
+    for path in ("docker/secrets/redis_password", "docker/.env", "docker/export/x.json"):
+        parts = path.split("/")
+        prefixes = ["/".join(parts[: i + 1]) for i in range(len(parts))]
+        assert any(fnmatch.fnmatch(pre, pat) for pre in prefixes for pat in patterns), path
+
+
+SETUP_STUB_PYTHON = """#!{python}
+# Stand-in for .venv/bin/python: records each call. `-c CODE` (the CPU-torch check)
+# succeeds once a torch install succeeded; `pip install torch==X+cpu` fails when
+# STUB_NO_LOCAL_WHEEL is set (no local CPU wheel), as pip does when no index has it.
+import json, os, sys
+args = sys.argv[1:]
+with open(os.environ["STUB_LOG"], "a") as log:
+    log.write(json.dumps(args) + "\\n")
+marker = os.environ["STUB_LOG"] + ".torch"
+if args[:1] == ["-c"]:
+    sys.exit(0 if os.path.exists(marker) else 1)
+if args[:3] == ["-m", "pip", "install"]:
+    torch = [a for a in args if a.startswith("torch==")]
+    if torch:
+        if torch[0].endswith("+cpu") and os.environ.get("STUB_NO_LOCAL_WHEEL"):
+            sys.exit(1)
+        open(marker, "w").close()
+"""
+
+
+def _run_setup(tmp_path: Path, **extra: str) -> tuple[subprocess.CompletedProcess[str], list]:
+    """scripts/setup.sh in a copy of the checkout whose .venv/bin/python is the stub,
+    with every Debian package reported installed (so that nothing is apt-installed)."""
+    import json
+    import shutil
+
+    root = tmp_path / "checkout"
+    (root / "scripts").mkdir(parents=True)
+    shutil.copy(ROOT / "scripts" / "setup.sh", root / "scripts" / "setup.sh")
+    venv_bin = root / ".venv" / "bin"
+    venv_bin.mkdir(parents=True)
+    (venv_bin / "python").write_text(SETUP_STUB_PYTHON.format(python=sys.executable))
+    (venv_bin / "python").chmod(0o755)
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "dpkg").write_text("#!/bin/sh\nexit 0\n")
+    (bin_dir / "dpkg").chmod(0o755)
+    log = tmp_path / "calls.jsonl"
+    env = {
+        "PATH": os.pathsep.join([str(bin_dir), os.environ.get("PATH", "/usr/bin:/bin")]),
+        "HOME": str(tmp_path),
+        "STUB_LOG": str(log),
+        **extra,
+    }
+    res = subprocess.run(
+        ["bash", str(root / "scripts" / "setup.sh")],
+        env=env, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    calls = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+    return res, [c[3:] for c in calls if c[:3] == ["-m", "pip", "install"]]
+
+
+def test_setup_sh_takes_the_local_cpu_wheel_first(tmp_path: Path) -> None:
+    """Where a CPU wheel is at hand (pip's find-links, as on this machine), setup.sh
+    installs it by its `+cpu` label, which PyPI's CUDA build never matches."""
+    res, installs = _run_setup(tmp_path)
+    assert res.returncode == 0, res.stderr
+    torch = [i for i in installs if any(a.startswith("torch==") for a in i)]
+    assert torch == [["-q", "torch==2.13.0+cpu"]], installs
+    assert installs[-1] == ["-q", "-e", ".[test]"], installs
+
+
+def test_setup_sh_falls_back_to_pytorchs_cpu_index(tmp_path: Path) -> None:
+    """Without a local CPU wheel, setup.sh used to install `torch==2.13.0` from PyPI: the
+    CUDA build, gigabytes the farm never uses, contrary to the README. Now it asks
+    PyTorch's CPU index."""
+    res, installs = _run_setup(tmp_path, STUB_NO_LOCAL_WHEEL="1")
+    assert res.returncode == 0, res.stderr
+    torch = [i for i in installs if any(a.startswith("torch==") for a in i)]
+    assert torch[-1] == [
+        "-q", "torch==2.13.0", "--index-url", "https://download.pytorch.org/whl/cpu"
+    ], installs  # fmt: skip
+    # Never the bare pin against PyPI alone.
+    assert not [i for i in torch if i == ["-q", "torch==2.13.0"]], installs
+
+
+def test_setup_sh_pins_the_projects_torch(tmp_path: Path) -> None:
+    import re
+    import tomllib
+
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    (pin,) = [d for d in deps if d.startswith("torch==")]
+    setup = (ROOT / "scripts" / "setup.sh").read_text()
+    assert re.search(rf"^TORCH_VERSION={re.escape(pin.removeprefix('torch=='))}$", setup, re.M)
+
+
+def test_the_local_cpu_wheel_resolves_here(tmp_path: Path) -> None:
+    """On a machine with a CPU wheel in pip's find-links (this one), `torch==2.13.0+cpu`
+    resolves to that file: setup.sh's first choice works without a network."""
+    import json
+
+    wheels = [
+        w
+        for d in os.environ.get("PIP_FIND_LINKS", "").split()
+        for w in (Path(d).glob("torch-*+cpu-*.whl") if Path(d).is_dir() else [])
+    ]
+    if not wheels:
+        pytest.skip("no local CPU wheel of torch in PIP_FIND_LINKS on this machine")
+    report = tmp_path / "report.json"
+    res = subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--dry-run", "--no-deps", "--ignore-installed",
+         "-q", "--report", str(report), "torch==2.13.0+cpu"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    (item,) = json.loads(report.read_text())["install"]
+    assert item["metadata"]["version"] == "2.13.0+cpu"
+    assert item["download_info"]["url"].startswith("file://"), item["download_info"]["url"]
