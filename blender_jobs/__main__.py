@@ -307,6 +307,9 @@ def run_job_file(job_file: Path, started: float) -> int:
         t0 = time.perf_counter()
         inputs, source = _load_inputs(spec)  # before bpy: a bad input fails fast
         prepare_s = time.perf_counter() - t0
+        from blender_jobs.threads import import_bpy
+
+        import_bpy()  # first, under the worker's thread cap
         from blender_jobs.job import Terminated, emit_progress, run_job
         from blender_jobs.render import DeviceUnavailable, RenderError
 
@@ -443,6 +446,9 @@ def _warm_up() -> None:
     import farm.render.cloth_track
     import farm.render.job_inputs
     import farm.render.scene_plan  # noqa: F401
+    from blender_jobs.threads import import_bpy
+
+    import_bpy()  # under the worker's thread cap, for every job of the session
     from blender_jobs import job, render  # noqa: F401  (bpy)
 
 

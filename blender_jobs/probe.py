@@ -223,6 +223,9 @@ def main(argv: list[str]) -> int:
         from farm.errors import SettingsError
 
         try:
+            from blender_jobs.threads import import_bpy
+
+            import_bpy()  # under the worker's thread cap, as its jobs will
             from blender_jobs.render import DeviceUnavailable
 
             run_probe(args.device, args.gpu, args.threads, report)

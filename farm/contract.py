@@ -365,6 +365,23 @@ RENDER_PROFILES: dict[str, RenderProfile] = {
 }
 
 
+#: A worker's ``--threads`` for its Blender job processes: ``blender_jobs.threads``
+#: imports ``bpy`` under it (TBB's task scheduler, which the cloth solver uses, counts
+#: the threads it may start once, at that import).
+THREADS_ENV = "BLANKETGEN_THREADS"
+#: The thread-pool sizes that numpy's BLAS, OpenMP and torch (the SMPL skinning of a
+#: job's inputs) read when they load.
+POOL_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def thread_cap_env(threads: int) -> dict[str, str]:
+    """The environment that caps a job process at ``threads`` CPU threads (0: none):
+    ``scene.render.threads`` alone caps Cycles only, not the cloth solver."""
+    if threads <= 0:
+        return {}
+    return {THREADS_ENV: str(threads), **{v: str(threads) for v in POOL_THREAD_VARS}}
+
+
 class DeviceSettings(_Model):
     device: RenderDevice = RenderDevice.CPU
     gpu_index: int | None = Field(None, ge=0, description="Which GPU; None uses all of the type.")

@@ -12,6 +12,7 @@ kustomize-built or as parsed.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -819,3 +820,57 @@ def test_the_local_cpu_wheel_resolves_here(tmp_path: Path) -> None:
     (item,) = json.loads(report.read_text())["install"]
     assert item["metadata"]["version"] == "2.13.0+cpu"
     assert item["download_info"]["url"].startswith("file://"), item["download_info"]["url"]
+
+
+def _job_thread_peak(
+    conn: LedgerConnection, url: str, sample_root, tmp_path: Path, run_name: str, threads: int
+) -> int:
+    """The most threads any Blender job process of a real ``farm worker --threads N``
+    had at once while it simulated and rendered one tiny job (psutil, polled)."""
+    import psutil
+
+    from farm.local.run import start_local_worker
+
+    out = tmp_path / f"out-{run_name}"
+    run = tiny_run(run_name, sample_root.dataset_root, sample_root.smpl_dir, out, sequences=(SOLO,))
+    submit_run(conn.ledger, run, conn.publisher)
+    work = tmp_path / f"work-{run_name}"
+    w = start_local_worker(
+        url, f"threads-{run_name}", FAST, tmp_path / "logs", threads=threads, work_dir=work
+    )
+    peak = 0
+    try:
+        deadline = time.monotonic() + 300
+        while conn.ledger.state(_job(run_name)) is not JobState.SUCCEEDED:
+            assert time.monotonic() < deadline, f"no result (log {w.log_path})"
+            assert w.proc.poll() is None, _log(w)
+            for p in psutil.process_iter(["cmdline"]):
+                cmd = p.info.get("cmdline") or []
+                if "blender_jobs" in cmd and any(str(work) in c for c in cmd):
+                    with contextlib.suppress(psutil.Error):
+                        peak = max(peak, p.num_threads())
+            time.sleep(0.02)
+    finally:
+        stop_workers(w)
+    assert peak, f"no Blender job process of {run_name} was seen"
+    return peak
+
+
+@pytest.mark.redis
+@pytest.mark.blender
+def test_worker_threads_cap_the_blender_process_not_only_cycles(
+    sample_root, ledger: tuple[EmbeddedRedis, LedgerConnection], tmp_path: Path
+) -> None:
+    """`farm worker --threads 1` set Cycles' render threads only: the cloth solver
+    (Blender's TBB task scheduler) and the BLAS/torch pools of the job's inputs still
+    sized themselves from every CPU of the box, so a simulation worker took more than
+    its share. Measured on the real Blender process: capped, it runs fewer threads than
+    uncapped; and at most a handful (main, Python's helper threads), with no pool
+    beyond one thread. Needs a machine with at least 2 CPUs to show a difference."""
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("one CPU: no pool is bigger than one thread anyway")
+    srv, conn = ledger
+    free = _job_thread_peak(conn, srv.url, sample_root, tmp_path, "free", 0)
+    capped = _job_thread_peak(conn, srv.url, sample_root, tmp_path, "capped", 1)
+    print(f"Blender job threads: {free} uncapped, {capped} with --threads 1")
+    assert capped < free, (capped, free)

@@ -59,7 +59,15 @@ def worker_main(
         int, typer.Option("--concurrency", min=1, help="Jobs at once (one per GPU is best).")
     ] = 1,
     name: Annotated[str | None, typer.Option("--name", help="Worker name in the ledger.")] = None,
-    threads: Annotated[int, typer.Option("--threads", min=0, help="CPU render threads.")] = 0,
+    threads: Annotated[
+        int,
+        typer.Option(
+            "--threads",
+            min=0,
+            help="CPU threads of each Blender process: Cycles, the cloth solver (TBB) and"
+            " the BLAS/torch pools (0: all the process may use).",
+        ),
+    ] = 0,
     work_dir: Annotated[
         Path | None, typer.Option("--work-dir", help="Node-local scratch for Blender's work dirs.")
     ] = None,

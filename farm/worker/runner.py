@@ -54,6 +54,7 @@ from redis.retry import Retry
 
 from farm.broker.celery_app import broker_message_count, worker_queues
 from farm.broker.connection import RedisTarget
+from farm.contract import thread_cap_env
 from farm.scheduler.connection import LedgerConnection
 from farm.scheduler.ledger import JobState, Ledger
 from farm.scheduler.maintenance import Maintenance
@@ -112,6 +113,9 @@ def run_worker(
 ) -> int:
     """Run a worker until it is told to stop; returns Celery's exit status."""
     settings = settings.model_copy(update={"redis_url": url})
+    # --threads caps every Blender process this worker starts (the probe, the jobs,
+    # through Celery's pool), the cloth solver's threads included, not Cycles' alone.
+    os.environ.update(thread_cap_env(worker.threads))
     conn = LedgerConnection.for_service(url, settings, "--redis")
     conn.check()
     probe = _probe(worker, settings)
