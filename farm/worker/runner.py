@@ -315,7 +315,12 @@ class _Supervisor:
             # Still alive: a render in progress goes on through an outage (its lease is
             # held for it: reap.lua), so liveness must pass; readiness must not.
             since = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self.redis_lost_since))
-            self._write_health(HEALTH_DEGRADED, f"redis-unreachable since {since}: {exc}")
+            what = (
+                "redis-unreachable"
+                if isinstance(exc, redis.ConnectionError | redis.TimeoutError)
+                else "redis-error"  # answering, but refusing (a full Redis: OOM)
+            )
+            self._write_health(HEALTH_DEGRADED, f"{what} since {since}: {exc}")
 
     def _write_health(self, state: str, detail: str) -> None:
         """The health file (FARM_HEARTBEAT_FILE): its age says this loop is alive
