@@ -856,6 +856,7 @@ def _job_thread_peak(
     return peak
 
 
+@pytest.mark.slow
 @pytest.mark.redis
 @pytest.mark.blender
 def test_worker_threads_cap_the_blender_process_not_only_cycles(
