@@ -682,7 +682,9 @@ def test_compose_sim_worker_is_a_cpu_twin_of_the_gpu_worker(
     assert env["FARM_WORKER_STAGES"] == "simulate"
     assert env["FARM_DEVICE"] == "cpu"
     assert env["NVIDIA_VISIBLE_DEVICES"] == "void"
-    assert env["FARM_THREADS"] == ""
+    # Blender's threads follow the replica's CPU limit (FARM_SIM_CPUS, default 4).
+    assert env["FARM_THREADS"] == "4"
+    assert float(sim["deploy"]["resources"]["limits"]["cpus"]) == 4
     assert env["FARM_HEARTBEAT_FILE"] == worker["environment"]["FARM_HEARTBEAT_FILE"]
     assert "container_name" not in sim and not sim.get("ports"), "replicas need neither"
     # Two per box by default, as many as FARM_SIM_WORKERS says, none with 0.
@@ -1017,9 +1019,13 @@ def test_kustomization_lists_every_manifest() -> None:
         kustomization["namespace"] == k8s_object("Namespace", "blanketgen-farm")["metadata"]["name"]
     )
     listed = set(kustomization["resources"])
-    # examples/ are one-off Jobs, created by hand per run.
+    # examples/ are one-off pods, created by hand; data/ is a kustomization of its own.
     present = {p.name for p in K8S.glob("*.yaml") if p.name != "kustomization.yaml"}
     assert listed == present
+    data = yaml.safe_load((K8S / "data" / "kustomization.yaml").read_text())
+    assert set(data["resources"]) == {
+        p.name for p in (K8S / "data").glob("*.yaml") if p.name != "kustomization.yaml"
+    }
 
 
 def pod_spec(kind: str, name: str) -> dict[str, Any]:
@@ -1222,7 +1228,7 @@ def test_workloads_are_all_found() -> None:
         "Deployment/farm-sim-workers",
         "Deployment/farm-dashboard",
         "StatefulSet/farm-redis",
-        "Job/farm-submit-",
+        "CronJob/farm-submit",
         "Pod/farm-data-loader",
     } <= names, names
 
@@ -1366,7 +1372,7 @@ def test_k8s_farm_pods_mount_the_dataset_read_only() -> None:
         )
         (readers if read_only else writers).append(k8s_name(w.doc))
     assert writers == ["farm-data-loader"], f"pods that may write the dataset: {writers}"
-    assert {"farm-worker", "farm-sim-workers", "farm-submit-"} <= set(readers), readers
+    assert {"farm-worker", "farm-sim-workers", "farm-submit"} <= set(readers), readers
 
 
 # The submit Job and the shared settings -----------------------------------------------
@@ -1389,7 +1395,7 @@ def test_k8s_settings_reach_every_farm_pod_whole() -> None:
         "farm-worker",
         "farm-sim-workers",
         "farm-dashboard",
-        "farm-submit-",
+        "farm-submit",
     }
     for w in farm_workloads():
         for c in w.pod["containers"]:
@@ -1400,11 +1406,11 @@ def test_k8s_settings_reach_every_farm_pod_whole() -> None:
 
 
 def test_k8s_submit_job_plans_like_the_workers() -> None:
-    job = k8s_object("Job", "farm-submit-")
-    meta = job["metadata"]
-    # A fixed name would collide with the last submit for ttlSecondsAfterFinished.
-    assert "name" not in meta and meta["generateName"] == "farm-submit-"
-    assert job["spec"]["ttlSecondsAfterFinished"] > 0
+    cron = k8s_object("CronJob", "farm-submit")
+    # A template only: never started on its schedule, one Job per `create job --from`.
+    assert cron["spec"]["suspend"] is True
+    job = cron["spec"]["jobTemplate"]
+    assert job["spec"]["ttlSecondsAfterFinished"] > 0 and job["spec"]["backoffLimit"] == 0
     (submit,) = job["spec"]["template"]["spec"]["containers"]
     (worker,) = pod_spec("Deployment", "farm-worker")["containers"]
     assert submit["args"][0] == "submit"
@@ -1421,15 +1427,14 @@ def test_k8s_submit_job_plans_like_the_workers() -> None:
     assert {m["mountPath"] for m in worker["volumeMounts"] if m["mountPath"] != "/tmp"} <= mounts
 
 
-def test_submit_job_is_documented_with_kubectl_create() -> None:
-    """`kubectl apply` refuses an object with a generateName and no name."""
+def test_submit_job_is_documented_with_create_job_from_the_template() -> None:
+    """Each submit is a Job of its own, made from the template with `kubectl create job
+    --from`: the old one-off Job file (outside the kustomization) is gone from the docs."""
     section, _ = readme_deployment_section()
-    job_file = "deploy/k8s/examples/submit-job.yaml"
-    texts = {"README.md": section, job_file: (ROOT / job_file).read_text()}
+    texts = {"README.md": section, "deploy/k8s/submit.yaml": (K8S / "submit.yaml").read_text()}
     for where, text in texts.items():
-        assert re.search(rf"kubectl .*create -f {re.escape(job_file)}", text), where
-        assert not re.search(rf"kubectl .*apply -f {re.escape(job_file)}", text), where
-        assert "job/farm-submit " not in text and "job/farm-submit\n" not in text, where
+        assert re.search(r"kubectl .*create job \S+ --from=cronjob/farm-submit", text), where
+        assert "examples/submit-job.yaml" not in text, where
 
 
 # NetworkPolicy ------------------------------------------------------------------------
@@ -1796,7 +1801,8 @@ def test_entrypoint_gives_each_replica_its_own_gpu(tmp_path: Path, stub: Stub) -
             gpu = rec["argv"][rec["argv"].index("--gpu") + 1]
             assert gpu == "0", "the claimed GPU is the only one visible"
         third = run([str(ENTRYPOINT), "worker"], env=env)
-        assert third.returncode == 64
+        # 0: final under compose's `restart: on-failure` (a surplus replica stops).
+        assert third.returncode == 0
         assert "all 2 GPUs are taken" in third.stderr
         # Kill the replica on GPU 0 outright: its lock goes with the process.
         victim = next(p for p in procs if gpu_of[p.pid] == "0")
@@ -1916,6 +1922,8 @@ def test_compose_workers_start_their_stages(tmp_path: Path, stub: Stub) -> None:
         "cpu",
         "--work-dir",
         "/tmp/farm-work",
+        "--threads",
+        "4",
     ]
     gpu = entrypoint_record(tmp_path, stub, "gpu", services["worker"]["environment"])
     assert gpu["argv"] == [
@@ -2661,7 +2669,8 @@ def test_worker_kind_settings_are_documented() -> None:
     for var, default in (
         ("FARM_WORKER_STAGES", "render"),
         ("FARM_SIM_WORKERS", "2"),
-        ("FARM_SIM_THREADS", ""),
+        ("FARM_SIM_THREADS", "4"),
+        ("FARM_SIM_CPUS", "4"),
     ):
         m = re.search(rf"\$\{{{var}:-([^}}]*)\}}", compose_text)
         assert m, f"compose.yaml does not read {var}"

@@ -99,6 +99,11 @@ metadata:
     app.kubernetes.io/part-of: blanketgen-farm
 spec:
   serviceName: farm-redis-headless
+  # The ledger's claim outlives the StatefulSet (deleted or scaled to 0): `kubectl
+  # delete -k deploy/k8s` keeps the ledger, and applying again finds it.
+  persistentVolumeClaimRetentionPolicy:
+    whenDeleted: Retain
+    whenScaled: Retain
   replicas: 1
   selector:
     matchLabels:
@@ -111,6 +116,9 @@ spec:
     spec:
       # Redis flushes its append-only file on SIGTERM; give it time.
       terminationGracePeriodSeconds: 60
+      # No Kubernetes API token in the pod: nothing of the farm talks to the API
+      # server, and a token a compromised job could read is a token it could use.
+      automountServiceAccountToken: false
       securityContext:
         runAsNonRoot: true
         runAsUser: 999

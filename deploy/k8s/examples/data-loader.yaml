@@ -1,5 +1,5 @@
 # The one pod that mounts farm-data read-write: fill the dataset volume once, then
-# delete it. Every farm pod mounts farm-data read-only (see storage.yaml).
+# delete it. Every farm pod mounts farm-data read-only (see data/storage.yaml).
 #   kubectl -n blanketgen-farm create -f deploy/k8s/examples/data-loader.yaml
 #   kubectl -n blanketgen-farm wait --for=condition=Ready pod/farm-data-loader
 #   kubectl -n blanketgen-farm cp ./3dpw farm-data-loader:/data/3dpw
@@ -21,6 +21,9 @@ spec:
   restartPolicy: Never
   # Ends by itself after a day, should it be forgotten.
   activeDeadlineSeconds: 86400
+  # No Kubernetes API token in the pod: nothing of the farm talks to the API
+  # server, and a token a compromised job could read is a token it could use.
+  automountServiceAccountToken: false
   securityContext:
     runAsNonRoot: true
     runAsUser: 1000
