@@ -44,25 +44,31 @@ SAMPLE_FRAMES = 40
 SAMPLE_WIDTH = 180
 SAMPLE_HEIGHT = 320
 
-#: Test files by their measured wall time, longest first (`pytest --durations`): xdist
-#: hands files out in collection order, and longest-first keeps the tail short.
+#: Test files by their measured time (the sum of their tests' `--durations`), longest
+#: first: xdist hands files out in collection order, and longest-first keeps the tail
+#: short. Files not named here follow, in their usual order (they take seconds).
 HEAVY_FIRST = (
-    "test_storage_s3.py",
-    "test_dashboard_ledger.py",
-    "test_faults.py",
     "test_farm_run.py",
+    "test_deploy_faults.py",
     "test_blanket_fidelity.py",
-    "test_dashboard.py",
-    "test_dashboard_live.py",
-    "test_job_faults.py",
-    "test_export.py",
-    "test_split_stages.py",
-    "test_blender_session.py",
-    "test_deploy_files.py",
-    "test_metrics.py",
-    "test_worker_sigterm.py",
-    "test_run_control.py",
+    "test_faults.py",
+    "test_storage_s3.py",
+    "test_compose_stack.py",
     "test_blender_job.py",
+    "test_dashboard.py",
+    "test_dashboard_ledger.py",
+    "test_split_stages.py",
+    "test_run_control.py",
+    "test_connect_errors.py",
+    "test_dashboard_live.py",
+    "test_blender_session.py",
+    "test_other_subjects.py",
+    "test_worker_sigterm.py",
+    "test_gt_check.py",
+    "test_slurm_cluster.py",
+    "test_stages.py",
+    "test_job_faults.py",
+    "test_run_priority.py",
 )
 
 
