@@ -483,7 +483,8 @@ def stack(sample60: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[S
     try:
         yield s
     finally:
-        for name in list(s.procs):
+        # As `docker compose down`: the dependents first, Redis last.
+        for name in reversed(list(s.procs)):
             s.stop(name, timeout=30)
         forwarder.kill()
         holder.kill()
@@ -554,6 +555,8 @@ def test_the_compose_stack_renders_through_a_worker_stop_and_a_redis_restart(
     # `docker compose stop worker` / a node drain: SIGTERM, the job handed back.
     assert stack.stop("worker-1") == 0, stack.tail("worker-1")
     assert not blender_processes(first.token or "-"), "Blender outlived its worker"
+    (handed_back, *_) = led.attempts(first.id)
+    assert (handed_back.token, handed_back.outcome) == (first.token, "released"), handed_back
     stack.start("worker", "worker-2")
 
     def rerendering() -> JobRecord | None:
