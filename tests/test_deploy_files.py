@@ -630,6 +630,27 @@ def test_compose_worker_is_a_scalable_gpu_service(compose: dict[str, Any]) -> No
     assert worker["depends_on"]["redis"]["condition"] == "service_healthy"
 
 
+def test_compose_cpu_file_drops_only_the_gpu_reservation(tmp_path: Path) -> None:
+    """A box without NVIDIA GPUs (README: FARM_DEVICE=cpu and compose.cpu.yaml in
+    COMPOSE_FILE): Docker refuses to start a container that reserves a GPU where the
+    NVIDIA runtime is missing, so no service may reserve one, and nothing else changes."""
+    gpu = compose_config(tmp_path, FARM_DEVICE="cpu")["services"]
+    result = run(
+        [tool("docker-compose"), "--profile", "cli", "config", "--format", "json"],
+        env=compose_env(tmp_path, FARM_DEVICE="cpu", COMPOSE_FILE="compose.yaml:compose.cpu.yaml"),
+        cwd=DOCKER,
+    )
+    assert result.returncode == 0, result.stderr
+    cpu = json.loads(result.stdout)["services"]
+    for name, service in cpu.items():
+        reservations = service.get("deploy", {}).get("resources", {}).get("reservations", {})
+        assert not reservations.get("devices"), f"{name} still reserves a device"
+    del gpu["worker"]["deploy"]["resources"]["reservations"]
+    del cpu["worker"]["deploy"]["resources"]["reservations"]
+    assert cpu == gpu
+    assert "COMPOSE_FILE=compose.yaml:compose.cpu.yaml" in (DOCKER / "env.example").read_text()
+
+
 def test_compose_gpu_worker_renders_and_can_take_every_stage(
     tmp_path: Path, compose: dict[str, Any]
 ) -> None:
