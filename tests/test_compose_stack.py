@@ -59,7 +59,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
-COMPOSE = DOCKER / "compose.yaml"
 ENTRYPOINT = DOCKER / "farm-entrypoint.sh"
 README = ROOT / "README.md"
 
@@ -402,7 +401,9 @@ def make_operator_files(tmp: Path, sample: Any) -> dict[str, str]:
         "FARM_OUTPUT_DIR": str(tmp / "out"),
         "FARM_EXPORT_DIR": str(tmp / "export"),
         "FARM_SECRETS_DIR": str(secrets_dir),
-        "FARM_DEVICE": "cpu",  # no GPU on this box (README: FARM_DEVICE=cpu)
+        # No GPU on this box: README, "FARM_DEVICE=cpu" and compose.cpu.yaml.
+        "FARM_DEVICE": "cpu",
+        "COMPOSE_FILE": "compose.yaml:compose.cpu.yaml",
         "FARM_SIM_WORKERS": "1",
         "FARM_SIM_THREADS": "1",
         "FARM_SIM_CPUS": "1",
@@ -427,13 +428,14 @@ def free_port() -> int:
 
 
 def compose_model(tmp: Path) -> dict[str, Any]:
-    """``docker-compose config`` of docker/compose.yaml with the operator's env file."""
+    """``docker-compose config`` in docker/ (the README's ``cd docker``) with the
+    operator's env file, which also names the compose files (COMPOSE_FILE)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith(("FARM_", "COMPOSE_"))}
     env["DOCKER_CONFIG"] = str(tmp / "docker-config")
     tool = Path(sys.executable).parent / "docker-compose"
-    cmd = [str(tool), "-f", str(COMPOSE), "--env-file", str(tmp / ".env"), "--profile", "cli"]
+    cmd = [str(tool), "--env-file", str(tmp / ".env"), "--profile", "cli", "config"]
     result = subprocess.run(
-        [*cmd, "config", "--format", "json"], capture_output=True, text=True, env=env, timeout=120
+        [*cmd, "--format", "json"], capture_output=True, text=True, env=env, cwd=DOCKER, timeout=120
     )
     assert result.returncode == 0, result.stderr
     return unescape(json.loads(result.stdout))
@@ -466,6 +468,10 @@ def stack(sample60: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[S
     (tmp / "logs").mkdir()
     values = make_operator_files(tmp, sample60)
     model = compose_model(tmp)
+    # Docker refuses to start a service that reserves a device this box lacks.
+    for name, svc in model["services"].items():
+        reserved = svc.get("deploy", {}).get("resources", {}).get("reservations", {})
+        assert not reserved.get("devices"), f"{name} reserves {reserved['devices']}: no GPU here"
     # compose's network: every service name resolves, here all on one loopback.
     (tmp / "hosts").write_text("127.0.0.1 localhost " + " ".join(model["services"]) + "\n")
     holder = subprocess.Popen(
