@@ -157,6 +157,7 @@ def _launch(spec_file: str) -> None:
     workdir = _mountpoint(root, spec["workdir"], True)
     if uid:
         os.chown(workdir, uid, gid)
+    socket.sethostname(spec["hostname"])  # its own UTS namespace, as a container's
     os.chroot(root)
     os.chdir(spec["workdir"])
     if uid:
@@ -300,7 +301,12 @@ class Stack:
             mounts.append(
                 {"source": source, "target": vol["target"], "read_only": vol.get("read_only")}
             )
-        mounts.append({"source": str(self.tmp / "hosts"), "target": "/etc/hosts"})
+        # compose's network: every service name resolves, here all on one loopback,
+        # and so does the container's own host name.
+        hostname = f"{name}-{self.starts}"
+        hosts = self.tmp / "roots" / f"{hostname}.hosts"
+        hosts.write_text(f"127.0.0.1 localhost {hostname} {' '.join(self.model['services'])}\n")
+        mounts.append({"source": str(hosts), "target": "/etc/hosts"})
         # The interpreter's prefix lives under /root, private in each root.
         mounts.append({"source": sys.base_prefix, "target": sys.base_prefix, "read_only": True})
         if "build" in svc:
@@ -320,7 +326,7 @@ class Stack:
             )
         env.update({k: str(v) for k, v in (svc.get("environment") or {}).items() if v is not None})
         uid, _, gid = user.partition(":")
-        root = self.tmp / "roots" / f"{name}-{self.starts}"
+        root = self.tmp / "roots" / hostname
         root.mkdir(parents=True)
         spec = {
             "root": str(root),
@@ -330,15 +336,20 @@ class Stack:
             "uid": int(uid),
             "gid": int(gid or uid),
             "workdir": workdir,
+            "hostname": hostname,
         }
-        spec_file = self.tmp / "roots" / f"{name}-{self.starts}.json"
+        spec_file = self.tmp / "roots" / f"{hostname}.json"
         spec_file.write_text(json.dumps(spec))
-        log = self.log(name).open("ab")
-        self.procs[name] = subprocess.Popen(
-            ["nsenter", f"--net={self.netns}", "unshare", "--mount", "--propagation", "private",
-             sys.executable, __file__, "launch", str(spec_file)],
-            stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-        )  # fmt: skip
+        # The stack's network namespace, then a mount and UTS namespace of its own.
+        namespaces = ["nsenter", f"--net={self.netns}", "unshare", "--mount", "--uts"]
+        launch = [sys.executable, __file__, "launch", str(spec_file)]
+        with self.log(name).open("ab") as log:
+            self.procs[name] = subprocess.Popen(
+                [*namespaces, "--propagation", "private", *launch],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
 
     def healthy(self, service: str, name: str) -> bool:
         """The service's compose health check, run inside it as ``docker exec`` would."""
@@ -466,6 +477,7 @@ def stack(sample60: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[S
         pytest.fail("the compose stack needs root and util-linux (unshare, nsenter)")
     tmp = tmp_path_factory.mktemp("compose")
     (tmp / "logs").mkdir()
+    (tmp / "roots").mkdir()
     values = make_operator_files(tmp, sample60)
     model = compose_model(tmp)
     # Docker refuses to start a service that reserves a device this box lacks.
@@ -473,7 +485,6 @@ def stack(sample60: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[S
         reserved = svc.get("deploy", {}).get("resources", {}).get("reservations", {})
         assert not reserved.get("devices"), f"{name} reserves {reserved['devices']}: no GPU here"
     # compose's network: every service name resolves, here all on one loopback.
-    (tmp / "hosts").write_text("127.0.0.1 localhost " + " ".join(model["services"]) + "\n")
     holder = subprocess.Popen(
         ["unshare", "--net", "sh", "-c", "ip link set lo up && echo up && exec sleep infinity"],
         stdout=subprocess.PIPE,
@@ -591,6 +602,11 @@ def test_the_compose_stack_renders_through_a_worker_stop_and_a_redis_restart(
     assert all(r.state is JobState.SUCCEEDED for r in recs), [
         (r.id, r.state, r.message) for r in recs
     ]
+    # Each stage ran on its own service (a worker's name starts with its host name).
+    for r in recs:
+        (done,) = [a for a in led.attempts(r.id) if a.outcome == "succeeded"]
+        service = "sim-worker" if is_simulation(r.id) else "worker"
+        assert done.worker.startswith(f"{service}-"), (r.id, done.worker)
     # Every video whole: the frames of its manifest present, their checksums matching.
     renders = [r for r in recs if not is_simulation(r.id)]
     assert renders and len(renders) < len(recs), "a split run: simulations and renders"
