@@ -8,28 +8,32 @@ start command), make a farm that renders. Here they do, with the real redis-serv
 the real ``farm`` and Blender:
 
 - ``.env`` and the secret files are made as docker/env.example and the README's
-  compose section tell an operator to (``FARM_DEVICE=cpu``: this box has no GPU);
+  compose section tell an operator to (this box has no GPU: ``FARM_DEVICE=cpu`` and
+  docker/compose.cpu.yaml in ``COMPOSE_FILE``, so that no service reserves a GPU);
 - ``docker-compose config`` resolves the model; each service runs with exactly its
   ``environment:`` (over its image's ``ENV``), its command, its secrets under
   /run/secrets, its volumes and configs at their container paths and the image's
-  user (uid 1000, or root for Redis). Every service has a mount namespace and a root
-  of its own (the host's system folders read-only, a private /tmp, /run and /home),
-  so the processes see the paths the containers see; all share one network
-  namespace with loopback only, where ``redis`` resolves to 127.0.0.1 as compose's
-  DNS would have it, and the ``ports:`` are published to the host's loopback by a
-  small forwarder, as Docker's proxy does;
+  user (uid 1000, or root for Redis). Every service has a mount namespace, a root
+  and a host name of its own (the host's system folders read-only, a private /tmp,
+  /run and /home), so the processes see the paths the containers see; all share one
+  network namespace with loopback only, where ``redis`` resolves to 127.0.0.1 as
+  compose's DNS would have it, and the ``ports:`` are published to the host's
+  loopback by a small forwarder, as Docker's proxy does;
 - a tiny split run of the sample is submitted with the README's ``cli submit``;
-- the render worker gets SIGTERM mid-render (a Blender process of its job alive) and
-  a new one is started, as compose's restart would; then Redis is killed mid-render
-  and started again on its append-only file (its volume);
+- the render worker gets SIGTERM mid-render (a Blender process of its job alive),
+  as from ``docker compose stop``; it hands the job back and exits 0 (which
+  ``restart: on-failure`` leaves stopped), and a new one is started, as ``docker
+  compose up`` would; then Redis is killed mid-render and started again on its
+  append-only file (its volume), as ``restart: unless-stopped`` would;
 - at the end every job succeeded in the ledger, every video is whole (all frames of
   its manifest present, checksums matching), the dashboard answered on its published
   port, and the dashboard token (a secret file) appears in no service's output.
 
 What differs from a container, on purpose: no image is built (the host's Python,
-Blender wheel and redis-server run, and PYTHONPATH points at this checkout, the
-project the image would install); tini is not PID 1 (no PID namespace: the entry
-point execs ``farm``, so signals reach it as they would through tini); the official
+Blender wheel and redis-server, Debian's 7.0 rather than the image's 7.4, run, and
+PYTHONPATH points at this checkout, the project the image would install); tini is
+not PID 1 (no PID namespace: the entry point execs ``farm``, so signals reach it as
+they would through tini); the official
 Redis image's docker-entrypoint.sh is a stand-in that does what it does for
 ``redis-server`` (chown the data folder, drop to the redis user); CPU and memory
 limits, health-check timing and restart policies are not applied.
@@ -54,8 +58,6 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -219,6 +221,7 @@ if __name__ == "__main__":
 # The test side.
 # --------------------------------------------------------------------------------------
 
+import pytest  # noqa: E402
 from farm_testing import FAST, blender_processes, howto_line, wait_for  # noqa: E402
 
 from farm.broker.connection import parse_redis_url  # noqa: E402
