@@ -53,6 +53,7 @@ import socket
 import subprocess
 import sys
 import threading
+import urllib.error
 import urllib.request
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -533,6 +534,20 @@ def try_records(led: Ledger) -> list[JobRecord]:
         return []
 
 
+def http_status(url: str) -> int:
+    """A GET's status, redirects not followed (the login answers with one)."""
+
+    class Stay(urllib.request.HTTPRedirectHandler):
+        def redirect_request(self, *args: Any, **kwargs: Any) -> None:
+            return None
+
+    try:
+        with urllib.request.build_opener(Stay).open(url, timeout=30) as resp:
+            return resp.status
+    except urllib.error.HTTPError as err:
+        return err.code
+
+
 def start_redis(stack: Stack) -> None:
     stack.start("redis", "redis")
     wait_for(
@@ -610,6 +625,7 @@ def test_the_compose_stack_renders_through_a_worker_stop_and_a_redis_restart(
         (done,) = [a for a in led.attempts(r.id) if a.outcome == "succeeded"]
         service = "sim-worker" if is_simulation(r.id) else "worker"
         assert done.worker.startswith(f"{service}-"), (r.id, done.worker)
+        assert "-cpu-" in done.worker, f"{done.worker}: not on the CPU"
     # Every video whole: the frames of its manifest present, their checksums matching.
     renders = [r for r in recs if not is_simulation(r.id)]
     assert renders and len(renders) < len(recs), "a split run: simulations and renders"
@@ -629,6 +645,9 @@ def test_the_compose_stack_renders_through_a_worker_stop_and_a_redis_restart(
     with urllib.request.urlopen(url, timeout=30) as page:
         assert page.status == 200
         assert RUN in page.read().decode()
+    # The token it holds is the secret file's: the login link takes that one only.
+    assert http_status(f"{url}login?token={secrets.token_hex(24)}") == 403
+    assert http_status(f"{url}login?token={stack.token}") == 303
     for name in stack.procs:
         assert stack.token not in stack.log(name).read_text(errors="replace"), name
         assert stack.password not in stack.log(name).read_text(errors="replace"), name
