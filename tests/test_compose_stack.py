@@ -477,8 +477,9 @@ def published(model: dict[str, Any], service: str) -> list[str]:
 
 @pytest.fixture(scope="module")
 def stack(sample60: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
-    if os.geteuid() != 0 or shutil.which("nsenter") is None:
-        pytest.fail("the compose stack needs root and util-linux (unshare, nsenter)")
+    if os.geteuid() != 0:
+        # As the Slurm test without Slurm: mounts, namespaces and uid 1000 need root.
+        pytest.skip("the compose stack runs as root only (mount and network namespaces)")
     tmp = tmp_path_factory.mktemp("compose")
     (tmp / "logs").mkdir()
     (tmp / "roots").mkdir()
