@@ -468,20 +468,27 @@ class Ledger:
             raise LedgerError(f"{job_id} is {detail}: only planned, queued or running jobs")
         return detail
 
+    def _ctl_key(self, run: str) -> str:
+        """The run's operator-only control hash (pause flags). Apart from the run's own
+        hash, which workers write as jobs finish, so that Redis ACLs can give workers
+        read-only access to it (issue 21: a worker's password cannot pause a run)."""
+        return f"{self.p}:ctl:run:{run}"
+
     def pause_run(self, name: str, *, who: str = "") -> bool:
         """Stop workers from claiming the run's jobs (running ones finish). False: no
         such run. Their messages are dropped; :meth:`resume_run` publishes them again."""
-        key = self._run_key(name)
-        if not self.r.exists(key):
+        if not self.r.exists(self._run_key(name)):
             return False
         now_ms = int(time.time() * 1000)
-        self.r.hset(key, mapping={"paused": "1", "paused_by": who, "paused_at": now_ms})
+        self.r.hset(
+            self._ctl_key(name), mapping={"paused": "1", "paused_by": who, "paused_at": now_ms}
+        )
         return True
 
     def resume_run(self, name: str, *, who: str = "") -> list[str]:
         """Let workers claim the run's jobs again; returns its queued jobs, for the
         caller to publish (their messages were dropped while it was paused)."""
-        key = self._run_key(name)
+        key = self._ctl_key(name)
         if self.r.hget(key, "paused") != "1":
             return []
         self.r.hset(key, mapping={"paused": "0", "resumed_by": who})
@@ -492,7 +499,7 @@ class Ledger:
 
     def run_paused(self, name: str) -> tuple[str, float] | None:
         """(who, since) while the run is paused, else None."""
-        h = self.r.hmget(self._run_key(name), "paused", "paused_by", "paused_at")
+        h = self.r.hmget(self._ctl_key(name), "paused", "paused_by", "paused_at")
         if h[0] != "1":
             return None
         return h[1] or "", int(h[2] or 0) / 1000.0

@@ -23,7 +23,8 @@ if state == 'running' then
   state = 'queued'
 end
 if state ~= 'queued' then return {'state', state} end
-if redis.call('HGET', P .. ':run:' .. j[2], 'paused') == '1' then return {'paused', j[2]} end
+-- The pause flag lives in the operator-only control hash (ledger.py: _ctl_key).
+if redis.call('HGET', P .. ':ctl:run:' .. j[2], 'paused') == '1' then return {'paused', j[2]} end
 local retry_at = tonumber(redis.call('HGET', k, 'retry_at') or '0')
 if retry_at > NOW then return {'not_yet', tostring(retry_at)} end
 redis.call('HDEL', k, 'retry_at')
