@@ -84,6 +84,11 @@ def make_celery(target: RedisTarget, settings: FarmSettings) -> Celery:
         task_time_limit=int(settings.job_timeout_s + 600),
         worker_max_tasks_per_child=200,
         worker_send_task_events=False,
+        # No remote control (pidbox): the farm never uses it (cancel and pause go through
+        # the ledger), and without it a worker needs no Pub/Sub channel and no pidbox keys
+        # in Redis, so the ACL users (docker/redis-acl.sh) grant none: nobody with a farm
+        # password can broadcast `shutdown` to every worker.
+        worker_enable_remote_control=False,
         task_send_sent_event=False,
         worker_hijack_root_logger=False,
         worker_cancel_long_running_tasks_on_connection_loss=False,
