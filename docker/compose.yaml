@@ -26,13 +26,19 @@ x-images:
   worker-image: &worker-image ${FARM_IMAGE_PREFIX:-blanketgen-farm}/worker:${FARM_IMAGE_TAG:-0.1.0}
   control-image: &control-image ${FARM_IMAGE_PREFIX:-blanketgen-farm}/control:${FARM_IMAGE_TAG:-0.1.0}
 
-# Settings every farm process shares. The password travels as a secret file; the
-# entry point (docker/farm-entrypoint.sh) builds FARM_REDIS_URL from it.
+# Settings every farm process shares. Each service logs in to Redis as its role's ACL
+# user (docker/redis-acl.sh: farm-worker, farm-operator, farm-submit), with FARM_REDIS_USER
+# and that role's password secret in FARM_REDIS_PASSWORD_FILE, set per service below;
+# the entry point (docker/farm-entrypoint.sh) builds FARM_REDIS_URL from them. No
+# service but Redis holds another role's password.
 x-farm-env: &farm-env
   # The compose service, or another box's Redis for workers added elsewhere.
   FARM_REDIS_HOST: ${FARM_REDIS_HOST:-redis}
   FARM_REDIS_PORT: ${FARM_REDIS_PORT:-6379}
-  FARM_REDIS_PASSWORD_FILE: /run/secrets/redis_password
+  # The ledger's key prefix and the Celery queue: Redis's ACL users are limited to
+  # these keys, so Redis's start command reads the same two.
+  FARM_KEY_PREFIX: ${FARM_KEY_PREFIX:-bg}
+  FARM_QUEUE: ${FARM_QUEUE:-blanketgen}
   # A path under /farm/out, or an object store URL (s3://bucket/prefix).
   FARM_OUTPUT_ROOT: ${FARM_OUTPUT_ROOT:-/farm/out}
   # For s3:// output roots: the S3-compatible endpoint and the credentials file (the
@@ -51,7 +57,7 @@ x-worker: &worker-base
   # stages, device and GPU from the environment below.
   command: ["worker"]
   secrets:
-    - redis_password
+    - redis_worker_password
     - aws_credentials
   # SIGTERM makes the worker hand its current job back (Blender killed, staging
   # output removed, lease released); the worker gives Celery up to 60 s for that, so
@@ -95,14 +101,17 @@ services:
     # An exact release, not a moving tag: the ledger's on-disk format (AOF, RDB) must
     # not change under a restart. The same tag as deploy/k8s/redis.yaml.
     image: redis:7.4.2-bookworm
-    # The official entry point drops to the redis user; the password is appended to
-    # the static config from the secret so it never appears in this file.
+    # The official entry point drops to the redis user. The ACL users (issue 21: one
+    # per role, only the commands and keys that role uses; `default` off) are written
+    # after the static config by docker/redis-acl.sh from the four password secrets,
+    # as hashes, so no password appears in this file or in the generated config.
     entrypoint:
       - sh
       - -c
       - >-
         umask 077 &&
-        printf 'include /usr/local/etc/redis/redis.conf\nmaxmemory %s\nrequirepass %s\n' "$${FARM_REDIS_MAXMEMORY:-3gb}" "$$(cat /run/secrets/redis_password)" > /tmp/redis.conf &&
+        printf 'include /usr/local/etc/redis/redis.conf\nmaxmemory %s\n' "$${FARM_REDIS_MAXMEMORY:-3gb}" > /tmp/redis.conf &&
+        sh /usr/local/etc/redis/redis-acl.sh /run/secrets/redis_admin_password /run/secrets/redis_worker_password /run/secrets/redis_operator_password /run/secrets/redis_submit_password >> /tmp/redis.conf &&
         chown redis /tmp/redis.conf &&
         exec docker-entrypoint.sh redis-server /tmp/redis.conf --dir /data
     environment:
@@ -110,14 +119,21 @@ services:
       # (noeviction, redis.conf) instead of being OOM-killed; without it maxmemory is 0,
       # no limit, and noeviction never applies.
       FARM_REDIS_MAXMEMORY: ${FARM_REDIS_MAXMEMORY:-3gb}
+      FARM_KEY_PREFIX: ${FARM_KEY_PREFIX:-bg}
+      FARM_QUEUE: ${FARM_QUEUE:-blanketgen}
     mem_limit: ${FARM_REDIS_MEM_LIMIT:-4g}
     security_opt:
       - no-new-privileges:true
     secrets:
-      - redis_password
+      - redis_admin_password
+      - redis_worker_password
+      - redis_operator_password
+      - redis_submit_password
     configs:
       - source: redis_conf
         target: /usr/local/etc/redis/redis.conf
+      - source: redis_acl
+        target: /usr/local/etc/redis/redis-acl.sh
     volumes:
       - redis-data:/data
     # Published on loopback only, for `farm status` on the host and an SSH tunnel from
@@ -127,7 +143,7 @@ services:
     healthcheck:
       test:
         - CMD-SHELL
-        - REDISCLI_AUTH="$$(cat /run/secrets/redis_password)" redis-cli ping | grep -q PONG
+        - REDISCLI_AUTH="$$(cat /run/secrets/redis_admin_password)" redis-cli --user admin ping | grep -q PONG
       interval: 5s
       timeout: 3s
       retries: 20
@@ -148,8 +164,11 @@ services:
       FARM_DASHBOARD_PORT: "8080"
       # Actions that change state need this token (the dashboard_token secret).
       FARM_DASHBOARD_TOKEN_FILE: /run/secrets/dashboard_token
+      # The operator's Redis user: status, requeue, exclude, pause, cancel, priority.
+      FARM_REDIS_USER: farm-operator
+      FARM_REDIS_PASSWORD_FILE: /run/secrets/redis_operator_password
     secrets:
-      - redis_password
+      - redis_operator_password
       - dashboard_token
       - aws_credentials
     volumes:
@@ -169,6 +188,8 @@ services:
     <<: *worker-base
     environment:
       <<: *farm-env
+      FARM_REDIS_USER: farm-worker
+      FARM_REDIS_PASSWORD_FILE: /run/secrets/redis_worker_password
       # render: the render jobs of split runs (<queue>.render) and the combined jobs
       # of unsplit runs (<queue>), never a simulation, so the GPU never waits on a
       # cloth solver. all: every queue, for a box without simulation workers
@@ -202,6 +223,8 @@ services:
     <<: *worker-base
     environment:
       <<: *farm-env
+      FARM_REDIS_USER: farm-worker
+      FARM_REDIS_PASSWORD_FILE: /run/secrets/redis_worker_password
       # The entry point runs `farm worker --stages simulate --device cpu`, with no
       # --gpu and no GPU claim.
       FARM_WORKER_STAGES: simulate
@@ -235,8 +258,41 @@ services:
       - no-new-privileges:true
     environment:
       <<: *farm-env
+      # The operator's Redis user (as the dashboard's); `farm submit` here works too,
+      # the `submit` service below does it with the submit user's fewer rights.
+      FARM_REDIS_USER: farm-operator
+      FARM_REDIS_PASSWORD_FILE: /run/secrets/redis_operator_password
     secrets:
-      - redis_password
+      - redis_operator_password
+      - aws_credentials
+    volumes:
+      - *dataset-ro
+      - *smpl-ro
+      - *output-rw
+      - type: bind
+        source: ${FARM_EXPORT_DIR:-./export}
+        target: /farm/export
+    depends_on:
+      redis:
+        condition: service_healthy
+
+
+  # Submitting runs with the submit user (no pause, exclude or priority changes):
+  # `docker compose run --rm submit submit ...` (automation that only submits).
+  submit:
+    image: *control-image
+    build:
+      context: ..
+      dockerfile: docker/control.Dockerfile
+    profiles: ["cli"]
+    security_opt:
+      - no-new-privileges:true
+    environment:
+      <<: *farm-env
+      FARM_REDIS_USER: farm-submit
+      FARM_REDIS_PASSWORD_FILE: /run/secrets/redis_submit_password
+    secrets:
+      - redis_submit_password
       - aws_credentials
     volumes:
       - *dataset-ro
@@ -256,10 +312,20 @@ volumes:
 configs:
   redis_conf:
     file: ./redis.conf
+  redis_acl:
+    file: ./redis-acl.sh
 
+# One Redis password per role (docker/redis-acl.sh): `admin` is for whoever operates
+# Redis itself (redis-cli, backups) and only Redis's container holds it.
 secrets:
-  redis_password:
-    file: ${FARM_SECRETS_DIR:-./secrets}/redis_password
+  redis_admin_password:
+    file: ${FARM_SECRETS_DIR:-./secrets}/redis_admin_password
+  redis_worker_password:
+    file: ${FARM_SECRETS_DIR:-./secrets}/redis_worker_password
+  redis_operator_password:
+    file: ${FARM_SECRETS_DIR:-./secrets}/redis_operator_password
+  redis_submit_password:
+    file: ${FARM_SECRETS_DIR:-./secrets}/redis_submit_password
   dashboard_token:
     file: ${FARM_SECRETS_DIR:-./secrets}/dashboard_token
   aws_credentials:

@@ -7,7 +7,7 @@
 #      secret volumes). For each VAR in the list below, VAR_FILE names a file whose
 #      content becomes VAR, so a password never sits in a compose file, `docker
 #      inspect` output or a pod spec.
-#   2. The Redis URL is assembled from host, port, database and password when
+#   2. The Redis URL is assembled from host, port, database, user and password when
 #      FARM_REDIS_URL is not given, percent-encoding the password so any generated
 #      password works. The URL (password included) reaches `farm` only through the
 #      environment variable FARM_REDIS_URL, never as `--redis URL`: a process's argv is
@@ -60,9 +60,14 @@ done
 
 # --- 2. the Redis URL --------------------------------------------------------------
 if [ -z "${FARM_REDIS_URL:-}" ] && [ -n "${FARM_REDIS_HOST:-}" ]; then
+    # FARM_REDIS_USER: the Redis ACL user of this component's role (farm-worker,
+    # farm-operator, farm-submit: docker/redis-acl.sh), whose password is in
+    # FARM_REDIS_PASSWORD(_FILE); without it the password is the default user's.
     auth=""
     if [ -n "${FARM_REDIS_PASSWORD:-}" ]; then
-        auth=":$(python3 -c 'import os, urllib.parse; print(urllib.parse.quote(os.environ["FARM_REDIS_PASSWORD"], safe=""))')@"
+        auth="$(python3 -c 'import os, urllib.parse; q = lambda v: urllib.parse.quote(v, safe=""); print(q(os.environ.get("FARM_REDIS_USER", "")) + ":" + q(os.environ["FARM_REDIS_PASSWORD"]))')@"
+    elif [ -n "${FARM_REDIS_USER:-}" ]; then
+        die "FARM_REDIS_USER=$FARM_REDIS_USER needs its password: FARM_REDIS_PASSWORD_FILE"
     fi
     FARM_REDIS_URL="${FARM_REDIS_SCHEME:-redis}://${auth}${FARM_REDIS_HOST}:${FARM_REDIS_PORT:-6379}/${FARM_REDIS_DB:-0}"
     export FARM_REDIS_URL
