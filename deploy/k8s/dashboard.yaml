@@ -49,8 +49,12 @@ spec:
           env:
             - name: FARM_REDIS_HOST
               value: farm-redis
+            # This role's Redis ACL user and its own password (docker/redis-acl.sh): the pod
+            # holds no other role's password.
+            - name: FARM_REDIS_USER
+              value: farm-operator
             - name: FARM_REDIS_PASSWORD_FILE
-              value: /run/secrets/farm-redis/password
+              value: /run/secrets/farm-redis-operator/password
             - name: FARM_DASHBOARD_TOKEN_FILE
               value: /run/secrets/farm-dashboard/token
             - name: FARM_DASHBOARD_HOST
@@ -87,7 +91,7 @@ spec:
               mountPath: /farm/out
               readOnly: true
             - name: redis-password
-              mountPath: /run/secrets/farm-redis
+              mountPath: /run/secrets/farm-redis-operator
               readOnly: true
             - name: dashboard-token
               mountPath: /run/secrets/farm-dashboard
@@ -102,7 +106,7 @@ spec:
             readOnly: true
         - name: redis-password
           secret:
-            secretName: farm-redis
+            secretName: farm-redis-operator
         - name: dashboard-token
           secret:
             secretName: farm-dashboard

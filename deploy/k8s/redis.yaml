@@ -1,9 +1,12 @@
 # Redis for the farm: job ledger and Celery broker, one replica with a persistent
 # volume (append-only file, noeviction; the config is a byte-identical copy of
-# docker/redis.conf). The password comes from the Secret farm-redis (key: password),
-# created by the operator, never stored here:
-#   kubectl -n blanketgen-farm create secret generic farm-redis \
-#     --from-file=password=<(openssl rand -hex 32 | tr -d '\n')
+# docker/redis.conf, redis-acl.sh one of docker/redis-acl.sh). One ACL user per role
+# (issue 21), each with its own Secret (key: password), created by the operator, never
+# stored here; each farm pod mounts only its own role's:
+#   for role in admin worker operator submit; do
+#     kubectl -n blanketgen-farm create secret generic farm-redis-$role \
+#       --from-file=password=<(openssl rand -hex 32 | tr -d '\n')
+#   done
 # (--from-file, not --from-literal: a literal would sit in kubectl's argv, which every
 # user of the machine can read.) Only the farm's own pods may connect to it
 # (networkpolicy.yaml).
@@ -55,6 +58,117 @@ data:
     # Never evict: evicting kombu's bindings or ledger keys silently loses jobs. A full
     # Redis refuses writes instead, which the farm reports as an infrastructure failure.
     maxmemory-policy noeviction
+  redis-acl.sh: |
+    #!/bin/sh
+    # Writes the farm's Redis ACL users (issue 21: least privilege in Redis) to stdout, as
+    # `user` directives for a redis.conf; the start command of every deployment appends
+    # them to the config it generates (compose, Kubernetes, the Slurm how-to).
+    #
+    # Why users and not one password: with `requirepass`, every component holds the same
+    # all-powerful password, and on Redis 6 `CONFIG SET dir/dbfilename` with it rewrites
+    # Redis's files. Here each role has its own password (a secret of its own) and only
+    # what that role uses, found by running a real worker, `farm submit` and the operator
+    # commands against a Redis with these users and an empty `ACL LOG`
+    # (tests/test_redis_acl.py):
+    #   default        off: a client that does not log in can do nothing
+    #   admin          everything: for whoever operates Redis itself (health checks,
+    #                  backups, `redis-cli`), never given to a farm component
+    #   farm-worker    the ledger's keys and the broker's queues; the operator-only control
+    #                  keys (<prefix>:ctl:*, a run's pause) read-only, so a worker cannot
+    #                  pause a run (Redis 7; see below for Redis 6)
+    #   farm-operator  dashboard and `farm status/requeue/exclude/include/cancel/pause/
+    #                  resume/priority/logs`: the ledger's keys, control keys included, and
+    #                  the queues (requeue and resume publish, priority moves messages)
+    #   farm-submit    `farm submit`: the ledger's keys, the control keys read-only (it
+    #                  reads whether the run is paused), and the queues
+    # No farm user gets CONFIG, DEBUG, MODULE, SHUTDOWN, SAVE/BGSAVE, FLUSHALL/FLUSHDB,
+    # MIGRATE, KEYS, ACL changes or CLIENT KILL (all in @admin or @dangerous, taken away
+    # after the categories are given), nor any Pub/Sub channel (the farm turns Celery's
+    # remote control off, farm/broker/celery_app.py, so nothing of it uses one).
+    #
+    # Passwords are written as SHA-256 hashes (`#<hex>`): the generated config holds no
+    # password, and a password may contain any character (a config line would need it
+    # quoted). A password is a file's content without its final newline, as the farm's
+    # entry point reads it (docker/farm-entrypoint.sh).
+    #
+    # Usage: redis-acl.sh ADMIN_FILE WORKER_FILE OPERATOR_FILE SUBMIT_FILE
+    # Environment:
+    #   FARM_KEY_PREFIX  the ledger's key prefix (default bg), as the farm's settings
+    #   FARM_QUEUE       the Celery queue (default blanketgen), as the farm's settings
+    #   FARM_REDIS_ACL_VERSION  7 (default where `redis-server --version` says 7 or newer,
+    #                    or there is no redis-server to ask) or 6. Redis 6 has no read-only
+    #                    key permissions (`%R~`, Redis 7): there a worker must be given
+    #                    the control keys read-write (it reads a run's pause flag in its
+    #                    claim), so on Redis 6 a worker's (or submit's) password CAN pause a run. The
+    #                    commands are limited all the same (no CONFIG etc.). Redis 6.0
+    #                    also lacks `resetchannels` (6.2); Pub/Sub commands are not granted
+    #                    there either.
+    set -eu
+
+    die() {
+        echo "redis-acl.sh: $*" >&2
+        exit 64
+    }
+
+    [ "$#" -eq 4 ] || die "usage: redis-acl.sh ADMIN_FILE WORKER_FILE OPERATOR_FILE SUBMIT_FILE"
+
+    prefix=${FARM_KEY_PREFIX:-bg}
+    queue=${FARM_QUEUE:-blanketgen}
+    # The farm's settings accept these characters only (farm/settings.py); none is a glob
+    # character, so the patterns below match the farm's keys and nothing wider.
+    case "$prefix" in '' | *[!A-Za-z0-9_.-]*) die "FARM_KEY_PREFIX must match [A-Za-z0-9_.-]+, got '$prefix'" ;; esac
+    case "$queue" in '' | *[!A-Za-z0-9_.-]*) die "FARM_QUEUE must match [A-Za-z0-9_.-]+, got '$queue'" ;; esac
+
+    version=${FARM_REDIS_ACL_VERSION:-}
+    if [ -z "$version" ]; then
+        version=7
+        if command -v redis-server >/dev/null 2>&1; then
+            major=$(redis-server --version | sed -n 's/.* v=\([0-9][0-9]*\)\..*/\1/p')
+            [ -n "$major" ] && [ "$major" -lt 7 ] && version=6
+        fi
+    fi
+    case "$version" in 6 | 7) ;; *) die "FARM_REDIS_ACL_VERSION must be 6 or 7, got '$version'" ;; esac
+
+    hash_of() {
+        [ -r "$1" ] || die "$1: the password file does not exist or is not readable"
+        pw=$(cat "$1")
+        [ -n "$pw" ] || die "$1: the password file is empty"
+        printf '%s' "$pw" | sha256sum | cut -c1-64
+    }
+    admin=$(hash_of "$1")
+    worker=$(hash_of "$2")
+    operator=$(hash_of "$3")
+    submit=$(hash_of "$4")
+
+    # Commands: what the farm calls (redis-py, Lua scripts, kombu), by category, then the
+    # administrative and dangerous ones taken away again. INFO (@dangerous) is given back:
+    # the maintenance reads `INFO server` (run_id: a Redis restart). TIME is in no
+    # category the farm is given; the ledger reads the server's clock.
+    commands="-@all +@read +@write +@scripting +@transaction +@connection -@admin -@dangerous +info +time"
+    # The ledger's key namespaces but the control keys (farm/scheduler/ledger.py, lua/).
+    ledger="~$prefix:job:* ~$prefix:run:* ~$prefix:runs ~$prefix:leases ~$prefix:retries ~$prefix:reap_hold_until ~$prefix:reaper_seen_at ~$prefix:lock:* ~$prefix:worker:* ~$prefix:workers"
+    control="~$prefix:ctl:*"
+    # kombu's keys for the farm's queues: the queue lists (<queue>, <queue>.simulate,
+    # <queue>.render and their priority lists <queue>\x06\x16N), the exchange bindings and
+    # the unacked messages of workers (task_acks_late).
+    broker="~$queue* ~_kombu.binding* ~unacked*"
+
+    if [ "$version" = 7 ]; then
+        channels="resetchannels"
+        everything="~* &* +@all"
+        worker_control="%R$control"
+    else
+        channels=""
+        everything="~* +@all"
+        worker_control="$control"
+        echo "redis-acl.sh: Redis 6 has no read-only keys (%R~): farm-worker and farm-submit get the control keys read-write, so their passwords can pause a run; use Redis 7 to prevent that" >&2
+    fi
+
+    echo "user default off resetpass -@all resetkeys $channels"
+    echo "user admin on resetpass #$admin $everything"
+    echo "user farm-worker on resetpass #$worker resetkeys $channels $commands $ledger $worker_control $broker"
+    echo "user farm-operator on resetpass #$operator resetkeys $channels $commands $ledger $control $broker"
+    echo "user farm-submit on resetpass #$submit resetkeys $channels $commands $ledger $worker_control $broker"
 ---
 # The stable name workers and the dashboard connect to: farm-redis:6379.
 apiVersion: v1
@@ -133,16 +247,18 @@ spec:
           # RDB) must not change under a restart. The same tag as docker/compose.yaml.
           image: redis:7.4.2-bookworm
           # The static config is included, then a memory cap under the container's
-          # limit (a full Redis refuses writes instead of being OOM-killed) and the
-          # password from the Secret, in a file only this container can read. `$$` is
-          # Kubernetes' escape for a literal `$`.
+          # limit (a full Redis refuses writes instead of being OOM-killed) and the ACL
+          # users from the four Secrets (redis-acl.sh, as password hashes), in a file
+          # only this container can read.
           command:
             - sh
             - -c
             - >-
               umask 077 &&
-              printf 'include /usr/local/etc/redis/redis.conf\nmaxmemory 3gb\nrequirepass %s\n'
-              "$$(cat /run/secrets/farm-redis/password)" > /tmp/redis.conf &&
+              printf 'include /usr/local/etc/redis/redis.conf\nmaxmemory 3gb\n' > /tmp/redis.conf &&
+              sh /usr/local/etc/redis/redis-acl.sh /run/secrets/farm-redis/admin
+              /run/secrets/farm-redis/worker /run/secrets/farm-redis/operator
+              /run/secrets/farm-redis/submit >> /tmp/redis.conf &&
               exec redis-server /tmp/redis.conf --dir /data
           ports:
             - name: redis
@@ -152,7 +268,7 @@ spec:
               command:
                 - sh
                 - -c
-                - REDISCLI_AUTH="$(cat /run/secrets/farm-redis/password)" redis-cli ping | grep -q PONG
+                - REDISCLI_AUTH="$(cat /run/secrets/farm-redis/admin)" redis-cli --user admin ping | grep -q PONG
             periodSeconds: 5
             timeoutSeconds: 3
           livenessProbe:
@@ -186,10 +302,31 @@ spec:
         - name: config
           configMap:
             name: farm-redis-config
+        # Every role's password: Redis writes the ACL users from them.
         - name: password
-          secret:
-            secretName: farm-redis
+          projected:
             defaultMode: 0400
+            sources:
+              - secret:
+                  name: farm-redis-admin
+                  items:
+                    - key: password
+                      path: admin
+              - secret:
+                  name: farm-redis-worker
+                  items:
+                    - key: password
+                      path: worker
+              - secret:
+                  name: farm-redis-operator
+                  items:
+                    - key: password
+                      path: operator
+              - secret:
+                  name: farm-redis-submit
+                  items:
+                    - key: password
+                      path: submit
         - name: tmp
           emptyDir:
             medium: Memory

@@ -84,8 +84,12 @@ spec:
               env:
                 - name: FARM_REDIS_HOST
                   value: farm-redis
+                # This role's Redis ACL user and its own password (docker/redis-acl.sh): the pod
+                # holds no other role's password.
+                - name: FARM_REDIS_USER
+                  value: farm-submit
                 - name: FARM_REDIS_PASSWORD_FILE
-                  value: /run/secrets/farm-redis/password
+                  value: /run/secrets/farm-redis-submit/password
                 # For an s3:// output root: `farm submit` checks the bucket before planning.
                 - name: AWS_SHARED_CREDENTIALS_FILE
                   value: /run/secrets/farm-s3/credentials
@@ -107,7 +111,7 @@ spec:
                 - name: output
                   mountPath: /farm/out
                 - name: redis-password
-                  mountPath: /run/secrets/farm-redis
+                  mountPath: /run/secrets/farm-redis-submit
                   readOnly: true
                 - name: s3-credentials
                   mountPath: /run/secrets/farm-s3
@@ -122,7 +126,7 @@ spec:
                 claimName: farm-output
             - name: redis-password
               secret:
-                secretName: farm-redis
+                secretName: farm-redis-submit
             - name: s3-credentials
               secret:
                 secretName: farm-s3

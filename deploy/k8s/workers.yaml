@@ -69,8 +69,12 @@ spec:
           env:
             - name: FARM_REDIS_HOST
               value: farm-redis
+            # This role's Redis ACL user and its own password (docker/redis-acl.sh): the pod
+            # holds no other role's password.
+            - name: FARM_REDIS_USER
+              value: farm-worker
             - name: FARM_REDIS_PASSWORD_FILE
-              value: /run/secrets/farm-redis/password
+              value: /run/secrets/farm-redis-worker/password
             # Render jobs (<queue>.render) and the combined jobs of unsplit runs
             # (<queue>); `all` takes the simulations too.
             - name: FARM_WORKER_STAGES
@@ -140,7 +144,7 @@ spec:
             - name: scratch
               mountPath: /tmp
             - name: redis-password
-              mountPath: /run/secrets/farm-redis
+              mountPath: /run/secrets/farm-redis-worker
               readOnly: true
             - name: s3-credentials
               mountPath: /run/secrets/farm-s3
@@ -159,7 +163,7 @@ spec:
             sizeLimit: 50Gi
         - name: redis-password
           secret:
-            secretName: farm-redis
+            secretName: farm-redis-worker
         - name: s3-credentials
           secret:
             secretName: farm-s3
