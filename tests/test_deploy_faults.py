@@ -516,7 +516,6 @@ def test_compose_redis_has_a_memory_cap_so_noeviction_applies(tmp_path: Path) ->
     (0, no limit) it never is full: it grows until the kernel kills it. The compose
     start command now appends a cap; run that very command's config line through a real
     redis-server and read the cap back."""
-    import re
     import shutil
 
     import redis
@@ -524,15 +523,21 @@ def test_compose_redis_has_a_memory_cap_so_noeviction_applies(tmp_path: Path) ->
     redis_svc = _compose(tmp_path)["services"]["redis"]
     # `$$` is compose's escape of `$`, which the container's shell gets.
     script = redis_svc["entrypoint"][-1].replace("$$", "$")
-    printf = re.search(r"printf (.*?) > /tmp/redis\.conf", script)
-    assert printf, script
-    secret = tmp_path / "redis_password"
-    secret.write_text("compose-test-pw")
-    line = printf.group(1).replace("/run/secrets/redis_password", str(secret))
-    env = {**os.environ, **redis_svc.get("environment", {})}
-    made = subprocess.run(
-        ["sh", "-c", f"printf {line}"], capture_output=True, text=True, env=env, timeout=30
+    # The start command up to redis-server: the config file it writes (the memory cap,
+    # then the ACL users from the password secrets, issue 21), here in tmp_path.
+    setup = script[: script.index("chown redis")].rstrip().removesuffix("&&")
+    assert "> /tmp/redis.conf" in setup and "redis-acl.sh" in setup, script
+    secrets = tmp_path / "secrets"
+    secrets.mkdir()
+    for role in ("admin", "worker", "operator", "submit"):
+        (secrets / f"redis_{role}_password").write_text(f"compose-{role}-pw\n")
+    setup = (
+        setup.replace("/run/secrets/", f"{secrets}/")
+        .replace("/usr/local/etc/redis/redis-acl.sh", str(DOCKER / "redis-acl.sh"))
+        .replace("/tmp/redis.conf", str(tmp_path / "made.conf"))
     )
+    env = {**os.environ, **redis_svc.get("environment", {})}
+    made = subprocess.run(["sh", "-c", setup], capture_output=True, text=True, env=env, timeout=30)
     assert made.returncode == 0, made.stderr
     port = free_port()
     # redis.conf as the container mounts it, its /data (the volume) here.
@@ -541,7 +546,8 @@ def test_compose_redis_has_a_memory_cap_so_noeviction_applies(tmp_path: Path) ->
     static = tmp_path / "static-redis.conf"
     text = (DOCKER / "redis.conf").read_text()
     static.write_text(text.replace("\ndir /data\n", f"\ndir {data}\n"))
-    conf = made.stdout.replace("include /usr/local/etc/redis/redis.conf", f"include {static}")
+    conf = (tmp_path / "made.conf").read_text()
+    conf = conf.replace("include /usr/local/etc/redis/redis.conf", f"include {static}")
     conf += f"port {port}\nbind 127.0.0.1\n"
     (tmp_path / "redis.conf").write_text(conf)
     server = shutil.which("redis-server")
@@ -549,7 +555,7 @@ def test_compose_redis_has_a_memory_cap_so_noeviction_applies(tmp_path: Path) ->
         pytest.fail("redis-server is not installed (apt-get install redis-server)")
     proc = subprocess.Popen([server, str(tmp_path / "redis.conf")], stdout=subprocess.DEVNULL)
     try:
-        client = redis.Redis(port=port, password="compose-test-pw")
+        client = redis.Redis(port=port, username="admin", password="compose-admin-pw")
 
         def up() -> bool:
             try:

@@ -583,15 +583,22 @@ def test_compose_requires_the_data_paths(tmp_path: Path) -> None:
 def test_compose_redis_is_persistent_and_guarded(compose: dict[str, Any]) -> None:
     redis = compose["services"]["redis"]
     assert re.fullmatch(r"redis:7(\.\d+)*(-\w+)?", redis["image"]), redis["image"]
-    assert [s["source"] for s in redis["secrets"]] == ["redis_password"]
+    # Every role's password (issue 21): Redis writes its ACL users from them.
+    assert [s["source"] for s in redis["secrets"]] == [
+        f"redis_{role}_password" for role in ("admin", "worker", "operator", "submit")
+    ]
     assert {(v["type"], v["source"], v["target"]) for v in redis["volumes"]} == {
         ("volume", "redis-data", "/data")
     }
-    assert [c["target"] for c in redis["configs"]] == ["/usr/local/etc/redis/redis.conf"]
+    assert [c["target"] for c in redis["configs"]] == [
+        "/usr/local/etc/redis/redis.conf",
+        "/usr/local/etc/redis/redis-acl.sh",
+    ]
     assert Path(compose["configs"]["redis_conf"]["file"]) == DOCKER / "redis.conf"
     script = " ".join(redis["entrypoint"])
     assert "include /usr/local/etc/redis/redis.conf" in script
-    assert "requirepass" in script and "/run/secrets/redis_password" in script
+    assert "redis-acl.sh" in script and "/run/secrets/redis_worker_password" in script
+    assert "requirepass" not in script
     # The official entry point drops root before redis-server runs.
     assert "exec docker-entrypoint.sh redis-server" in script
     assert [p["host_ip"] for p in redis["ports"]] == ["127.0.0.1"]
@@ -713,14 +720,20 @@ def test_compose_farm_services_share_paths_and_settings(
     assert mounts["worker"]["/farm/out"]["source"] == mounts["cli"]["/farm/out"]["source"]
     # The cloth tracks a simulation worker writes are read by the render workers.
     assert mounts["sim-worker"] == mounts["worker"]
-    for name in ("worker", "sim-worker", "dashboard", "cli"):
+    roles = {"worker": "worker", "sim-worker": "worker", "dashboard": "operator",
+             "cli": "operator", "submit": "submit"}  # fmt: skip
+    for name, role in roles.items():
         env = services[name]["environment"]
         assert env["FARM_REDIS_HOST"] == "redis", name
-        assert env["FARM_REDIS_PASSWORD_FILE"] == "/run/secrets/redis_password", name
+        assert env["FARM_REDIS_PASSWORD_FILE"] == f"/run/secrets/redis_{role}_password", name
         assert env["FARM_OUTPUT_ROOT"] == "/farm/out", name
         assert env["AWS_SHARED_CREDENTIALS_FILE"] == "/run/secrets/aws_credentials", name
     assert services["cli"]["profiles"] == ["cli"]
-    assert set(compose["secrets"]) == {"redis_password", "dashboard_token", "aws_credentials"}
+    assert set(compose["secrets"]) == {
+        *(f"redis_{role}_password" for role in ("admin", "worker", "operator", "submit")),
+        "dashboard_token",
+        "aws_credentials",
+    }
     s3 = compose_config(tmp_path, FARM_OUTPUT_ROOT="s3://renders/run1")["services"]
     for name in ("worker", "sim-worker"):
         assert s3[name]["environment"]["FARM_OUTPUT_ROOT"] == "s3://renders/run1", name
@@ -1041,7 +1054,14 @@ def volume_claims(spec: dict[str, Any]) -> dict[str, str]:
 
 
 def secrets_used(spec: dict[str, Any]) -> set[str]:
-    return {v["secret"]["secretName"] for v in spec["volumes"] if "secret" in v}
+    """The Secrets a pod mounts, as a volume of its own or in a projected volume."""
+    names = {v["secret"]["secretName"] for v in spec["volumes"] if "secret" in v}
+    for v in spec["volumes"]:
+        names |= {
+            src["secret"]["name"] for src in v.get("projected", {}).get("sources", [])
+            if "secret" in src
+        }  # fmt: skip
+    return names
 
 
 def test_k8s_redis_is_a_statefulset_with_a_volume_and_a_secret() -> None:
@@ -1052,9 +1072,11 @@ def test_k8s_redis_is_a_statefulset_with_a_volume_and_a_secret() -> None:
     assert [
         m["mountPath"] for m in container["volumeMounts"] if m["name"] == claim["metadata"]["name"]
     ] == ["/data"]
-    assert "farm-redis" in secrets_used(spec)
+    assert {f"farm-redis-{r}" for r in ("admin", "worker", "operator", "submit")} <= (
+        secrets_used(spec)
+    )
     script = " ".join(container["command"])
-    assert "requirepass" in script and "include /usr/local/etc/redis/redis.conf" in script
+    assert "redis-acl.sh" in script and "include /usr/local/etc/redis/redis.conf" in script
     assert (
         sts["spec"]["serviceName"]
         == k8s_object("Service", "farm-redis-headless")["metadata"]["name"]
@@ -1087,7 +1109,7 @@ def test_k8s_workers_request_one_gpu_and_hand_jobs_back() -> None:
     assert k8s_object("PersistentVolumeClaim", "farm-output")["spec"]["accessModes"] == [
         "ReadWriteMany"
     ]
-    assert "farm-redis" in secrets_used(spec)
+    assert "farm-redis-worker" in secrets_used(spec)
 
 
 def container_env(container: dict[str, Any]) -> dict[str, Any]:
@@ -1163,7 +1185,7 @@ def test_k8s_dashboard_has_a_service_and_a_token() -> None:
     assert (
         port["containerPort"] == 8080 and service["spec"]["ports"][0]["targetPort"] == port["name"]
     )
-    assert {"farm-redis", "farm-dashboard"} <= secrets_used(spec)
+    assert {"farm-redis-operator", "farm-dashboard"} <= secrets_used(spec)
     env = {e["name"]: e.get("value") for e in container["env"]}
     assert env["FARM_DASHBOARD_TOKEN_FILE"] == "/run/secrets/farm-dashboard/token"
 
@@ -1419,12 +1441,19 @@ def test_k8s_submit_job_plans_like_the_workers() -> None:
     assert submit["envFrom"] == worker["envFrom"]
     job_env = {e["name"]: e.get("value") for e in submit["env"]}
     worker_env = {e["name"]: e.get("value") for e in worker["env"]}
-    for name in ("FARM_REDIS_HOST", "FARM_REDIS_PASSWORD_FILE", "AWS_SHARED_CREDENTIALS_FILE"):
+    for name in ("FARM_REDIS_HOST", "AWS_SHARED_CREDENTIALS_FILE"):
         assert job_env.get(name) == worker_env[name], name
+    # Its own Redis user and password (issue 21), not the workers'.
+    assert job_env["FARM_REDIS_USER"] == "farm-submit"
+    assert job_env["FARM_REDIS_PASSWORD_FILE"] == "/run/secrets/farm-redis-submit/password"
     job_spec = job["spec"]["template"]["spec"]
-    assert {"farm-redis", "farm-s3"} <= secrets_used(job_spec)
+    assert {"farm-redis-submit", "farm-s3"} <= secrets_used(job_spec)
     mounts = {m["mountPath"] for m in submit["volumeMounts"]}
-    assert {m["mountPath"] for m in worker["volumeMounts"] if m["mountPath"] != "/tmp"} <= mounts
+    assert {
+        m["mountPath"]
+        for m in worker["volumeMounts"]
+        if m["mountPath"] not in ("/tmp", "/run/secrets/farm-redis-worker")
+    } <= mounts
 
 
 def test_submit_job_is_documented_with_create_job_from_the_template() -> None:
@@ -1515,7 +1544,9 @@ def test_only_farm_pods_reach_redis_and_the_dashboard() -> None:
     for w in workloads():
         if w.labels == redis_labels:
             continue
-        holds_password = "farm-redis" in secrets_used({"volumes": w.pod.get("volumes", [])})
+        holds_password = any(
+            s.startswith("farm-redis-") for s in secrets_used({"volumes": w.pod.get("volumes", [])})
+        )
         assert ingress_allowed(w.labels, 6379, redis_labels) == holds_password, w.where
         assert not ingress_allowed(w.labels, 6380, redis_labels), w.where
     assert ingress_allowed(pod_labels("Deployment", "farm-worker"), 8080, dashboard_labels)
