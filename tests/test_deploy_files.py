@@ -954,11 +954,17 @@ def test_slurm_howto_redis_starts_with_the_shipped_config(
     result = run(["bash", "-euo", "pipefail", "-c", start], env=env)
     log = shared / "redis" / "redis.log"
     assert result.returncode == 0, result.stderr + (log.read_text() if log.exists() else "")
-    password_file = home / ".config" / "blanketgen-farm" / "redis_password"
-    assert password_file.stat().st_mode & 0o077 == 0, "the password file is yours alone"
-    assert (home / ".config" / "blanketgen-farm" / "redis.conf").stat().st_mode & 0o077 == 0
-    password = password_file.read_text().strip()
-    client = redis.Redis(port=port, password=password, decode_responses=True)
+    config_dir = home / ".config" / "blanketgen-farm"
+    for role in ("admin", "worker", "operator", "submit"):
+        password_file = config_dir / f"redis_{role}_password"
+        assert password_file.stat().st_mode & 0o077 == 0, "the password file is yours alone"
+    assert (config_dir / "redis.conf").stat().st_mode & 0o077 == 0
+    conf_text = (config_dir / "redis.conf").read_text()
+    assert "requirepass" not in conf_text
+    for role in ("admin", "worker", "operator", "submit"):
+        assert (config_dir / f"redis_{role}_password").read_text().strip() not in conf_text
+    password = (config_dir / "redis_admin_password").read_text().strip()
+    client = redis.Redis(port=port, username="admin", password=password, decode_responses=True)
     try:
         deadline = time.monotonic() + 20
         while True:
@@ -975,6 +981,15 @@ def test_slurm_howto_redis_starts_with_the_shipped_config(
         with pytest.raises(redis.AuthenticationError):
             redis.Redis(port=port).ping()
         client.set("k", "v")
+        # The workers' user (issue 21): the ledger, yes; Redis's files, no.
+        worker = redis.Redis(
+            port=port,
+            username="farm-worker",
+            password=(config_dir / "redis_worker_password").read_text().strip(),
+        )
+        worker.set("bg:lock:x", "1")
+        with pytest.raises(redis.exceptions.NoPermissionError):
+            worker.config_set("dir", "/tmp")
     finally:
         stop = howto_line("redis-cli -h $FARM_REDIS_HOST")
         stopped = run(["bash", "-c", stop], env=env)
@@ -2036,7 +2051,7 @@ def test_healthcheck_reads_the_heartbeat_age(tmp_path: Path) -> None:
 
 #: Distinctive (found by a substring search), with characters a URL must encode.
 SBATCH_PASSWORD = "Sbatch-Pw-3Vm6/t:@x"
-SBATCH_URL = "redis://:Sbatch-Pw-3Vm6%2Ft%3A%40x@redis.cluster.internal:6379/0"
+SBATCH_URL = "redis://farm-worker:Sbatch-Pw-3Vm6%2Ft%3A%40x@redis.cluster.internal:6379/0"
 
 
 def sbatch_env(tmp_path: Path, stub: Stub, mode: int = 0o600) -> dict[str, str]:
@@ -2045,7 +2060,7 @@ def sbatch_env(tmp_path: Path, stub: Stub, mode: int = 0o600) -> dict[str, str]:
     (venv / "bin" / "farm").symlink_to(stub.bin_dir / "farm")
     (venv / "bin" / "python").symlink_to(sys.executable)
     home = tmp_path / "home"
-    secret = home / ".config" / "blanketgen-farm" / "redis_password"
+    secret = home / ".config" / "blanketgen-farm" / "redis_worker_password"
     secret.parent.mkdir(parents=True)
     secret.write_text(SBATCH_PASSWORD)
     secret.chmod(mode)

@@ -24,7 +24,10 @@
 #   FARM_BIND        with FARM_SIF: the shared paths to bind (dataset, SMPL, output)
 #   FARM_REDIS_HOST  the Redis host, with FARM_REDIS_PORT (6379), FARM_REDIS_DB (0)
 #                    and FARM_REDIS_PASSWORD_FILE (default
-#                    ~/.config/blanketgen-farm/redis_password, readable by you only)
+#                    ~/.config/blanketgen-farm/redis_worker_password, readable by you
+#                    only): the password of FARM_REDIS_USER (default farm-worker, the
+#                    workers' Redis ACL user, docker/redis-acl.sh; empty: Redis's
+#                    default user, for a Redis with `requirepass` only)
 #   FARM_REDIS_URL   only a URL without a password (redis[s]://HOST:PORT/DB); one with
 #                    a password is refused, as Slurm has stored it with the job: submit
 #                    with `env -u FARM_REDIS_URL sbatch ...`
@@ -99,7 +102,7 @@ case "${FARM_REDIS_URL:-}" in
 esac
 if [ -z "${FARM_REDIS_URL:-}" ]; then
     [ -n "${FARM_REDIS_HOST:-}" ] || die "set FARM_REDIS_URL, or FARM_REDIS_HOST and a password file"
-    password_file=${FARM_REDIS_PASSWORD_FILE:-$HOME/.config/blanketgen-farm/redis_password}
+    password_file=${FARM_REDIS_PASSWORD_FILE:-$HOME/.config/blanketgen-farm/redis_worker_password}
     [ -r "$password_file" ] || die "FARM_REDIS_PASSWORD_FILE=$password_file is not readable"
     case "$(stat -c %a "$password_file")" in
     ?00) ;;
@@ -111,7 +114,11 @@ if [ -z "${FARM_REDIS_URL:-}" ]; then
     encoded=$("$FARM_VENV/bin/python" -c 'import os, urllib.parse; print(urllib.parse.quote(os.environ["FARM_REDIS_PASSWORD"], safe=""))' 2>/dev/null ||
         python3 -c 'import os, urllib.parse; print(urllib.parse.quote(os.environ["FARM_REDIS_PASSWORD"], safe=""))')
     unset FARM_REDIS_PASSWORD
-    FARM_REDIS_URL="${FARM_REDIS_SCHEME:-redis}://:${encoded}@${FARM_REDIS_HOST}:${FARM_REDIS_PORT:-6379}/${FARM_REDIS_DB:-0}"
+    # The workers' own ACL user (issue 21): its password cannot pause a run or change
+    # Redis's configuration. A hyphenated name needs no escaping in a URL.
+    user=${FARM_REDIS_USER-farm-worker}
+    case "$user" in *[!A-Za-z0-9_.-]*) die "FARM_REDIS_USER must match [A-Za-z0-9_.-]*, got '$user'" ;; esac
+    FARM_REDIS_URL="${FARM_REDIS_SCHEME:-redis}://${user}:${encoded}@${FARM_REDIS_HOST}:${FARM_REDIS_PORT:-6379}/${FARM_REDIS_DB:-0}"
 fi
 # The URL carries the password, so it reaches the worker only through the environment
 # (`farm worker` reads --redis from FARM_REDIS_URL): never as `--redis URL`, since a
