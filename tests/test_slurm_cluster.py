@@ -225,13 +225,21 @@ class HowTo:
         assert result.returncode == 0, f"{script}\n{result.stdout}\n{result.stderr}"
         return result.stdout
 
+    def role_password(self, role: str) -> str:
+        """A Redis ACL user's password, as the how-to's Redis step wrote it (issue 21)."""
+        path = self.home / ".config" / "blanketgen-farm" / f"redis_{role}_password"
+        return path.read_text().strip()
+
     @property
     def password(self) -> str:
-        return (self.home / ".config" / "blanketgen-farm" / "redis_password").read_text().strip()
+        """The workers' password: the one farm-workers.sbatch reads on the node."""
+        return self.role_password("worker")
 
     @property
     def url(self) -> str:
-        return f"redis://:{self.password}@127.0.0.1:{self.env['FARM_REDIS_PORT']}/0"
+        """The operator's URL, as the how-to exports it on the login node."""
+        pw = self.role_password("operator")
+        return f"redis://farm-operator:{pw}@127.0.0.1:{self.env['FARM_REDIS_PORT']}/0"
 
 
 @pytest.fixture(scope="module")
