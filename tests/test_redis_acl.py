@@ -244,12 +244,36 @@ def test_redis6_loads_the_users_and_refuses_config_but_cannot_make_keys_read_onl
         srv.proc.wait(timeout=30)
 
 
-def test_the_acl_script_refuses_redis7_syntax_on_redis6_only_by_choice() -> None:
-    """Version 7 output uses `%R~` and `resetchannels`, which Redis 6.0 cannot parse;
-    version 6 output uses neither."""
-    text = ACL_SCRIPT.read_text()
-    assert "%R" in text and "resetchannels" in text
-    assert "version=6" in text
+@pytest.mark.parametrize(
+    ("reported", "read_only"), [("6.0.16", False), ("6.2.14", False), ("7.4.2", True)]
+)
+def test_the_acl_script_writes_the_form_the_redis_on_path_can_read(
+    tmp_path: Path, reported: str, read_only: bool
+) -> None:
+    """The Slurm how-to runs redis-acl.sh beside the distribution's Redis: it asks
+    `redis-server --version` and writes `%R~` and `resetchannels` (Redis 7) only where
+    they parse, else the Redis 6 form, saying what it cannot enforce there."""
+    fake = tmp_path / "bin"
+    fake.mkdir()
+    (fake / "redis-server").write_text(
+        f"#!/bin/sh\necho 'Redis server v={reported} sha=00000000:0 malloc=jemalloc bits=64'\n"
+    )
+    (fake / "redis-server").chmod(0o755)
+    secrets = tmp_path / "s"
+    secrets.mkdir()
+    for role in ROLES:
+        (secrets / role).write_text(f"{role}-pw")
+    env = {**os.environ, "PATH": f"{fake}{os.pathsep}{os.environ['PATH']}"}
+    env.pop("FARM_REDIS_ACL_VERSION", None)
+    res = subprocess.run(
+        ["sh", str(ACL_SCRIPT), *(str(secrets / r) for r in ROLES)],
+        capture_output=True, text=True, env=env, check=True,
+    )  # fmt: skip
+    worker = next(line for line in res.stdout.splitlines() if line.startswith("user farm-worker"))
+    assert ("%R~bg:ctl:*" in worker) is read_only
+    assert ("resetchannels" in res.stdout) is read_only
+    assert ("can pause a run" in res.stderr) is not read_only
+    assert "worker-pw" not in res.stdout  # hashes only
 
 
 # -- every deployment gives each role its own secret ------------------------------------
