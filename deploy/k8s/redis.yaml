@@ -86,6 +86,15 @@ data:
     # after the categories are given), nor any Pub/Sub channel (the farm turns Celery's
     # remote control off, farm/broker/celery_app.py, so nothing of it uses one).
     #
+    # What these users cannot separate (Redis ACLs limit commands and keys, not which Lua
+    # script runs: EVAL takes any script): a worker writes the job records (<prefix>:job:*,
+    # the run's state sets, counters and events, the run's hash) in its claim, heartbeat
+    # and completion scripts, and exclude, include, requeue, cancel and a run's priority
+    # write those same keys. So a worker's password can still mark a video excluded or
+    # change a run's priority by writing them; only the pause has moved to the control
+    # keys. Closing the rest needs those operator decisions recorded in control keys too
+    # (e.g. <prefix>:ctl:excluded, read by the worker-side scripts, export and status).
+    #
     # Passwords are written as SHA-256 hashes (`#<hex>`): the generated config holds no
     # password, and a password may contain any character (a config line would need it
     # quoted). A password is a file's content without its final newline, as the farm's
