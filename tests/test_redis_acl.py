@@ -174,6 +174,24 @@ def test_a_worker_password_cannot_pause_a_run(acl_redis: AclRedis) -> None:
         submit.hset("bg:ctl:run:r1", "paused", "1")
 
 
+@pytest.mark.redis
+def test_a_worker_password_cannot_change_a_runs_priority(acl_redis: AclRedis) -> None:
+    """The priority lives in the control keys too: workers read it (each publish
+    carries it), the operator and `farm submit --priority` set it."""
+    from farm.scheduler.priority import RunPriority
+
+    acl_redis.client("admin").hset("bg:run:r1", mapping={"name": "r1"})
+    worker = Ledger(acl_redis.client("farm-worker"), FAST)
+    with pytest.raises(redis.exceptions.NoPermissionError):
+        worker.set_run_priority("r1", RunPriority.URGENT, who="mallory")
+    assert worker.broker_priorities(["r1/test/v"]) == [RunPriority.NORMAL.broker_priority]
+    submit = Ledger(acl_redis.client("farm-submit"), FAST)
+    submit.set_run_priority("r1", RunPriority.HIGH, who="ci")
+    operator = Ledger(acl_redis.client("farm-operator"), FAST)
+    assert operator.set_run_priority("r1", RunPriority.LOW, who="erin") == RunPriority.HIGH
+    assert worker.run_priority("r1") == RunPriority.LOW
+
+
 def _farm(srv: AclRedis, user: str, *args: str) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, **FAST.as_env(), "FARM_REDIS_URL": srv.url(user)}
     res = subprocess.run([*FARM, *args], env=env, capture_output=True, text=True, timeout=180)
@@ -195,7 +213,7 @@ def test_each_role_does_its_work_with_no_acl_denial(
         acl_redis, "farm-submit", "submit", str(run.dataset_root), "--smpl", str(run.smpl_dir),
         "--out", str(run.output_root), "--run", "acl", "--profile", "fast", "--frames", "3",
         "--grid", "10", "--settle", "2", "--settle-max", "2", "--scale", "0.25",
-        "--samples", "4", "--sequence", seq,
+        "--samples", "4", "--sequence", seq, "--priority", "high",
     )  # fmt: skip
     admin = acl_redis.client("admin")
     w = start_worker(acl_redis.url("farm-worker"), "w1", FAST, tmp_path / "logs")

@@ -73,14 +73,15 @@ data:
     #   default        off: a client that does not log in can do nothing
     #   admin          everything: for whoever operates Redis itself (health checks,
     #                  backups, `redis-cli`), never given to a farm component
-    #   farm-worker    the ledger's keys and the broker's queues; the operator-only control
-    #                  keys (<prefix>:ctl:*, a run's pause) read-only, so a worker cannot
-    #                  pause a run (Redis 7; see below for Redis 6)
+    #   farm-worker    the ledger's keys and the broker's queues; the control keys
+    #                  (<prefix>:ctl:*: a run's pause and priority) read-only, so a worker
+    #                  cannot pause a run or change its priority (Redis 7; see below for 6)
     #   farm-operator  dashboard and `farm status/requeue/exclude/include/cancel/pause/
     #                  resume/priority/logs`: the ledger's keys, control keys included, and
     #                  the queues (requeue and resume publish, priority moves messages)
-    #   farm-submit    `farm submit`: the ledger's keys, the control keys read-only (it
-    #                  reads whether the run is paused), and the queues
+    #   farm-submit    `farm submit`: the ledger's keys, the queues, the control keys
+    #                  read-only (it reads whether the run is paused) but the priorities
+    #                  (<prefix>:ctl:priority:*, `farm submit --priority`)
     # No farm user gets CONFIG, DEBUG, MODULE, SHUTDOWN, SAVE/BGSAVE, FLUSHALL/FLUSHDB,
     # MIGRATE, KEYS, ACL changes or CLIENT KILL (all in @admin or @dangerous, taken away
     # after the categories are given), nor any Pub/Sub channel (the farm turns Celery's
@@ -90,9 +91,9 @@ data:
     # script runs: EVAL takes any script): a worker writes the job records (<prefix>:job:*,
     # the run's state sets, counters and events, the run's hash) in its claim, heartbeat
     # and completion scripts, and exclude, include, requeue, cancel and a run's priority
-    # write those same keys. So a worker's password can still mark a video excluded or
-    # change a run's priority by writing them; only the pause has moved to the control
-    # keys. Closing the rest needs those operator decisions recorded in control keys too
+    # write those same keys. So a worker's password can still mark a video excluded (or
+    # requeue or cancel a job) by writing them; the pause and the priority have moved to
+    # the control keys. Closing the rest needs those operator decisions recorded in control keys too
     # (e.g. <prefix>:ctl:excluded, read by the worker-side scripts, export and status).
     #
     # Passwords are written as SHA-256 hashes (`#<hex>`): the generated config holds no
@@ -157,6 +158,7 @@ data:
     # The ledger's key namespaces but the control keys (farm/scheduler/ledger.py, lua/).
     ledger="~$prefix:job:* ~$prefix:run:* ~$prefix:runs ~$prefix:leases ~$prefix:retries ~$prefix:reap_hold_until ~$prefix:reaper_seen_at ~$prefix:lock:* ~$prefix:worker:* ~$prefix:workers"
     control="~$prefix:ctl:*"
+    priority="~$prefix:ctl:priority:*"
     # kombu's keys for the farm's queues: the queue lists (<queue>, <queue>.simulate,
     # <queue>.render and their priority lists <queue>\x06\x16N), the exchange bindings and
     # the unacked messages of workers (task_acks_late).
@@ -177,7 +179,7 @@ data:
     echo "user admin on resetpass #$admin $everything"
     echo "user farm-worker on resetpass #$worker resetkeys $channels $commands $ledger $worker_control $broker"
     echo "user farm-operator on resetpass #$operator resetkeys $channels $commands $ledger $control $broker"
-    echo "user farm-submit on resetpass #$submit resetkeys $channels $commands $ledger $worker_control $broker"
+    echo "user farm-submit on resetpass #$submit resetkeys $channels $commands $ledger $worker_control $priority $broker"
 ---
 # The stable name workers and the dashboard connect to: farm-redis:6379.
 apiVersion: v1

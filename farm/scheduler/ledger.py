@@ -474,6 +474,12 @@ class Ledger:
         read-only access to it (issue 21: a worker's password cannot pause a run)."""
         return f"{self.p}:ctl:run:{run}"
 
+    def _priority_key(self, run: str) -> str:
+        """The run's priority (set at submit, changed by an operator), in a control hash
+        of its own: workers read it (to publish follow-ups) but may not write it, and
+        `farm submit` may write it without being able to pause a run (redis-acl.sh)."""
+        return f"{self.p}:ctl:priority:{run}"
+
     def pause_run(self, name: str, *, who: str = "") -> bool:
         """Stop workers from claiming the run's jobs (running ones finish). False: no
         such run. Their messages are dropped; :meth:`resume_run` publishes them again."""
@@ -508,9 +514,9 @@ class Ledger:
         """Give a run another priority; returns the one it had. Jobs published from now
         on carry it; moving the messages already waiting is the caller's part
         (:func:`farm.broker.celery_app.reprioritise`). LookupError: no such run."""
-        key = self._run_key(name)
-        if not self.r.exists(key):
+        if not self.r.exists(self._run_key(name)):
             raise LookupError(f"no run {name!r}")
+        key = self._priority_key(name)
         before = RunPriority.parse(self.r.hget(key, "priority"))
         now_ms = int(time.time() * 1000)
         self.r.hset(
@@ -521,12 +527,12 @@ class Ledger:
 
     def run_priority_set_by(self, name: str) -> tuple[str, float] | None:
         """(who, when) of the run's last priority change; None if it never had one."""
-        by, at = self.r.hmget(self._run_key(name), "priority_by", "priority_at")
+        by, at = self.r.hmget(self._priority_key(name), "priority_by", "priority_at")
         return None if at is None else (by or "", int(at) / 1000.0)
 
     def run_priority(self, name: str) -> RunPriority:
         """The run's priority (normal unless one was set)."""
-        return RunPriority.parse(self.r.hget(self._run_key(name), "priority"))
+        return RunPriority.parse(self.r.hget(self._priority_key(name), "priority"))
 
     def broker_routes(self, job_ids: list[str]) -> list[str]:
         """The queue of each job's message: a simulation's goes to the simulate queue,
@@ -553,7 +559,7 @@ class Ledger:
         runs = sorted({job_id.split("/", 1)[0] for job_id in job_ids})
         pipe = self.r.pipeline(transaction=False)
         for run in runs:
-            pipe.hget(self._run_key(run), "priority")
+            pipe.hget(self._priority_key(run), "priority")
         level = {run: _broker_priority(raw) for run, raw in zip(runs, pipe.execute(), strict=True)}
         return [level[job_id.split("/", 1)[0]] for job_id in job_ids]
 
