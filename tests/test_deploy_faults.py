@@ -548,7 +548,8 @@ def test_compose_redis_has_a_memory_cap_so_noeviction_applies(tmp_path: Path) ->
     static.write_text(text.replace("\ndir /data\n", f"\ndir {data}\n"))
     conf = (tmp_path / "made.conf").read_text()
     conf = conf.replace("include /usr/local/etc/redis/redis.conf", f"include {static}")
-    conf += f"port {port}\nbind 127.0.0.1\n"
+    # Its data directory here (compose gives `--dir /data`), not the working directory.
+    conf += f"port {port}\nbind 127.0.0.1\ndir {data}\n"
     (tmp_path / "redis.conf").write_text(conf)
     server = shutil.which("redis-server")
     if server is None:
