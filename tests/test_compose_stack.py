@@ -72,6 +72,8 @@ KERNEL_DIRS = ("dev", "proc", "sys")
 #: Private, empty per service, as in a fresh container.
 PRIVATE_DIRS = ("tmp", "run", "home", "root")
 CLONE_NEWNET = 0x40000000
+#: The compose file's Redis ACL users, one password secret each (redis_<role>_password).
+REDIS_ROLES = ("admin", "worker", "operator", "submit")
 SYSTEM_PATH = "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin"
 
 #: The official Redis image's docker-entrypoint.sh, for `redis-server`: own the data
@@ -268,7 +270,7 @@ class Stack:
     tmp: Path
     model: dict[str, Any]
     netns: str
-    password: str
+    passwords: dict[str, str]  # Redis's ACL users' passwords, by role
     token: str
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
     starts: int = 0
@@ -311,8 +313,13 @@ class Stack:
         hosts = self.tmp / "roots" / f"{hostname}.hosts"
         hosts.write_text(f"127.0.0.1 localhost {hostname} {' '.join(self.model['services'])}\n")
         mounts.append({"source": str(hosts), "target": "/etc/hosts"})
-        # The interpreter's prefix lives under /root, private in each root.
+        # The interpreter's prefix lives under /root, private in each root; the checkout
+        # (code and venv) too where it lies outside the host folders shown (a CI clone
+        # under /tmp).
         mounts.append({"source": sys.base_prefix, "target": sys.base_prefix, "read_only": True})
+        for path in sorted({ROOT, Path(sys.prefix)}):
+            if path.parts[1] not in HOST_DIRS:
+                mounts.append({"source": str(path), "target": str(path), "read_only": True})
         if "build" in svc:
             build = svc["build"]
             env, workdir, user = image_config(Path(build["context"]) / build["dockerfile"])
@@ -393,7 +400,7 @@ def make_operator_files(tmp: Path, sample: Any) -> dict[str, str]:
     secrets_dir = tmp / "secrets"
     secrets_dir.mkdir()
     values = {
-        "redis_password": secrets.token_hex(32),
+        **{f"redis_{role}_password": secrets.token_hex(32) for role in REDIS_ROLES},
         "dashboard_token": secrets.token_hex(24),
         "aws_credentials": "",
     }
@@ -501,7 +508,8 @@ def stack(sample60: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[S
         [sys.executable, __file__, "forward", netns, *ports], stdout=subprocess.PIPE
     )
     assert forwarder.stdout is not None and forwarder.stdout.readline() == b"forwarding\n"
-    s = Stack(tmp, model, netns, values["redis_password"], values["dashboard_token"])
+    passwords = {role: values[f"redis_{role}_password"] for role in REDIS_ROLES}
+    s = Stack(tmp, model, netns, passwords, values["dashboard_token"])
     try:
         yield s
     finally:
@@ -515,9 +523,10 @@ def stack(sample60: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[S
 
 
 def ledger(stack: Stack) -> Ledger:
-    """The ledger through Redis' published port, as `farm status` on the host reads it."""
+    """The ledger through Redis' published port, as `farm status` on the host reads it
+    (as the farm-operator ACL user, as the README's host commands do)."""
     port = int(published(stack.model, "redis")[0].split(":")[1])
-    url = f"redis://:{stack.password}@127.0.0.1:{port}/0"
+    url = f"redis://farm-operator:{stack.passwords['operator']}@127.0.0.1:{port}/0"
     return Ledger(parse_redis_url(url).client(), FAST)
 
 
@@ -651,4 +660,5 @@ def test_the_compose_stack_renders_through_a_worker_stop_and_a_redis_restart(
     assert http_status(f"{url}login?token={stack.token}") == 303
     for name in stack.procs:
         assert stack.token not in stack.log(name).read_text(errors="replace"), name
-        assert stack.password not in stack.log(name).read_text(errors="replace"), name
+        for password in stack.passwords.values():
+            assert password not in stack.log(name).read_text(errors="replace"), name
