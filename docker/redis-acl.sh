@@ -9,7 +9,8 @@
 # what that role uses, found by running a real worker, `farm submit` and the operator
 # commands against a Redis with these users and an empty `ACL LOG`
 # (tests/test_redis_acl.py):
-#   default        off: a client that does not log in can do nothing
+#   default        the admin (same password): a client that does not log in can do
+#                  nothing, and the append-only file replays (see the end)
 #   admin          everything: for whoever operates Redis itself (health checks,
 #                  backups, `redis-cli`), never given to a farm component
 #   farm-worker    the ledger's keys and the broker's queues; the control keys
@@ -114,7 +115,12 @@ else
     echo "redis-acl.sh: Redis 6 has no read-only keys (%R~): farm-worker and farm-submit get the control keys read-write, so their passwords can pause a run; use Redis 7 to prevent that" >&2
 fi
 
-echo "user default off resetpass -@all resetkeys $channels"
+# `default` is the admin, behind the admin's password, not `off`: Redis replays the
+# MULTI/EXEC blocks of its append-only file as `default` and checks its ACL again at
+# each EXEC (redis/redis#14541; Debian's 7.0 does), so with `default off` a restart
+# silently dropped every transaction of the ledger (tests/test_redis_acl.py). A client
+# that does not log in is still refused everything (NOAUTH): `default` has a password.
+echo "user default on resetpass #$admin $everything"
 echo "user admin on resetpass #$admin $everything"
 echo "user farm-worker on resetpass #$worker resetkeys $channels $commands $ledger $worker_control $broker"
 echo "user farm-operator on resetpass #$operator resetkeys $channels $commands $ledger $control $broker"
