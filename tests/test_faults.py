@@ -275,8 +275,9 @@ def test_a_redis_outage_longer_than_the_lease_cancels_no_render(
             f"the first frame (log {w.log_path})",
             poll=0.05,
         )
-        blender = [p for p in psutil.process_iter(["cmdline"])
-                   if "blender_jobs" in (p.info.get("cmdline") or [])]  # fmt: skip
+        # This worker's Blender (not another test's, running beside it under xdist).
+        blender = [p for p in psutil.Process(w.proc.pid).children(recursive=True)
+                   if "blender_jobs" in p.cmdline()]  # fmt: skip
         srv.stop()
         time.sleep(FAST.lease_s * 2.5)  # well past every lease
         srv.start()
