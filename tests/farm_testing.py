@@ -190,6 +190,16 @@ def copy_dataset_root(sample_root, tmp_path: Path, data: dict, name: str) -> Pat
     return path
 
 
+def redis_answers(client: object) -> bool:
+    """Whether a Redis client's server answers PING yet (for :func:`wait_for`)."""
+    import redis
+
+    try:
+        return bool(client.ping())  # type: ignore[attr-defined]
+    except (redis.ConnectionError, FileNotFoundError):
+        return False
+
+
 def free_port() -> int:
     """A TCP port on loopback that nothing listens on right now."""
     import socket

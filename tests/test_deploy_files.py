@@ -36,7 +36,7 @@ from typing import Any
 
 import pytest
 import yaml
-from farm_testing import howto_block, howto_line
+from farm_testing import free_port, howto_block, howto_line, redis_answers, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -765,11 +765,6 @@ def test_compose_farm_services_share_paths_and_settings(
 # --------------------------------------------------------------------------------------
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
 
 def k8s_manifests() -> list[Path]:
     """The manifests (examples/ too), not the kustomization."""
@@ -897,16 +892,13 @@ def test_redis_conf_is_accepted_by_redis_server(tmp_path: Path, server: str | No
         # No retries: a refused command must fail at once, not after back-off.
         no_retry = Retry(NoBackoff(), 0)
         client = redis.Redis(port=port, password="s3cret", decode_responses=True, retry=no_retry)
-        deadline = time.monotonic() + 20
-        while True:
-            try:
-                client.ping()
-                break
-            except redis.ConnectionError:
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    out = proc.stdout.read().decode() if proc.stdout else ""
-                    raise AssertionError(f"redis-server did not start:\n{out}") from None
-                time.sleep(0.1)
+        def up() -> bool:
+            if proc.poll() is not None:
+                out = proc.stdout.read().decode() if proc.stdout else ""
+                raise AssertionError(f"redis-server did not start:\n{out}")
+            return redis_answers(client)
+
+        wait_for(up, 20, "redis-server to answer", poll=0.1)
         assert client.config_get("appendonly") == {"appendonly": "yes"}
         assert client.config_get("appendfsync") == {"appendfsync": "everysec"}
         assert client.config_get("maxmemory-policy") == {"maxmemory-policy": "noeviction"}
@@ -987,15 +979,7 @@ def test_slurm_howto_redis_starts_with_the_shipped_config(
     password = (config_dir / "redis_admin_password").read_text().strip()
     client = redis.Redis(port=port, username="admin", password=password, decode_responses=True)
     try:
-        deadline = time.monotonic() + 20
-        while True:
-            try:
-                client.ping()
-                break
-            except redis.ConnectionError:
-                if time.monotonic() > deadline:
-                    raise AssertionError(f"Redis did not come up:\n{log.read_text()}") from None
-                time.sleep(0.1)
+        wait_for(lambda: redis_answers(client), 20, f"Redis to come up (log {log})", poll=0.1)
         assert client.config_get("dir") == {"dir": str(shared / "redis")}
         assert client.config_get("appendonly") == {"appendonly": "yes"}
         assert client.config_get("maxmemory-policy") == {"maxmemory-policy": "noeviction"}

@@ -22,7 +22,15 @@ from pathlib import Path
 import pytest
 import redis
 import yaml
-from farm_testing import FARM, FAST, start_worker, stop_workers, tiny_run, wait_for
+from farm_testing import (
+    FARM,
+    FAST,
+    redis_answers,
+    start_worker,
+    stop_workers,
+    tiny_run,
+    wait_for,
+)
 
 from farm.broker.embedded_redis import EmbeddedRedis, bundled_redis_server
 from farm.scheduler.ledger import Ledger
@@ -265,8 +273,8 @@ def test_a_restart_replays_every_transaction_of_the_append_only_file(
     srv.proc.wait()
     srv.proc = subprocess.Popen([executable, str(conf)], stdout=subprocess.DEVNULL)
     try:
-        wait_for(lambda: _pings(srv), 20, f"redis-server to restart ({srv.log})")
         admin = srv.client("admin")
+        wait_for(lambda: redis_answers(admin), 20, f"redis-server to restart ({srv.log})")
         assert admin.get("bg:lock:plain") == "1"
         assert admin.hgetall("bg:job:t1:x") == {"state": "running", "owner": "w1"}, (
             srv.log.read_text()[-2000:]
@@ -280,13 +288,6 @@ def test_a_restart_replays_every_transaction_of_the_append_only_file(
     finally:
         srv.proc.terminate()
         srv.proc.wait(timeout=30)
-
-
-def _pings(srv: AclRedis) -> bool:
-    try:
-        return bool(srv.client("admin").ping())
-    except (redis.ConnectionError, FileNotFoundError):
-        return False
 
 
 @pytest.mark.redis
