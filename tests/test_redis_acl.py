@@ -269,7 +269,17 @@ def test_a_restart_replays_every_transaction_of_the_append_only_file(
         tx.sadd("bg:run:t1:running", "x")
         tx.execute()
     worker.set("bg:lock:plain", "1")  # a write outside a transaction, for comparison
-    srv.proc.kill()  # a crash: the AOF is all there is
+    # Both writes in the append-only file (everysec may hold a write back a moment under
+    # load), then a crash: the AOF is all there is.
+    wait_for(
+        lambda: all(
+            any(word in f.read_bytes() for f in srv.log.parent.rglob("appendonly.aof*"))
+            for word in (b"bg:lock:plain", b"EXEC", b"bg:job:t1:x")
+        ),
+        30,
+        f"the writes to reach the append-only file ({srv.log.parent})",
+    )
+    srv.proc.kill()
     srv.proc.wait()
     srv.proc = subprocess.Popen([executable, str(conf)], stdout=subprocess.DEVNULL)
     try:
