@@ -14,8 +14,8 @@
 #   admin          everything: for whoever operates Redis itself (health checks,
 #                  backups, `redis-cli`), never given to a farm component
 #   farm-worker    the ledger's keys and the broker's queues; the control keys
-#                  (<prefix>:ctl:*: a run's pause and priority) read-only, so a worker
-#                  cannot pause a run or change its priority (Redis 7; see below for 6)
+#                  (<prefix>:ctl:*: a run's pause, priority and exclusions) read-only, so a worker
+#                  cannot pause a run, change its priority or exclude a video (Redis 7; see below for 6)
 #   farm-operator  dashboard and `farm status/requeue/exclude/include/cancel/pause/
 #                  resume/priority/logs`: the ledger's keys, control keys included, and
 #                  the queues (requeue and resume publish, priority moves messages)
@@ -30,11 +30,13 @@
 # What these users cannot separate (Redis ACLs limit commands and keys, not which Lua
 # script runs: EVAL takes any script): a worker writes the job records (<prefix>:job:*,
 # the run's state sets, counters and events, the run's hash) in its claim, heartbeat
-# and completion scripts, and exclude, include, requeue, cancel and a run's priority
-# write those same keys. So a worker's password can still mark a video excluded (or
-# requeue or cancel a job) by writing them; the pause and the priority have moved to
-# the control keys. Closing the rest needs those operator decisions recorded in control keys too
-# (e.g. <prefix>:ctl:excluded, read by the worker-side scripts, export and status).
+# and completion scripts, so a worker's password can rewrite a job's state. What an
+# operator decides lives in the control keys instead: a run's pause and priority, and
+# its exclusions (<prefix>:ctl:excluded:<run>, the operator's record of each
+# excluded video). The export, the review pages and the counts by reason read the
+# exclusions from there, and the exclude, include and requeue scripts write them
+# first, so a worker's password is refused before the job changes and a job hash
+# rewritten to 'excluded' takes nothing out of the dataset.
 #
 # Passwords are written as SHA-256 hashes (`#<hex>`): the generated config holds no
 # password, and a password may contain any character (a config line would need it
@@ -49,7 +51,7 @@
 #                    or there is no redis-server to ask) or 6. Redis 6 has no read-only
 #                    key permissions (`%R~`, Redis 7): there a worker must be given
 #                    the control keys read-write (it reads a run's pause flag in its
-#                    claim), so on Redis 6 a worker's (or submit's) password CAN pause a run. The
+#                    claim), so on Redis 6 a worker's (or submit's) password CAN pause a run or exclude a video. The
 #                    commands are limited all the same (no CONFIG etc.). Redis 6.0
 #                    also lacks `resetchannels` (6.2); Pub/Sub commands are not granted
 #                    there either.

@@ -487,3 +487,34 @@ def test_reaping_holds_for_one_lease_after_the_ledger_was_out_of_reach(r: redis.
         reaped += led.reap()[0]
         time.sleep(0.05)
     assert reaped == [job.job_id], "after one lease the dead owner's job goes"
+
+
+def test_exclusions_are_the_operators_records_and_keep_their_history(r: redis.Redis) -> None:
+    """The run's exclusions (a control key) hold who excluded what and why; a second
+    exclusion replaces the record and the history says what it replaced; a requeue or
+    an inclusion ends it."""
+    led = _ledger(r)
+    led.create_run(RUN)
+    jobs = _jobs(3)
+    led.add_jobs(jobs, enqueue=True)
+    a, b, c = (j.job_id for j in jobs)
+    led.exclude(a, "cloth_failure", note="through the knee", who="ana")
+    led.exclude(a, "gt_error", note="legs swapped", who="bo")
+    led.exclude(b, "other", who="ana")
+    xs = led.exclusions("t1")
+    assert set(xs) == {a, b}
+    assert (xs[a].reason, xs[a].note, xs[a].by, xs[a].previous) == (
+        "gt_error", "legs swapped", "bo", "queued"
+    )  # fmt: skip
+    assert (xs[a].split, xs[a].video) == (jobs[0].spec.split, jobs[0].video)
+    events = [e for e in led.job_events("t1", a) if e.type == "excluded"]
+    assert [e.fields["who"] for e in events] == ["ana", "bo"]
+    assert events[1].fields["replaces"] == "cloth_failure by ana: through the knee"
+    assert led.run_stats("t1").excluded_by_reason == {"gt_error": 1, "other": 1}
+    assert led.include(a, who="cy") == "queued"
+    assert led.requeue([b]) == [b]
+    assert led.exclusions("t1") == {}
+    rec = led.job(a)
+    assert rec and not rec.excluded and rec.exclude_reason is None
+    with pytest.raises(LedgerError, match="not excluded"):
+        led.include(c)

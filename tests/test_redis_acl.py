@@ -200,6 +200,45 @@ def test_a_worker_password_cannot_change_a_runs_priority(acl_redis: AclRedis) ->
     assert worker.run_priority("r1") == RunPriority.LOW
 
 
+@pytest.mark.redis
+def test_a_worker_password_cannot_exclude_a_video(acl_redis: AclRedis, tmp_path: Path) -> None:
+    """Exclusions are the operator's records in a control key: a worker's password is
+    refused the exclusion (and the inclusion or requeue that would end one) before the
+    job changes, and a job hash a worker rewrites to 'excluded' takes nothing out of
+    the export; the operator's exclusion does, and a worker cannot end it."""
+    from farm.export.exclusions import LedgerExclusions
+    from farm.scheduler.plan import make_job
+
+    run = tiny_run("r1", tmp_path / "data", tmp_path / "smpl", tmp_path / "out")
+    submit = Ledger(acl_redis.client("farm-submit"), FAST)
+    submit.create_run(run)
+    jobs = [make_job(run, "test", "seq", 0, 48 * i, 48 * i + 48, 200) for i in range(2)]
+    submit.add_jobs(jobs, enqueue=True)
+    a, b = (j.job_id for j in jobs)
+    worker = Ledger(acl_redis.client("farm-worker"), FAST)
+    with pytest.raises(redis.exceptions.ResponseError, match="can't access"):
+        worker.exclude(a, "other", note="mallory was here", who="mallory")
+    assert worker.state(a) == "queued" and worker.exclusions("r1") == {}
+    # The worker writes the job's hash and state sets itself: no operator's record.
+    w = worker.r
+    w.hset(f"bg:job:{a}", mapping={"state": "excluded", "excluded": "1", "exclude_reason": "x"})
+    w.zrem("bg:run:r1:st:queued", a)
+    w.zadd("bg:run:r1:st:excluded", {a: 0})
+    operator = Ledger(acl_redis.client("farm-operator"), FAST)
+    rec = operator.job(a)
+    assert rec and not rec.excluded and rec.exclude_reason is None
+    assert LedgerExclusions(operator, "r1").verdicts() == {}
+    operator.exclude(b, "gt_error", note="legs swapped", who="erin")
+    verdicts = LedgerExclusions(operator, "r1").verdicts()
+    assert [(v.state, v.reason, v.note) for v in verdicts.values()] == [
+        ("excluded", "gt_error", "legs swapped")
+    ]
+    for end in (lambda: worker.include(b, who="mallory"), lambda: worker.requeue([b])):
+        with pytest.raises(redis.exceptions.ResponseError, match="can't access"):
+            end()
+    assert worker.state(b) == "excluded" and set(worker.exclusions("r1")) == {b}
+
+
 def _farm(srv: AclRedis, user: str, *args: str) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, **FAST.as_env(), "FARM_REDIS_URL": srv.url(user)}
     res = subprocess.run([*FARM, *args], env=env, capture_output=True, text=True, timeout=180)

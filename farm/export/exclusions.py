@@ -118,7 +118,9 @@ def write_exclusions(path: Path, verdicts: dict[str, Verdict]) -> None:
 
 class LedgerExclusions:
     """The ledger's excluded and failed jobs of one run (adapter over
-    :class:`farm.scheduler.ledger.Ledger`)."""
+    :class:`farm.scheduler.ledger.Ledger`). The exclusions come from the run's
+    operator-only records (:meth:`Ledger.exclusions`), not from the jobs' states, which
+    workers write: a worker's password cannot take a video out of the dataset."""
 
     def __init__(self, ledger, run: str, where: str = "ledger"):  # noqa: ANN001 - Ledger
         self.ledger = ledger
@@ -129,17 +131,14 @@ class LedgerExclusions:
         from farm.scheduler.ledger import JobState
 
         out: dict[str, Verdict] = {}
-        for state in (JobState.FAILED, JobState.EXCLUDED):
-            ids = list(self.ledger.iter_jobs(self.run, state))
-            for start in range(0, len(ids), 1000):
-                for rec in self.ledger.jobs(ids[start : start + 1000]):
-                    if rec.state is JobState.EXCLUDED:
-                        verdict = Verdict(
-                            "excluded", rec.exclude_reason or "unspecified", rec.exclude_note or ""
-                        )
-                    elif rec.state is JobState.FAILED:
-                        verdict = Verdict("failed", rec.failure_class or "unknown", rec.message)
-                    else:  # left the state while we paged
-                        continue
-                    out[video_key(rec.split, rec.video)] = verdict
+        excluded = self.ledger.exclusions(self.run)
+        ids = [i for i in self.ledger.iter_jobs(self.run, JobState.FAILED) if i not in excluded]
+        for start in range(0, len(ids), 1000):
+            for rec in self.ledger.jobs(ids[start : start + 1000]):
+                if rec.state is JobState.FAILED:  # else: left the state while we paged
+                    out[video_key(rec.split, rec.video)] = Verdict(
+                        "failed", rec.failure_class or "unknown", rec.message
+                    )
+        for x in excluded.values():
+            out[video_key(x.split, x.video)] = Verdict("excluded", x.reason, x.note)
         return out

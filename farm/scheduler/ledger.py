@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -122,6 +123,37 @@ class Event:
     type: str
     ts: float
     fields: dict[str, str]
+
+
+@dataclass(frozen=True)
+class Exclusion:
+    """An operator's decision to take a video out of the run, as the run's exclusions
+    (an operator-only control key) record it: the authority the export, the review
+    pages and the counts by reason read, never the job's hash, which workers write."""
+
+    job: str
+    split: str
+    video: str
+    reason: str
+    note: str = ""
+    by: str = ""
+    at: float | None = None  # seconds since the epoch
+    previous: str = ""  # the state it was taken from
+
+    @classmethod
+    def from_json(cls, job_id: str, raw: str) -> Exclusion:
+        d = json.loads(raw)
+        at = d.get("at")
+        return cls(
+            job=job_id,
+            split=str(d.get("split") or ""),
+            video=str(d.get("video") or ""),
+            reason=str(d.get("reason") or "unknown"),
+            note=str(d.get("note") or ""),
+            by=str(d.get("by") or ""),
+            at=int(at) / 1000.0 if isinstance(at, int | float) else None,
+            previous=str(d.get("from") or ""),
+        )
 
 
 @dataclass(frozen=True)
@@ -194,7 +226,11 @@ class JobRecord:
         return self.state in TERMINAL_STATES
 
     @classmethod
-    def from_hash(cls, job_id: str, h: dict[str, str]) -> JobRecord:
+    def from_hash(
+        cls, job_id: str, h: dict[str, str], exclusion: Exclusion | None = None
+    ) -> JobRecord:
+        """The job's hash, with its exclusion from the run's exclusions (``exclusion``:
+        none, the job is not excluded, whatever its hash says)."""
         def _int(name: str, default: int | None = None) -> int | None:
             v = h.get(name)
             return int(v) if v not in (None, "") else default
@@ -244,11 +280,11 @@ class JobRecord:
             follow_up=_str("follow_up"),
             timings=json.loads(h["timings"]) if h.get("timings") else {},
             result_json=_str("result"),
-            excluded=h.get("excluded") == "1",
-            exclude_reason=_str("exclude_reason"),
-            exclude_note=_str("exclude_note"),
-            excluded_by=_str("excluded_by"),
-            excluded_at=_ts("excluded_at"),
+            excluded=exclusion is not None,
+            exclude_reason=exclusion.reason if exclusion else None,
+            exclude_note=(exclusion.note or None) if exclusion else None,
+            excluded_by=(exclusion.by or None) if exclusion else None,
+            excluded_at=exclusion.at if exclusion else None,
             gt_suspect=h.get("gt_suspect") == "1",
             raw=dict(h),
         )
@@ -473,6 +509,12 @@ class Ledger:
         hash, which workers write as jobs finish, so that Redis ACLs can give workers
         read-only access to it (issue 21: a worker's password cannot pause a run)."""
         return f"{self.p}:ctl:run:{run}"
+
+    def _exclusions_key(self, run: str) -> str:
+        """The run's exclusions (job id -> the operator's record, JSON), a control key:
+        workers may read it, only an operator's password writes it (the Lua scripts'
+        ``xkey``), so a worker's password cannot exclude a video."""
+        return f"{self.p}:ctl:excluded:{run}"
 
     def _priority_key(self, run: str) -> str:
         """The run's priority (set at submit, changed by an operator), in a control hash
@@ -835,14 +877,30 @@ class Ledger:
     # -- reads ---------------------------------------------------------------------
 
     def job(self, job_id: str) -> JobRecord | None:
-        h = self.r.hgetall(self._job_key(job_id))
-        return JobRecord.from_hash(job_id, h) if h else None
+        found = self.jobs([job_id])
+        return found[0] if found else None
 
     def jobs(self, ids: Sequence[str]) -> list[JobRecord]:
+        """The jobs' records (missing ones left out), each with its exclusion."""
         pipe = self.r.pipeline(transaction=False)
         for job_id in ids:
             pipe.hgetall(self._job_key(job_id))
-        return [JobRecord.from_hash(i, h) for i, h in zip(ids, pipe.execute(), strict=True) if h]
+            pipe.hget(self._exclusions_key(job_id.split("/", 1)[0]), job_id)
+        replies = pipe.execute()
+        out = []
+        for i, job_id in enumerate(ids):
+            h, raw = replies[2 * i], replies[2 * i + 1]
+            if h:
+                x = Exclusion.from_json(job_id, raw) if raw else None
+                out.append(JobRecord.from_hash(job_id, h, x))
+        return out
+
+    def exclusions(self, run: str) -> dict[str, Exclusion]:
+        """Every exclusion of the run by job id (the operator's records)."""
+        return {
+            job_id: Exclusion.from_json(job_id, raw)
+            for job_id, raw in self.r.hscan_iter(self._exclusions_key(run), count=1000)
+        }
 
     def state(self, job_id: str) -> JobState | None:
         s = self.r.hget(self._job_key(job_id), "state")
@@ -912,7 +970,7 @@ class Ledger:
         window_ms = int(min(max(window_s, 0.0), self.STATS_WINDOW_MAX_S) * 1000)
         for _ in range(2):
             reply = json.loads(self._call("run_stats", run, window_ms))
-            now, since, counts, tally, failed, excluded, suspects, jobs, frames = reply
+            now, since, counts, tally, failed, _excluded, suspects, jobs, frames = reply
             t = _pairs(tally)
             if t.get("counted") == "1" or not self.r.exists(self._run_key(run, "jobs")):
                 break
@@ -945,7 +1003,9 @@ class Ledger:
             frames_expected=int(t.get("fe", 0)),
             gt_suspect=int(suspects),
             failed_by_class=_most_first(failed),
-            excluded_by_reason=_most_first(excluded),
+            excluded_by_reason=dict(
+                Counter(x.reason for x in self.exclusions(run).values()).most_common()
+            ),
             succeeded_since=int(jobs),
             frames_since=int(frames),
         )

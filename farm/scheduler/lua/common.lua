@@ -12,6 +12,10 @@ local NOW = tonumber(T[1]) * 1000 + math.floor(tonumber(T[2]) / 1000)
 
 local function jkey(id) return P .. ':job:' .. id end
 local function rkey(run, suffix) return P .. ':run:' .. run .. ':' .. suffix end
+-- A run's exclusions, job id -> the operator's record (JSON): a control key, which a
+-- worker's Redis user may read but not write, so only an operator excludes a video.
+-- Scripts write it before anything else, so a user refused it changes nothing.
+local function xkey(run) return P .. ':ctl:excluded:' .. run end
 local LEASES = P .. ':leases'
 -- Queued jobs waiting out a retry back-off, scored by when they may run again.
 local RETRIES = P .. ':retries'

@@ -12,13 +12,16 @@ for i = 6, #ARGV do
   local k = jkey(id)
   local j = redis.call('HMGET', k, 'state', 'run', 'group')
   if j[1] and allowed[j[1]] then
+    if j[1] == 'excluded' then
+      -- A person's requeue ends the exclusion: the operator's record goes first (a
+      -- control key, refused to a worker's password before this job changed).
+      redis.call('HDEL', xkey(j[2]), id)
+      redis.call('HSET', k, 'excluded', '0')
+    end
     if reset then
       redis.call('HSET', k, 'content_failures', 0, 'infra_failures', 0)
       redis.call('HDEL', k, 'failure_class', 'message', 'flag', 'finished_at', 'stop_reason',
         'stop_frame')
-    end
-    if j[1] == 'excluded' then
-      redis.call('HSET', k, 'excluded', '0')
     end
     redis.call('HSET', k, 'queued_at', NOW)
     redis.call('HDEL', k, 'retry_at') -- a person's requeue does not wait for a back-off
