@@ -102,10 +102,11 @@ def submit_before(led: Ledger, app, run: RunSettings, plan, batch: int = 500) ->
     """How ``submit_run`` submitted before issue 14: the old add_jobs script in batches of
     500 (every job's fields built, also for jobs the ledger has), then one Celery
     ``send_task`` per new job."""
-    from farm.scheduler.ledger import _lua, job_fields
+    from farm.scheduler.ledger import job_fields
+    from farm.scheduler.ledger.base import lua_script
     from farm.scheduler.submit import refuse_shared_videos
 
-    script = led.r.register_script(_lua("common.lua") + "\n" + OLD_ADD_JOBS_LUA)
+    script = led.r.register_script(lua_script("common.lua") + "\n" + OLD_ADD_JOBS_LUA)
     refuse_shared_videos(led, run, plan)
     led.create_run(run)
     added: list[str] = []
