@@ -1,5 +1,5 @@
 #!/bin/sh
-# Writes the farm's Redis ACL users (issue 21: least privilege in Redis) to stdout, as
+# Writes the farm's Redis ACL users (least privilege in Redis) to stdout, as
 # `user` directives for a redis.conf; the start command of every deployment appends
 # them to the config it generates (compose, Kubernetes, the Slurm how-to).
 #

@@ -1,4 +1,4 @@
-"""Least privilege in Redis (issue 21): the ACL users that docker/redis-acl.sh writes,
+"""Least privilege in Redis: the ACL users that docker/redis-acl.sh writes,
 on a real redis-server, with the farm's real processes.
 
 Before, every component held one all-powerful password (``requirepass``): a worker's

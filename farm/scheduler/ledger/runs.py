@@ -57,7 +57,7 @@ class RunsMixin(LedgerBase):
     def _ctl_key(self, run: str) -> str:
         """The run's operator-only control hash (pause flags). Apart from the run's own
         hash, which workers write as jobs finish, so that Redis ACLs can give workers
-        read-only access to it (issue 21: a worker's password cannot pause a run)."""
+        read-only access to it (a worker's password cannot pause a run)."""
         return f"{self.p}:ctl:run:{run}"
 
     def _exclusions_key(self, run: str) -> str:
