@@ -29,8 +29,10 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
+import redis
 
 # Every worker the suite starts (in-process settings, `farm run`, `farm worker`) skips
 # the start-up device probe unless its test turns it on (test_device_probe.py and the
@@ -109,6 +111,25 @@ def sample60(tmp_path_factory: pytest.TempPathFactory):
 def smpl_dir(sample_root) -> Path:
     """The sample's generated SMPL models (SMPL_{NEUTRAL,MALE,FEMALE}.pkl, H36M regressor)."""
     return sample_root.smpl_dir
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
+    """A real redis-server shared by one test module (``EmbeddedRedis``, unix socket);
+    ``r`` gives each test a flushed client of it."""
+    from farm_testing import start_redis
+
+    srv = start_redis(tmp_path_factory.mktemp("redis"))
+    yield srv
+    srv.close()
+
+
+@pytest.fixture()
+def r(server: Any) -> Iterator[redis.Redis]:
+    c = server.client()
+    c.flushall()
+    yield c
+    c.close()
 
 
 @pytest.fixture

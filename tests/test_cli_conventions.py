@@ -218,15 +218,6 @@ LONG_SEQ = "a_very_long_sequence_name_that_goes_on_and_on_past_eighty_columns_00
 LONG_WORKER = "gpu-worker-with-a-rather-long-name-on-node-0042.cluster.example.org"
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
-    from farm_testing import start_redis
-
-    srv = start_redis(tmp_path_factory.mktemp("redis"))
-    yield srv
-    srv.close()
-
-
 class _Ledger:
     """A run with a succeeded job of a long name, a running one and a queued one."""
 

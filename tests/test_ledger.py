@@ -6,12 +6,10 @@ import json
 import threading
 import time
 import uuid
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import redis
-from farm_testing import start_redis
 
 from farm.contract import FailureClass
 from farm.scheduler.ledger import LOST_TOO_OFTEN, JobState, Ledger, LedgerError
@@ -19,21 +17,6 @@ from farm.scheduler.plan import PlannedJob, RunSettings, make_job
 from farm.settings import FarmSettings
 
 pytestmark = pytest.mark.redis
-
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[object]:
-    srv = start_redis(tmp_path_factory.mktemp("redis"))
-    yield srv
-    srv.close()
-
-
-@pytest.fixture()
-def r(server: object) -> Iterator[redis.Redis]:
-    c = server.client()  # type: ignore[attr-defined]
-    c.flushall()
-    yield c
-    c.close()
 
 
 def _ledger(r: redis.Redis, **kw: object) -> Ledger:

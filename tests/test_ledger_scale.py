@@ -12,7 +12,6 @@ import random
 import time
 import uuid
 from collections import Counter, defaultdict
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -45,21 +44,6 @@ pytestmark = pytest.mark.redis
 RUN = RunSettings(name="sc", dataset_root=Path("/d"), smpl_dir=Path("/m"), output_root=Path("/o"))
 GROUPS = (("train", "seqA"), ("train", "seqB"), ("validation", "seqC"), ("test", "seqD"))
 REASONS = ("gt_error", "cloth_failure", "other")
-
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[EmbeddedRedis]:
-    srv = start_redis(tmp_path_factory.mktemp("redis"))
-    yield srv
-    srv.close()
-
-
-@pytest.fixture()
-def r(server: EmbeddedRedis) -> Iterator[redis.Redis]:
-    c = server.client()
-    c.flushall()
-    yield c
-    c.close()
 
 
 # -- the reference: every job's hash ------------------------------------------------------

@@ -11,12 +11,10 @@ import json
 import os
 import time
 import uuid
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import redis
-from farm_testing import start_redis
 from typer.testing import CliRunner
 
 from farm.broker.celery_app import broker_job_ids
@@ -32,21 +30,6 @@ from farm.storage.paths import attempt_log_path
 pytestmark = pytest.mark.redis
 
 RUN = "cli"
-
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[EmbeddedRedis]:
-    srv = start_redis(tmp_path_factory.mktemp("redis"))
-    yield srv
-    srv.close()
-
-
-@pytest.fixture()
-def r(server: EmbeddedRedis) -> Iterator[redis.Redis]:
-    c = server.client()
-    c.flushall()
-    yield c
-    c.close()
 
 
 @pytest.fixture()

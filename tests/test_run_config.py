@@ -15,7 +15,6 @@
 from __future__ import annotations
 
 import tomllib
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -312,15 +311,6 @@ def test_options_built_in_code_count_their_non_default_values(tmp_path: Path) ->
 
 
 # -- farm submit: the ledger's run settings ---------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator:
-    from farm_testing import start_redis
-
-    srv = start_redis(tmp_path_factory.mktemp("redis"))
-    yield srv
-    srv.close()
 
 
 @pytest.mark.redis
