@@ -14,7 +14,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.contract import ClothSettings, RenderProfile, SceneSettings
@@ -167,6 +167,17 @@ def wait_for(cond: Callable[[], object], timeout: float, what: str, poll: float 
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout} s waiting for {what}")
         time.sleep(poll)
+
+
+def wait_rendering(led: Any, job: str, timeout: float, log: object) -> Any:
+    """Wait until ``job`` is running and its owner has rendered a frame; its record."""
+    from farm.scheduler.ledger import JobState
+
+    def rendering() -> object:
+        rec = led.job(job)
+        return rec if rec and rec.state is JobState.RUNNING and rec.frames_done >= 1 else None
+
+    return wait_for(rendering, timeout, f"{job} to render a frame (log {log})", poll=0.05)
 
 
 def raw_sequence(sample_root, name: str) -> dict:

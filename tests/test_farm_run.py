@@ -24,7 +24,15 @@ from pathlib import Path
 
 import psutil
 import pytest
-from farm_testing import FAST, kill_worker, small_run, stop_workers, submit, wait_for
+from farm_testing import (
+    FAST,
+    kill_worker,
+    small_run,
+    stop_workers,
+    submit,
+    wait_for,
+    wait_rendering,
+)
 
 from farm.broker.celery_app import make_celery, publish_jobs
 from farm.broker.connection import parse_redis_url
@@ -214,14 +222,7 @@ def test_sigkill_of_a_worker_mid_job_another_worker_finishes_it(
     a = start_local_worker(srv.url, "kill-a", FAST, base / "logs")
     b = None
     try:
-        rec = wait_for(
-            lambda: (
-                (r := led.job(first)) and r.state is JobState.RUNNING and r.frames_done >= 1 and r
-            ),
-            120,
-            f"worker A to render a frame (log {a.log_path})",
-            poll=0.05,
-        )
+        rec = wait_rendering(led, first, 120, a.log_path)
         assert rec.frames_done < 16, "the job must still be running when its worker is killed"  # type: ignore[union-attr]
         token_a = rec.token  # type: ignore[union-attr]
         assert _blender_processes(token_a), "worker A's Blender process should be running"
@@ -314,14 +315,7 @@ def test_sigterm_hands_the_running_job_back_at_once(
     a = start_local_worker(srv.url, "term-a", FAST, base / "logs")
     b = None
     try:
-        rec = wait_for(
-            lambda: (
-                (r := led.job(job)) and r.state is JobState.RUNNING and r.frames_done >= 1 and r
-            ),
-            120,
-            f"worker A to render a frame (log {a.log_path})",
-            poll=0.05,
-        )
+        rec = wait_rendering(led, job, 120, a.log_path)
         token_a = rec.token  # type: ignore[union-attr]
         t0 = time.monotonic()
         os.kill(a.proc.pid, signal.SIGTERM)  # as systemd, Kubernetes or Slurm would

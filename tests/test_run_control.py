@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
-from farm_testing import FAST, blender_processes, small_run, stop_workers, wait_for
+from farm_testing import FAST, blender_processes, small_run, stop_workers, wait_for, wait_rendering
 
 from farm.broker.celery_app import make_celery, publish_jobs
 from farm.broker.connection import parse_redis_url
@@ -103,14 +103,7 @@ def test_a_cancelled_running_job_stops_at_once_and_can_be_requeued(
     submit_run(led, run, lambda ids: publish_jobs(app, ids, FAST.queue))
     w = start_local_worker(srv.url, "cx-w", FAST, tmp_path / "logs")
     try:
-        rec = wait_for(
-            lambda: (
-                (r := led.job(job)) and r.state is JobState.RUNNING and r.frames_done >= 1 and r
-            ),
-            300,
-            f"the first frame (log {w.log_path})",
-            poll=0.05,
-        )
+        rec = wait_rendering(led, job, 300, w.log_path)
         token = rec.token  # type: ignore[union-attr]
         assert blender_processes(token)
         res = _farm(srv.url, "cancel", job, "--by", "frank", "--json")

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import psutil
 import pytest
-from farm_testing import small_run, stop_workers, submit, wait_for
+from farm_testing import small_run, stop_workers, submit, wait_for, wait_rendering
 
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.local.run import start_local_worker
@@ -65,14 +65,7 @@ def test_sigterm_mid_job_releases_it_and_another_worker_finishes_it_at_once(
     a = start_local_worker(srv.url, "term-a", LONG, logs)
     b = None
     try:
-        rec = wait_for(
-            lambda: (
-                (r := led.job(job)) and r.state is JobState.RUNNING and r.frames_done >= 1 and r
-            ),
-            180,
-            f"worker A to render a frame (log {a.log_path})",
-            poll=0.05,
-        )
+        rec = wait_rendering(led, job, 180, a.log_path)
         token_a = rec.token  # type: ignore[union-attr]
         assert rec.owner.startswith("term-a:")  # type: ignore[union-attr]
         assert rec.frames_done < 16, "the job must still be rendering when A is stopped"  # type: ignore[union-attr]
