@@ -119,12 +119,14 @@ def test_a_track_carries_its_bed_axes_and_body_cache_under_its_checksum(
     write_track(path, track)
     with pytest.raises(DataError, match="key 'inputs_npz'"):
         read_track(path)
-    # A version 1 track (before the axes and the cache) is still read: its render
-    # plans and prepares as it did.
+    # A track of another layout version (version 1 had neither the axes nor the cache)
+    # is refused, naming the file, the field and the version expected.
     monkeypatch.setattr("farm.render.cloth_track.TRACK_VERSION", 1)
     write_track(path, _track())
-    old, _ = read_track(path)
-    assert old.bed_axes is None and old.inputs is None and len(old.frames) == 3
+    monkeypatch.undo()
+    expected = r"seq\.npz, key 'version': expected cloth track version 2 .*, got 1$"
+    with pytest.raises(DataError, match=expected):
+        read_track(path)
 
 
 def test_a_stage_job_needs_a_track_and_a_variant_has_its_own_seed_and_name() -> None:

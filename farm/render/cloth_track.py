@@ -37,11 +37,8 @@ from farm.errors import DataError
 from farm.render.geometry import BedAxes
 from farm.render.job_inputs import JobInputs
 
-#: Bumped when the layout changes; a reader refuses a version it does not know.
-#: Version 2 added the bed axes and the body cache; a version 1 track (neither) is
-#: still read, and its render recomputes both as before.
+#: Bumped when the layout changes; a reader refuses any other version.
 TRACK_VERSION = 2
-_READABLE_VERSIONS = (1, 2)
 #: The body cache's array: the job inputs' own ``.npz`` bytes (:meth:`JobInputs.to_bytes`).
 _INPUTS_ARRAY = "inputs_npz"
 #: The arrays of a track file, with their dtypes (the rest is the JSON header).
@@ -75,7 +72,7 @@ class ClothTrack:
     #: The simulation's own stage seconds (scene, settle, simulate), for the render
     #: stage's result and the benches.
     timings: dict[str, float] = field(default_factory=dict)
-    #: The simulation plan's bed axes (None in a version 1 track).
+    #: The simulation plan's bed axes.
     bed_axes: BedAxes | None = None
     #: The body cache: the job inputs of the frames the track holds (None: not kept).
     inputs: JobInputs | None = None
@@ -188,11 +185,11 @@ def read_track(path: Path) -> tuple[ClothTrack, str]:
         header = json.loads(header_bytes)
     except ValueError as exc:
         raise DataError(path, "header", "a JSON header", str(exc)) from None
-    if header.get("version") not in _READABLE_VERSIONS:
+    if header.get("version") != TRACK_VERSION:
         raise DataError(
             path,
             "version",
-            f"a track version of {list(_READABLE_VERSIONS)}",
+            f"cloth track version {TRACK_VERSION} (simulate the video again)",
             repr(header.get("version")),
         )
     digest = _digest(header_bytes, {k: raw[k] for k in (*_ARRAYS, _INPUTS_ARRAY) if k in raw})
