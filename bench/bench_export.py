@@ -403,7 +403,7 @@ def main() -> None:
             t2.add_column(col, justify="right" if col != "where" else "left")
         for what, pf in (
             ("worker, writing labels.npz at promotion (once per video)", worker_labels),
-            ("export of a video without labels.npz (older videos)", per_frame),
+            ("export of a video without labels.npz (not labelled by its worker)", per_frame),
         ):
             t2.add_row(what, f"{pf * 1000:.1f}", f"{pf * 100_000 / 60:.1f} min")
         console.print(t2)

@@ -705,7 +705,8 @@ def test_export_with_label_files_decodes_no_mask_and_falls_back_without(
     farm_run, exported, tmp_path
 ) -> None:
     """Blank every mask: the labels still come from labels.npz, so the export is
-    unchanged; remove labels.npz (an older video) and they come from the blank masks."""
+    unchanged; remove labels.npz (a video the worker could not label) and they come
+    from the blank masks."""
     out, _ = exported
     farm = tmp_path / "farm"
     shutil.copytree(farm_run.root, farm, symlinks=True, ignore=shutil.ignore_patterns(".farm"))

@@ -289,9 +289,11 @@ def test_export_file_name_of_frame_k_is_image_k(sample_root, numbered_job, tmp_p
 
 
 @pytest.mark.blender
-def test_labels_numbered_by_img_frame_ids_are_recomputed(sample_root, numbered_job, tmp_path):
-    """A labels.npz from before the fix (source frames taken from img_frame_ids) names
-    the wrong images: the export computes the video's labels afresh instead."""
+def test_labels_numbered_by_img_frame_ids_are_refused(sample_root, numbered_job, tmp_path):
+    """A labels.npz whose source frames are img_frame_ids (60 Hz pose indices, not image
+    numbers) names the wrong images: the export refuses it, naming the file and the
+    field."""
+    from farm.errors import DataError
     from farm.labels.compute import reference_labels
     from farm.labels.ground_truth import GroundTruthInputs
     from farm.labels.labels_file import read_labels, write_labels
@@ -309,6 +311,6 @@ def test_labels_numbered_by_img_frame_ids_are_recomputed(sample_root, numbered_j
         good, source_frames=tuple(int(ids[k]) for k in result.frames_written)
     )
     write_labels(copy, stale)
-    ref = reference_labels(GroundTruthInputs(), entry)
-    assert not ref.from_file and ref.labels is not None
-    assert ref.labels.source_frames == tuple(result.frames_written)
+    expected = r"labels\.npz, key 'header\.source_frames': expected the video's frame numbers"
+    with pytest.raises(DataError, match=expected):
+        reference_labels(GroundTruthInputs(), entry)

@@ -298,22 +298,22 @@ def test_job_with_detections_off_the_body_is_suspect(sample_root, tmp_path) -> N
 
 
 @pytest.mark.blender
-def test_labels_file_of_an_older_version_is_recomputed(intact_job, tmp_path) -> None:
-    """A labels.npz from before the gt_error column (version 2) is not this version's
-    layout: the export computes the video's labels afresh instead of failing."""
+def test_labels_file_of_another_version_is_refused(intact_job, tmp_path) -> None:
+    """A labels.npz of another layout version (version 2 had no gt_error column) is
+    refused by the export, naming the file, the field and the version expected."""
     import shutil
 
+    from farm.errors import DataError
     from farm.labels.compute import reference_labels
     from farm.labels.ground_truth import GroundTruthInputs
-    from farm.labels.labels_file import LABELS_FILE, StaleLabels, read_labels
+    from farm.labels.labels_file import LABELS_FILE, read_labels
     from farm.storage.finished_videos import entry_from_manifest
     from farm.storage.layout import MANIFEST
 
     video, _ = intact_job
     copy = tmp_path / "test" / PAIR / video.name
     shutil.copytree(video, copy)
-    good = read_labels(copy)
-    assert good is not None
+    assert read_labels(copy) is not None
     with np.load(copy / LABELS_FILE, allow_pickle=False) as npz:
         header = orjson.loads(npz["header"].tobytes())
         matrix = npz["subjects"]
@@ -324,14 +324,12 @@ def test_labels_file_of_an_older_version_is_recomputed(intact_job, tmp_path) -> 
         header=np.frombuffer(orjson.dumps(header), dtype=np.uint8),
         subjects=matrix[..., :-1],
     )
-    with pytest.raises(StaleLabels, match="header.version"):
+    expected = r"labels\.npz, key 'header\.version': expected labels version 3, got 2$"
+    with pytest.raises(DataError, match=expected):
         read_labels(copy)
     entry = entry_from_manifest(copy / MANIFEST, "x")
-    ref = reference_labels(GroundTruthInputs(), entry)
-    assert not ref.from_file and ref.geometry_current and ref.labels is not None
-    for old, new in zip(good.subjects, ref.labels.subjects, strict=True):
-        np.testing.assert_array_equal(old.gt_error, new.gt_error)
-        np.testing.assert_array_equal(old.smpl_pixel, new.smpl_pixel)
+    with pytest.raises(DataError, match=expected):
+        reference_labels(GroundTruthInputs(), entry)
 
 
 # --- the ledger and farm status ---------------------------------------------------------------

@@ -24,7 +24,6 @@ from farm.labels.ground_truth import GroundTruthInputs, SubjectFrames, frame_ind
 from farm.labels.labels_file import (
     N_H36M,
     N_SMPL,
-    StaleLabels,
     SubjectLabels,
     VideoLabels,
     read_labels,
@@ -168,18 +167,9 @@ def reference_labels(
     computed now (smplx and the masks); else, when the sequence files or models cannot
     be read here, the file for its joint bits alone, or nothing (``strict``: raise the
     DataError instead)."""
-    try:
-        stored = read_labels(entry.path) if use_file else None
-    except StaleLabels:
-        # Written by an older worker (another column layout, e.g. before gt_error):
-        # not damage, so the video is not failed for it; compute its labels afresh.
-        stored = None
+    stored = read_labels(entry.path) if use_file else None
     if stored is not None and stored.frames != tuple(entry.frames):
         stored = None  # not this video's frames: ignore it
-    if stored is not None and stored.source_frames != stored.frames:
-        # Written when image numbers were taken from img_frame_ids (60 Hz pose
-        # indices, not image numbers): its file names are wrong; compute afresh.
-        stored = None
     try:
         digest = dataset.geometry_digest(entry)
         if stored is not None and stored.inputs == digest:

@@ -43,8 +43,7 @@ from farm.storage.atomic import atomic_write
 
 LABELS_FILE = "labels.npz"
 LABELS_FORMAT = "blanketgen-labels"
-#: 3: the per-frame ``gt_error`` column (:mod:`farm.labels.gt_check`). A file of another
-#: version is read as stale (:class:`StaleLabels`): the export computes the labels afresh.
+#: The layout's version; a file of any other version is refused, naming it.
 LABELS_VERSION = 3
 N_SMPL = 24
 N_H36M = 17
@@ -190,13 +189,6 @@ class VideoLabels:
         return buf.getvalue()
 
 
-class StaleLabels(DataError):
-    """A ``labels.npz`` of another version: written by an older worker (before the
-    ``gt_error`` column, say), well-formed for it but not readable as this version.
-    Not damage: the export computes the video's labels afresh
-    (:func:`farm.labels.compute.reference_labels`) instead of failing the video."""
-
-
 def write_labels(folder: Path, labels: VideoLabels) -> Path:
     return atomic_write(Path(folder) / LABELS_FILE, labels.to_bytes())
 
@@ -215,8 +207,8 @@ def _array(path: Path, npz: np.lib.npyio.NpzFile, key: str, kind: str) -> np.nda
 
 
 def read_labels(folder: Path) -> VideoLabels | None:
-    """The video's ``labels.npz``, None when it has none (an older video); a file of
-    another :data:`LABELS_VERSION` raises :class:`StaleLabels`, any other damage a
+    """The video's ``labels.npz``, None when it has none (the worker could not label
+    it); a file of another :data:`LABELS_VERSION`, or any other damage, raises a
     :class:`DataError` that names the field."""
     path = Path(folder) / LABELS_FILE
     try:
@@ -244,7 +236,9 @@ def parse_labels(data: bytes, path: Path) -> VideoLabels:
     if not isinstance(header, dict) or header.get("format") != LABELS_FORMAT:
         raise DataError(path, "header.format", repr(LABELS_FORMAT))
     if header.get("version") != LABELS_VERSION:
-        raise StaleLabels(path, "header.version", str(LABELS_VERSION), repr(header.get("version")))
+        raise DataError(
+            path, "header.version", f"labels version {LABELS_VERSION}", repr(header.get("version"))
+        )
     if header.get("columns") != _LAYOUT:
         raise DataError(
             path, "header.columns", f"the columns {_LAYOUT}", repr(header.get("columns"))
@@ -271,8 +265,13 @@ def parse_labels(data: bytes, path: Path) -> VideoLabels:
         if len(v) != 2:
             raise DataError(path, f"header.{key}", "two numbers", f"{len(v)}")
     n = len(frames)
-    if len(source_frames) != n:
-        raise DataError(path, "header.source_frames", f"{n} entries, one per frame")
+    if source_frames != frames:
+        raise DataError(
+            path,
+            "header.source_frames",
+            "the video's frame numbers (frame k is image_{k:05d}.jpg)",
+            str(list(source_frames)),
+        )
     shape = (len(people), n, N_COLUMNS)
     if matrix.shape != shape:
         raise DataError(
