@@ -2,8 +2,8 @@
 
 - every option and argument of every command has help text (a walk over the click
   command tree, so a new option without help fails here);
-- one name and one help text per concept (``--blanket``, ``--farm-out``, ``--redis``),
-  ``farm job``'s old ``--preset`` only as a hidden alias;
+- one name and one help text per concept (``--blanket``, ``--farm-out``, ``--redis``;
+  ``farm job`` has no ``--preset``);
 - options that take one of a fixed set list the set from the code's own tables, and
   any other value is a usage error (exit 2) naming the allowed values;
 - tables keep whole names at 80 columns: folded on a terminal, on one line in a pipe
@@ -33,7 +33,7 @@ from farm.cli.console import PIPE_WIDTH, FarmConsole
 from farm.cli.exit_codes import EXIT_CODES_HELP, ExitCode, exit_code_for
 from farm.cli.options import FarmOutOpt, RedisOpt
 from farm.cli.progress import CountProgress, run_progress
-from farm.cli.run_options import JOB_ALIASES, JOB_OPTIONS, RunOptions, with_run_options
+from farm.cli.run_options import JOB_OPTIONS, RunOptions, with_run_options
 from farm.contract import BLANKET_PRESETS, RENDER_PROFILES, SPLITS, RenderDevice
 from farm.scheduler.ledger import JobState, Ledger, LedgerError, RunSummary
 from farm.scheduler.plan import RunSettings, make_job
@@ -86,12 +86,10 @@ def _params(flag: str) -> list[tuple[str, Any]]:
     return [(path, p) for path, cmd in _commands() for p in cmd.params if flag in p.opts]
 
 
-def test_the_blanket_preset_is_blanket_everywhere_and_preset_only_a_hidden_alias() -> None:
+def test_the_blanket_preset_is_blanket_everywhere_and_there_is_no_preset() -> None:
     blanket = {path for path, _ in _params("--blanket")}
     assert {"run", "submit", "job"} <= blanket
-    presets = _params("--preset")
-    assert [path for path, _ in presets] == ["job"]
-    assert all(p.hidden for _, p in presets)
+    assert _params("--preset") == []
     res = _invoke("job", "--help")
     assert res.exit_code == 0 and "--blanket" in res.output and "--preset" not in res.output
 
@@ -153,24 +151,21 @@ def test_a_value_outside_a_choice_is_a_usage_error_naming_the_choices(
     assert "|".join(allowed) in helped.output, helped.output
 
 
-def test_preset_alias_sets_the_blanket_and_disagreeing_with_it_is_a_usage_error(
-    tmp_path: Path,
-) -> None:
+def test_the_old_preset_spelling_is_a_usage_error_naming_it(tmp_path: Path) -> None:
     seen: list[RunOptions] = []
     capture = typer.Typer()
 
     @capture.command()
-    @with_run_options(JOB_OPTIONS, JOB_ALIASES)
+    @with_run_options(JOB_OPTIONS)
     def main(*, opts: RunOptions) -> None:
         """Records its options."""
         seen.append(opts)
 
     res = CliRunner().invoke(capture, ["--preset", "full_body"])
-    assert res.exit_code == 0, res.output
-    assert seen[-1].blanket == "full_body" and seen[-1].is_given("blanket")
-    assert "--preset is deprecated; use --blanket" in res.stderr
-    res = CliRunner().invoke(capture, ["--preset", "full_body", "--blanket", "paper"])
-    assert res.exit_code == ExitCode.USAGE and "disagree" in res.output
+    assert res.exit_code == ExitCode.USAGE and not seen
+    assert "No such option: --preset" in res.output, res.output
+    res = CliRunner().invoke(capture, ["--blanket", "full_body"])
+    assert res.exit_code == 0 and seen[-1].blanket == "full_body", res.output
 
 
 # -- exit codes ---------------------------------------------------------------------------

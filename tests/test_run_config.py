@@ -24,7 +24,7 @@ from pydantic import BaseModel
 from typer.testing import CliRunner
 
 from farm.cli import app
-from farm.cli.run_options import JOB_ALIASES, JOB_OPTIONS, RunOptions, with_run_options
+from farm.cli.run_options import JOB_OPTIONS, RunOptions, with_run_options
 from farm.contract import (
     BLANKET_PRESETS,
     BlanketPlacement,
@@ -232,13 +232,13 @@ def test_the_file_overrides_the_defaults(tmp_path: Path) -> None:
     assert rs.profile == RenderProfile()
 
 
-def _capture(options=None, aliases=None) -> tuple[typer.Typer, list[RunOptions]]:
+def _capture(options=None) -> tuple[typer.Typer, list[RunOptions]]:
     """A one-command app with the run options, recording what it was handed."""
     seen: list[RunOptions] = []
     capture = typer.Typer()
 
     @capture.command()
-    @(with_run_options(options, aliases) if options is not None else with_run_options())
+    @(with_run_options(options) if options is not None else with_run_options())
     def main(*, opts: RunOptions) -> None:
         seen.append(opts)
 
@@ -286,19 +286,18 @@ def test_options_given_on_the_command_line_override_the_file(tmp_path: Path) -> 
     assert rs.scene == SceneSettings(cloth=ClothSettings(grid=20))
 
 
-def test_farm_jobs_preset_spelling_counts_as_given(tmp_path: Path) -> None:
-    """``farm job`` spells it --blanket now; its old --preset is a hidden alias."""
+def test_farm_jobs_blanket_counts_as_given(tmp_path: Path) -> None:
+    """``farm job``'s --blanket given replaces the file's [blanket] table."""
     cfg = _write(tmp_path, "[blanket]\nwidth_m = 1.0\n")
-    capture, seen = _capture(JOB_OPTIONS, JOB_ALIASES)
+    capture, seen = _capture(JOB_OPTIONS)
     dirs = _dirs(tmp_path)
     res = CliRunner().invoke(capture, ["--config", str(cfg)])
     assert res.exit_code == 0, res.output
     assert seen[-1].run_settings(*dirs).scene.blanket == BlanketPlacement(width_m=1.0)
-    for flag in ("--blanket", "--preset"):
-        res = CliRunner().invoke(capture, ["--config", str(cfg), flag, "paper"])
-        assert res.exit_code == 0, res.output
-        assert seen[-1].given == {"config", "blanket"}
-        assert seen[-1].run_settings(*dirs).scene.blanket == BlanketPlacement()
+    res = CliRunner().invoke(capture, ["--config", str(cfg), "--blanket", "paper"])
+    assert res.exit_code == 0, res.output
+    assert seen[-1].given == {"config", "blanket"}
+    assert seen[-1].run_settings(*dirs).scene.blanket == BlanketPlacement()
 
 
 def test_options_built_in_code_count_their_non_default_values(tmp_path: Path) -> None:

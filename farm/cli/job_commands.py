@@ -23,7 +23,6 @@ from farm.cli import app
 from farm.cli.console import stdout_console
 from farm.cli.exit_codes import ExitCode, exit_code_for
 from farm.cli.run_options import (
-    JOB_ALIASES,
     JOB_OPTIONS,
     Device,
     Gpu,
@@ -134,7 +133,7 @@ def _staged(
 
 
 @app.command("job")
-@with_run_options(JOB_OPTIONS, JOB_ALIASES)
+@with_run_options(JOB_OPTIONS)
 def job(
     dataset_root: Annotated[Path, typer.Argument(help="3DPW root (sequenceFiles/, imageFiles/).")],
     smpl: Smpl,

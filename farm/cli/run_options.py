@@ -15,8 +15,7 @@ from (``Context.get_parameter_source``) and records the typed ones in
 :attr:`RunOptions.given`.
 
 ``farm job`` offers a subset (:data:`JOB_OPTIONS`), spelled as the other two spell
-them. It used to call the blanket preset ``--preset``; that spelling is still read, as a
-hidden deprecated alias of ``--blanket`` (:data:`JOB_ALIASES`), so old scripts go on.
+them.
 
 Options that take one of a fixed set (render profile, blanket preset, look, split,
 render device) are typed with that set, read from where the code keeps it
@@ -90,11 +89,6 @@ def _blanket_help() -> str:
 
 Profile = Annotated[ProfileName, typer.Option("--profile", help=_profile_help() + ".")]
 Blanket = Annotated[BlanketName, typer.Option("--blanket", help=_blanket_help())]
-#: ``farm job``'s old spelling of ``--blanket``, still read (hidden, deprecated).
-PresetAlias = Annotated[
-    BlanketName | None,
-    typer.Option("--preset", hidden=True, help="Deprecated spelling of --blanket."),
-]
 Look = Annotated[
     LookName | None,
     typer.Option(
@@ -300,27 +294,12 @@ JOB_OPTIONS: Mapping[str, Any] = {
     name: RUN_OPTIONS[name]
     for name in ("config", "frames", "profile", "blanket", "look", "grid", "scale")
 }
-#: ``farm job``'s deprecated spellings: parameter name -> (the RunOptions field it
-#: sets, its hidden option type).
-JOB_ALIASES: Mapping[str, tuple[str, Any]] = {"preset": ("blanket", PresetAlias)}
 
 R = TypeVar("R")
 
 
-def _flag(annotation: Any) -> str:
-    """The first flag of an ``Annotated[..., typer.Option("--flag", ...)]`` (for messages)."""
-    for meta in getattr(annotation, "__metadata__", ()):
-        # Inside Annotated, Typer reads typer.Option's first argument as the first flag.
-        decls = [getattr(meta, "default", None), *(getattr(meta, "param_decls", None) or ())]
-        flags = [d for d in decls if isinstance(d, str) and d.startswith("-")]
-        if flags:
-            return flags[0]
-    raise TypeError(f"no typer.Option flag in {annotation!r}")
-
-
 def with_run_options(
     options: Mapping[str, Any] = RUN_OPTIONS,
-    aliases: Mapping[str, tuple[str, Any]] | None = None,
 ) -> Callable[[Callable[..., R]], Callable[..., R]]:
     """Give a command the run options as one ``opts: RunOptions`` parameter.
 
@@ -332,26 +311,11 @@ def with_run_options(
     (the command line, an environment variable) are the RunOptions' ``given``: the
     wrapper asks Typer for the context (a ``typer.Context`` parameter: the command's
     own if it has one) to read each option's parameter source.
-
-    ``aliases`` (parameter name -> (field, option type), e.g. :data:`JOB_ALIASES`) are
-    old spellings, hidden from ``--help``: one given sets its field, as given, with a
-    warning on stderr; given together with the field's own option and another value
-    it is a usage error.
     """
-    aliases = aliases or {}
     defaults = {name: _DEFAULTS[name] for name in RUN_OPTIONS}
-    unknown = (set(options) | {field for field, _ in aliases.values()}) - set(defaults)
+    unknown = set(options) - set(defaults)
     if unknown:
         raise TypeError(f"not RunOptions fields: {', '.join(sorted(unknown))}")
-    clash = set(aliases) & set(defaults)
-    if clash:
-        raise TypeError(f"aliases named like RunOptions fields: {', '.join(sorted(clash))}")
-    # alias -> (its flag, the flag of the option it stands for), for the messages
-    flags: dict[str, tuple[str, str]] = {}
-    for alias, (name, annotation) in aliases.items():
-        if name not in options:
-            raise TypeError(f"alias {alias} of {name}, which this command does not offer")
-        flags[alias] = (_flag(annotation), _flag(options[name]))
 
     def decorate(command: Callable[..., R]) -> Callable[..., R]:
         sig = inspect.signature(command, eval_str=True)
@@ -375,10 +339,6 @@ def with_run_options(
                 inspect.Parameter(name, kind, default=defaults[name], annotation=annotation)
                 for name, annotation in options.items()
             ]
-            params += [
-                inspect.Parameter(name, kind, default=None, annotation=annotation)
-                for name, (_, annotation) in aliases.items()
-            ]
         if own_ctx is None:  # ours, keyword-only, before a **kwargs if there is one
             at = next((i for i, p in enumerate(params) if p.kind is p.VAR_KEYWORD), len(params))
             params.insert(
@@ -398,20 +358,6 @@ def with_run_options(
                     and source.name not in _DEFAULT_SOURCES
                 )
             values = {name: kwargs.pop(name) for name in options}
-            for alias, (name, _) in aliases.items():
-                value = kwargs.pop(alias)
-                if value is None:
-                    continue
-                old_flag, flag = flags[alias]
-                if given is not None and name in given and values[name] != value:
-                    raise typer.BadParameter(
-                        f"{old_flag} {value} and {flag} {values[name]} disagree;"
-                        f" {old_flag} is the old spelling of {flag}: give only {flag}",
-                        param_hint=old_flag,
-                    )
-                typer.echo(f"warning: {old_flag} is deprecated; use {flag}", err=True)
-                values[name] = value
-                given = None if given is None else given | {name}
             opts = RunOptions(given=given, **values)
             return command(*args, opts=opts, **kwargs)
 
@@ -433,7 +379,6 @@ __all__ = [
     "Config",
     "Device",
     "Gpu",
-    "JOB_ALIASES",
     "JOB_OPTIONS",
     "Look",
     "LookName",
