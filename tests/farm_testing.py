@@ -16,13 +16,18 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import redis
+
 from farm.broker.embedded_redis import EmbeddedRedis
+from farm.broker.queues import farm_queues, queue_keys
 from farm.contract import ClothSettings, RenderProfile, SceneSettings
 from farm.scheduler.plan import RunSettings
 from farm.settings import FarmSettings
+from farm.storage.layout import read_manifest, sha256_file
 
 if TYPE_CHECKING:
     from farm.local.run import LocalWorker
+    from farm.sample.sequence import SampleSequence
     from farm.scheduler.ledger import Ledger
 
 #: ``farm`` as a user types it, run by this interpreter (the checkout's code and venv).
@@ -256,3 +261,28 @@ def howto_line(needle: str, howto: Path = SLURM_HOWTO) -> str:
     ]
     assert len(lines) == 1, f"{howto}: {len(lines)} lines contain {needle!r}"
     return lines[0]
+
+
+def verify_checksums(video: Path) -> list[str]:
+    """Relative paths of a promoted video whose content no longer matches its manifest
+    (empty: intact)."""
+    video = Path(video)
+    manifest = read_manifest(video)
+    return [
+        rel
+        for rel, digest in manifest.checksums.items()
+        if not (video / rel).is_file() or sha256_file(video / rel) != digest
+    ]
+
+
+def queue_length(r: redis.Redis, queue: str) -> int:
+    """Messages waiting in ``queue`` and its stages' queues, over all priority lists."""
+    pipe = r.pipeline(transaction=False)
+    for key in (k for q in farm_queues(queue) for k in queue_keys(q)):
+        pipe.llen(key)
+    return sum(pipe.execute())
+
+
+def displaced_frames(seq: SampleSequence, subject: int) -> tuple[int, ...]:
+    """Frames of ``subject`` whose stored ground truth the sample displaced, sorted."""
+    return tuple(sorted({f for d in seq.displaced if d.subject == subject for f in d.frames}))

@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from farm_testing import verify_checksums
 
 from farm.contract import (
     NO_HOLDOUT_PATTERN,
@@ -43,7 +44,7 @@ from farm.dataset.body import BodyModel
 from farm.dataset.safe_pickle import load_restricted_pickle
 from farm.render import geometry
 from farm.render.job_inputs import INPUTS_FILE, prepare_job_inputs
-from farm.storage.layout import promote, read_manifest, staging_dir, verify_checksums, video_dir
+from farm.storage.layout import promote, read_manifest, staging_dir, video_dir
 from farm.worker.execute import execute_job
 
 pytestmark = pytest.mark.blender

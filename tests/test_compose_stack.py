@@ -225,12 +225,18 @@ if __name__ == "__main__":
 # --------------------------------------------------------------------------------------
 
 import pytest  # noqa: E402
-from farm_testing import FAST, blender_processes, howto_line, wait_for  # noqa: E402
+from farm_testing import (  # noqa: E402
+    FAST,
+    blender_processes,
+    howto_line,
+    verify_checksums,
+    wait_for,
+)
 
 from farm.broker.connection import parse_redis_url  # noqa: E402
 from farm.scheduler.ledger import JobRecord, JobState, Ledger  # noqa: E402
 from farm.scheduler.plan import is_simulation  # noqa: E402
-from farm.storage.layout import STAGING, read_manifest, verify_checksums  # noqa: E402
+from farm.storage.layout import STAGING, read_manifest  # noqa: E402
 
 pytestmark = [pytest.mark.cluster, pytest.mark.slow, pytest.mark.redis, pytest.mark.blender]
 

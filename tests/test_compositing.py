@@ -7,6 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from farm_testing import verify_checksums
 
 from farm.contract import JobResult, JobSpec, StopReason
 from farm.errors import DataError
@@ -16,7 +17,6 @@ from farm.storage.layout import (
     promote,
     read_manifest,
     staging_dir,
-    verify_checksums,
     video_dir,
     write_manifest,
 )

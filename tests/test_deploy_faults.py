@@ -29,6 +29,7 @@ from farm_testing import (
     start_worker,
     stop_workers,
     tiny_run,
+    verify_checksums,
     wait_for,
 )
 
@@ -37,7 +38,7 @@ from farm.local.run import LocalWorker
 from farm.scheduler.connection import LedgerConnection, connect
 from farm.scheduler.ledger import JobState
 from farm.scheduler.submit import submit_run
-from farm.storage.layout import read_manifest, verify_checksums
+from farm.storage.layout import read_manifest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"

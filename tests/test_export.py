@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from farm_testing import start_redis, tiny_run
+from farm_testing import start_redis, tiny_run, verify_checksums
 from pycocotools.coco import COCO
 from typer.testing import CliRunner
 
@@ -42,7 +42,7 @@ from farm.export import (
 from farm.labels.labels_file import LABELS_FILE, read_labels
 from farm.labels.occlusion import rasterize_silhouette
 from farm.scheduler.plan import make_job
-from farm.storage.layout import promote, read_manifest, staging_dir, verify_checksums
+from farm.storage.layout import promote, read_manifest, staging_dir
 from farm.worker.execute import execute_job
 
 pytestmark = pytest.mark.blender
@@ -363,10 +363,13 @@ def test_changed_manifest_rebuilds_only_that_video(farm_run, tmp_path) -> None:
     assert report.written == [f"test/{meta.parent.name}"] and report.unchanged == 2
 
 
-def test_a_ground_truth_suspect_is_counted_kept_and_left_out_on_request(farm_run, tmp_path) -> None:
-    """A real video whose manifest carries a suspect verdict (issue 15): counted in
-    stats.json, exported by default, left out with ``exclude_suspects`` and back
-    without it (tests/test_export_suspects.py covers the command and the index)."""
+def test_a_ground_truth_suspect_is_counted_kept_and_left_out_on_request(
+    farm_run, tmp_path, monkeypatch
+) -> None:
+    """A real video whose manifest carries a suspect verdict (the ground-truth check):
+    counted in stats.json, exported by default, left out with ``exclude_suspects`` and
+    back without it (tests/test_export_suspects.py covers the command and the index)."""
+    from farm.labels import gt_check
     from farm.labels.gt_check import FRAME_THRESHOLD, check_video
 
     farm = tmp_path / "farm"
@@ -376,9 +379,8 @@ def test_a_ground_truth_suspect_is_counted_kept_and_left_out_on_request(farm_run
     key = f"test/{meta.parent.name}"
     doc = json.loads(meta.read_text())
     frames = doc["result"]["frames_written"]
-    check = check_video(
-        frames, np.full(len(frames), 3 * FRAME_THRESHOLD), min_evidence_frames=len(frames)
-    )
+    monkeypatch.setattr(gt_check, "MIN_EVIDENCE_FRAMES", len(frames))  # a short video
+    check = check_video(frames, np.full(len(frames), 3 * FRAME_THRESHOLD))
     assert check.suspect, check
     doc["result"]["ground_truth"] = check.model_dump(mode="json")
     meta.write_text(json.dumps(doc, indent=2))

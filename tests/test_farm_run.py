@@ -24,7 +24,15 @@ from pathlib import Path
 
 import psutil
 import pytest
-from farm_testing import FAST, kill_worker, small_run, stop_workers, submit, wait_for
+from farm_testing import (
+    FAST,
+    kill_worker,
+    small_run,
+    stop_workers,
+    submit,
+    verify_checksums,
+    wait_for,
+)
 
 from farm.broker.celery_app import make_celery, publish_jobs
 from farm.broker.connection import parse_redis_url
@@ -36,7 +44,7 @@ from farm.sample import SampleInfo
 from farm.scheduler.ledger import JobRecord, JobState, Ledger
 from farm.scheduler.plan import RunSettings, next_start
 from farm.scheduler.submit import submit_run
-from farm.storage.layout import STAGING, read_manifest, verify_checksums
+from farm.storage.layout import STAGING, read_manifest
 
 pytestmark = [pytest.mark.redis, pytest.mark.blender]
 

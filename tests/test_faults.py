@@ -28,7 +28,7 @@ from pathlib import Path
 
 import psutil
 import pytest
-from farm_testing import FAST, small_run, stop_workers, wait_for
+from farm_testing import FAST, small_run, stop_workers, verify_checksums, wait_for
 
 from farm.broker.celery_app import make_celery, publish_jobs
 from farm.broker.connection import parse_redis_url
@@ -45,7 +45,6 @@ from farm.storage.layout import (
     IncompleteVideo,
     check_complete,
     read_manifest,
-    verify_checksums,
 )
 from farm.storage.roots import LocalRoot
 

@@ -190,7 +190,7 @@ def test_check_cloth_verdicts() -> None:
     assert ok.verdict == "ok"
     expected = np.min(np.linalg.norm(cloth[:, None] - body[None], axis=2))
     assert ok.min_distance_m == pytest.approx(expected)
-    assert g.blanket_body_distance(cloth, body) == pytest.approx(expected)
+    assert float(g.BodyDistance(body).distances(cloth).min()) == pytest.approx(expected)
 
     fell = g.check_cloth(cloth + [0, 0, 1.0], body, edges, rest, **kw)
     assert fell.verdict == "fell_off" and "threshold" in fell.message

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from farm_testing import displaced_frames
 from typer.testing import CliRunner
 
 from farm.cli import app
@@ -140,9 +141,9 @@ def intact_tracks(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[str, i
 
 def test_the_sample_records_what_it_displaced(displaced: SampleInfo) -> None:
     assert displaced.displaced == (SHIFTED, TURNED)
-    assert displaced.sequence(PAIR).displaced_frames(1) == tuple(range(50, 70))
-    assert displaced.sequence(PAIR).displaced_frames(0) == ()
-    assert displaced.sequence(SOLO).displaced_frames(0) == tuple(range(10, 30))
+    assert displaced_frames(displaced.sequence(PAIR), 1) == tuple(range(50, 70))
+    assert displaced_frames(displaced.sequence(PAIR), 0) == ()
+    assert displaced_frames(displaced.sequence(SOLO), 0) == tuple(range(10, 30))
     record = json.loads((displaced.root / DISPLACEMENTS_FILE).read_text())
     assert [GtDisplacement.model_validate(d) for d in record["displaced"]] == [SHIFTED, TURNED]
 
@@ -154,7 +155,7 @@ def test_a_displaced_stretch_is_flagged(
     displacement: GtDisplacement,
 ) -> None:
     track = displaced_tracks[(displacement.sequence, displacement.subject)]
-    moved = set(displaced.sequence(displacement.sequence).displaced_frames(track.subject))
+    moved = set(displaced_frames(displaced.sequence(displacement.sequence), track.subject))
     inside = np.array(sorted(moved))
     outside = np.array([f for f in range(FRAMES) if f not in moved])
     err = track.errors

@@ -122,8 +122,7 @@ def test_example_file_has_every_field_with_its_default() -> None:
     )
 
 
-@pytest.mark.parametrize("comments", [True, False])
-def test_written_settings_read_back_the_same(comments: bool) -> None:
+def test_written_settings_read_back_the_same() -> None:
     profile = RenderProfile.named("fast").model_copy(
         update={"name": "mine", "max_samples": 7, "resolution_scale": 0.3}
     )
@@ -134,7 +133,7 @@ def test_written_settings_read_back_the_same(comments: bool) -> None:
         cloth=ClothSettings(grid=9, self_collision=True, settle_frames=3),
         sun_elevation_deg=-10.5,
     )
-    text = dump_run_config((profile, scene), comments=comments)
+    text = dump_run_config((profile, scene))
     cfg = parse_run_config(text)
     assert effective_settings(cfg, profile="paper", blanket="paper") == (profile, scene)
     assert settings_tables((profile, scene)) == {

@@ -13,14 +13,13 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from farm_testing import FAST, small_run, stop_workers, wait_for
+from farm_testing import FAST, queue_length, small_run, stop_workers, wait_for
 
 from farm.broker.celery_app import (
     PRIORITY_STEPS,
     broker_job_ids,
     job_of_task,
     queue_key,
-    queue_length,
 )
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.local.run import start_local_worker

@@ -12,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from farm_testing import displaced_frames
 from scipy.spatial.transform import Rotation
 
 from farm.dataset.body import BodyModel
@@ -362,7 +363,7 @@ def test_displacement_moves_the_stored_truth_of_its_frames_only(
 def test_displacements_are_recorded(displaced_sample) -> None:
     seq = displaced_sample.sequence(PAIR)
     assert seq.displaced == (DISPLACED,)
-    assert seq.displaced_frames(1) == tuple(range(10, 20)) and seq.displaced_frames(0) == ()
+    assert displaced_frames(seq, 1) == tuple(range(10, 20)) and displaced_frames(seq, 0) == ()
     assert displaced_sample.sequence(SOLO).displaced == ()
     record = json.loads((displaced_sample.root / DISPLACEMENTS_FILE).read_text())
     assert [GtDisplacement.model_validate(d) for d in record["displaced"]] == [DISPLACED]

@@ -37,11 +37,11 @@ from pathlib import Path
 
 import psutil
 import pytest
-from farm_testing import FAST, free_port, howto_block, howto_line, wait_for
+from farm_testing import FAST, free_port, howto_block, howto_line, verify_checksums, wait_for
 
 from farm.scheduler.connection import LedgerConnection, connect
 from farm.scheduler.ledger import JobState
-from farm.storage.layout import STAGING, read_manifest, verify_checksums
+from farm.storage.layout import STAGING, read_manifest
 
 pytestmark = [
     pytest.mark.cluster,

@@ -18,13 +18,19 @@ from scipy import sparse
 from farm.dataset.body import BodyModel
 from farm.dataset.smpl_layout import PARENTS
 from farm.dataset.smpl_model import (
+    REQUIRED_KEYS,
+    SmplModelData,
     find_smpl_model,
     load_smpl_model,
     normalize_gender,
-    save_smpl_npz,
 )
 from farm.errors import DataError
 from farm.sample.body_mesh import KEYPOINT_VERTEX_IDS, check_closed_genus0
+
+
+def save_smpl_npz(model: SmplModelData, path: Path) -> None:
+    """Write a model as the common chumpy-free ``.npz`` conversion (same keys)."""
+    np.savez(path, **{key: getattr(model, key) for key in (*REQUIRED_KEYS, "J")})
 
 
 @pytest.fixture(scope="module")
@@ -360,7 +366,9 @@ def test_truncated_model_file(models: dict[str, Path], tmp_path: Path) -> None:
 # --- bodies through smplx --------------------------------------------------------------
 
 
-def test_smplx_opens_generated_pickle_directly(models: dict[str, Path]) -> None:
+def test_smplx_opens_generated_pickle_directly(
+    models: dict[str, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
     import smplx
 
     rng = np.random.default_rng(0)
@@ -376,9 +384,8 @@ def test_smplx_opens_generated_pickle_directly(models: dict[str, Path]) -> None:
             body_pose=torch.tensor(poses[:, 3:], dtype=torch.float32),
             transl=torch.tensor(trans, dtype=torch.float32),
         )
-    ours = BodyModel(load_smpl_model(models["female"]), "female").forward(
-        poses, betas, trans, batch_size=3
-    )
+    monkeypatch.setattr("farm.dataset.body.DEFAULT_BATCH", 3)  # 7 poses: three batches
+    ours = BodyModel(load_smpl_model(models["female"]), "female").forward(poses, betas, trans)
     assert ours.vertices.dtype == np.float32 and ours.vertices.shape == (7, 6890, 3)
     assert ours.joints.shape == (7, 24, 3) and ours.keypoints.shape == (7, 45, 3)
     np.testing.assert_allclose(ours.vertices, ref.vertices.numpy(), atol=1e-5)

@@ -23,9 +23,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from farm_testing import FAST, blender_processes, small_run, stop_workers, wait_for
+from farm_testing import (
+    FAST,
+    blender_processes,
+    queue_length,
+    small_run,
+    stop_workers,
+    wait_for,
+)
 
-from farm.broker.celery_app import make_celery, publish_jobs, queue_length, stage_queue
+from farm.broker.celery_app import make_celery, publish_jobs, stage_queue
 from farm.broker.connection import parse_redis_url
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.broker.queues import queue_keys

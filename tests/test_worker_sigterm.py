@@ -17,14 +17,14 @@ from pathlib import Path
 
 import psutil
 import pytest
-from farm_testing import small_run, stop_workers, submit, wait_for
+from farm_testing import small_run, stop_workers, submit, verify_checksums, wait_for
 
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.local.run import start_local_worker
 from farm.sample import SampleInfo
 from farm.scheduler.ledger import JobState
 from farm.settings import FarmSettings
-from farm.storage.layout import STAGING, read_manifest, verify_checksums
+from farm.storage.layout import STAGING, read_manifest
 
 pytestmark = [pytest.mark.redis, pytest.mark.blender]
 

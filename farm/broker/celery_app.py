@@ -473,14 +473,6 @@ def broker_message_count(r: redis.Redis, queue: str, *, only: list[str] | None =
     return sum(pipe.execute())
 
 
-def queue_length(r: redis.Redis, queue: str) -> int:
-    """Messages waiting in ``queue`` and its stages' queues, over all priority lists."""
-    pipe = r.pipeline(transaction=False)
-    for key in (k for q in farm_queues(queue) for k in queue_keys(q)):
-        pipe.llen(key)
-    return sum(pipe.execute())
-
-
 def _app_from_env() -> Celery:
     settings = FarmSettings()
     url = settings.redis_url or os.environ.get("FARM_REDIS_URL")
@@ -505,7 +497,6 @@ __all__ = [
     "publish_jobs",
     "queue_key",
     "queue_keys",
-    "queue_length",
     "reprioritise",
     "stage_queue",
     "worker_queues",

@@ -93,8 +93,6 @@ class BodyModel:
         poses: np.ndarray,
         betas: np.ndarray,
         trans: np.ndarray | None = None,
-        *,
-        batch_size: int = DEFAULT_BATCH,
     ) -> BodyFrames:
         """Bodies for axis-angle ``poses`` (N, 72), ``betas`` (10,) or (N, 10), ``trans``.
 
@@ -117,8 +115,8 @@ class BodyModel:
                 raise DataError("<trans>", "trans", f"shape {n}x3", str(trans.shape))
         verts, joints, keyp = [], [], []
         with torch.inference_mode():
-            for s in range(0, n, batch_size):
-                e = min(n, s + batch_size)
+            for s in range(0, n, DEFAULT_BATCH):
+                e = min(n, s + DEFAULT_BATCH)
 
                 def t(a: np.ndarray) -> torch.Tensor:
                     return torch.tensor(np.asarray(a), dtype=self._dtype)

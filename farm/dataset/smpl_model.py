@@ -228,8 +228,3 @@ def load_smpl_model(path: Path) -> SmplModelData:
         kintree_table=kintree,
         J=joints,
     )
-
-
-def save_smpl_npz(model: SmplModelData, path: Path) -> None:
-    """Write a model as the common chumpy-free ``.npz`` conversion (same keys)."""
-    np.savez(path, **{key: getattr(model, key) for key in (*REQUIRED_KEYS, "J")})

@@ -103,41 +103,33 @@ def frame_errors(
     return out
 
 
-def check_video(
-    frames: Sequence[int],
-    errors: np.ndarray,
-    *,
-    threshold: float = FRAME_THRESHOLD,
-    suspect_share: float = SUSPECT_SHARE,
-    min_over_frames: int = MIN_OVER_FRAMES,
-    min_evidence_frames: int = MIN_EVIDENCE_FRAMES,
-) -> GroundTruthCheck:
+def check_video(frames: Sequence[int], errors: np.ndarray) -> GroundTruthCheck:
     """The video's verdict from its frames' errors (:func:`frame_errors`)."""
     err = np.asarray(errors, dtype=np.float64)
     if len(err) != len(frames):
         raise ValueError(f"{len(frames)} frames but {len(err)} errors")
     evidence = np.isfinite(err)
     n_ev = int(evidence.sum())
-    over = evidence & (np.nan_to_num(err, nan=0.0) > threshold)
+    over = evidence & (np.nan_to_num(err, nan=0.0) > FRAME_THRESHOLD)
     n_over = int(over.sum())
     order = sorted(np.flatnonzero(evidence), key=lambda i: -err[i])[:WORST_FRAMES]
     share = n_over / n_ev if n_ev else None
     suspect = (
-        n_ev >= min_evidence_frames
-        and n_over >= min_over_frames
+        n_ev >= MIN_EVIDENCE_FRAMES
+        and n_over >= MIN_OVER_FRAMES
         and share is not None
-        and share >= suspect_share
+        and share >= SUSPECT_SHARE
     )
     reason = ""
     if suspect:
         worst = order[0]
         reason = (
             f"SMPL joints off the 2D detections in {n_over} of {n_ev} frames"
-            f" (over {threshold:.0%} of the person's size); worst: frame {frames[worst]},"
+            f" (over {FRAME_THRESHOLD:.0%} of the person's size); worst: frame {frames[worst]},"
             f" {err[worst]:.0%}"
         )
     return GroundTruthCheck(
-        threshold=threshold,
+        threshold=FRAME_THRESHOLD,
         evidence_frames=n_ev,
         missing_frames=len(err) - n_ev,
         over_frames=n_over,

@@ -362,11 +362,6 @@ class BodyDistance:
         return d
 
 
-def blanket_body_distance(cloth_vertices: np.ndarray, body_vertices: np.ndarray) -> float:
-    """Distance from the body to the blanket's nearest vertex (the fall-off check)."""
-    return float(BodyDistance(body_vertices).distances(cloth_vertices).min())
-
-
 ClothVerdict = Literal["ok", "fell_off", "unstable"]
 
 

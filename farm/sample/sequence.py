@@ -184,11 +184,6 @@ class SampleSequence:
     def n_subjects(self) -> int:
         return len(self.genders)
 
-    def displaced_frames(self, subject: int) -> tuple[int, ...]:
-        """Frames of ``subject`` whose stored ground truth is displaced, sorted."""
-        frames = {f for d in self.displaced if d.subject == subject for f in d.frames}
-        return tuple(sorted(frames))
-
 
 @dataclass(frozen=True)
 class SampleInfo:

@@ -356,25 +356,20 @@ TABLE_NOTES = {
 }
 
 
-def dump_run_config(
-    run: RunSettings | tuple[RenderProfile, SceneSettings] | None = None, *, comments: bool = True
-) -> str:
+def dump_run_config(run: RunSettings | tuple[RenderProfile, SceneSettings] | None = None) -> str:
     """A run config file that gives exactly these settings (default: the defaults),
-    with every key; with ``comments``, each key's documentation above it."""
+    with every key, each key's documentation above it."""
     tables = settings_tables(run if run is not None else (RenderProfile(), SceneSettings()))
-    lines: list[str] = HEADER.splitlines() if comments else []
+    lines: list[str] = HEADER.splitlines()
     for table, values in tables.items():
-        if lines:
-            lines.append("")
-        if comments:
-            lines += _comment(TABLE_NOTES[table])
+        lines.append("")
+        lines += _comment(TABLE_NOTES[table])
         lines.append(f"[{table}]")
         for key, info in table_fields(table).items():
-            if comments:
-                lines.append("")
-                if info.description:
-                    lines += _comment(info.description)
-                lines.append(f"# ({_kind(info)})")
+            lines.append("")
+            if info.description:
+                lines += _comment(info.description)
+            lines.append(f"# ({_kind(info)})")
             lines.append(f"{key} = {_toml_value(values[key])}")
     return "\n".join(lines) + "\n"
 

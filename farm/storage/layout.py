@@ -201,18 +201,6 @@ def read_manifest(path: Path) -> VideoManifest:
         raise DataError(path, key, "a valid video manifest", first["msg"]) from exc
 
 
-def verify_checksums(video: Path) -> list[str]:
-    """Relative paths whose content no longer matches the manifest (empty: intact)."""
-    video = Path(video)
-    manifest = read_manifest(video)
-    bad = []
-    for rel, digest in manifest.checksums.items():
-        p = video / rel
-        if not p.is_file() or sha256_file(p) != digest:
-            bad.append(rel)
-    return bad
-
-
 def promote(staging: Path, final: Path) -> bool:
     """Move a complete video into place with one rename; False if one is already there.
 
