@@ -11,7 +11,7 @@ table of totals side by side with the paper's (134,422 frames in 1,275 videos, 6
 to cloth failures).
 
 Configurations: ``paper`` (today's defaults, the paper preset), ``full_body`` (the
-full-body preset) and ``previous`` (the defaults before issue 10: the ray reading of
+full-body preset) and ``previous`` (the literal-reading defaults: the ray reading of
 the axes, the bed behind the first frame only, friction 80, the blanket centred on the
 torso, exactly 24 settle frames, no coverage stop, no holdout of other people). The
 cloth is the paper's (75 x 75, 15 quality and 10 collision steps, 0.5 mm); rendering
@@ -51,7 +51,8 @@ HEAD = JOINT_NAMES.index("head")
 
 
 def previous_defaults() -> SceneSettings:
-    """The scene defaults before issue 10 (bed fix included: it is not a setting)."""
+    """The literal-reading scene defaults, for comparison (bed fix included: it is not a
+    setting)."""
     base = SceneSettings()
     return base.model_copy(
         update={

@@ -1,5 +1,5 @@
 """How fast the operator surfaces read a big run: ``farm status`` and the dashboard,
-before and after issue 14 (the ledger's own counters), side by side in one run.
+by a full scan and from the ledger's own counters, side by side in one run.
 
 Plans a synthetic run of ``--jobs`` jobs (60 sequences, 3 splits) into an embedded
 Redis, moves most of them through the ledger's real scripts (claim, heartbeat,
@@ -96,7 +96,7 @@ def populate(led: Ledger, ids: list[str]) -> None:
 
 
 class LegacyReads(Ledger):
-    """The ledger's reads as the tracker made them before issue 14 (the "before")."""
+    """The ledger's reads as a tracker without the counters makes them (the "before")."""
 
     def field_rows(
         self, ids: Sequence[str], names: Sequence[str], *, batch: int = 0
@@ -133,8 +133,8 @@ def legacy_connection(url: str) -> LedgerConnection:
     return conn
 
 
-#: ``farm status --json`` before issue 14, in a new process: the CLI's imports, then the
-#: overview from every job's row over the old reads.
+#: ``farm status --json`` without the counters, in a new process: the CLI's imports, then
+#: the overview from every job's row over the per-job reads.
 LEGACY_STATUS = (
     "import sys; sys.path.insert(0, {bench!r}); from farm.cli import app; "
     "from bench_operator import legacy_connection; "

@@ -101,7 +101,7 @@ services:
     # An exact release, not a moving tag: the ledger's on-disk format (AOF, RDB) must
     # not change under a restart. The same tag as deploy/k8s/redis.yaml.
     image: redis:7.4.2-bookworm
-    # The official entry point drops to the redis user. The ACL users (issue 21: one
+    # The official entry point drops to the redis user. The ACL users (least privilege: one
     # per role, only the commands and keys that role uses; `default` is the admin) are written
     # after the static config by docker/redis-acl.sh from the four password secrets,
     # as hashes, so no password appears in this file or in the generated config.

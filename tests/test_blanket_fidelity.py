@@ -1,5 +1,5 @@
 """The blanket behaves like a bed blanket: it settles, stays on, and every frame is an
-occlusion example (issue 10, part 2). Real bpy cloth and Cycles, as a worker runs them.
+occlusion example. Real bpy cloth and Cycles, as a worker runs them.
 
 - settling goes on past ``settle_frames`` until the blanket is at rest (or the cap),
   and the body's motion starts right after, whatever the settle length turned out to be;

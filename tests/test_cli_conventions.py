@@ -1,4 +1,4 @@
-"""The conventions every ``farm`` command keeps (the issue's "Consistent CLI").
+"""The conventions every ``farm`` command keeps (one consistent CLI).
 
 - every option and argument of every command has help text (a walk over the click
   command tree, so a new option without help fails here);

@@ -617,7 +617,7 @@ def test_workers_page_shows_paused_and_quarantined_workers_with_the_reason(
     page,
     served: Served,  # noqa: ANN001
 ) -> None:
-    """The states a worker sets in the registry when it stops claiming (issue 12)."""
+    """The states a worker sets in the registry when it stops claiming (a full disk, a sick GPU)."""
     paused, sick = "full-disk-node", "sick-gpu-node"
     served.ledger.register_worker(paused, {"host": "a", "device": "cpu"})
     served.ledger.register_worker(sick, {"host": "b", "device": "optix", "gpu": 0})

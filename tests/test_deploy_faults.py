@@ -1,4 +1,4 @@
-"""The deployment faults of issue 21, each shown with the real parts it breaks.
+"""Deployment faults, each shown with the real parts it breaks.
 
 Where test_deploy_files.py runs the entry point against a stand-in ``farm``, these run
 the shipped scripts (docker/farm-entrypoint.sh, docker/farm-healthcheck.sh) with the real
@@ -525,7 +525,7 @@ def test_compose_redis_has_a_memory_cap_so_noeviction_applies(tmp_path: Path) ->
     # `$$` is compose's escape of `$`, which the container's shell gets.
     script = redis_svc["entrypoint"][-1].replace("$$", "$")
     # The start command up to redis-server: the config file it writes (the memory cap,
-    # then the ACL users from the password secrets, issue 21), here in tmp_path.
+    # then the ACL users from the password secrets), here in tmp_path.
     setup = script[: script.index("chown redis")].rstrip().removesuffix("&&")
     assert "> /tmp/redis.conf" in setup and "redis-acl.sh" in setup, script
     secrets = tmp_path / "secrets"

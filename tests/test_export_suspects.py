@@ -1,4 +1,4 @@
-"""The export and the ground-truth check's suspects (issue 15): counted in
+"""The export and the ground-truth check's suspects: counted in
 ``stats.json`` and the printed table, kept by default, left out only on
 ``farm export --exclude-suspects``, and back on the next export without it.
 

@@ -1,4 +1,4 @@
-"""Faults that used to lose work or stop a farm silently (issue 12), each reproduced with
+"""Faults that could lose work or stop a farm silently, each reproduced with
 real parts: a redis-server, ``farm worker`` processes (Celery prefork workers), Blender
 jobs with tiny settings, a real tmpfs for the full disk.
 

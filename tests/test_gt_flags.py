@@ -1,4 +1,4 @@
-"""Ground-truth errors flagged automatically (issue 15): the 2D check, the labels'
+"""Ground-truth errors flagged automatically: the 2D check, the labels'
 ``gt_error`` column, the worker's verdict in ``meta.json``, the ledger's ``gt_suspect``
 and ``farm status``.
 

@@ -1,4 +1,4 @@
-"""Faults around one job (issue 12): how a death, a disk or a bad image is classed.
+"""Faults around one job: how a death, a disk or a bad image is classed.
 
 - A Blender process killed by SIGKILL is ``out_of_memory`` only with evidence (the
   cgroup's OOM counter went up), otherwise ``killed``: checked on fake cgroup trees

@@ -1,4 +1,4 @@
-"""Issue 14 (scale) against a real redis-server: the ledger's counters equal a full scan
+"""The ledger at scale, against a real redis-server: its counters equal a full scan
 of the jobs after any mix of transitions, batched publishing writes what Celery's
 ``send_task`` writes and a real Celery worker consumes each message exactly once, and a
 re-submission publishes nothing.

@@ -1,4 +1,4 @@
-"""``/metrics`` (issue 14): the dashboard's Prometheus endpoint, scraped from the real app
+"""``/metrics``: the dashboard's Prometheus endpoint, scraped from the real app
 over a real redis-server and parsed with ``prometheus_client``'s own parser.
 
 - the ledger driven through its real scripts (claims, completions with stage timings,

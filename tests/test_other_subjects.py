@@ -1,4 +1,4 @@
-"""The sequence's other subjects, held out in a video (issue 10, part 3).
+"""The sequence's other subjects, held out in a video.
 
 One body per video collides with the cloth (the paper); the other subjects of a
 two-person sequence are loaded as holdouts without collision, so a nearer person hides

@@ -1,4 +1,4 @@
-"""Least privilege in Redis (issue 21): the ACL users that docker/redis-acl.sh writes,
+"""Least privilege in Redis: the ACL users that docker/redis-acl.sh writes,
 on a real redis-server, with the farm's real processes.
 
 Before, every component held one all-powerful password (``requirepass``): a worker's
@@ -145,7 +145,7 @@ FORBIDDEN: list[tuple[str, ...]] = [
 
 @pytest.mark.redis
 def test_no_farm_user_can_configure_persist_or_flush_redis(acl_redis: AclRedis) -> None:
-    """Each farm password is refused CONFIG SET dir/dbfilename (the issue's attack),
+    """Each farm password is refused CONFIG SET dir/dbfilename (the attack on Redis's files),
     FLUSHALL, SHUTDOWN, DEBUG, MODULE, ACL SETUSER & co.; admin may."""
     for user in FARM_USERS:
         c = acl_redis.client(user)

@@ -229,7 +229,7 @@ class HowTo:
         return result.stdout
 
     def role_password(self, role: str) -> str:
-        """A Redis ACL user's password, as the how-to's Redis step wrote it (issue 21)."""
+        """A Redis ACL user's password, as the how-to's Redis step wrote it."""
         path = self.home / ".config" / "blanketgen-farm" / f"redis_{role}_password"
         return path.read_text().strip()
 

@@ -1,7 +1,7 @@
 # Redis for the farm: job ledger and Celery broker, one replica with a persistent
 # volume (append-only file, noeviction; the config is a byte-identical copy of
 # docker/redis.conf, redis-acl.sh one of docker/redis-acl.sh). One ACL user per role
-# (issue 21), each with its own Secret (key: password), created by the operator, never
+# (least privilege), each with its own Secret (key: password), created by the operator, never
 # stored here; each farm pod mounts only its own role's:
 #   for role in admin worker operator submit; do
 #     kubectl -n blanketgen-farm create secret generic farm-redis-$role \

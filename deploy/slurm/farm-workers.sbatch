@@ -114,7 +114,7 @@ if [ -z "${FARM_REDIS_URL:-}" ]; then
     encoded=$("$FARM_VENV/bin/python" -c 'import os, urllib.parse; print(urllib.parse.quote(os.environ["FARM_REDIS_PASSWORD"], safe=""))' 2>/dev/null ||
         python3 -c 'import os, urllib.parse; print(urllib.parse.quote(os.environ["FARM_REDIS_PASSWORD"], safe=""))')
     unset FARM_REDIS_PASSWORD
-    # The workers' own ACL user (issue 21): its password cannot pause a run or change
+    # The workers' own ACL user (least privilege): its password cannot pause a run or change
     # Redis's configuration. A hyphenated name needs no escaping in a URL.
     user=${FARM_REDIS_USER-farm-worker}
     case "$user" in *[!A-Za-z0-9_.-]*) die "FARM_REDIS_USER must match [A-Za-z0-9_.-]*, got '$user'" ;; esac

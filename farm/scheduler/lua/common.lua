@@ -45,7 +45,7 @@ local function event(run, id, kind, extra)
   end
 end
 
--- The run's counters beyond jobs by state (issue 14: an overview at 100,000 jobs reads
+-- The run's counters beyond jobs by state (so that an overview at 100,000 jobs reads
 -- these, never every job). Each job's hash keeps, in 'tally', what it adds to them
 -- ([frames done, frames expected, ground-truth suspect 0/1, failure or exclusion key]),
 -- so a transition takes its old share off and adds the new one:

@@ -1,5 +1,5 @@
--- Bring jobs of a run that predate its counters into them (a ledger written before
--- issue 14; common.lua's recount). ARGV[3]: run, ARGV[4]: '1' when these are the last
+-- Bring jobs of a run that predate its counters into them (a ledger written before the
+-- counters existed; common.lua's recount). ARGV[3]: run, ARGV[4]: '1' when these are the last
 -- of the run's jobs, then job ids. A job that already has its tally is left alone (a
 -- transition since counted it), so passes may overlap and repeat. The last pass also
 -- rebuilds the run's failure stream from the history and marks the run counted.

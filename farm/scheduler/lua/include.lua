@@ -1,4 +1,4 @@
--- A person takes an excluded job back into the run (operator surfaces, issue 4).
+-- A person takes an excluded job back into the run (an operator action).
 -- ARGV[3..4]: job id, who. A job excluded after it finished goes back to that state
 -- (its video is still on disk; a failed job stays failed until re-queued); one that
 -- was planned, queued or running goes to 'queued' (the caller publishes its message).
