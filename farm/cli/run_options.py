@@ -1,28 +1,9 @@
 """The run options of ``farm run``, ``farm submit`` and ``farm job``, declared once.
 
-The three commands plan jobs from the same choices (render profile, blanket preset,
-grid, frames, settle, ...). Each used to declare and translate them itself, so their
-flags and the settings they produced could drift apart. Here they are one object,
-:class:`RunOptions`: its fields carry the Typer option types, :func:`with_run_options`
-hands a command all of them as one argument (as RQ's ``pass_cli_config`` hands its
-commands a ``CliConfig``), and :meth:`RunOptions.run_settings` is the one translation
-into the planner's input, :class:`~farm.scheduler.plan.RunSettings`.
-
-``--config run.toml`` (all three commands) reads the scene, blanket, cloth and render
-settings from a file (:mod:`farm.scheduler.run_config`); the options the user typed
-override it. To tell those from defaults the wrapper asks click where each value came
-from (``Context.get_parameter_source``) and records the typed ones in
-:attr:`RunOptions.given`.
-
-``farm job`` offers a subset (:data:`JOB_OPTIONS`), spelled as the other two spell
-them.
-
-Options that take one of a fixed set (render profile, blanket preset, look, split,
-render device) are typed with that set, read from where the code keeps it
-(:data:`farm.contract.RENDER_PROFILES`, :data:`~farm.contract.BLANKET_PRESETS`,
-``SceneSettings.look``, :data:`~farm.contract.SPLITS`,
-:class:`~farm.contract.RenderDevice`): ``--help`` lists
-the values, and any other value is a usage error (exit status 2) that names them.
+:class:`RunOptions` carries the Typer option types, :func:`with_run_options` hands a
+command all of them as one argument, and :meth:`RunOptions.run_settings` is the one
+translation into :class:`~farm.scheduler.plan.RunSettings`, so the three commands'
+flags and settings cannot drift apart (ARCHITECTURE.md, "Run options").
 """
 
 from __future__ import annotations

@@ -1,33 +1,9 @@
 """3DPW sequence files, read as distributed and validated into typed records.
 
-Layout of a dataset root::
-
-    sequenceFiles/{train,validation,test}/<sequence>.pkl
-    imageFiles/<sequence>/image_00000.jpg ...
-
-A sequence file is a Python 2 pickle (read with ``encoding="latin1"`` through the
-restricted unpickler) of a dict: per-sequence keys (``sequence``, ``img_frame_ids``,
-``cam_intrinsics``, ``cam_poses`` world-to-camera) and per-subject lists with one
-entry per actor (``genders``, ``poses``, ``trans``, ``betas``, ``campose_valid``,
-``poses2d``, ``jointPositions``; the clothed-template and texture keys are not needed
-here and not checked).
-
-Frames and images: frame ``k`` of ``poses``, ``trans``, ``cam_poses``,
-``campose_valid`` and ``poses2d`` (a 30 Hz video frame) is the image
-``imageFiles/<sequence>/image_{k:05d}.jpg``, as every public loader names them
-(``range(num_frames)``). ``img_frame_ids`` is *not* an image number: the dataset's
-readme calls it "an index-array to down-sample 60 Hz 3D poses to corresponding image
-frame ids", i.e. ``poses_60Hz[img_frame_ids[k]]`` is the pose at frame ``k`` (the ids
-are about ``2 k``). It is kept on the :class:`Sequence` and checked as such (integers,
-non-negative, non-decreasing, one per frame, and below the length of each subject's
-``poses_60Hz`` / ``trans_60Hz`` where the file has them: real files do, but they are
-not required here, as nothing else of them is used).
-
-Everything a job relies on is checked once, here, so that a damaged file fails the
-job at once with the file, the key and what was expected, rather than as a shape
-error in smplx or a misplaced body in Blender: shapes, finite values, equal frame
-counts across keys, a proper intrinsics matrix, rigid camera poses, the images on
-disk. The image size is read from the first image (frame 0), never assumed.
+Everything a job relies on is checked once, here, so that a damaged file fails the job
+at once, naming the file, the key and what was expected, rather than as a shape error
+in smplx or a misplaced body in Blender. The layout, the frame numbering and
+``img_frame_ids``: ARCHITECTURE.md, "Reading 3DPW".
 """
 
 from __future__ import annotations

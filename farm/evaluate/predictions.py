@@ -1,32 +1,10 @@
 """The predictions file ``farm eval`` reads, and its validation.
 
-A model's output is matched to the ground truth by **annotation id** (the ``id`` of an
-entry in the export's ``annotations[]``), because one image can hold two subjects and
-only the annotation tells them apart. Format (JSON, one file per model)::
-
-    {
-      "format": "blanketgen-predictions",
-      "version": 1,
-      "name": "HybrIK pre-trained",        # optional: row label (default: file stem)
-      "units": "m",                        # optional: "m" (default) or "mm"
-      "joint_sets": ["h36m17", "smpl24"],  # the sets every prediction carries
-      "predictions": {
-        "1000002300": {"h36m17": [[x, y, z], ... 17 rows],
-                       "smpl24": [[x, y, z], ... 24 rows]},
-        ...
-      }
-    }
-
-Joint sets: ``h36m17`` (the 17 H36M joints, HybrIK's ``pred_xyz_17``; the 14-joint
-score takes :data:`~farm.evaluate.pa_mpjpe.H36M_TO_LSP14` from it), ``lsp14`` (those
-14 joints directly) and ``smpl24`` (the 24 SMPL joints, HybrIK's first 24 of
-``pred_xyz_29``). Coordinates are in any frame (camera or root-relative): PA-MPJPE
-aligns scale, rotation and translation away.
-
-Mismatches are errors, not silent skips, because a score over a different set of
-subjects is a different number: a missing or unknown annotation id, a wrong number of
-joints, a non-number or a NaN each raise :class:`~farm.errors.DataError` naming the
-file and the ``predictions.<id>.<set>`` key.
+Predictions are matched to the ground truth by annotation id (one image can hold two
+subjects). Any mismatch (a missing or unknown id, a wrong number of joints, a NaN) is a
+:class:`~farm.errors.DataError` naming the file and the ``predictions.<id>.<set>`` key:
+a score over other subjects is another number. The format: ARCHITECTURE.md, "File
+formats".
 """
 
 from __future__ import annotations

@@ -1,35 +1,9 @@
-"""HybrIK / I2L-style COCO records for the augmented frames, and the camera-frame math.
+"""HybrIK / I2L-style COCO records for the augmented frames, with stable ids.
 
-HybrIK reads 3DPW through ``pycocotools.COCO`` from ``<root>/json/3DPW_<split>_new.json``
-and opens ``<root>/imageFiles/<image.sequence>/<image.file_name>``. The export keeps
-that contract (see :mod:`farm.export.writer` for the folders): ``sequence`` stays
-the source sequence name and ``file_name`` is ``<video>/image_XXXXX.jpg``.
-
-``images[]``: ``id``, ``file_name``, ``sequence``, ``width``, ``height``,
-``cam_param.focal`` [fx, fy], ``cam_param.princpt`` [cx, cy]; and, for this export,
-``split``, ``video``, ``frame_idx`` (source frame number), ``source_file_name`` (the
-3DPW frame it was composited on) and ``blanket_video: true``.
-
-``annotations[]`` (one per subject visible with a valid camera pose in the frame):
-``id``, ``image_id``, ``category_id`` (1, person), ``iscrowd`` (0), ``area``, ``bbox``
-[x, y, w, h] (the projected mesh, clipped to the image), ``smpl_param`` {``shape``
-(10), ``pose`` (72, global orientation rotated into the camera frame), ``trans``
-(3, camera frame), ``gender``}, ``smpl_joint_cam`` (24 x 3, metres, camera frame),
-``smpl_joint_img`` (24 x 3: u, v pixels and depth in metres), ``h36m_joints``
-(17 x 3, metres, camera frame, from ``J_regressor_h36m.npy``), ``fitted_3d_pose``
-(24 x 3, = ``smpl_joint_cam``), ``joint_2d`` (18 x 3 OpenPose x, y, confidence from
-3DPW's ``poses2d``; zeros where undetected), ``person_id`` (3DPW actor index), and,
-beyond the paper: ``occluded`` (this is the subject the video's blanket was simulated
-on), ``blanket_video``, ``smpl_joint_occluded`` (24 x 0/1), ``h36m_joint_occluded``
-(17 x 0/1), ``smpl_joint_in_image`` (24 x 0/1), ``blanket_coverage`` (fraction of the
-body silhouette under the blanket, ``null`` when the mesh is not available) and
-``silhouette_area`` (pixels; ``null`` where no blanket pixel is near the body, coverage 0).
-
-The camera-frame math is :mod:`farm.labels.camera`.
-
-Ids are stable across incremental exports: a video keeps the numeric *slot* it got
-the first time it was exported, ``image id = slot * IMAGE_ID_STRIDE + frame`` and
-``annotation id = image id * 10 + person_id``.
+The records keep HybrIK's 3DPW contract (``sequence`` is the source sequence,
+``file_name`` is ``<video>/image_XXXXX.jpg``) and add the occlusion labels; the fields
+and the id scheme are listed in ARCHITECTURE.md, "The export". The camera-frame math is
+:mod:`farm.labels.camera`.
 """
 
 from __future__ import annotations

@@ -1,24 +1,9 @@
 """Build the videos an export has to (re)write, in parallel worker processes.
 
-Building one video means: hard-link its frames (and masks) into a temporary folder
-next to their final place, make its COCO records (:mod:`farm.export.sources`), then
-swap the folder into place and cache the records (:mod:`farm.export.records_cache`).
-Videos are independent, so a first export of a large farm spreads them over one
-process per CPU core: a 100,000-frame export formats and encodes hundreds of
-megabytes of JSON, which one Python process does at one core's pace.
-
-The workers are forked, so they share the parent's parsed annotation source (a
-user's HybrIK JSON is read once) without pickling it. They never evaluate SMPL
-bodies: torch's thread pools do not survive a fork. A video that would need smplx
-(its ``labels.npz`` is absent or was made from other inputs) is handed back
-(:func:`farm.labels.ground_truth.forbid_bodies`) and built once the pool is done, by a
-pool of *spawned* processes (fresh interpreters, one torch thread each) when there
-are several such videos. Work and results travel between these processes of one
-machine over multiprocessing's pipes; nothing is read from the network.
-
-A caller may follow along (``farm export``'s progress bar): :func:`build_all` calls
-its ``progress(done, total)`` as each video is finished, a handed-back one only once
-it is built for good, so ``done`` never goes back.
+Each video is hard-linked into a temporary folder, given its COCO records and swapped
+into place. Videos are independent, so they spread over forked processes, one per
+core; the few that need smplx are built afterwards by spawned ones (torch's thread
+pools do not survive a fork). :func:`build_all` reports ``progress(done, total)``.
 """
 
 from __future__ import annotations

@@ -1,23 +1,8 @@
 """Which videos a person excluded (and which jobs failed), from the ledger or a file.
 
-The paper excluded 238 of 1,275 videos by hand after generation (66 cloth failures,
-172 ground-truth errors). In the farm that decision is recorded in the Redis ledger
-(``farm exclude``); the exporter must also work without a ledger (a copied output
-root, a ledger that is gone), so the same information can come from a JSON file::
-
-    {
-      "format": "blanketgen-exclusions",
-      "version": 1,
-      "videos": {
-        "test/courtyard_pair_00_s0_f00048": {"state": "excluded", "reason": "simulation",
-                                             "note": "blanket passes through the knee"},
-        "train/outdoors_solo_00_s0_f00000": {"state": "failed", "reason": "render"}
-      }
-    }
-
-Keys are ``<split>/<video>`` (video names include the sequence, so they are unique in
-a split). ``state`` is ``excluded`` (default) or ``failed``; ``reason`` is free text
-(the statistics group by it). Both sources give the same :class:`Verdict` objects.
+The exporter also works without a ledger (a copied output root, a ledger that is
+gone), so the same verdicts can come from a JSON file (ARCHITECTURE.md, "File
+formats"); both sources give the same :class:`Verdict` objects.
 """
 
 from __future__ import annotations

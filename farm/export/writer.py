@@ -1,44 +1,10 @@
 """Write the augmented dataset in the paper's layout, incrementally, with statistics.
 
-Layout of an export (``--out DIR``)::
-
-    DIR/<split>/<sequence>/<video>/image_XXXXX.jpg   the paper's layout (frames are
-    DIR/<split>/<sequence>/<video>/masks/image_XXXXX.png   hard links where possible)
-    DIR/imageFiles/<sequence> -> ../<split>/<sequence>     what HybrIK opens
-    DIR/json/3DPW_<split>_new.json                   COCO-style annotations per split
-    DIR/stats.json                                   the paper's counts, per split
-    DIR/export_index.json                            what was exported, by digest
-    DIR/.export/records/<split>/<video>.records      each video's records, cached
-
-For HybrIK set the 3DPW root to ``DIR``: its loader reads ``DIR/json/<ann_file>`` and
-opens ``DIR/imageFiles/<image.sequence>/<image.file_name>``, where ``file_name`` is
-``<video>/image_XXXXX.jpg``; the ``imageFiles`` links lead into the paper's folders,
-so the frames exist once. (3DPW sequence names are unique across splits.) HybrIK
-caches a parsed copy next to the JSON (``<file>.pt``): a rewritten JSON removes it.
-The names themselves are :mod:`farm.export.layout`'s.
-
-Incremental: every exported video has a digest of its manifest (bytes), its
-annotation source's inputs (file sizes and times) and the export options. A
-re-export rebuilds only videos whose digest changed, deletes videos that left the
-export (excluded, failed, gone, ground-truth suspects under ``--exclude-suspects``),
-and rewrites a split's JSON only when its set of video digests changed, by splicing
-the cached per-video records (no re-encoding).
-Ids are stable (:mod:`farm.export.annotations`), so predictions made on an earlier
-export stay valid for the videos that did not change. Options that only select
-videos (``min_frames``, ``exclude_suspects``) are not in the digest: a video they
-leave out is removed with its index entry, and one they let back in has none, so it is
-built again; the videos they do not touch stay as they are.
-
-Fast at first export too: the videos to build go to worker processes
-(:mod:`farm.export.builder`), their ground truth comes from the ``labels.npz`` the
-worker wrote when it made them (no smplx, no mask decoding), and a user's HybrIK JSON
-is copied value by value without being parsed (:mod:`farm.export.hybrik_source`).
-``bench/bench_export.py`` times it at 100,000 frames.
-
-:func:`export` runs four steps: :func:`_select` the videos to export (exclusions,
-failures, too short), :func:`_build` their records (reusing the unchanged ones),
-:func:`_write_splits` (drop the videos that left, splice each changed split's JSON,
-link the sequences under ``imageFiles``) and :func:`_finish` (statistics, index).
+:func:`export` runs four steps: :func:`_select` the videos (exclusions, failures, too
+short), :func:`_build` their records (reusing the unchanged ones), :func:`_write_splits`
+(drop the videos that left, splice each changed split's JSON, link ``imageFiles``) and
+:func:`_finish` (statistics, index). The layout and what makes a re-export cheap:
+ARCHITECTURE.md, "The export".
 """
 
 from __future__ import annotations

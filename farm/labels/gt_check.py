@@ -1,32 +1,10 @@
 """Is the SMPL ground truth on the person? A 2D check against 3DPW's own detections.
 
-The BlanketGen authors excluded 172 of 1,275 videos (23,691 frames) by hand because
-the SMPL ground truth did not match the person in the image. 3DPW ships, per subject
-and frame, OpenPose detections (``poses2d``: x, y, confidence for 18 keypoints in
-OpenPose order, all zeros where the detector failed). Where the ground truth is
-right, the subject's projected SMPL joints lie on those detections, up to the
-difference between the two skeletons (a few per cent of the body's size); where it is
-off (a wrong translation, a flipped orientation) they do not.
-
-**Frame error.** For the 13 keypoints both skeletons have (:data:`OPENPOSE_TO_SMPL`:
-neck, shoulders, elbows, wrists, hips, knees, ankles; not the face, which SMPL's joints
-do not mark), with confidence at least :data:`MIN_CONFIDENCE`: the pixel distance
-between the detection and the projected SMPL joint, divided by the person's size (the
-longer side of the projected mesh's box), and the median of those over the joints.
-The median keeps one wrong detection (a swapped left and right wrist) from deciding.
-
-**Missing detections.** A frame with fewer than :data:`MIN_JOINTS` confident matched
-keypoints (the detector failed, the person is half out of the image, or the blanket's
-source frame has nobody detected) is no evidence either way: its error is NaN, it is
-counted as *missing*, and it is left out of the share below. A video with fewer than
-:data:`MIN_EVIDENCE_FRAMES` evidence frames is never flagged.
-
-**Suspect.** A frame over :data:`FRAME_THRESHOLD` (a tenth of the person's size: on a
-1.7 m person, joints 17 cm off on the median) is a mismatch; a video is *suspect*
-when at least :data:`MIN_OVER_FRAMES` evidence frames and at least
-:data:`SUSPECT_SHARE` of them are mismatches. The values are measured on the sample
-(tests/test_gt_check.py prints the false-positive rate on its intact subjects) and
-are settings of :func:`check_video`, not hidden constants.
+A frame's error is the median distance of the subject's projected SMPL joints from
+3DPW's OpenPose detections, as a share of the person's size; a video with enough
+mismatching frames is *suspect*, for an operator to review (the paper's authors found
+such videos by hand). The method and its thresholds: ARCHITECTURE.md, "The
+ground-truth check".
 """
 
 from __future__ import annotations

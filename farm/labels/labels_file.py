@@ -1,31 +1,9 @@
-"""A video's per-frame ground truth, computed once when the video is made.
+"""A video's per-frame ground truth, ``labels.npz``, computed once when the video is made.
 
-The export needs, for every subject in every frame of a video: the camera-frame body
-(SMPL pose and translation in the camera frame, the 24 SMPL joints and the 17 H36M
-joints in camera coordinates, the bounding box of the projected mesh) and the
-occlusion labels (each joint's blanket-mask pixel and bit, the fraction of the
-silhouette the blanket covers). Computing them at export time means running smplx
-and decoding one mask PNG per frame: at 100,000 frames, minutes. The worker has the
-bodies and the masks in hand right after compositing, so it computes all of it there
-and writes it next to the frames as ``labels.npz``; the manifest checksums the file
-like any other, so it is promoted (and mirrored from an object store) with the video.
-The export then only formats, and falls back to smplx and the masks where the file
-is absent (a video promoted by an older version) or does not apply.
-
-Why the export can trust it exactly:
-
-- the geometry and the coverage depend on the sequence file, the SMPL models and the
-  H36M regressor: they are used only when those files hash to the file's ``inputs``
-  digest (and the camera intrinsics are equal); the geometry is stored in float64,
-  exactly as the export computes it, so the JSON is byte-identical either way;
-- a joint's labels depend only on the mask pixel it falls on, so the file stores each
-  joint's flat pixel index (``row * width + col``, -1 outside the image) with its
-  bit, and the export uses the bits wherever its own joints fall on the same pixels
-  (in HybrIK-JSON mode the joints come from the user's file).
-
-The file is a plain ``.npz`` (numeric arrays plus one JSON header), read with
-``allow_pickle=False``: like every file the farm reads from data, it cannot carry
-code.
+The worker writes it next to the frames (the manifest checksums it), so the export only
+formats instead of running smplx and decoding every mask; where the file is absent or
+was made from other inputs the export computes the labels itself. Its layout and why
+the export can trust it: ARCHITECTURE.md, "File formats".
 """
 
 from __future__ import annotations

@@ -1,28 +1,9 @@
 """Occlusion labels from a video's blanket alpha mask (beyond the paper).
 
-The Blender job renders the blanket with the body and the bed as holdouts, so the
-blanket's alpha is non-zero exactly where the blanket is *visible*: where it lies in
-front of the body, or over the background. Where the blanket passes behind the body
-the holdout cuts it out. Therefore a body point whose pixel has blanket alpha above
-one half is hidden by the blanket, without any depth test:
-
-- per joint: the joint is *occluded* when the alpha at its projected pixel (nearest
-  pixel centre, OpenCV's convention that pixel (0, 0) is centred at (0, 0)) is above
-  the threshold. A joint outside the image (or behind the camera) is reported as
-  not in the image and not occluded, since the mask says nothing about it.
-- per annotation: the *blanket coverage* is the fraction of the body's silhouette
-  (the projected SMPL mesh, rasterized with OpenCV) that the blanket covers.
-
-The same labels are computed for the other subject of a two-person frame. With
-``SceneSettings.other_subjects = "holdout"`` (the default) the other subject is a
-holdout too (no collider): where it stands in front of the blanket the mask is empty,
-so its joints there, and the video subject's joints hidden behind it, are not occluded
-by the blanket, while a blanket in front of it still hides its joints. With ``"none"``
-the blanket is composited over the other subject and hides its joints wherever it is.
-
-The mask may be smaller than the frame (a render at a reduced resolution): pixel
-coordinates are then mapped with the pixel-centre convention of
-:func:`farm.render.geometry.scale_intrinsics`.
+The blanket is rendered with the body and the bed as holdouts, so its alpha is non-zero
+exactly where it is visible: a body point whose pixel has alpha above one half is
+hidden by it, with no depth test. Labels per joint and per silhouette (the coverage);
+the details: ARCHITECTURE.md, "Occlusion labels".
 """
 
 from __future__ import annotations

@@ -1,66 +1,9 @@
 """Prometheus metrics of the farm, read from the ledger when they are scraped.
 
-:class:`FarmCollector` is a custom ``prometheus_client`` collector: nothing is counted
-in this process, every scrape reads the ledger (there are no global metric objects to
-keep in step with it). The dashboard serves it at ``/metrics``
-(:mod:`farm.dashboard.routes.metrics`); the names, for dashboards and alerts:
-
-===================================  =========  =========================================
-name                                 type       labels and meaning
-===================================  =========  =========================================
-``farm_ledger_up``                   gauge      1 when the ledger answered this scrape
-``farm_run_jobs``                    gauge      ``run``: every job of the run
-``farm_jobs``                        gauge      ``run``, ``state``: jobs per state (the
-                                                ledger's counters; every state, zeros too)
-``farm_run_done``                    gauge      ``run``: 1 when every job is terminal
-``farm_gt_suspect_jobs``             gauge      ``run``: succeeded videos whose ground
-                                                truth the 2D check flagged
-``farm_failed_jobs``                 gauge      ``run``, ``failure_class``: failed jobs
-``farm_frames_written``              gauge      ``run``: frames of the succeeded videos
-``farm_frames_rendering``            gauge      ``run``: frames the running jobs have made
-``farm_frames_expected``             gauge      ``run``: frames the run will deliver if
-                                                nothing stops early (grows with follow-ups)
-``farm_attempts_total``              counter    ``run``, ``outcome``, ``failure_class``:
-                                                finished attempts (``failure_class`` ""
-                                                for a success, a release, an exclusion)
-``farm_stage_seconds``               histogram  ``run``, ``stage``: the stage timings of
-                                                the succeeded jobs (prepare, scene, settle,
-                                                simulate, render, composite, upload,
-                                                total)
-``farm_workers_alive``               gauge      registered workers with a heartbeat
-                                                younger than a lease
-``farm_workers``                     gauge      ``state``: registered workers by state
-                                                (working, idle, paused, quarantined, silent)
-``farm_worker_state``                gauge      ``worker``, ``host``, ``state``: 1 per
-                                                registered worker
-``farm_metrics_scan_age_seconds``    gauge      ``run``: age of the attempt and timing
-                                                figures (see below)
-``farm_metrics_scan_seconds``        gauge      ``run``: how long their last read took
-===================================  =========  =========================================
-
-What each scrape reads, and what it keeps:
-
-- job counts: the run's counter hash (one HGETALL per run), always fresh;
-- frames and failed jobs: the run's :class:`~farm.operator.views.RunTracker` (the one
-  the dashboard's pages refresh), which re-reads only the jobs that changed;
-- workers: the worker registry (:func:`~farm.operator.views.worker_rows`);
-- attempts and stage timings: these live in every job's attempt list and hash, so they
-  are a scan of the run. It is incremental and bounded: a scan reads the run's
-  per-state index sets (job id and the time it entered its state, which changes on
-  every transition, and attempt lists and timings change only with one) and re-reads
-  the attempt list and timings of the jobs whose entry changed since the last scan.
-  A run is scanned again only when its event history has moved (one XREVRANGE tells)
-  and at most every :data:`SCAN_INTERVAL_S` seconds; in between the figures of the
-  last scan are served, and ``farm_metrics_scan_age_seconds`` says how old they are.
-  What a scan keeps per job (the time it entered its state, its attempt history and
-  its timings) is a few hundred bytes; the first scan of a run reads every job once,
-  in pipelines of :data:`SCAN_CHUNK` (seconds at 100,000 jobs).
-
-The stage histogram holds one observation per succeeded job and stage: a job leaves
-it when it stops being succeeded (an exclusion, a re-queue), so its buckets may go
-down then, which Prometheus' ``rate`` reads as a counter reset. ``upload`` is the
-worker's promotion into the output root (a rename, or the object store's upload).
-Any ``<stage>_s`` a job's timings carry is exposed, so one added there appears here.
+:class:`FarmCollector` counts nothing in this process: every scrape reads the ledger
+(the attempt and timing figures through an incremental, rate-limited scan of each run),
+so there are no global metric objects to keep in step with it. The dashboard serves it
+at ``/metrics``; the metric names and what a scrape reads: ARCHITECTURE.md, "Metrics".
 """
 
 from __future__ import annotations

@@ -1,24 +1,10 @@
 """A video's cloth track: what the simulate stage hands to the render stage.
 
-The blanket's simulated vertices at every output frame the simulation kept (world
-coordinates, float32: what Blender's meshes hold), with everything the render stage
-and the video's result need that only the simulation knows: the source frames, the
-settle frames used and the residual speed, the stop reason, frame and message, and per
-frame the blanket-to-body distance and the coverage. The grid size and the blanket's
-dimensions say which mesh the vertices belong to.
-
-It also carries what the render stage would otherwise have to recompute, and could get
-wrong: the simulation's bed axes (the bed, gravity and sun are placed from them, and
-with ``bed_clearance = "track"`` they depend on every frame the *simulation* planned,
-not only on the frames it kept), and the body cache, the job inputs of the kept frames
-(bodies, cameras, image paths), so a render needs neither torch nor SMPL nor the
-sequence file, and no body evaluation: seconds of every render job (``bench/``).
-
-One ``.npz`` file (numpy's own container: no new dependency, read with memory maps,
-~4 bytes a coordinate; ``bench/bench_stages.py`` measures it against PC2), written
-beside and renamed into place, with a SHA-256 of every array in it, so a render never
-reads a truncated or altered track: :func:`read_track` checks it and says which file
-and what is wrong.
+The blanket's simulated vertices at every kept frame, the simulation's results, its bed
+axes and the body cache (the job inputs of the kept frames), so a render needs no cloth
+solver, torch, SMPL or sequence file. One checksummed ``.npz``, written beside and
+renamed into place: :func:`read_track` refuses a truncated, altered or other-version
+track, naming the file and the field (ARCHITECTURE.md, "File formats").
 """
 
 from __future__ import annotations

@@ -1,23 +1,10 @@
 """A stand-in SMPL model, generated here, in the official files' key layout.
 
-The real SMPL model is licensed and cannot ship with the project, yet every stage
-(smplx, the Blender job, the export) must run on a model of exactly its format. This
-module rigs the generated body surface (:mod:`farm.sample.body_mesh`) like SMPL:
-
-- ``weights``: per-vertex skinning weights from each vertex's body part, diffused
-  over the surface so joints bend smoothly, at most four joints per vertex.
-- ``J_regressor``: for each joint, non-negative weights (summing to one) over the
-  surface vertices around it whose weighted mean is the joint, so
-  ``J_regressor @ v_template == J`` and the joints follow shape changes.
-- ``shapedirs``: ten shape directions (height, girth, leg length, shoulder and hip
-  width, ...) as linearised blends of per-bone scalings, so betas change the body
-  smoothly like SMPL's.
-- ``posedirs``: small corrective offsets that puff a joint's surface out as it bends.
-- Male, female and neutral models share the topology and differ in proportions.
-
-Files are written as protocol-2 pickles of plain numpy arrays (and a scipy sparse
-``J_regressor``), so ``smplx.SMPL(model_path=...)`` opens them directly, and the
-project's own chumpy-free reader opens them like the official ones.
+The real SMPL model is licensed and cannot ship, yet every stage must run on a model of
+exactly its format: this module rigs the generated surface (:mod:`farm.sample.body_mesh`)
+like SMPL (skinning weights, joint regressor, ten shape and the pose-corrective
+directions; male, female and neutral) and writes protocol-2 pickles of plain arrays that
+``smplx.SMPL`` and the farm's own reader open (ARCHITECTURE.md, "The sample").
 """
 
 from __future__ import annotations

@@ -1,31 +1,10 @@
 """Ground truth displaced on purpose, so the ground-truth check has something to find.
 
-The BlanketGen authors excluded 172 videos by hand because the SMPL ground truth did
-not match the person in the image (:mod:`farm.labels.gt_check` finds such videos
-automatically). The sample is exact by construction, so to test and demonstrate the
-check, ``write_sample(..., displace=[...])`` (``farm sample --displace-gt``) moves one
-subject's *stored* ground truth over a stretch of frames while the images and
-``poses2d`` (the OpenPose detections) keep showing the true person, as in a real
-3DPW error.
-
-A :class:`GtDisplacement` is a rotation of ``rotate_deg`` about the vertical (world
-y) axis through the body's pelvis, then a shift of ``shift_m`` metres in the world
-frame, of every frame ``first..last`` (inclusive). It changes exactly the keys of a
-real 3DPW file that place the body: ``poses`` (the global orientation, its first three
-values), ``trans``, ``jointPositions``, and the 60 Hz arrays ``poses_60Hz`` /
-``trans_60Hz`` over the 60 Hz rows of the stretch (``img_frame_ids[first]`` to
-``img_frame_ids[last]``: the rows that the stretch's frames index and the 60 Hz
-samples between them, so the 60 Hz track is off over the same time, not every other
-sample). Body pose, betas, cameras, ``campose_valid``, ``poses2d`` and the images are
-untouched.
-
-Why about the pelvis: smplx poses a body as ``X = G (v - J0) + J0 + trans`` with ``G``
-the global orientation and ``J0 + trans`` the pelvis, so ``G' = R_y G`` with ``trans``
-unchanged is the body turned about the vertical through its pelvis, and the 60 Hz rows
-(which have no joint positions) move exactly like the 30 Hz frames.
-
-This module is light (numpy, scipy, pydantic): ``farm sample`` parses its option
-before it imports the generator (torch).
+``write_sample(..., displace=[...])`` (``farm sample --displace-gt``) turns and shifts
+one subject's *stored* ground truth over a stretch of frames while the images and
+``poses2d`` keep showing the true person, as in a real 3DPW error. What it changes:
+ARCHITECTURE.md, "The sample". Light (numpy, scipy, pydantic): ``farm sample`` parses
+its option before it imports the generator (torch).
 """
 
 from __future__ import annotations

@@ -1,29 +1,9 @@
 """Write a small dataset in 3DPW's exact layout, with its own SMPL models.
 
 Neither 3DPW nor SMPL can ship with the project, yet the farm, the Blender job, the
-export and the tests must run on data of exactly their formats. ``write_sample``
-writes::
-
-    out/3DPW/sequenceFiles/test/courtyard_pair_00.pkl     two walkers, seen from the side
-    out/3DPW/sequenceFiles/train/outdoors_solo_00.pkl     one walking towards the camera
-    out/3DPW/sequenceFiles/validation/downtown_standing_00.pkl   calm, square (``full``)
-    out/3DPW/sequenceFiles/validation/courtyard_standing_00.pkl  calm, sideways (``full``)
-    out/3DPW/imageFiles/<sequence>/image_00000.jpg ...
-    out/smpl/SMPL_{NEUTRAL,MALE,FEMALE}.pkl, J_regressor_h36m.npy
-
-The sequence files are protocol-2 pickles holding every key the real files have
-(per-sequence ``sequence``, ``img_frame_ids`` (as in 3DPW, 60 Hz pose indices, not
-image numbers: ``2 k + 3``, rows of ``poses_60Hz``), ``cam_intrinsics``, ``cam_poses``;
-per-subject lists ``genders``, ``poses``, ``trans``, ``betas``, ``campose_valid``,
-``poses2d``, ``jointPositions``, ``poses_60Hz``, ``trans_60Hz``, ``betas_clothed``,
-``v_template_clothed``, ``texture_maps``). People walk or stand calmly (the
-``full`` scene set, :data:`SCENE_SETS`), the camera moves and pans, and the two-subject
-sequence has a stretch of invalid camera poses for subject 0 in
-the middle. The frames are rendered from the same poses, betas, translations and
-cameras through the generated models, so the people are where the file says -- unless
-``displace`` moves a subject's stored ground truth over a stretch of frames on purpose
-(:mod:`farm.sample.displace`; the images and ``poses2d`` still show the true person),
-recorded in :attr:`SampleInfo.displaced` and ``displaced_ground_truth.json``.
+export and the tests must run on data of exactly their formats: ``write_sample`` writes
+sequence files with every key the real ones have and frames rendered from them through
+the generated models (ARCHITECTURE.md, "The sample").
 """
 
 from __future__ import annotations

@@ -1,26 +1,10 @@
 """Reach the same ledger the workers use: a cluster's Redis URL or a local run's own.
 
-Operators give ``--redis URL`` on a cluster. A local run (``farm run ... --out OUT``)
-keeps its ledger in an embedded Redis whose data lives in ``OUT/.farm/redis`` and
-records how to reach the live server in ``OUT/.farm/redis.json``; ``--farm-out OUT``
-reads that file, so ``farm status`` in a second terminal sees the run that is going.
-
-A local run's server stops with the run, but reviewing and excluding videos happens
-mostly *after* the run (the paper excluded 238 videos by hand afterwards). So when no
-run is live under ``OUT``, the operator command starts the embedded server on the
-run's data itself and records itself in ``redis.json`` as its owner, exactly as
-``farm run`` does, and other operator commands share that server. A ``farm run`` that
-resumes while an operator (the dashboard) serves the data takes the server over
-(:func:`serve_local_run`): it shuts the operator's server down cleanly and starts its
-own on the same data and the same socket, so the operator's clients find it where they
-were; a run never takes another run's. Every step that may start, stop or record a
-server on a run's data holds the output root's operator lock. Without either option,
-``FARM_REDIS_URL`` is used. The Celery app for re-queues is built from the same URL:
-the broker and the ledger are one Redis.
-
-Operator commands fail fast and in one line: the first PING (:meth:`LedgerConnection.check`)
-has a connect and read timeout of :data:`OPERATOR_TIMEOUT_S`, and whatever the address
-answers that is not Redis (a web server, a silent port) is named as such.
+``--redis URL`` names a cluster's ledger; ``--farm-out OUT`` a local run's, found
+through ``OUT/.farm/redis.json`` (started on the run's data when no run is live, for
+review after the run); otherwise ``FARM_REDIS_URL``. Operator commands fail fast and in
+one line (:data:`OPERATOR_TIMEOUT_S`). Who owns a local run's server: ARCHITECTURE.md,
+"A local run's ledger".
 """
 
 from __future__ import annotations

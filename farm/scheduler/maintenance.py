@@ -1,27 +1,9 @@
 """Keeping the ledger and the queue in step: expired leases, and lost messages.
 
-Two things can strand a job, and both are repaired here, from any process that runs
-:class:`Maintenance` (every ``farm worker`` does, and so does ``farm run``; the
-operations are atomic, so several running at once is harmless):
-
-- a worker dies: its job stays ``running`` with a lease nobody renews. :meth:`reap`
-  returns it to ``queued`` (an infrastructure failure, counted toward the lost cap only)
-  and publishes a new message for it.
-- a message is lost (Redis restarted and its last second of writes was not yet in
-  the append-only file, or a publisher died between the ledger write and the
-  publish): the ledger says ``queued`` but no message exists. :meth:`reconcile`
-  compares the ledger's queued jobs with the broker's queue and unacknowledged set and
-  publishes the missing ones. It runs at start-up, after a Redis restart is noticed
-  (the server's run id changed), whenever the ledger has more queued jobs than the
-  broker has messages, and in full every few intervals. A duplicate it might create is
-  harmless: a worker drops a message for a job that is not queued.
-
-Two more chores ride along: jobs whose retry back-off is over are published
-(:meth:`publish_due_retries`; a failed job waits in the ledger, not in the broker, so
-no worker holds a message it may not start yet), and workers that stopped heartbeating
-(SIGKILL, a lost machine) leave the registry. Reaping pauses for one lease after the
-ledger has been unreachable (:meth:`Ledger.reap`), so that a Redis outage longer than
-the lease does not take every running render away from owners that are still there.
+:class:`Maintenance` (run by every ``farm worker`` and by ``farm run``; its operations
+are atomic, so several at once are harmless) reaps the jobs of dead workers, publishes
+jobs whose message was lost and retries whose back-off is over, and drops silent
+workers from the registry (ARCHITECTURE.md, "Maintenance").
 """
 
 from __future__ import annotations

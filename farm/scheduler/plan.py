@@ -1,41 +1,10 @@
 """Planning a run: the jobs of a dataset root, and the 48-frame follow-up rule.
 
-A job is one subject from one start frame. The plan puts one job at the start of every
-stretch of valid camera poses of every subject (3DPW marks frames where the camera pose
-cannot place a subject with ``campose_valid``), and, with a window length, one more every
-``window`` frames inside long stretches so a long sequence spreads over many workers.
-Each job carries the end of its *segment* (its stretch, cut at the next window): the
-job never renders past it, and its follow-ups never start at or past it, because the
-next segment already has a job of its own.
-
-When a video stops early at frame ``f`` (the blanket fell off, the simulation blew up,
-the frame limit was reached), the subject's next video starts at
-``max(f, start + 48)`` -- the paper's rule that keeps a blanket that never settles from
-stalling the subject -- or at the next valid frame after that. The rule is a pure
-function here, :func:`next_start`; the worker applies it through :func:`follow_up_job`
-when it completes a job.
-
-Ids and seeds are functions of (run, split, sequence, subject, start), so planning the
-same run twice, or two workers both creating the same follow-up, adds nothing.
-
-A run with split stages (``split_stages``, or ``variants`` > 1) plans a *simulation*
-job per video instead (``<video>.sim``: the cloth only, written to a cloth track in
-the output root's ``.farm/tracks/``); when it completes, the worker creates its render
-jobs (:func:`render_jobs`: one per variant, each its own seed and video) and its
-follow-up simulation in the same ledger step. The follow-up rule keys off the
-simulation, whose stop frame is the video's.
-
-A planned stage job names its track by its place *relative to the output root*
-(``spec.cloth_track`` is the relative path
-:func:`~farm.storage.paths.cloth_track_rel`, ``.farm/tracks/<run>/<split>/<video>.npz``),
-for a path root and an object store alike: the spec's field is a ``Path``, which
-would mangle a URL (``s3://b/x`` becomes ``s3:/b/x``), and a relative name does not
-depend on where a shared filesystem is mounted. The worker resolves it for Blender
-(:mod:`farm.worker.procedure`): the file in place under a path root, a copy in the
-attempt's work folder for an object store (uploaded after the simulation, downloaded
-before a render). An absolute ``cloth_track`` (planned before tracks were named this
-way, always under a path root) is used as it is. A combined job has no track, so its
-spec, and its digest, are what they always were.
+A job is one subject from one start frame, at the start of every stretch of valid
+camera poses (and every ``window`` frames inside long ones). A video that stops early
+at ``f`` is followed at ``max(f, start + 48)``, the paper's rule (:func:`next_start`,
+applied by the worker through :func:`follow_up_job`). Ids and seeds are functions of
+the job's place, so planning twice adds nothing (ARCHITECTURE.md, "Planning").
 """
 
 from __future__ import annotations

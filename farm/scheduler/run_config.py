@@ -1,31 +1,10 @@
 """A run's settings in a file: ``--config run.toml`` of ``farm run``, ``submit`` and ``job``.
 
-The file holds the job's scene, blanket, cloth and render settings, one TOML table per
-model of :mod:`farm.contract`, each key one of that model's fields:
-
-=============  ==============================================================
-``[scene]``    :class:`~farm.contract.SceneSettings`, less its two nested models
-``[blanket]``  :class:`~farm.contract.BlanketPlacement` (``SceneSettings.blanket``)
-``[cloth]``    :class:`~farm.contract.ClothSettings` (``SceneSettings.cloth``)
-``[render]``   :class:`~farm.contract.RenderProfile` (``RunSettings.profile``)
-=============  ==============================================================
-
-Every table and every key is optional; a key left out keeps its default (in
-``[render]``: the value of the profile its ``name`` names, when that is a preset).
-The same pydantic models validate the values; an unknown table or key, or a value a
-model refuses, is a :class:`RunConfigError` whose one line names the file, the key path
-(``cloth.grid``) and what was expected.
-
-:func:`effective_settings` lays the command line over the file, and the file over the
-defaults: ``--profile`` / ``--blanket``, when given,
-replace the file's whole ``[render]`` / ``[blanket]`` table with that preset; ``--grid``,
-``--settle``, ``--settle-max``, ``--scale``, ``--samples`` and ``--look`` replace one key
-each.
-
-``examples/run.toml`` lists every key with its default and documentation; it is this
-module's output (``python -m farm.scheduler.run_config > examples/run.toml``) and a test
-keeps the two equal. :func:`settings_tables` and :func:`dump_run_config` show a recorded
-run's settings (``Ledger.get_run``) in the same layout: a run's own ``run.toml``.
+One TOML table per model of :mod:`farm.contract` (``[scene]``, ``[blanket]``,
+``[cloth]``, ``[render]``), validated by those models; an unknown key or a refused value
+is a :class:`RunConfigError` naming the file and the key path. ``examples/run.toml`` is
+this module's output (``python -m farm.scheduler.run_config``), kept equal by a test
+(ARCHITECTURE.md, "Run options").
 """
 
 from __future__ import annotations
