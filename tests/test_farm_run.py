@@ -30,6 +30,7 @@ from farm_testing import (
     small_run,
     stop_workers,
     submit,
+    verify_checksums,
     wait_for,
     wait_rendering,
 )
@@ -44,7 +45,7 @@ from farm.sample import SampleInfo
 from farm.scheduler.ledger import JobRecord, JobState, Ledger
 from farm.scheduler.plan import RunSettings, next_start
 from farm.scheduler.submit import submit_run
-from farm.storage.layout import STAGING, read_manifest, verify_checksums
+from farm.storage.layout import STAGING, read_manifest
 
 pytestmark = [pytest.mark.redis, pytest.mark.blender]
 

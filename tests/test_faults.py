@@ -1,4 +1,4 @@
-"""Faults that used to lose work or stop a farm silently (issue 12), each reproduced with
+"""Faults that could lose work or stop a farm silently, each reproduced with
 real parts: a redis-server, ``farm worker`` processes (Celery prefork workers), Blender
 jobs with tiny settings, a real tmpfs for the full disk.
 
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import psutil
 import pytest
-from farm_testing import FAST, small_run, stop_workers, wait_for
+from farm_testing import FAST, small_run, stop_workers, verify_checksums, wait_for
 
 from farm.broker.celery_app import make_celery, publish_jobs
 from farm.broker.connection import parse_redis_url
@@ -45,7 +45,6 @@ from farm.storage.layout import (
     IncompleteVideo,
     check_complete,
     read_manifest,
-    verify_checksums,
 )
 from farm.storage.roots import LocalRoot
 

@@ -145,7 +145,7 @@ FORBIDDEN: list[tuple[str, ...]] = [
 
 @pytest.mark.redis
 def test_no_farm_user_can_configure_persist_or_flush_redis(acl_redis: AclRedis) -> None:
-    """Each farm password is refused CONFIG SET dir/dbfilename (the issue's attack),
+    """Each farm password is refused CONFIG SET dir/dbfilename (the attack on Redis's files),
     FLUSHALL, SHUTDOWN, DEBUG, MODULE, ACL SETUSER & co.; admin may."""
     for user in FARM_USERS:
         c = acl_redis.client(user)

@@ -37,11 +37,11 @@ from pathlib import Path
 
 import psutil
 import pytest
-from farm_testing import FAST, free_port, howto_block, howto_line, wait_for
+from farm_testing import FAST, free_port, howto_block, howto_line, verify_checksums, wait_for
 
 from farm.scheduler.connection import LedgerConnection, connect
 from farm.scheduler.ledger import JobState
-from farm.storage.layout import STAGING, read_manifest, verify_checksums
+from farm.storage.layout import STAGING, read_manifest
 
 pytestmark = [
     pytest.mark.cluster,
@@ -229,7 +229,7 @@ class HowTo:
         return result.stdout
 
     def role_password(self, role: str) -> str:
-        """A Redis ACL user's password, as the how-to's Redis step wrote it (issue 21)."""
+        """A Redis ACL user's password, as the how-to's Redis step wrote it."""
         path = self.home / ".config" / "blanketgen-farm" / f"redis_{role}_password"
         return path.read_text().strip()
 

@@ -1,31 +1,9 @@
-"""A video's per-frame ground truth, computed once when the video is made.
+"""A video's per-frame ground truth, ``labels.npz``, computed once when the video is made.
 
-The export needs, for every subject in every frame of a video: the camera-frame body
-(SMPL pose and translation in the camera frame, the 24 SMPL joints and the 17 H36M
-joints in camera coordinates, the bounding box of the projected mesh) and the
-occlusion labels (each joint's blanket-mask pixel and bit, the fraction of the
-silhouette the blanket covers). Computing them at export time means running smplx
-and decoding one mask PNG per frame: at 100,000 frames, minutes. The worker has the
-bodies and the masks in hand right after compositing, so it computes all of it there
-and writes it next to the frames as ``labels.npz``; the manifest checksums the file
-like any other, so it is promoted (and mirrored from an object store) with the video.
-The export then only formats, and falls back to smplx and the masks where the file
-is absent (a video promoted by an older version) or does not apply.
-
-Why the export can trust it exactly:
-
-- the geometry and the coverage depend on the sequence file, the SMPL models and the
-  H36M regressor: they are used only when those files hash to the file's ``inputs``
-  digest (and the camera intrinsics are equal); the geometry is stored in float64,
-  exactly as the export computes it, so the JSON is byte-identical either way;
-- a joint's labels depend only on the mask pixel it falls on, so the file stores each
-  joint's flat pixel index (``row * width + col``, -1 outside the image) with its
-  bit, and the export uses the bits wherever its own joints fall on the same pixels
-  (in HybrIK-JSON mode the joints come from the user's file).
-
-The file is a plain ``.npz`` (numeric arrays plus one JSON header), read with
-``allow_pickle=False``: like every file the farm reads from data, it cannot carry
-code.
+The worker writes it next to the frames (the manifest checksums it), so the export only
+formats instead of running smplx and decoding every mask; where the file is absent or
+was made from other inputs the export computes the labels itself. Its layout and why
+the export can trust it: ARCHITECTURE.md, "File formats".
 """
 
 from __future__ import annotations
@@ -43,8 +21,7 @@ from farm.storage.atomic import atomic_write
 
 LABELS_FILE = "labels.npz"
 LABELS_FORMAT = "blanketgen-labels"
-#: 3: the per-frame ``gt_error`` column (:mod:`farm.labels.gt_check`). A file of another
-#: version is read as stale (:class:`StaleLabels`): the export computes the labels afresh.
+#: The layout's version; a file of any other version is refused, naming it.
 LABELS_VERSION = 3
 N_SMPL = 24
 N_H36M = 17
@@ -190,13 +167,6 @@ class VideoLabels:
         return buf.getvalue()
 
 
-class StaleLabels(DataError):
-    """A ``labels.npz`` of another version: written by an older worker (before the
-    ``gt_error`` column, say), well-formed for it but not readable as this version.
-    Not damage: the export computes the video's labels afresh
-    (:func:`farm.labels.compute.reference_labels`) instead of failing the video."""
-
-
 def write_labels(folder: Path, labels: VideoLabels) -> Path:
     return atomic_write(Path(folder) / LABELS_FILE, labels.to_bytes())
 
@@ -215,8 +185,8 @@ def _array(path: Path, npz: np.lib.npyio.NpzFile, key: str, kind: str) -> np.nda
 
 
 def read_labels(folder: Path) -> VideoLabels | None:
-    """The video's ``labels.npz``, None when it has none (an older video); a file of
-    another :data:`LABELS_VERSION` raises :class:`StaleLabels`, any other damage a
+    """The video's ``labels.npz``, None when it has none (the worker could not label
+    it); a file of another :data:`LABELS_VERSION`, or any other damage, raises a
     :class:`DataError` that names the field."""
     path = Path(folder) / LABELS_FILE
     try:
@@ -244,7 +214,9 @@ def parse_labels(data: bytes, path: Path) -> VideoLabels:
     if not isinstance(header, dict) or header.get("format") != LABELS_FORMAT:
         raise DataError(path, "header.format", repr(LABELS_FORMAT))
     if header.get("version") != LABELS_VERSION:
-        raise StaleLabels(path, "header.version", str(LABELS_VERSION), repr(header.get("version")))
+        raise DataError(
+            path, "header.version", f"labels version {LABELS_VERSION}", repr(header.get("version"))
+        )
     if header.get("columns") != _LAYOUT:
         raise DataError(
             path, "header.columns", f"the columns {_LAYOUT}", repr(header.get("columns"))
@@ -271,8 +243,13 @@ def parse_labels(data: bytes, path: Path) -> VideoLabels:
         if len(v) != 2:
             raise DataError(path, f"header.{key}", "two numbers", f"{len(v)}")
     n = len(frames)
-    if len(source_frames) != n:
-        raise DataError(path, "header.source_frames", f"{n} entries, one per frame")
+    if source_frames != frames:
+        raise DataError(
+            path,
+            "header.source_frames",
+            "the video's frame numbers (frame k is image_{k:05d}.jpg)",
+            str(list(source_frames)),
+        )
     shape = (len(people), n, N_COLUMNS)
     if matrix.shape != shape:
         raise DataError(

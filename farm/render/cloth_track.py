@@ -1,24 +1,10 @@
 """A video's cloth track: what the simulate stage hands to the render stage.
 
-The blanket's simulated vertices at every output frame the simulation kept (world
-coordinates, float32: what Blender's meshes hold), with everything the render stage
-and the video's result need that only the simulation knows: the source frames, the
-settle frames used and the residual speed, the stop reason, frame and message, and per
-frame the blanket-to-body distance and the coverage. The grid size and the blanket's
-dimensions say which mesh the vertices belong to.
-
-It also carries what the render stage would otherwise have to recompute, and could get
-wrong: the simulation's bed axes (the bed, gravity and sun are placed from them, and
-with ``bed_clearance = "track"`` they depend on every frame the *simulation* planned,
-not only on the frames it kept), and the body cache, the job inputs of the kept frames
-(bodies, cameras, image paths), so a render needs neither torch nor SMPL nor the
-sequence file, and no body evaluation: seconds of every render job (``bench/``).
-
-One ``.npz`` file (numpy's own container: no new dependency, read with memory maps,
-~4 bytes a coordinate; ``bench/bench_stages.py`` measures it against PC2), written
-beside and renamed into place, with a SHA-256 of every array in it, so a render never
-reads a truncated or altered track: :func:`read_track` checks it and says which file
-and what is wrong.
+The blanket's simulated vertices at every kept frame, the simulation's results, its bed
+axes and the body cache (the job inputs of the kept frames), so a render needs no cloth
+solver, torch, SMPL or sequence file. One checksummed ``.npz``, written beside and
+renamed into place: :func:`read_track` refuses a truncated, altered or other-version
+track, naming the file and the field (ARCHITECTURE.md, "File formats").
 """
 
 from __future__ import annotations
@@ -37,11 +23,8 @@ from farm.errors import DataError
 from farm.render.geometry import BedAxes
 from farm.render.job_inputs import JobInputs
 
-#: Bumped when the layout changes; a reader refuses a version it does not know.
-#: Version 2 added the bed axes and the body cache; a version 1 track (neither) is
-#: still read, and its render recomputes both as before.
+#: Bumped when the layout changes; a reader refuses any other version.
 TRACK_VERSION = 2
-_READABLE_VERSIONS = (1, 2)
 #: The body cache's array: the job inputs' own ``.npz`` bytes (:meth:`JobInputs.to_bytes`).
 _INPUTS_ARRAY = "inputs_npz"
 #: The arrays of a track file, with their dtypes (the rest is the JSON header).
@@ -75,7 +58,7 @@ class ClothTrack:
     #: The simulation's own stage seconds (scene, settle, simulate), for the render
     #: stage's result and the benches.
     timings: dict[str, float] = field(default_factory=dict)
-    #: The simulation plan's bed axes (None in a version 1 track).
+    #: The simulation plan's bed axes.
     bed_axes: BedAxes | None = None
     #: The body cache: the job inputs of the frames the track holds (None: not kept).
     inputs: JobInputs | None = None
@@ -188,11 +171,11 @@ def read_track(path: Path) -> tuple[ClothTrack, str]:
         header = json.loads(header_bytes)
     except ValueError as exc:
         raise DataError(path, "header", "a JSON header", str(exc)) from None
-    if header.get("version") not in _READABLE_VERSIONS:
+    if header.get("version") != TRACK_VERSION:
         raise DataError(
             path,
             "version",
-            f"a track version of {list(_READABLE_VERSIONS)}",
+            f"cloth track version {TRACK_VERSION} (simulate the video again)",
             repr(header.get("version")),
         )
     digest = _digest(header_bytes, {k: raw[k] for k in (*_ARRAYS, _INPUTS_ARRAY) if k in raw})
