@@ -302,37 +302,6 @@ def test_throughput_windows_count_exactly_to_the_millisecond(r: redis.Redis) -> 
     assert led.run_stats(RUN.name, window_s=0.2).succeeded_since == 1
 
 
-def test_a_run_from_before_the_counters_is_counted_once(r: redis.Redis) -> None:
-    """A ledger written before the counters existed: the first overview counts its
-    jobs (in batches, beside live transitions) and rebuilds its failure stream."""
-    walk = Walk(r, seed=7)
-    walk.led.add_jobs(walk.jobs(40), enqueue=True)
-    for _ in range(300):
-        walk.step()
-    run = RUN.name
-    # Take the counters away, as an old ledger never had them.
-    for suffix in ("tally", "failed_by_class", "excluded_by_reason", "done_frames", "failures"):
-        r.delete(f"bg:run:{run}:{suffix}")
-    ids = list(walk.led.iter_jobs(run))
-    for job in ids:
-        r.hdel(f"bg:job:{job}", "tally")
-    # A first pass over some of them, transitions, then the rest on the first read.
-    walk.led._call("count_jobs", run, "0", *ids[: len(ids) // 2])
-    for _ in range(40):
-        walk.step()
-    scanned = overview_by_scan(RunTracker(walk.led, run), failures=15).model_dump(mode="json")
-    assert walk.led.recent_failures(run) is None  # no complete failure stream yet
-    fast = overview(RunTracker(walk.led, run), failures=15).model_dump(mode="json")
-    assert r.hget(f"bg:run:{run}:tally", "counted") == "1"
-    assert _comparable(fast) == _comparable(scanned)
-    assert fast["recent_failures"]
-    assert_counters_match(walk.led)
-    for _ in range(60):  # and it stays exact from then on
-        walk.step()
-    assert_counters_match(walk.led)
-    assert walk.led.count_jobs(run) == 0  # nothing left to count
-
-
 # -- batched publishing --------------------------------------------------------------------
 
 

@@ -80,7 +80,6 @@ class LedgerBase:
                 "due_retries",
                 "cancel",
                 "run_stats",
-                "count_jobs",
                 "changes",
                 "fields",
                 "members",

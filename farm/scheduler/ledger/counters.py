@@ -59,16 +59,11 @@ class CountersMixin(LedgerBase):
 
     def run_stats(self, run: str, *, window_s: float = 900.0) -> RunStats:
         """A run's counts, frames, failures and recent throughput from its counters:
-        one script, whatever the run's size. A run planned before the ledger kept these
-        counters is counted once first (:meth:`count_jobs`, a pass over its jobs)."""
+        one script, whatever the run's size."""
         window_ms = int(min(max(window_s, 0.0), self.STATS_WINDOW_MAX_S) * 1000)
-        for _ in range(2):
-            reply = json.loads(self._call("run_stats", run, window_ms))
-            now, since, counts, tally, failed, _excluded, suspects, jobs, frames = reply
-            t = flat_pairs(tally)
-            if t.get("counted") == "1" or not self.r.exists(self._run_key(run, "jobs")):
-                break
-            self.count_jobs(run)
+        reply = json.loads(self._call("run_stats", run, window_ms))
+        now, since, counts, tally, failed, _excluded, suspects, jobs, frames = reply
+        t = flat_pairs(tally)
         raw = {k: int(v) for k, v in flat_pairs(counts).items()}
         by_state = {s.value: raw.get(s.value, 0) for s in JobState}
         states = {s.value for s in JobState}
@@ -103,20 +98,6 @@ class CountersMixin(LedgerBase):
             succeeded_since=int(jobs),
             frames_since=int(frames),
         )
-
-    def count_jobs(self, run: str, *, batch: int = 1000) -> int:
-        """Count a run's jobs that predate the ledger's counters into them (every job of
-        a run planned by this version is counted as it is added); then the run's
-        counters are complete, and its failure stream is rebuilt from the history.
-        Safe beside live transitions and beside another pass. Returns the jobs counted."""
-        n = 0
-        chunk: list[str] = []
-        for job_id in self.iter_jobs(run, page=batch):
-            chunk.append(job_id)
-            if len(chunk) >= batch:
-                n += self._call("count_jobs", run, "0", *chunk)
-                chunk = []
-        return n + self._call("count_jobs", run, "1", *chunk)
 
     def recent_failures(self, run: str, count: int = 10) -> list[Event] | None:
         """The run's newest failed attempts (events ``failed``, ``retry``, ``lost``),
