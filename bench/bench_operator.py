@@ -7,7 +7,7 @@ complete, fail, exclude) so every state is populated, checks that the overview f
 the counters equals the overview from every job's row, then times both ways:
 
 - before: :func:`~farm.operator.views.overview_by_scan` (every job's row through a
-  :class:`~farm.operator.views.RunTracker`, the history scanned back for failures) over
+  :class:`~farm.operator.tracker.RunTracker`, the history scanned back for failures) over
   :class:`LegacyReads`, the ledger's reads as they were (one HMGET per job in a
   pipeline, one ZRANGE per state, whole events), which is what ``farm status`` and the
   dashboard's overview did;
@@ -44,7 +44,8 @@ from rich.table import Table
 
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.contract import FailureClass
-from farm.operator.views import RunTracker, filter_rows, overview, overview_by_scan
+from farm.operator.tracker import RunTracker, filter_rows
+from farm.operator.views import overview, overview_by_scan
 from farm.scheduler.connection import LedgerConnection, connect
 from farm.scheduler.ledger import Event, JobState, Ledger
 from farm.scheduler.plan import RunSettings, make_job
@@ -138,7 +139,8 @@ def legacy_connection(url: str) -> LedgerConnection:
 LEGACY_STATUS = (
     "import sys; sys.path.insert(0, {bench!r}); from farm.cli import app; "
     "from bench_operator import legacy_connection; "
-    "from farm.operator.views import RunTracker, overview_by_scan; "
+    "from farm.operator.tracker import RunTracker; "
+    "from farm.operator.views import overview_by_scan; "
     "conn = legacy_connection(sys.argv[1]); "
     "print(overview_by_scan(RunTracker(conn.ledger, 'bench')).model_dump_json()); conn.close()"
 )

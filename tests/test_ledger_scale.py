@@ -33,7 +33,8 @@ from farm.broker.celery_app import (
 from farm.broker.connection import parse_redis_url
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.contract import FailureClass
-from farm.operator.views import RunTracker, overview, overview_by_scan
+from farm.operator.tracker import RunTracker
+from farm.operator.views import overview, overview_by_scan
 from farm.scheduler.ledger import JobState, Ledger, RunStats
 from farm.scheduler.maintenance import Maintenance
 from farm.scheduler.plan import RunSettings, make_job

@@ -384,7 +384,7 @@ def _snapshot(rows: dict) -> dict:
 
 def test_tracker_incremental_refresh_matches_a_full_read(fx: Fixture) -> None:
     """The tracker's event-driven refresh sees exactly what a fresh full read sees."""
-    from farm.operator.views import RunTracker
+    from farm.operator.tracker import RunTracker
 
     led = fx.led
     tracker = RunTracker(led, RUN)

@@ -37,9 +37,9 @@ from farm.cli.run_options import SplitName
 from farm.errors import FarmError
 from farm.operator import actions
 from farm.operator.logs import job_logs, store_logs, tail
+from farm.operator.tracker import RunTracker
 from farm.operator.views import (
     RunOverview,
-    RunTracker,
     format_duration,
     overview,
     pick_run,

@@ -41,7 +41,7 @@ name                                 type       labels and meaning
 What each scrape reads, and what it keeps:
 
 - job counts: the run's counter hash (one HGETALL per run), always fresh;
-- frames and failed jobs: the run's :class:`~farm.operator.views.RunTracker` (the one
+- frames and failed jobs: the run's :class:`~farm.operator.tracker.RunTracker` (the one
   the dashboard's pages refresh), which re-reads only the jobs that changed;
 - workers: the worker registry (:func:`~farm.operator.views.worker_rows`);
 - attempts and stage timings: these live in every job's attempt list and hash, so they
@@ -84,7 +84,8 @@ from prometheus_client.core import (
 from prometheus_client.utils import floatToGoString
 
 from farm.contract import StageTimings
-from farm.operator.views import RunTracker, worker_rows
+from farm.operator.tracker import RunTracker
+from farm.operator.views import worker_rows
 from farm.scheduler.ledger import JobState, Ledger
 
 #: The least time between two scans of one run's attempts and timings (seconds).
@@ -274,7 +275,7 @@ class FarmCollector:
 
     ``ledger`` is called on each scrape (the dashboard's connection can be replaced
     when a local run's Redis goes away); ``tracker`` gives a run's
-    :class:`~farm.operator.views.RunTracker` (the dashboard's own, so the pages and the
+    :class:`~farm.operator.tracker.RunTracker` (the dashboard's own, so the pages and the
     metrics share one cache); without it the collector keeps trackers of its own.
     Register it on a ``CollectorRegistry``; a ledger that does not answer raises the
     client's error out of :meth:`collect`.

@@ -24,7 +24,7 @@ from fastapi.responses import HTMLResponse
 
 from farm.dashboard.state import Dashboard, DashboardDep
 from farm.dashboard.templating import fragment, page
-from farm.operator.views import filter_rows
+from farm.operator.tracker import filter_rows
 from farm.scheduler.ledger import JobState
 from farm.scheduler.plan import is_simulation
 

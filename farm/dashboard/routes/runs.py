@@ -1,7 +1,7 @@
 """The run pages: the list of runs, a run's overview and its job table with filters,
 each with its live fragment (``/runs/<run>/partial/...``, polled by the page).
 
-Both read the run's :class:`~farm.operator.views.RunTracker`, which keeps every job's
+Both read the run's :class:`~farm.operator.tracker.RunTracker`, which keeps every job's
 row in memory and re-reads only what changed, so a page over 100,000 jobs costs a
 filter, not a full ledger read; only the shown page's extra fields are fetched.
 """
@@ -19,7 +19,8 @@ from fastapi.responses import HTMLResponse, RedirectResponse
 
 from farm.dashboard.state import Dashboard, DashboardDep
 from farm.dashboard.templating import STATE_ORDER, fragment, page
-from farm.operator.views import filter_rows, overview
+from farm.operator.tracker import filter_rows
+from farm.operator.views import overview
 
 PAGE_SIZE = 100
 
