@@ -306,7 +306,7 @@ def _cells(text: str, column: int) -> str:
 
 @pytest.mark.redis
 def test_on_an_80_column_terminal_long_names_fold_instead_of_being_cut(ledger: _Ledger) -> None:
-    from farm.cli.operator_commands import status_renderable
+    from farm.cli.operator_status import status_renderable
     from farm.operator.tracker import RunTracker
     from farm.operator.views import overview
 

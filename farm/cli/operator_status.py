@@ -1,0 +1,205 @@
+"""``farm status``: a run's jobs by state per split and sequence, frames, throughput,
+ETA, workers and recent failures, once or live (``--watch``), as Rich tables or JSON.
+
+The numbers are :func:`farm.operator.views.overview`'s; this module only draws them.
+Name columns fold rather than cut a name (:mod:`farm.cli.console`).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated, Any
+
+import typer
+from rich.console import Group
+from rich.live import Live
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+from rich.table import Table
+from rich.text import Text
+
+from farm.cli.operator_common import (
+    STATE_STYLE,
+    console,
+    first_line,
+    open_ledger,
+    print_json,
+    when,
+)
+from farm.cli.options import FarmOutOpt, JsonOpt, RedisOpt, RunOpt
+from farm.operator.tracker import RunTracker
+from farm.operator.views import RunOverview, format_duration, overview, pick_run
+from farm.scheduler.ledger import JobState
+
+
+def _state_cells(jobs: dict[str, int]) -> list[Text]:
+    return [Text(str(jobs.get(s.value, 0) or ""), style=STATE_STYLE[s.value]) for s in JobState]
+
+
+def _group_table(title: str, groups: list, label: str) -> Table:
+    t = Table(title=title, title_justify="left", expand=False)
+    t.add_column(label, overflow="fold")  # a sequence name, whole
+    t.add_column("done", justify="right")
+    for s in JobState:
+        t.add_column(s.value, justify="right", style=STATE_STYLE[s.value])
+    t.add_column("frames", justify="right")
+    t.add_column("gt suspect", justify="right", style="bold red")
+    for g in groups:
+        t.add_row(
+            g.name,
+            f"{g.finished}/{g.total}",
+            *_state_cells(g.jobs),
+            f"{g.frames_done}/{g.frames_expected}",
+            str(g.gt_suspect or ""),
+        )
+    return t
+
+
+def _headline(ov: RunOverview) -> Text:
+    states = "  ".join(
+        f"{s.value} {ov.by_state.get(s.value, 0)}" for s in JobState if ov.by_state.get(s.value)
+    )
+    tp = ov.throughput
+    rate = (
+        f"{tp.frames_per_min:.1f} frames/min, {tp.jobs_per_hour:.1f} jobs/h"
+        f" over the last {format_duration(tp.window_s)}"
+        if tp.frames_per_min and tp.jobs_per_hour
+        else "no job finished recently"
+    )
+    if ov.done:
+        eta = "done"
+    elif ov.paused_by is not None:
+        eta = f"paused by {ov.paused_by} at {when(ov.paused_at)} (farm resume)"
+    elif ov.nobody_working:
+        eta = "no live worker: queued jobs wait until one is started (farm worker / farm run)"
+    else:
+        eta = f"ETA {format_duration(ov.eta_s)} (at least)"
+    text = Text()
+    text.append(f"run {ov.run}", style="bold")
+    text.append(f": {ov.total} jobs  {states}  priority {ov.priority}\n")
+    text.append(f"frames {ov.frames_done}/{ov.frames_expected}  {rate}  {eta}")
+    # Suspects are for a person to review (the dashboard's review page); nothing is
+    # excluded without one.
+    text.append(f"\ngt suspect {ov.gt_suspect}", style="bold red" if ov.gt_suspect else "")
+    if ov.gt_suspect:
+        text.append(
+            ": succeeded videos whose ground truth is off the 2D detections; review them"
+            " (farm exclude VIDEO --reason gt_error)"
+        )
+    return text
+
+
+def _workers_table(ov: RunOverview) -> Table:
+    t = Table(title="workers", title_justify="left")
+    for col in ("worker", "host", "device", "current job", "heartbeat", "alive", "state"):
+        t.add_column(col, overflow="fold")  # names and job ids whole, on more lines
+    styles = {"paused": "yellow", "quarantined": "red", "silent": "red", "working": "green"}
+    for w in ov.workers:
+        device = w.device + (f":{w.gpu}" if w.gpu != "" else "")
+        state = w.state + (f": {w.state_reason}" if w.state_reason else "")
+        t.add_row(
+            w.name,
+            w.host,
+            device,
+            w.current_job or "-",
+            f"{format_duration(w.heartbeat_age_s)} ago",
+            Text("yes", style="green") if w.alive else Text("no", style="red"),
+            Text(state, style=styles.get(w.state, "")),
+        )
+    if not ov.workers:
+        t.add_row("(none registered)", "", "", "", "", "", "")
+    return t
+
+
+def _failures_table(ov: RunOverview) -> Table:
+    classes = ", ".join(f"{k} {v}" for k, v in ov.failed_by_class.items()) or "none"
+    t = Table(title=f"recent failures (failed jobs by class: {classes})", title_justify="left")
+    for col in ("when", "job", "what", "class", "message"):
+        t.add_column(col, overflow="fold")
+    for f in ov.recent_failures:
+        style = "red" if f.type == "failed" else "yellow"
+        t.add_row(
+            when(f.ts), f.job, Text(f.type, style=style), f.failure_class, first_line(f.message)
+        )
+    return t
+
+
+def status_renderable(ov: RunOverview, *, sequences: bool = True) -> Group:
+    parts: list[Any] = [_headline(ov), _group_table("by split", ov.splits, "split")]
+    if sequences:
+        parts.append(_group_table("by sequence", ov.sequences, "split/sequence"))
+    parts.append(_workers_table(ov))
+    if ov.recent_failures or ov.failed_by_class:
+        parts.append(_failures_table(ov))
+    if ov.excluded_by_reason:
+        parts.append(
+            Text("excluded: " + ", ".join(f"{k} {v}" for k, v in ov.excluded_by_reason.items()))
+        )
+    return Group(*parts)
+
+
+def _progress(ov: RunOverview) -> Progress:
+    """Job bars (finished of total) for the run and each split, frames alongside."""
+    p = Progress(
+        TextColumn("{task.description:<22}"),
+        BarColumn(bar_width=40),
+        MofNCompleteColumn(),
+        TextColumn("jobs  {task.fields[frames]} frames  {task.fields[states]}"),
+        auto_refresh=False,
+    )
+
+    def add(name: str, total: int, finished: int, fd: int, fe: int, jobs: dict[str, int]) -> None:
+        states = " ".join(f"{k[:4]} {v}" for k, v in jobs.items() if v)
+        p.add_task(
+            name, total=max(total, 1), completed=finished, frames=f"{fd}/{fe}", states=states
+        )
+
+    terminal = sum(ov.by_state.get(s, 0) for s in ("succeeded", "failed", "excluded"))
+    add(f"run {ov.run}", ov.total, terminal, ov.frames_done, ov.frames_expected, ov.by_state)
+    for g in ov.splits:
+        add(g.name, g.total, g.finished, g.frames_done, g.frames_expected, g.jobs)
+    return p
+
+
+def status_command(
+    redis_url: RedisOpt = None,
+    farm_out: FarmOutOpt = None,
+    run: RunOpt = None,
+    watch: Annotated[
+        bool, typer.Option("--watch", help="Live progress bars until the run is done.")
+    ] = False,
+    interval: Annotated[
+        float, typer.Option("--interval", min=0.2, help="Seconds between --watch refreshes.")
+    ] = 2.0,
+    failures: Annotated[int, typer.Option("--failures", min=0, help="Recent failures shown.")] = 10,
+    sequences: Annotated[
+        bool, typer.Option("--sequences/--no-sequences", help="The per-sequence table.")
+    ] = True,
+    as_json: JsonOpt = False,
+) -> None:
+    """Jobs by state per split and sequence, frames, throughput, ETA, workers, failures,
+    and the succeeded videos whose ground truth the 2D check flagged (gt_suspect)."""
+    with open_ledger(redis_url, farm_out) as conn:
+        tracker = RunTracker(conn.ledger, pick_run(conn.ledger, run))
+        ov = overview(tracker, failures=failures)
+        if as_json and not watch:
+            print_json(ov.model_dump(mode="json"))
+            return
+        if not watch:
+            console.print(status_renderable(ov, sequences=sequences))
+            return
+        try:
+            with Live(console=console, auto_refresh=False) as live:
+                while True:
+                    if as_json:
+                        print_json(ov.model_dump(mode="json"))
+                    else:
+                        live.update(
+                            Group(_progress(ov), status_renderable(ov, sequences=sequences)),
+                            refresh=True,
+                        )
+                    if ov.done:
+                        break
+                    time.sleep(interval)
+                    ov = overview(tracker, failures=failures)
+        except KeyboardInterrupt:
+            pass
