@@ -1,20 +1,25 @@
 """Helpers shared by the farm's tests: real Redis servers, ``farm worker`` processes,
-small run settings and fast farm settings.
+small run settings and fast farm settings; the linters and the compose file that the
+deployment tests (tests/deploy/, test_deploy_faults.py) share.
 
 Not collected by pytest (no ``test_`` prefix); test modules import it directly.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import pickle
 import shutil
 import signal
+import subprocess
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
+
+import pytest
 
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.contract import ClothSettings, RenderProfile, SceneSettings
@@ -256,3 +261,73 @@ def howto_line(needle: str, howto: Path = SLURM_HOWTO) -> str:
     ]
     assert len(lines) == 1, f"{howto}: {len(lines)} lines contain {needle!r}"
     return lines[0]
+
+
+# -- deployment files ----------------------------------------------------------------------
+
+#: The compose file (docker/compose.yaml), as the deployment tests resolve it.
+COMPOSE = Path(__file__).resolve().parents[1] / "docker" / "compose.yaml"
+
+
+def tool(name: str) -> str:
+    """A linter installed with the test extra, next to this interpreter or on PATH."""
+    here = Path(sys.executable).parent / name
+    if here.exists():
+        return str(here)
+    found = shutil.which(name)
+    if found is None:
+        pytest.fail(f"{name} is not installed: pip install -e '.[test]' (see pyproject.toml)")
+    return found
+
+
+def run(cmd: list[str], **kw: Any) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120, **kw)
+
+
+def compose_env(tmp: Path, **extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("FARM_", "COMPOSE_"))}
+    env.update(
+        FARM_DATASET_DIR=str(tmp / "3dpw"),
+        FARM_SMPL_DIR=str(tmp / "smpl"),
+        FARM_OUTPUT_DIR=str(tmp / "out"),
+        DOCKER_CONFIG=str(tmp / "docker-config"),
+    )
+    env.update(extra)
+    return env
+
+
+def compose_config(tmp: Path, **extra: str) -> dict[str, Any]:
+    """The compose file as Docker Compose itself resolves it (no engine needed)."""
+    result = run(
+        [
+            tool("docker-compose"),
+            "-f",
+            str(COMPOSE),
+            "--profile",
+            "cli",
+            "config",
+            "--format",
+            "json",
+        ],
+        env=compose_env(tmp, **extra),
+    )
+    assert result.returncode == 0, result.stderr
+    return json.loads(result.stdout)
+
+
+def selector_matches(selector: dict[str, Any], labels: dict[str, str]) -> bool:
+    """A Kubernetes label selector (matchLabels and matchExpressions) against labels."""
+    for key, value in selector.get("matchLabels", {}).items():
+        if labels.get(key) != value:
+            return False
+    for expr in selector.get("matchExpressions", []):
+        key, op, values = expr["key"], expr["operator"], expr.get("values", [])
+        if op == "In" and labels.get(key) not in values:
+            return False
+        if op == "NotIn" and key in labels and labels[key] in values:
+            return False
+        if op == "Exists" and key not in labels:
+            return False
+        if op == "DoesNotExist" and key in labels:
+            return False
+    return True

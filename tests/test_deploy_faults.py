@@ -1,6 +1,6 @@
 """The deployment faults of issue 21, each shown with the real parts it breaks.
 
-Where test_deploy_files.py runs the entry point against a stand-in ``farm``, these run
+Where tests/deploy/ runs the entry point against a stand-in ``farm``, these run
 the shipped scripts (docker/farm-entrypoint.sh, docker/farm-healthcheck.sh) with the real
 ``farm`` of this checkout, a real redis-server and real Blender jobs, so that what a
 container would do is what the test sees: a CPU render worker that renders, a worker
@@ -463,8 +463,8 @@ def test_namespace_enforces_the_restricted_pod_security_profile() -> None:
 
 
 def _compose(tmp_path: Path, **extra: str) -> dict:
-    """docker/compose.yaml as Docker Compose resolves it (test_deploy_files' helper)."""
-    from test_deploy_files import compose_config
+    """docker/compose.yaml as Docker Compose resolves it (farm_testing's helper)."""
+    from farm_testing import compose_config
 
     return compose_config(tmp_path, **extra)
 
@@ -574,7 +574,7 @@ def test_compose_redis_has_a_memory_cap_so_noeviction_applies(tmp_path: Path) ->
 
 
 def test_compose_needs_no_output_dir_for_an_object_store_root(tmp_path: Path) -> None:
-    from test_deploy_files import COMPOSE, compose_env, run, tool
+    from farm_testing import COMPOSE, compose_env, run, tool
 
     env = compose_env(tmp_path, FARM_OUTPUT_ROOT="s3://renders/blanketgen")
     del env["FARM_OUTPUT_DIR"]
@@ -606,7 +606,7 @@ def _policies() -> list[dict]:
 
 def _egress_ports(labels: dict[str, str]) -> set[tuple[str, int]]:
     """(peer kind, port) pairs a pod with ``labels`` may open, under the policies."""
-    from test_deploy_files import selector_matches
+    from farm_testing import selector_matches
 
     out: set[tuple[str, int]] = set()
     for np in _policies():
