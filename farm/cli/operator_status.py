@@ -27,7 +27,7 @@ from farm.cli.operator_common import (
 )
 from farm.cli.options import FarmOutOpt, JsonOpt, RedisOpt, RunOpt
 from farm.operator.tracker import RunTracker
-from farm.operator.views import RunOverview, format_duration, overview, pick_run
+from farm.operator.views import GroupProgress, RunOverview, format_duration, overview, pick_run
 from farm.scheduler.ledger import JobState
 
 
@@ -35,7 +35,7 @@ def _state_cells(jobs: dict[str, int]) -> list[Text]:
     return [Text(str(jobs.get(s.value, 0) or ""), style=STATE_STYLE[s.value]) for s in JobState]
 
 
-def _group_table(title: str, groups: list, label: str) -> Table:
+def _group_table(title: str, groups: list[GroupProgress], label: str) -> Table:
     t = Table(title=title, title_justify="left", expand=False)
     t.add_column(label, overflow="fold")  # a sequence name, whole
     t.add_column("done", justify="right")
