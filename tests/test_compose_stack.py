@@ -1,7 +1,7 @@
 """The compose stack, run: docker/compose.yaml as Docker Compose resolves it, each
 service started as a plain process through the image's entry point, without an engine.
 
-Why not a mock: test_deploy_files.py reads the compose model and runs the entry point
+Why not a mock: tests/deploy/ reads the compose model and runs the entry point
 with a stand-in ``farm``; neither shows that the services, wired as the compose file
 wires them (environment after interpolation, secret files, mounts, ports, the Redis
 start command), make a farm that renders. Here they do, with the real redis-server,

@@ -476,7 +476,7 @@ def test_the_kubernetes_acl_script_is_a_copy_of_dockers() -> None:
 def test_slurm_howto_creates_the_users_and_workers_log_in_as_farm_worker() -> None:
     """The how-to's Redis step writes the users (no requirepass), your commands use the
     operator's URL, and the worker script logs in as farm-worker with the worker's own
-    password file (test_deploy_files runs both: the Redis step on Redis 6 and 7, the
+    password file (tests/deploy/ runs both: the Redis step on Redis 6 and 7, the
     script's URL)."""
     howto = (ROOT / "deploy" / "slurm" / "README.md").read_text()
     assert "redis-acl.sh" in howto and "requirepass" not in howto

@@ -23,7 +23,7 @@ data:
     #
     # The password is not in this file: the start command appends `requirepass` from the
     # redis_password secret (compose) or the farm-redis Secret (Kubernetes).
-    # deploy/k8s/redis.yaml carries a byte-identical copy (tests/test_deploy_files.py).
+    # deploy/k8s/redis.yaml carries a byte-identical copy (tests/deploy/).
 
     # Reachable on the container network; the password guards it, and the published
     # host port is bound to loopback unless the operator says otherwise.
@@ -35,7 +35,7 @@ data:
     # `bind 0.0.0.0` would work there but drop IPv6 (IPv6-only or dual-stack clusters).
     # To listen on fewer addresses (a Slurm service host with a public interface), add a
     # `bind <private address>` line after the `include` of this file.
-    # tests/test_deploy_files.py checks that every directive here is one Redis 6.0 knows.
+    # tests/deploy/ checks that every directive here is one Redis 6.0 knows.
     port 6379
     protected-mode yes
 

@@ -30,7 +30,7 @@ set -euo pipefail
 FARM_HOME=${FARM_HOME:-$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)}
 FARM_VENV=${FARM_VENV:-$FARM_HOME/.venv}
 PYTHON=${PYTHON:-python3.11}
-# Must match the torch pin in pyproject.toml (tests/test_deploy_files.py checks it).
+# Must match the torch pin in pyproject.toml (tests/deploy/ checks it).
 TORCH_VERSION=2.13.0
 TORCH_INDEX_URL=${TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}
 # The X11/GL client libraries that the bpy module links against even though it never
