@@ -247,8 +247,12 @@ def _load_inputs(spec: JobSpec) -> tuple[JobInputs, Path]:
 
     Runs before ``bpy`` is imported. An OSError reading or writing ``inputs.npz`` is
     left to :func:`main`, which calls it a storage failure."""
-    from farm.render.job_inputs import INPUTS_FILE, JobInputs, check_source_images
-    from farm.render.scene_plan import output_frame_count
+    from farm.render.job_inputs import (
+        INPUTS_FILE,
+        JobInputs,
+        check_source_images,
+        output_frame_count,
+    )
 
     path = spec.output_dir / INPUTS_FILE
     if path.exists():

@@ -57,13 +57,8 @@ from farm.contract import (
 from farm.errors import DataError
 from farm.render import geometry
 from farm.render.cloth_track import ClothTrack, read_track, write_track
-from farm.render.job_inputs import JobInputs
-from farm.render.scene_plan import (
-    ScenePlan,
-    build_scene_plan,
-    check_inputs,
-    output_frame_count,
-)
+from farm.render.job_inputs import JobInputs, output_frame_count
+from farm.render.scene_plan import ScenePlan, build_scene_plan, check_inputs
 
 #: Samples of the diagnostic layers. The silhouette's alpha is thresholded at 0.5 by
 #: the camera-alignment test: with 2 samples a pixel half covered by one sample reads

@@ -19,8 +19,8 @@ from farm.contract import (
 )
 from farm.errors import DataError
 from farm.render import geometry
-from farm.render.job_inputs import JobInputs
-from farm.render.scene_plan import ScenePlan, build_scene_plan, check_inputs, output_frame_count
+from farm.render.job_inputs import JobInputs, output_frame_count
+from farm.render.scene_plan import ScenePlan, build_scene_plan, check_inputs
 
 N_FRAMES = 12
 START = 30

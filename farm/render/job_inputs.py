@@ -184,6 +184,12 @@ class JobInputs:
             )
 
 
+def output_frame_count(spec: JobSpec, inputs: JobInputs) -> int:
+    """Output frames of the video: the track from the start frame, cut at the limit."""
+    n = inputs.n_frames
+    return n if spec.frame_limit is None else min(n, spec.frame_limit)
+
+
 def check_source_images(inputs: JobInputs, n_frames: int) -> None:
     """Decode the source images of the first ``n_frames`` frames of the track: the ones
     the job will render and composite onto.
@@ -299,7 +305,5 @@ def prepare_job_inputs(
         other_subjects=np.array(ids, dtype=np.int64),
     )
     if check_images:
-        from farm.render.scene_plan import output_frame_count
-
         check_source_images(inputs, output_frame_count(spec, inputs))
     return inputs

@@ -27,7 +27,7 @@ import numpy as np
 from farm.contract import BlanketPlacement, ClothSettings, JobSpec, SceneSettings
 from farm.errors import DataError
 from farm.render import geometry
-from farm.render.job_inputs import JobInputs
+from farm.render.job_inputs import JobInputs, output_frame_count
 
 
 # eq=False: the fields hold numpy arrays, whose == is elementwise, not a truth value.
@@ -239,12 +239,6 @@ def draw_look(seed: int, st: SceneSettings, axes: geometry.BedAxes) -> Look:
         sun_strength=st.sun_strength * float(light_rng.uniform(*SUN_STRENGTH_FACTOR)),
         world_strength=float(light_rng.uniform(*WORLD_STRENGTH_FACTOR)),
     )
-
-
-def output_frame_count(spec: JobSpec, inputs: JobInputs) -> int:
-    """Output frames of the video: the track from the start frame, cut at the limit."""
-    n = inputs.n_frames
-    return n if spec.frame_limit is None else min(n, spec.frame_limit)
 
 
 def check_inputs(spec: JobSpec, inputs: JobInputs, n_out: int, source: Path) -> None:
