@@ -11,8 +11,9 @@ the checks ran once, in the simulation, and a variant differs only in its seed.
 The numbers come first, without bpy: :func:`farm.render.scene_plan.build_scene_plan`
 places camera, bed, blanket, sun and bodies. This module only applies that plan:
 :func:`build_scene` copies it into Blender, :func:`settle_cloth` lets the blanket come
-to rest and :func:`render_frames` runs the video, while a :class:`JobTally` keeps what
-the job's :class:`~farm.contract.JobResult` reports.
+to rest and :func:`render_frames` runs the video, while a
+:class:`~blender_jobs.tally.JobTally` keeps what the job's
+:class:`~farm.contract.JobResult` reports.
 
 Scene frames: 1 is the blanket's start state, frames 2 .. S + 1 settle it on the body
 held in its start pose, and scene frame ``S + 1 + k`` is output frame ``k`` (source
@@ -23,12 +24,8 @@ holds the start pose that long and is rewritten once S is known.
 
 from __future__ import annotations
 
-import json
-import platform
-import sys
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,14 +33,14 @@ import bpy
 import cv2
 import numpy as np
 
-import farm
 from blender_jobs import body as body_mod
 from blender_jobs import cloth as cloth_mod
 from blender_jobs import render as render_mod
 from blender_jobs import scene as scene_mod
+from blender_jobs.tally import Emit, JobTally, StopRequested, check_stop
+from blender_jobs.track_stage import check_track, save_track
 from farm.contract import (
     NO_HOLDOUT_PATTERN,
-    PROGRESS_PREFIX,
     RENDER_PATTERN,
     SILHOUETTE_PATTERN,
     FailureClass,
@@ -51,12 +48,10 @@ from farm.contract import (
     JobSpec,
     JobStage,
     SceneSettings,
-    StageTimings,
     StopReason,
 )
-from farm.errors import DataError
 from farm.render import geometry
-from farm.render.cloth_track import ClothTrack, read_track, write_track
+from farm.render.cloth_track import ClothTrack, read_track
 from farm.render.job_inputs import JobInputs, output_frame_count
 from farm.render.scene_plan import ScenePlan, build_scene_plan, check_inputs
 
@@ -67,93 +62,6 @@ SILHOUETTE_SAMPLES = 16
 NO_HOLDOUT_SAMPLES = 4
 #: Margin around the blanket's projected box for the border render, in pixels.
 BORDER_MARGIN_PX = 4.0
-
-Emit = Callable[[dict[str, Any]], None]
-#: Returns the name of the signal that asked the job to stop, or None.
-StopRequested = Callable[[str], str | None]
-
-
-class Terminated(Exception):
-    """The process was asked to stop (SIGTERM: cancelled, or out of time)."""
-
-
-def emit_progress(event: dict[str, Any]) -> None:
-    """One machine-readable progress line on stdout (parsed by farm.worker.execute)."""
-    sys.stdout.write(PROGRESS_PREFIX + json.dumps(event, separators=(",", ":")) + "\n")
-    sys.stdout.flush()
-
-
-def versions(device: str) -> dict[str, str]:
-    """What made the renders (recorded in the result, so renders stay comparable)."""
-    return {
-        "blanketgen-farm": farm.__version__,
-        "blender": bpy.app.version_string,
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "render_device": device,
-    }
-
-
-def check_stop(stop: StopRequested, where: str) -> None:
-    """Raise :class:`Terminated` if a signal asked the job to stop (a safe point)."""
-    sig = stop("signal")
-    if sig:
-        raise Terminated(f"terminated by {sig} {where}")
-
-
-@dataclass
-class JobTally:
-    """What the job has done so far: the numbers its :class:`JobResult` reports.
-
-    One object the three stages update in turn, so a stop at any point (fall-off,
-    blow-up, invalid pose, low coverage, the end) reports everything up to there.
-    """
-
-    spec: JobSpec
-    plan: ScenePlan
-    t_start: float
-    device: str = "unset"
-    timings: dict[str, float] = field(
-        default_factory=lambda: {k: 0.0 for k in StageTimings.model_fields}
-    )
-    written: list[int] = field(default_factory=list)  # source frames rendered
-    distances: list[float] = field(default_factory=list)  # per written frame
-    coverages: list[float] = field(default_factory=list)  # per written frame
-    settle_used: int = 0
-    residual: float | None = None
-    #: The blanket's world vertices of each written frame (kept by a simulate job only).
-    cloth: list[np.ndarray] = field(default_factory=list)
-
-    def result(
-        self,
-        reason: StopReason,
-        stop_frame: int | None,
-        message: str,
-        failure: FailureClass | None = None,
-    ) -> JobResult:
-        """The job's result, stopped now for ``reason`` before source frame ``stop_frame``."""
-        timings = self.timings
-        n = max(1, len(self.written))
-        timings["total_s"] = time.perf_counter() - self.t_start
-        return JobResult(
-            spec_digest=self.spec.digest(),
-            video=self.spec.video_name,
-            frames_written=self.written,
-            stop_frame=stop_frame,
-            stop_reason=reason,
-            failure_class=failure,
-            message=message,
-            timings=StageTimings(**timings),
-            per_frame_simulate_s=timings["simulate_s"] / n,
-            per_frame_render_s=timings["render_s"] / n,
-            blanket_color=self.plan.color,
-            versions=versions(self.device),
-            min_body_distance_m=self.distances,
-            coverage=self.coverages,
-            settle_frames=self.settle_used,
-            settle_residual_m_s=self.residual,
-            stage=self.spec.stage,
-        )
 
 
 @dataclass
@@ -220,42 +128,6 @@ def _run_job(
     return failed
 
 
-def save_track(
-    spec: JobSpec, inputs: JobInputs, plan: ScenePlan, tally: JobTally, result: JobResult
-) -> JobResult:
-    """Write the simulation's cloth track to ``spec.cloth_track``, with the plan's bed
-    axes and the body cache (the inputs of the frames it kept); its result says so."""
-    assert spec.cloth_track is not None  # the spec's validator makes sure
-    n_vertices = (plan.cloth.grid + 1) ** 2
-    vertices = (
-        np.stack(tally.cloth).astype(np.float32)
-        if tally.cloth
-        else np.zeros((0, n_vertices, 3), dtype=np.float32)
-    )
-    track = ClothTrack(
-        video=spec.track_name,
-        spec_digest=spec.digest(),
-        grid=plan.cloth.grid,
-        width_m=plan.blanket.width_m,
-        length_m=plan.blanket.length_m,
-        frames=np.asarray(result.frames_written, dtype=np.int32),
-        vertices=vertices,
-        min_body_distance_m=np.asarray(result.min_body_distance_m, dtype=np.float32),
-        coverage=np.asarray(result.coverage, dtype=np.float32),
-        settle_frames=result.settle_frames,
-        settle_residual_m_s=result.settle_residual_m_s,
-        stop_reason=result.stop_reason.value,
-        stop_frame=result.stop_frame,
-        message=result.message,
-        failure_class=result.failure_class.value if result.failure_class else None,
-        timings={k: tally.timings[k] for k in ("scene_s", "settle_s", "simulate_s")},
-        bed_axes=plan.axes,
-        inputs=inputs.head(len(result.frames_written)),
-    )
-    digest = write_track(spec.cloth_track, track)
-    return result.model_copy(update={"cloth_track_sha256": digest})
-
-
 def render_from_track(
     spec: JobSpec,
     inputs: JobInputs,
@@ -306,25 +178,6 @@ def render_from_track(
     failure = FailureClass(track.failure_class) if track.failure_class else None
     result = tally.result(StopReason(track.stop_reason), track.stop_frame, track.message, failure)
     return result.model_copy(update={"cloth_track_sha256": digest})
-
-
-def check_track(spec: JobSpec, plan: ScenePlan, track: ClothTrack) -> None:
-    """The track must be this video's simulation, of this blanket, frame for frame."""
-    path = spec.cloth_track
-    assert path is not None
-    if track.video != spec.track_name:
-        raise DataError(path, "video", f"the simulation of {spec.track_name}", track.video)
-    dims = (plan.cloth.grid, plan.blanket.width_m, plan.blanket.length_m)
-    if (track.grid, track.width_m, track.length_m) != dims:
-        raise DataError(
-            path,
-            "grid",
-            f"a blanket of grid {dims[0]}, {dims[1]} x {dims[2]} m",
-            f"grid {track.grid}, {track.width_m} x {track.length_m} m",
-        )
-    n = len(track.frames)
-    if list(track.frames) != [int(f) for f in plan.frames[:n]]:
-        raise DataError(path, "frames", f"the video's first {n} source frames", str(track.frames))
 
 
 def build_scene(spec: JobSpec, plan: ScenePlan, track: ClothTrack | None = None) -> BuiltScene:

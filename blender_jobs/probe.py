@@ -35,8 +35,8 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-#: Start of the one result line (farm.worker.device_probe.PROBE_PREFIX must match).
-PROBE_PREFIX = "FARM-PROBE "
+from farm.contract.pipe import PROBE_PREFIX
+
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
 #: The probe image: small enough to take well under a second on a CPU.

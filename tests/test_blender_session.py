@@ -36,9 +36,17 @@ import pytest
 from farm_testing import FAST, small_run, stop_workers, wait_for
 from typer.testing import CliRunner
 
-from blender_jobs.__main__ import EXIT_SESSION_UNCLEAN, JOB_END_PREFIX, JOB_START_PREFIX
 from farm.cli import app
-from farm.contract import RENDER_PATTERN, FailureClass, JobResult, JobSpec, JobStage
+from farm.contract import (
+    EXIT_SESSION_UNCLEAN,
+    JOB_END_PREFIX,
+    JOB_START_PREFIX,
+    RENDER_PATTERN,
+    FailureClass,
+    JobResult,
+    JobSpec,
+    JobStage,
+)
 from farm.render.compositing import FRAME_NAME, MASK_DIR, MASK_NAME
 from farm.storage.layout import read_manifest
 from farm.worker.blender_session import BlenderSession
@@ -274,7 +282,7 @@ def _state(pid: int) -> str:
 CHECK = """
 import bpy
 from bpy.app.handlers import persistent
-from blender_jobs.__main__ import _reset_blender, blender_state, leftovers
+from blender_jobs.session import _reset_blender, blender_state, leftovers
 at_import = blender_state()
 baseline = _reset_blender(at_import)
 assert leftovers(_reset_blender(at_import), baseline) == []  # a reset is a reset
@@ -297,7 +305,7 @@ REFUSE = """
 import sys
 import bpy
 from bpy.app.handlers import persistent
-from blender_jobs.__main__ import serve
+from blender_jobs.session import serve
 @persistent
 def left_by_an_earlier_job(*args):
     pass

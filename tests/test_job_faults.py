@@ -29,11 +29,11 @@ from pathlib import Path
 
 import pytest
 
-from blender_jobs.__main__ import RESULT_LINE_PREFIX
 from farm.cli.job_commands import job_exit_code
 from farm.contract import (
     RENDER_PATTERN,
     RESULT_FILE,
+    RESULT_LINE_PREFIX,
     SPEC_FILE,
     ClothSettings,
     FailureClass,

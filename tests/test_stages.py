@@ -282,7 +282,7 @@ def test_a_body_cache_is_used_only_with_images_under_the_dataset_root(tmp_path: 
     """The cached image paths come from a file and are read: one that leaves the spec's
     dataset root (``..``) makes the render compute its inputs instead; a dataset whose
     image folder is a link to other storage still uses its cache."""
-    from blender_jobs.__main__ import _body_cache as cache_of
+    from blender_jobs.job_file import _body_cache as cache_of
 
     data = tmp_path / "data"
     (data / "imageFiles").mkdir(parents=True)

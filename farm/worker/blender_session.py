@@ -48,13 +48,15 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, cast
 
-from blender_jobs.__main__ import (
+from farm.contract import (
     EXIT_SESSION_UNCLEAN,
     JOB_END_PREFIX,
     JOB_START_PREFIX,
     SERVE_FLAG,
+    FailureClass,
+    JobResult,
+    JobSpec,
 )
-from farm.contract import FailureClass, JobResult, JobSpec
 from farm.util.child_process import popen_owned, secret_free_env, stop_group
 from farm.worker.execute import (
     _POLL_S,

@@ -11,9 +11,8 @@ does not work, so the worker refuses to start instead of failing jobs.
 
 bpy is never imported here: the probe is a child process in its own process group
 (``child_preexec``), killed as a group when it outlives its timeout, since a hung
-driver call cannot be interrupted from inside. The prefix below must match
-``blender_jobs.probe.PROBE_PREFIX``; this module cannot import it without loading
-``blender_jobs`` into the worker (tests/test_device_probe.py checks they agree).
+driver call cannot be interrupted from inside. The probe's result line starts with
+:data:`farm.contract.PROBE_PREFIX`, which both sides import.
 """
 
 from __future__ import annotations
@@ -28,12 +27,10 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
-from farm.contract import RenderDevice
+from farm.contract import PROBE_PREFIX, RenderDevice
 from farm.errors import FarmError, SettingsError
 from farm.util.child_process import popen_group, stop_group
 
-#: Start of the probe's one result line (``blender_jobs.probe.PROBE_PREFIX``).
-PROBE_PREFIX = "FARM-PROBE "
 #: Default limit: a CPU probe takes about a second, a GPU one a few more the first time
 #: (kernel load); two minutes is far past healthy and short enough for a start-up check.
 DEFAULT_TIMEOUT_S = 120.0

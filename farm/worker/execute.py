@@ -30,11 +30,11 @@ from typing import TYPE_CHECKING, Any, TextIO
 
 import cv2
 
-from blender_jobs.__main__ import RESULT_LINE_PREFIX
 from farm.contract import (
     PROGRESS_PREFIX,
     RENDER_PATTERN,
     RESULT_FILE,
+    RESULT_LINE_PREFIX,
     SPEC_FILE,
     FailureClass,
     JobResult,
