@@ -4,7 +4,7 @@ One render-stage job of the generated sample (variant 0 of a cloth track: ``farm
 sample``, ``farm job --stage simulate``, then ``farm job --stage render`` once, whose
 spec is the template) is run N times each way, as a render worker runs it:
 
-- ``fresh``: :func:`farm.worker.execute.run_blender`, ``python -m blender_jobs JOB.json``
+- ``fresh``: :func:`farm.worker.supervise.run_blender`, ``python -m blender_jobs JOB.json``
   per job (what every worker does by default);
 - ``session``: :meth:`farm.worker.blender_session.BlenderSession.run`, one session for
   all N jobs (``farm worker --blender-session``); its first job starts it.
@@ -64,8 +64,9 @@ from rich.console import Console
 from rich.table import Table
 
 from farm.contract import RENDER_PROFILES, SPEC_FILE, JobResult, JobSpec
+from farm.worker.blender_call import BlenderCall
 from farm.worker.blender_session import BlenderSession
-from farm.worker.execute import run_blender
+from farm.worker.supervise import run_blender
 
 _TICK = os.sysconf("SC_CLK_TCK")
 #: Frames per sequence of the sample the bench writes (as tests/conftest.py's).
@@ -121,7 +122,7 @@ def proc_cpu(pid: int | None) -> float:
 
 def fresh_run(spec: JobSpec) -> Run:
     c0, t0 = children_cpu(), time.perf_counter()
-    result = run_blender(spec, log_path=spec.output_dir.with_suffix(".log"))
+    result = run_blender(spec, BlenderCall(log_path=spec.output_dir.with_suffix(".log")))
     wall = time.perf_counter() - t0
     return Run(wall, children_cpu() - c0, result, spec.output_dir)
 
@@ -129,7 +130,7 @@ def fresh_run(spec: JobSpec) -> Run:
 def session_run(session: BlenderSession, spec: JobSpec) -> Run:
     before_pid = session.pid
     c0, t0 = proc_cpu(before_pid), time.perf_counter()
-    result = session.run(spec, log_path=spec.output_dir.with_suffix(".log"))
+    result = session.run(spec, BlenderCall(log_path=spec.output_dir.with_suffix(".log")))
     wall = time.perf_counter() - t0
     pid = session.pid
     cpu = proc_cpu(pid) - (c0 if pid == before_pid else 0.0)

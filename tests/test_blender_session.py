@@ -49,8 +49,10 @@ from farm.contract import (
 )
 from farm.render.compositing import FRAME_NAME, MASK_DIR, MASK_NAME
 from farm.storage.layout import read_manifest
+from farm.worker.blender_call import BlenderCall
 from farm.worker.blender_session import BlenderSession
-from farm.worker.execute import execute_job, run_blender
+from farm.worker.execute import execute_job
+from farm.worker.supervise import run_blender
 
 pytestmark = pytest.mark.blender
 
@@ -166,7 +168,9 @@ def test_two_variants_in_one_session_are_the_fresh_processes_renders(
         work = tmp_path / f"v{variant}"
         staging = tmp_path / f"staging-v{variant}"
         log_path = tmp_path / f"v{variant}.log"
-        r = execute_job(fresh.spec(variant, work), staging, log_path=log_path, session=session)
+        r = execute_job(
+            fresh.spec(variant, work), staging, BlenderCall(log_path=log_path), session=session
+        )
         assert r.ok, r.message
         pids.append(session.pid)
         assert len(r.frames_written) == FRAMES
@@ -202,13 +206,15 @@ def test_a_bad_job_leaves_the_session_working_and_a_session_retires(
     session = BlenderSession(max_jobs=2)
     try:
         bad = fresh.spec(0, tmp_path / "bad").model_copy(update={"cloth_track": bad_track})
-        r = session.run(bad, log_path=tmp_path / "bad.log")
+        r = session.run(bad, BlenderCall(log_path=tmp_path / "bad.log"))
         pid = session.pid
         # As a fresh process fails it: bad input, the same message.
         alone = run_blender(bad.model_copy(update={"output_dir": tmp_path / "bad-fresh"}))
         assert r.failure_class is alone.failure_class is FailureClass.BAD_INPUT
         assert r.message == alone.message and "cut.npz" in r.message
-        good = session.run(fresh.spec(0, tmp_path / "good"), log_path=tmp_path / "good.log")
+        good = session.run(
+            fresh.spec(0, tmp_path / "good"), BlenderCall(log_path=tmp_path / "good.log")
+        )
         assert good.ok, good.message
         assert _comparable(good) == _comparable(fresh.result(0))
         assert _starts((tmp_path / "good.log").read_text())[0]["pid"] == pid
@@ -228,7 +234,7 @@ def test_a_session_killed_between_jobs_is_replaced(
     assert pid is not None
     os.killpg(pid, signal.SIGKILL)
     wait_for(lambda: session.pid is None, 10, "the session to die")
-    r = session.run(fresh.spec(1, tmp_path / "b"), log_path=tmp_path / "b.log")
+    r = session.run(fresh.spec(1, tmp_path / "b"), BlenderCall(log_path=tmp_path / "b.log"))
     assert r.ok, r.message
     assert _comparable(r) == _comparable(fresh.result(1))
     assert session.pid not in (None, pid) and session.started == 2
@@ -253,7 +259,7 @@ def test_cancel_kills_a_session_job_as_it_kills_a_fresh_process(
         spec = fresh.spec(1, tmp_path / how)
         run = session.run if how == "session" else run_blender
         t0 = time.monotonic()
-        results[how] = run(spec, on_progress=on_progress, cancel=cancel)
+        results[how] = run(spec, BlenderCall(on_progress=on_progress, cancel=cancel))
         assert time.monotonic() - t0 < 60
     for r in results.values():
         assert r.failure_class is FailureClass.KILLED and r.message == "cancelled and killed"

@@ -7,7 +7,7 @@ answers; ``gt_error`` on the sample's real sequences (smplx, blank masks: no Ble
 the worker's verdict on real Blender jobs, one on the intact sample and one whose 3DPW
 detections were moved off the body over a stretch of frames; the ledger and
 ``farm status --json`` against a real redis-server, fed with the fields the worker
-builds from a result (:func:`farm.worker.procedure._result_fields`).
+builds from a result (:func:`farm.worker.finish.result_fields`).
 """
 
 from __future__ import annotations
@@ -248,7 +248,7 @@ def test_job_labels_carry_gt_error_and_meta_json_the_verdict(intact_job) -> None
     from farm.labels.camera import cam_to_pixels
     from farm.labels.labels_file import read_labels
     from farm.storage.layout import MANIFEST, read_manifest
-    from farm.worker.procedure import _result_fields
+    from farm.worker.finish import result_fields
 
     video, result = intact_job
     labels = read_labels(video)
@@ -272,7 +272,7 @@ def test_job_labels_carry_gt_error_and_meta_json_the_verdict(intact_job) -> None
     assert set(gt.worst_frames) <= set(labels.frames)
     raw = json.loads((video / MANIFEST).read_text())
     assert raw["result"]["ground_truth"]["suspect"] is False
-    assert _result_fields(result, output=str(video), log_path=None)["gt_suspect"] is False
+    assert result_fields(result, output=str(video), log_path=None)["gt_suspect"] is False
 
 
 @pytest.mark.blender
@@ -281,7 +281,7 @@ def test_job_with_detections_off_the_body_is_suspect(sample_root, tmp_path) -> N
     SHIFT_PX right in frames 1..4: the render is the same (the detections are not
     rendered), the verdict in meta.json is suspect, with those frames the worst."""
     from farm.storage.layout import read_manifest
-    from farm.worker.procedure import _result_fields
+    from farm.worker.finish import result_fields
 
     raw = raw_sequence(sample_root, PAIR)
     p2d = np.array(raw["poses2d"][0], dtype=np.float64)  # (N, 3, 18): x, y, confidence
@@ -294,7 +294,7 @@ def test_job_with_detections_off_the_body_is_suspect(sample_root, tmp_path) -> N
     assert gt is not None and gt.suspect, gt
     assert gt.over_frames == len(SHIFTED) and gt.evidence_frames == JOB_FRAMES
     assert set(gt.worst_frames) <= set(SHIFTED) and "4 of 6 frames" in gt.reason
-    assert _result_fields(result, output=str(video), log_path=None)["gt_suspect"] is True
+    assert result_fields(result, output=str(video), log_path=None)["gt_suspect"] is True
 
 
 @pytest.mark.blender
@@ -359,7 +359,7 @@ def test_farm_status_counts_suspects(redis_server, tmp_path) -> None:
     from farm.scheduler.ledger import JobState, Ledger
     from farm.scheduler.plan import RunSettings, make_job
     from farm.settings import FarmSettings
-    from farm.worker.procedure import _result_fields
+    from farm.worker.finish import result_fields
 
     led = Ledger(redis_server.client(), FarmSettings())  # type: ignore[attr-defined]
     run = RunSettings(name="gt", dataset_root=Path("/d"), smpl_dir=Path("/m"), output_root=tmp_path)
@@ -377,7 +377,7 @@ def test_farm_status_counts_suspects(redis_server, tmp_path) -> None:
         jid = jobs[key].job_id
         tok = uuid.uuid4().hex
         assert led.claim(jid, "w1", tok).ok
-        fields = _result_fields(result, output=str(jobs[key].output), log_path=None)
+        fields = result_fields(result, output=str(jobs[key].output), log_path=None)
         assert led.complete(jid, tok, fields)[0]
 
     complete("bad_a", _result(jobs["bad_a"].spec, bad))

@@ -44,15 +44,10 @@ from farm.contract import (
     StageTimings,
     StopReason,
 )
-from farm.worker.execute import (
-    JobLog,
-    OomCounter,
-    ProgressCallback,
-    _pump,
-    cgroup_oom_counter,
-    run_blender,
-    signal_death_class,
-)
+from farm.worker.blender_call import BlenderCall, ProgressCallback
+from farm.worker.cgroup_oom import OomCounter, cgroup_oom_counter, signal_death_class
+from farm.worker.job_output import JobLog, JobOutput
+from farm.worker.supervise import run_blender
 
 PAIR = "courtyard_pair_00"  # two subjects; subject 0 has campose_valid false at 17..22
 #: Seconds-long jobs on a CPU: the fast profile at a tenth of the size, a 4 x 4 cloth.
@@ -130,7 +125,7 @@ class RunInThread:
 
     def _run(self, spec: JobSpec, **kw: object) -> None:
         try:
-            self.result = run_blender(spec, **kw)  # type: ignore[arg-type]
+            self.result = run_blender(spec, BlenderCall(**kw))  # type: ignore[arg-type]
         except BaseException as exc:  # handed to the test by join()
             self.error = exc
 
@@ -351,7 +346,8 @@ def test_pump_drains_the_output_when_the_log_disk_is_full(small_disk: SmallDisk)
     log = JobLog(small_disk.path / "job.log")  # creating a file takes no data blocks
     child = _chatty_child(2000)  # ~420 KB: blocks for good if nobody reads
     tail: deque[str] = deque(maxlen=3)
-    reader = threading.Thread(target=_pump, args=(child.stdout, log, tail, None, []), daemon=True)
+    output = JobOutput(log, tail=tail)
+    reader = threading.Thread(target=output.drain, args=(child.stdout,), daemon=True)
     reader.start()
     reader.join(timeout=60)
     assert not reader.is_alive(), "the reader stopped draining Blender's output"
@@ -370,7 +366,7 @@ def test_pump_survives_a_log_closed_under_it(tmp_path: Path) -> None:
     log.close()
     child = _chatty_child(500)
     tail: deque[str] = deque(maxlen=2)
-    _pump(child.stdout, log, tail, None, [])  # in this thread: an exception fails the test
+    JobOutput(log, tail=tail).drain(child.stdout)  # in this thread: an exception fails the test
     assert child.wait(timeout=30) == 0
     assert tail[-1].startswith("line 000499 ")
     assert log.error is None
@@ -385,7 +381,7 @@ def test_log_on_a_full_disk_fails_the_job_as_storage(
     small_disk.fill()
     log_path = small_disk.path / "job.log"
     spec = make_spec(sample_root, tmp_path / "work", sequence="nowhere_00")  # fails fast
-    r = run_blender(spec, log_path=log_path, timeout_s=240)
+    r = run_blender(spec, BlenderCall(log_path=log_path, timeout_s=240))
     assert r.failure_class is FailureClass.STORAGE, r.message
     assert str(log_path) in r.message and "No space left on device" in r.message
     assert "bad_input" in r.message  # what Blender itself said is kept
@@ -398,7 +394,7 @@ def test_work_dir_on_a_full_disk_is_storage(
     """The worker cannot write the job's spec into its work dir: storage, with the file."""
     small_disk.fill()
     spec = make_spec(sample_root, small_disk.path / "work")
-    r = run_blender(spec, log_path=tmp_path / "job.log")
+    r = run_blender(spec, BlenderCall(log_path=tmp_path / "job.log"))
     assert r.failure_class is FailureClass.STORAGE, r.message
     assert str(spec.output_dir / SPEC_FILE) in r.message
     assert "[ENOSPC] No space left on device" in r.message
@@ -450,7 +446,8 @@ def test_blender_writing_into_a_full_disk_is_storage(
     spec = make_spec(sample_root, work_disk.path / "work")
     log_path = tmp_path / "job.log"
     r = run_blender(
-        spec, on_progress=_fill_at(work_disk, "prepared"), log_path=log_path, timeout_s=240
+        spec,
+        BlenderCall(on_progress=_fill_at(work_disk, "prepared"), log_path=log_path, timeout_s=240),
     )
     assert r.failure_class is FailureClass.STORAGE, r.message
     assert r.message == (
@@ -468,7 +465,9 @@ def test_render_written_on_a_full_disk_is_storage(
     the frame rendered and leaves an empty PNG; the job must not end well (compositing
     would then call the empty render a bad input, never retried): storage, naming it."""
     spec = make_spec(sample_root, work_disk.path / "work")
-    r = run_blender(spec, on_progress=_fill_at(work_disk, "settle"), log_path=tmp_path / "job.log")
+    r = run_blender(
+        spec, BlenderCall(on_progress=_fill_at(work_disk, "settle"), log_path=tmp_path / "job.log")
+    )
     assert r.failure_class is FailureClass.STORAGE, r.message
     assert r.stop_reason is StopReason.ERROR
     render = spec.output_dir / RENDER_PATTERN.format(frame=0)
@@ -529,7 +528,7 @@ def test_damaged_image_elsewhere_does_not_fail_the_job(sample_root, tmp_path: Pa
         if event.get("stage") == "prepared":
             cancel.set()
 
-    r = run_blender(spec, on_progress=on_progress, cancel=cancel, timeout_s=240)
+    r = run_blender(spec, BlenderCall(on_progress=on_progress, cancel=cancel, timeout_s=240))
     assert [e["stage"] for e in events][:1] == ["prepared"], r.message
     assert r.failure_class is FailureClass.KILLED, r.message  # cancelled, not bad input
 

@@ -977,6 +977,7 @@ def test_a_track_upload_that_fails_completes_nothing_and_the_simulation_is_retri
     """Real Blender simulates; the store stops answering before the worker uploads the
     track: a storage failure naming the track, retried after its back-off, with no render
     job, no follow-up and no track object."""
+    from farm.worker.blender_call import BlenderCall
     from farm.worker.execute import execute_job
 
     server = S3Server(tmp_path / "own").start()
@@ -985,8 +986,8 @@ def test_a_track_upload_that_fails_completes_nothing_and_the_simulation_is_retri
     rel = _track_rel(TRACK_RUN, video)
     blender: list[JobResult] = []
 
-    def simulate_then_stop_the_store(spec: JobSpec, staging: Path, **kw: object) -> JobResult:
-        result = execute_job(spec, staging, **kw)  # type: ignore[arg-type]
+    def simulate_then_stop_the_store(spec: JobSpec, staging: Path, call: BlenderCall) -> JobResult:
+        result = execute_job(spec, staging, call)
         blender.append(result)
         server.stop()
         return result

@@ -6,8 +6,9 @@ path of the last finished attempt in the job's ``log`` field. The path of a runn
 attempt follows from the same rule and the job's attempt count, so ``farm logs`` and
 the dashboard can follow a job while it renders. While Blender runs, its renders (the
 blanket alone, RGBA) appear one per frame in the attempt's work folder,
-``<out>/.farm/work/<run>/<split>/<video>/<token>/render_XXXXX.png``; the newest one is
-the "latest frame" thumbnail.
+``<out>/.farm/work/<run>/<split>/<video>/attempt<N>.<token>/render_XXXXX.png``
+(:func:`farm.storage.paths.attempt_work_dir`); the newest one is the "latest frame"
+thumbnail.
 """
 
 from __future__ import annotations
@@ -98,7 +99,7 @@ def latest_render(output_root: Path, job: JobRecord) -> Path | None:
     token = job.token
     if job.state is not JobState.RUNNING or not token:
         return None
-    work = attempt_work_dir(Path(output_root), job.run, job.split, job.video, token)
+    work = attempt_work_dir(Path(output_root), job.run, job.split, job.video, job.attempts, token)
     if not work.is_dir():
         return None
     pattern = RENDER_PATTERN.replace("{frame:05d}", "*")

@@ -9,12 +9,13 @@ The videos themselves follow the design's layout (:mod:`farm.storage.layout`:
     <out>/.farm/operator.lock                   serialises operators that start it
     <out>/.farm/logs/<run>/<split>/<video>.attempt<N>.log   each attempt's Blender log
     <out>/.farm/tracks/<run>/<split>/<video>.npz            a simulation's cloth track
-    <out>/.farm/work/<run>/<split>/<video>/<token>/         an attempt's scratch space
+    <out>/.farm/work/<run>/<split>/<video>/attempt<N>.<token>/   an attempt's scratch space
     <out>/.work/<video>.<token>/                a one-off ``farm job``'s scratch space
 
 Object-store roots keep the logs and the cloth tracks at the same relative names
 under their prefix; their scratch space is on the worker's own disk
-(:func:`run_work_root`). The dashboard, the operator views, the local run and the
+(:func:`run_work_root`), or under a worker's own ``--work-dir``
+(:func:`worker_run_root`). The dashboard, the operator views, the local run and the
 worker all ask here rather than joining names themselves, so a change of layout is a
 change of this module.
 """
@@ -35,6 +36,8 @@ TRACKS_DIR = "tracks"
 OPERATOR_LOCK = "operator.lock"
 #: ``farm job``'s scratch folder under its ``--out`` (a one-off job has no run).
 JOB_WORK_DIR = ".work"
+#: The start of an attempt's folder names: ``attempt<N>.<token>``.
+ATTEMPT_PREFIX = "attempt"
 
 
 def farm_dir(output_root: Path) -> Path:
@@ -75,9 +78,37 @@ def run_work_root(output_root: Path | str, run: str) -> Path:
     return Path(tempfile.gettempdir()) / "blanketgen-farm" / WORK_DIR / run
 
 
-def attempt_work_dir(output_root: Path | str, run: str, split: str, video: str, token: str) -> Path:
-    """The scratch folder of one attempt (where Blender writes its renders)."""
-    return run_work_root(output_root, run) / split / video / token
+def worker_run_root(work_dir: Path, run: str) -> Path:
+    """A run's scratch space under a worker's own ``--work-dir`` (``run`` is a checked
+    relative name: the worker's folders of one run never reach another's)."""
+    return Path(work_dir) / run
+
+
+def attempt_name(attempt: int, token: str) -> str:
+    """``attempt<N>.<token>``: one attempt's folders are named by its number and its
+    fencing token, so an attempt never shares a folder with one that died mid-way."""
+    return f"{ATTEMPT_PREFIX}{attempt}.{token}"
+
+
+def attempt_staging_glob(video: str) -> str:
+    """The glob that matches the staging folders of every attempt of ``video``
+    (``<video>.attempt<N>.<token>``, :func:`farm.storage.layout.staging_dir` with
+    :func:`attempt_name` as its token)."""
+    return f"{video}.{ATTEMPT_PREFIX}*"
+
+
+def attempt_dir_under(work_root: Path, split: str, video: str, attempt: int, token: str) -> Path:
+    """One attempt's scratch folder under a run's work root (:func:`run_work_root`, or
+    :func:`worker_run_root` for a worker with its own ``--work-dir``)."""
+    return Path(work_root) / split / video / attempt_name(attempt, token)
+
+
+def attempt_work_dir(
+    output_root: Path | str, run: str, split: str, video: str, attempt: int, token: str
+) -> Path:
+    """The scratch folder of one attempt under the run's own work root (where Blender
+    writes its renders): ``.farm/work/<run>/<split>/<video>/attempt<N>.<token>``."""
+    return attempt_dir_under(run_work_root(output_root, run), split, video, attempt, token)
 
 
 def cloth_track_rel(run: str, split: str, track: str) -> str:

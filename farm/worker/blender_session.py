@@ -4,17 +4,17 @@ A render-stage job can take a few seconds of Cycles on a GPU, while a fresh
 ``python -m blender_jobs JOB.json`` first pays Python's start, ``import bpy`` and the
 farm's imports (about two seconds on a CPU host). ``farm worker --blender-session``
 keeps one ``python -m blender_jobs --serve`` process per worker slot
-(:func:`blender_jobs.__main__.serve`) and hands it each render job's spec path on its
+(:func:`blender_jobs.session.serve`) and hands it each render job's spec path on its
 stdin; simulations and combined jobs keep a process each
 (:func:`farm.worker.execute.execute_job` decides).
 
 A job through the session is supervised exactly as a fresh process's
-(:func:`farm.worker.execute.supervise_blender`: work dir, log, OOM evidence,
-:func:`~farm.worker.execute._outcome`); only who runs it differs:
+(:func:`farm.worker.supervise.supervise_blender`: work dir, log, OOM evidence,
+:func:`~farm.worker.blender_outcome.job_result_of`); only who runs it differs:
 
 - the session's output (stdout and stderr merged, so the log keeps their order) is read
   by one thread per process into a queue; a job takes the lines from its start to its
-  end line (:data:`~blender_jobs.__main__.JOB_END_PREFIX`) into its own log, so a
+  end line (:data:`~farm.contract.pipe.JOB_END_PREFIX`) into its own log, so a
   job's log holds its own output only (and, for a new session's first job, the
   session's start-up, as a fresh process's log holds its own);
 - a cancel or a timeout kills the session's whole process group as a fresh process's
@@ -44,7 +44,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any, cast
 
@@ -58,15 +57,10 @@ from farm.contract import (
     JobSpec,
 )
 from farm.util.child_process import popen_owned, secret_free_env, stop_group
-from farm.worker.execute import (
-    _POLL_S,
-    KILL_GRACE_S,
-    JobOutput,
-    ProgressCallback,
-    Watch,
-    execute_job,
-    supervise_blender,
-)
+from farm.worker.blender_call import NO_OPTIONS, BlenderCall, ExecuteJob
+from farm.worker.execute import execute_job
+from farm.worker.job_output import JobOutput
+from farm.worker.supervise import KILL_GRACE_S, POLL_S, Watch, supervise_blender
 
 log = logging.getLogger("farm.worker")
 
@@ -167,7 +161,8 @@ class _Process:
 
 
 class BlenderSession:
-    """One worker slot's Blender session; :meth:`run` is :func:`run_blender`'s twin.
+    """One worker slot's Blender session; :meth:`run` is
+    :func:`~farm.worker.supervise.run_blender`'s twin.
 
     Not for two jobs at once (a worker slot runs one job at a time; a lock makes a
     second caller wait)."""
@@ -187,28 +182,12 @@ class BlenderSession:
         p = self._proc
         return p.pid if p is not None and p.alive() else None
 
-    def run(
-        self,
-        spec: JobSpec,
-        *,
-        on_progress: ProgressCallback | None = None,
-        cancel: threading.Event | None = None,
-        timeout_s: float | None = None,
-        log_path: Path | None = None,
-        cgroup_root: Path | None = None,
-    ) -> JobResult:
-        """Run ``spec`` in the session; the same result :func:`run_blender` gives (never
-        raises for what happened inside Blender)."""
+    def run(self, spec: JobSpec, call: BlenderCall = NO_OPTIONS) -> JobResult:
+        """Run ``spec`` in the session; the same result
+        :func:`~farm.worker.supervise.run_blender` gives (never raises for what happened
+        inside Blender)."""
         with self._lock:
-            result = supervise_blender(
-                spec,
-                self._drive,
-                on_progress=on_progress,
-                cancel=cancel,
-                timeout_s=timeout_s,
-                log_path=log_path,
-                cgroup_root=cgroup_root,
-            )
+            result = supervise_blender(spec, self._drive, call)
             p = self._proc
             if p is not None and p.jobs >= self.max_jobs:
                 self._proc = None
@@ -248,7 +227,7 @@ class BlenderSession:
     def _drive(
         self, job_file: Path, output: JobOutput, watch: Watch
     ) -> tuple[int, FailureClass | None]:
-        """:data:`~farm.worker.execute.Drive` through the session: a job the session was
+        """:data:`~farm.worker.supervise.Drive` through the session: a job the session was
         not there to take goes to a new session, once."""
         for attempt in (1, 2):
             p = self._session(output)
@@ -279,7 +258,7 @@ class BlenderSession:
                 self._drain(p, output)
                 return rc, why_killed
             try:
-                line = p.lines.get(timeout=_POLL_S)
+                line = p.lines.get(timeout=POLL_S)
             except queue.Empty:
                 continue
             if line is None:  # the session's output ended: it died
@@ -326,7 +305,7 @@ def _end_status(line: str) -> int:
         return 1
 
 
-def session_execute(max_jobs: int = DEFAULT_MAX_JOBS) -> Callable[..., JobResult]:
+def session_execute(max_jobs: int = DEFAULT_MAX_JOBS) -> ExecuteJob:
     """:func:`~farm.worker.execute.execute_job` with a session of its own for the render
     jobs: what a ``farm worker --blender-session`` pool process runs its jobs with."""
     return functools.partial(execute_job, session=BlenderSession(max_jobs=max_jobs))

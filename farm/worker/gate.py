@@ -1,0 +1,125 @@
+"""What a worker checks before it claims a job, and what it does instead: send a job of
+another stage to its own queue, wait (paused) while a disk it would write to is full or
+read-only, take nothing once its render device has failed too often in a row
+(quarantined). The worker's state in the registry says which.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+import time
+
+from farm.contract import JobResult
+from farm.scheduler.ledger import JobRecord, Ledger
+from farm.settings import FarmSettings
+from farm.storage.roots import StorageError
+from farm.worker.disk_guard import DiskGuard
+from farm.worker.finish import Publish
+from farm.worker.identity import WorkerIdentity
+from farm.worker.job_outcome import JobOutcome, Outcome
+from farm.worker.lease import OwnedJob, Shutdown
+from farm.worker.workspace import RunPlaces
+
+log = logging.getLogger("farm.worker")
+
+
+class ClaimGate:
+    """The checks before a claim, with what they remember: the disks' state, the device
+    failures in a row and, once quarantined, why."""
+
+    def __init__(
+        self,
+        ledger: Ledger,
+        publish: Publish,
+        identity: WorkerIdentity,
+        settings: FarmSettings,
+        places: RunPlaces,
+    ):
+        self.ledger, self.publish, self.identity = ledger, publish, identity
+        self.settings, self.places = settings, places
+        self.disks = DiskGuard(settings.min_free_mb)
+        self.device_failures = 0  # in a row; reset by any job that got past its device
+        self.quarantined: str | None = None  # why, once quarantined
+
+    def set_worker_state(self, state: str, reason: str = "") -> None:
+        """The worker's state in the registry (``paused``, ``quarantined``, or "")."""
+        with contextlib.suppress(Exception):  # the registry is informational
+            self.ledger.set_worker_fields(
+                self.identity.name,
+                state=state,
+                state_reason=reason,
+                state_since=int(time.time() * 1000) if state else "",
+            )
+
+    def pause_while_disks_are_full(
+        self, rec: JobRecord, cancel: threading.Event, shutdown: Shutdown
+    ) -> JobOutcome | None:
+        """Claim nothing while a disk this job would write to is full or read-only: the
+        message goes back to the queue (another worker may have room), and this pool
+        process waits, holding no message, until the disk can take a job again or the
+        worker is stopped. None: the disks are fine, go on."""
+        try:
+            folders = self.places.work_folders(self.places.run(rec.run))
+        except (LookupError, StorageError):
+            return None  # the claim path reports these
+        problem = self.disks.problem(folders)
+        if problem is None:
+            return None
+        log.error("%s: pausing, %s", self.identity.name, problem)
+        self._send_back(rec, "dropped", f"worker paused: {problem}")
+        self.set_worker_state("paused", problem)
+        while problem is not None and not shutdown.requested:
+            cancel.wait(self.settings.disk_check_interval_s)
+            problem = self.disks.problem(folders)
+        self.set_worker_state("")
+        if problem is None:
+            log.warning("%s: disks have room again, resuming", self.identity.name)
+        return JobOutcome(rec.id, Outcome.DROPPED, "paused: disks full")
+
+    def ran_out_of_room(self, run: str) -> None:
+        """A job of ``run`` ran out of room: the next claim waits for more than it had."""
+        with contextlib.suppress(LookupError, StorageError, OSError):
+            self.disks.ran_out(self.places.work_folders(self.places.run(run)))
+
+    def _send_back(self, rec: JobRecord, event: str, reason: str) -> None:
+        """Publish the job's message again, unrun (the ledger routes it to its stage's
+        queue), and note why in the run's events."""
+        self.publish([rec.id])
+        self.ledger.note(rec.run, rec.id, event, reason=reason, worker=self.identity.name)
+
+    def reroute(self, rec: JobRecord) -> JobOutcome:
+        """A job of a stage this worker does not run (a message published to the wrong
+        queue: by hand, by an older farm, by a publisher without the ledger's routes)
+        goes to its own stage's queue instead of being run here: a render worker must
+        not simulate on a GPU node, nor a CPU simulation worker render."""
+        stage = rec.spec.stage.value
+        self._send_back(rec, "rerouted", f"a {stage} job; this worker runs {self.identity.stages}")
+        log.info("job %s: a %s job, sent to its own queue", rec.id, rec.spec.stage.value)
+        return JobOutcome(rec.id, Outcome.DROPPED, "rerouted")
+
+    def stay_quarantined(self, job_id: str, cancel: threading.Event) -> JobOutcome:
+        """A quarantined worker takes no job: the message goes back to the queue, and
+        this pool process waits for the worker to be stopped (an operator looks at the
+        device, then restarts it), so it does not take the next message either."""
+        self.publish([job_id])
+        cancel.wait()  # set by SIGTERM
+        return JobOutcome(job_id, Outcome.DROPPED, f"quarantined: {self.quarantined}")
+
+    def device_failed(self, job: OwnedJob, result: JobResult) -> JobOutcome:
+        """The render device failed (not the job): hand the job back without using up
+        its caps, and quarantine this worker after enough such failures in a row."""
+        self.device_failures += 1
+        reason = result.message or "render device failure"
+        n, cap = self.device_failures, self.settings.device_failures_to_quarantine
+        log.error("%s: device failure %d of %d in a row: %s", self.identity.name, n, cap, reason)
+        if n >= cap:
+            self.quarantined = f"{n} device failures in a row; last: {reason}"
+            self.set_worker_state("quarantined", self.quarantined)
+        handed_back = self.ledger.release(
+            job.job_id, job.token, f"device failure on {self.identity.name}: {reason}"
+        )
+        if handed_back:
+            self.publish([job.job_id])
+        return JobOutcome(job.job_id, Outcome.RELEASED, f"device: {reason}")
