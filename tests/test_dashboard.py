@@ -38,6 +38,7 @@ from farm.broker.connection import parse_redis_url
 from farm.contract import FailureClass
 from farm.scheduler.ledger import JobState, Ledger
 from farm.settings import FarmSettings
+from farm.storage.paths import attempt_work_dir
 
 pytestmark = [pytest.mark.redis, pytest.mark.blender]
 
@@ -458,7 +459,8 @@ def test_requeue_a_failed_job_from_the_page(page, served: Served) -> None:  # no
     assert rec is not None
     run = led.get_run(RUN)
     assert run is not None
-    work = run.work_root() / rec.split / rec.video / token
+    # Where a worker renders this attempt: the same folder the dashboard looks in.
+    work = attempt_work_dir(run.output_root, RUN, rec.split, rec.video, rec.attempts, token)
     work.mkdir(parents=True)
     masks = sorted(served.out.glob("*/*/*/masks/*.png"))
     assert masks, "the finished run has masks to borrow a real PNG from"

@@ -37,6 +37,7 @@ from farm.scheduler.ledger import JobRecord, JobState, Ledger
 from farm.scheduler.plan import RunSettings, next_start
 from farm.scheduler.submit import submit_run
 from farm.storage.layout import STAGING, read_manifest, verify_checksums
+from farm.storage.paths import attempt_dir_under
 
 pytestmark = [pytest.mark.redis, pytest.mark.blender]
 
@@ -256,7 +257,10 @@ def test_sigkill_of_a_worker_mid_job_another_worker_finishes_it(
     recs = _records(led, "kill")
     assert all(r.state is JobState.SUCCEEDED for r in recs) and len(recs) == 2
     _assert_outputs_match_ledger(out, recs)
-    assert not (run.work_root() / "train" / "outdoors_solo_00_s0_f00000" / token_a).exists()
+    a_work = attempt_dir_under(
+        run.work_root(), "train", "outdoors_solo_00_s0_f00000", att[0].n, token_a
+    )
+    assert not a_work.exists()
 
 
 def test_a_duplicate_delivery_of_a_running_job_renders_nothing_twice(

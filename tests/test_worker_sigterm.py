@@ -25,6 +25,7 @@ from farm.sample import SampleInfo
 from farm.scheduler.ledger import JobState
 from farm.settings import FarmSettings
 from farm.storage.layout import STAGING, read_manifest, verify_checksums
+from farm.storage.paths import attempt_dir_under
 
 pytestmark = [pytest.mark.redis, pytest.mark.blender]
 
@@ -123,7 +124,10 @@ def test_sigterm_mid_job_releases_it_and_another_worker_finishes_it_at_once(
     # Nothing of A's attempt is left: no staging, no work dir; the video is complete, once.
     staging = out / STAGING
     assert not staging.exists() or list(staging.iterdir()) == []
-    assert not (run.work_root() / "train" / "outdoors_solo_00_s0_f00000" / token_a).exists()
+    a_work = attempt_dir_under(
+        run.work_root(), "train", "outdoors_solo_00_s0_f00000", first.n, token_a
+    )
+    assert not a_work.exists()
     video = Path(done.output)  # type: ignore[union-attr]
     assert verify_checksums(video) == []
     m = read_manifest(video)
