@@ -74,6 +74,7 @@ from farm.storage.roots import (
     StorageError,
 )
 from farm.util.child_process import child_preexec
+from farm.worker.blender_call import BlenderCall
 
 KEY, SECRET = "farmtestkey", "farmtestsecret-0123456789"
 BUCKET = "renders"
@@ -880,7 +881,7 @@ def _a_track(spec: JobSpec, coverage: float = 0.5) -> ClothTrack:
     )  # fmt: skip
 
 
-def _simulate_without_blender(spec: JobSpec, staging: Path, **kw: object) -> JobResult:
+def _simulate_without_blender(spec: JobSpec, staging: Path, call: BlenderCall) -> JobResult:
     """The simulate stage's output without Blender: a real track file written where the
     worker pointed the spec (its work folder, for an object store), and its result."""
     assert spec.stage is JobStage.SIMULATE and spec.cloth_track is not None
@@ -977,7 +978,6 @@ def test_a_track_upload_that_fails_completes_nothing_and_the_simulation_is_retri
     """Real Blender simulates; the store stops answering before the worker uploads the
     track: a storage failure naming the track, retried after its back-off, with no render
     job, no follow-up and no track object."""
-    from farm.worker.blender_call import BlenderCall
     from farm.worker.execute import execute_job
 
     server = S3Server(tmp_path / "own").start()
