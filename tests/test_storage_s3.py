@@ -69,11 +69,12 @@ from farm.storage.paths import cloth_track_rel
 from farm.storage.roots import (
     LocalRoot,
     ObjectRoot,
-    OutputRoot,
     Promotion,
     StorageError,
+    open_root,
 )
 from farm.util.child_process import child_preexec
+from farm.worker.blender_call import BlenderCall
 
 KEY, SECRET = "farmtestkey", "farmtestsecret-0123456789"
 BUCKET = "renders"
@@ -156,7 +157,7 @@ def s3(tmp_path_factory: pytest.TempPathFactory) -> Iterator[S3Server]:
 
 
 def _root(server: S3Server, prefix: str) -> ObjectRoot:
-    root = OutputRoot.open(f"s3://{BUCKET}/{prefix}", server.settings())
+    root = open_root(f"s3://{BUCKET}/{prefix}", server.settings())
     assert isinstance(root, ObjectRoot)
     return root
 
@@ -221,8 +222,8 @@ def test_an_object_store_url_survives_run_settings_and_the_ledger() -> None:
         "/o/train/walk_00/walk_00_s0_f00000"
     )
     assert local.work_root() == Path("/o/.farm/work/r")
-    assert isinstance(OutputRoot.open("/o"), LocalRoot)
-    assert isinstance(OutputRoot.open("file:///o"), LocalRoot)
+    assert isinstance(open_root("/o"), LocalRoot)
+    assert isinstance(open_root("file:///o"), LocalRoot)
 
 
 @pytest.mark.parametrize(
@@ -236,7 +237,7 @@ def test_an_object_store_url_survives_run_settings_and_the_ledger() -> None:
 )
 def test_bad_object_store_urls_are_refused_naming_the_fault(url: str, match: str) -> None:
     with pytest.raises(SettingsError, match=match):
-        OutputRoot.open(url, FarmSettings())
+        open_root(url, FarmSettings())
     with pytest.raises(ValueError, match=match):
         RunSettings(name="r", dataset_root=Path("/d"), smpl_dir=Path("/m"), output_root=url)
 
@@ -247,7 +248,7 @@ def test_the_s3_secret_reaches_workers_unmasked_and_is_masked_elsewhere() -> Non
     assert env["FARM_S3_SECRET_ACCESS_KEY"] == "s3cr3t" and env["FARM_S3_ACCESS_KEY_ID"] == "k"
     assert "s3cr3t" not in repr(s)
     with pytest.raises(SettingsError, match="must be set together"):
-        OutputRoot.open("s3://renders/x", FarmSettings(s3_access_key_id="k"))
+        open_root("s3://renders/x", FarmSettings(s3_access_key_id="k"))
 
 
 # -- promotion -------------------------------------------------------------------------------
@@ -430,12 +431,12 @@ def test_a_missing_server_or_wrong_credentials_are_storage_errors(
     s3: S3Server, tmp_path: Path
 ) -> None:
     wrong = s3.settings().model_copy(update={"s3_secret_access_key": SecretStr("nope")})
-    root = OutputRoot.open(f"s3://{BUCKET}/x", wrong)
+    root = open_root(f"s3://{BUCKET}/x", wrong)
     with pytest.raises(StorageError, match="renders/x"):
         root.videos()
     gone = s3.settings().model_copy(update={"s3_endpoint": f"http://127.0.0.1:{free_port()}"})
     with pytest.raises(StorageError, match="could not look up"):
-        OutputRoot.open(f"s3://{BUCKET}/x", gone).occupied(VideoKey("train", "s", "v"))
+        open_root(f"s3://{BUCKET}/x", gone).occupied(VideoKey("train", "s", "v"))
 
 
 # -- the worker's procedure against the store (no Blender needed) ------------------------------
@@ -880,7 +881,7 @@ def _a_track(spec: JobSpec, coverage: float = 0.5) -> ClothTrack:
     )  # fmt: skip
 
 
-def _simulate_without_blender(spec: JobSpec, staging: Path, **kw: object) -> JobResult:
+def _simulate_without_blender(spec: JobSpec, staging: Path, call: BlenderCall) -> JobResult:
     """The simulate stage's output without Blender: a real track file written where the
     worker pointed the spec (its work folder, for an object store), and its result."""
     assert spec.stage is JobStage.SIMULATE and spec.cloth_track is not None
@@ -985,8 +986,8 @@ def test_a_track_upload_that_fails_completes_nothing_and_the_simulation_is_retri
     rel = _track_rel(TRACK_RUN, video)
     blender: list[JobResult] = []
 
-    def simulate_then_stop_the_store(spec: JobSpec, staging: Path, **kw: object) -> JobResult:
-        result = execute_job(spec, staging, **kw)  # type: ignore[arg-type]
+    def simulate_then_stop_the_store(spec: JobSpec, staging: Path, call: BlenderCall) -> JobResult:
+        result = execute_job(spec, staging, call)
         blender.append(result)
         server.stop()
         return result

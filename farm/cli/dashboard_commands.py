@@ -24,7 +24,7 @@ from typing import Annotated, NoReturn
 import typer
 from rich.markup import escape
 
-from farm.cli import app
+from farm.cli.app import app
 from farm.cli.console import stderr_console
 from farm.cli.exit_codes import ExitCode, exit_code_for
 from farm.cli.options import FarmOutOpt, RedisOpt

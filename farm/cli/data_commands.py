@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from farm.cli import app
+from farm.cli.app import app
 from farm.cli.console import stdout_console
 from farm.sample.defaults import DEFAULT_FRAMES, DEFAULT_HEIGHT, DEFAULT_WIDTH
 

@@ -12,7 +12,7 @@ from typing import Annotated, Literal
 import typer
 from rich.markup import escape
 
-from farm.cli import app
+from farm.cli.app import app
 from farm.cli.console import stderr_console, stdout_console
 from farm.cli.exit_codes import exit_code_for
 from farm.cli.options import FarmOutOpt, RedisOpt, RunOpt

@@ -13,7 +13,7 @@ from typing import Annotated, Any
 import typer
 from rich.markup import escape
 
-from farm.cli import app
+from farm.cli.app import app
 from farm.cli.console import stderr_console, stdout_console
 from farm.cli.exit_codes import ExitCode, exit_code_for
 from farm.cli.options import ByOpt, RequiredRedisOpt
@@ -31,7 +31,7 @@ from farm.errors import FarmError
 from farm.scheduler.plan import RunSettings
 from farm.scheduler.priority import RunPriority
 from farm.settings import FarmSettings
-from farm.storage.roots import OutputRoot
+from farm.storage.roots import open_root
 from farm.worker.cli import worker_main
 
 console = stdout_console()
@@ -158,7 +158,7 @@ def submit_command(
     try:
         settings = FarmSettings()
         rs = opts.run_settings(dataset_root, smpl, out)
-        OutputRoot.open(rs.output_root, settings).check()
+        open_root(rs.output_root, settings).check()
         with connect(redis_url, settings=settings) as conn:
             result = submit_run(
                 conn.ledger, rs, conn.publisher, priority=priority, by=by or default_operator()

@@ -19,7 +19,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from farm.cli import app
+from farm.cli.app import app
 from farm.cli.console import stdout_console
 from farm.cli.exit_codes import ExitCode, exit_code_for
 from farm.cli.run_options import (

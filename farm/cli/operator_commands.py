@@ -14,7 +14,7 @@ ledger because of a job's or run's state exits with ``ExitCode.CONFLICT``
 
 from __future__ import annotations
 
-from farm.cli import app
+from farm.cli.app import app
 from farm.cli.operator_jobs import cancel_command, exclude_command, include_command
 from farm.cli.operator_logs import logs_command
 from farm.cli.operator_requeue import requeue_command

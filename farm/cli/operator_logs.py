@@ -24,7 +24,7 @@ from farm.cli.options import FarmOutOpt, JobArg, JsonOpt, RedisOpt, RunOpt
 from farm.operator import actions
 from farm.operator.logs import job_logs, store_logs, tail
 from farm.operator.views import format_duration
-from farm.storage.roots import OutputRoot
+from farm.storage.roots import open_root
 
 
 def logs_command(
@@ -49,7 +49,7 @@ def logs_command(
         if isinstance(run_settings.output_root, Path):
             logs = job_logs(run_settings.output_root, rec, attempts)
         else:  # an object store: the logs its workers uploaded
-            store = OutputRoot.open(run_settings.output_root, conn.settings)
+            store = open_root(run_settings.output_root, conn.settings)
             logs, store_tails = store_logs(store, rec, attempts, lines)
     chosen = None
     if attempt is not None:

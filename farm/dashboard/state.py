@@ -35,7 +35,7 @@ from farm.scheduler.ledger import JobRecord, JobState
 from farm.scheduler.plan import RunSettings
 from farm.storage.layout import MANIFEST, VideoKey, read_manifest
 from farm.storage.paths import video_location
-from farm.storage.roots import OutputRoot, StorageError
+from farm.storage.roots import OutputRoot, StorageError, open_root
 from farm.worker.procedure import canonical_digest
 
 
@@ -172,7 +172,7 @@ class Dashboard:
             return None
         with self._lock:
             if run not in self._stores:
-                self._stores[run] = OutputRoot.open(location, self.conn.settings)
+                self._stores[run] = open_root(location, self.conn.settings)
             return self._stores[run]
 
     def _object_thumbnail(self, store: OutputRoot, rec: JobRecord) -> tuple[str | None, str]:

@@ -46,7 +46,7 @@ from farm.settings import FarmSettings
 from farm.storage.atomic import atomic_write, temporary_name
 from farm.storage.finished_videos import VideoEntry, discover
 from farm.storage.layout import video_dir
-from farm.storage.roots import OutputRoot
+from farm.storage.roots import OutputRoot, open_root
 
 INDEX_FORMAT = "blanketgen-export-index"
 _CATEGORIES = b'[{"id":1,"name":"person","supercategory":"person"}]'
@@ -514,7 +514,7 @@ def export(
     exclusions = exclusions or NoExclusions()
     out = Path(out).resolve()
     shown = str(farm_out)
-    root = OutputRoot.open(farm_out, storage_settings)
+    root = open_root(farm_out, storage_settings)
     local = _open_farm_out(root, farm_out, out)
     index = _Index(out / INDEX_FILE)
     verdicts = exclusions.verdicts()

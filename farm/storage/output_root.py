@@ -9,7 +9,7 @@ One concept, two kinds of place, each a backend of :class:`OutputRoot`:
 
 This module holds what both share: the interface, what a promotion did, the spelling
 of a location (a path or a URL, checked before anything is opened) and the check of a
-relative name inside a root. :meth:`OutputRoot.open` picks the backend.
+relative name inside a root. :func:`farm.storage.roots.open_root` picks the backend.
 
 A split run's cloth tracks (:mod:`farm.render.cloth_track`) live at the same relative
 name in both kinds of root, ``.farm/tracks/<run>/<split>/<video>.npz``
@@ -41,7 +41,7 @@ from farm.storage.layout import MANIFEST, VideoKey, VideoManifest
 from farm.storage.paths import FARM_DIR, LOGS_DIR
 
 if TYPE_CHECKING:
-    from farm.settings import FarmSettings
+    pass
 
 #: Object-store schemes this build can write (``s3fs`` is installed with the farm).
 SUPPORTED_SCHEMES = ("s3",)
@@ -145,24 +145,6 @@ class OutputRoot(ABC):
 
     is_local: bool = False
 
-    @staticmethod
-    def open(location: str | Path, settings: FarmSettings | None = None) -> OutputRoot:
-        """The output root at a path or an object-store URL (endpoint and credentials
-        from ``settings``, default: the ``FARM_*`` environment)."""
-        # The backends subclass this one: imported here, when a root is opened.
-        from farm.storage.local_root import LocalRoot
-        from farm.storage.object_root import ObjectRoot
-
-        loc = normalize_location(location)
-        if isinstance(loc, Path):
-            return LocalRoot(loc)
-        if not isinstance(loc, str):
-            raise SettingsError(f"output root {location!r} is neither a path nor a URL")
-        if settings is None:
-            from farm.settings import FarmSettings
-
-            settings = FarmSettings()
-        return ObjectRoot(loc, settings)
 
     # -- identity ---------------------------------------------------------------------
 
