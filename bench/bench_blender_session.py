@@ -22,7 +22,7 @@ Per job:
   (factory settings) and the line round trip, for a session job;
 - ``prepare_s``: the job's inputs (read from the track's body cache); in a fresh
   process it also holds the imports the job makes lazily there (numpy, OpenCV,
-  ``farm.render``), which a session made once;
+  ``farm.scene``), which a session made once;
 - ``CPU``: user + system seconds of the Blender process (fresh: the reaped child's
   rusage; session: ``/proc/PID/stat`` before and after);
 - ``/ frame``: wall per output frame.

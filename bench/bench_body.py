@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from blender_jobs import body, scene
-from farm.render.job_inputs import JobInputs
+from farm.scene.job_inputs import JobInputs
 
 
 def main(argv: list[str]) -> None:

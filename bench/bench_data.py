@@ -22,10 +22,10 @@ from rich.table import Table
 from farm.contract import JobSpec
 from farm.dataset.body import BodyModel
 from farm.dataset.threedpw import load_sequence
-from farm.render.job_inputs import prepare_job_inputs
 from farm.sample import write_sample
 from farm.sample.body_mesh import build_body_mesh
 from farm.sample.body_model import write_smpl_models
+from farm.scene.job_inputs import prepare_job_inputs
 
 
 def _timed(fn):

@@ -32,8 +32,8 @@ from farm.contract import (
     RenderProfile,
     SceneSettings,
 )
-from farm.render.job_inputs import INPUTS_FILE, prepare_job_inputs
 from farm.sample import write_sample
+from farm.scene.job_inputs import INPUTS_FILE, prepare_job_inputs
 from farm.worker.execute import execute_job
 
 SEQUENCE = "courtyard_pair_00"

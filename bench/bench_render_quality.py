@@ -77,8 +77,8 @@ from farm_jobs import (
 from rich.console import Console
 from rich.table import Table
 
+from farm.compositing import FRAME_NAME, MASK_DIR, MASK_NAME
 from farm.contract import RENDER_PROFILES, JobResult, RenderProfile
-from farm.render.compositing import FRAME_NAME, MASK_DIR, MASK_NAME
 from farm.sample.defaults import DEFAULT_HEIGHT, DEFAULT_WIDTH
 from farm.scheduler.run_config import load_run_config
 

@@ -12,7 +12,7 @@ subprocess: Python and Blender start, job inputs, scene build, settle, cache wri
 read, Cycles, compositing, labels, promotion: what a worker spends), and its stage
 timings are read from its result (``prepare_s`` ... ``composite_s``: the promoted
 video's ``meta.json``, the simulation's ``result.json``). The hand-off between the
-stages is timed apart with ``farm.render.cloth_track.write_track``/``read_track`` on
+stages is timed apart with ``farm.scene.cloth_track.write_track``/``read_track`` on
 the track the simulation wrote (best of 3). The split video is compared with the
 combined one, frame by frame (variant 0 has the combined job's seed: they should be
 the same pixels). A last table compares the track's ``.npz`` with a PC2 point cache
@@ -61,9 +61,9 @@ from farm_jobs import (
 from rich.console import Console
 from rich.table import Table
 
+from farm.compositing import FRAME_NAME, MASK_DIR, MASK_NAME
 from farm.contract import RENDER_PROFILES, JobResult
-from farm.render.cloth_track import ClothTrack, read_track, write_track
-from farm.render.compositing import FRAME_NAME, MASK_DIR, MASK_NAME
+from farm.scene.cloth_track import ClothTrack, read_track, write_track
 
 STAGES = ("prepare_s", "scene_s", "settle_s", "simulate_s", "render_s", "composite_s")
 PC2_MAGIC = b"POINTCACHE2\0"  # blender_jobs.body.PC2_MAGIC (that module needs bpy)

@@ -16,7 +16,7 @@ renders many scenes, and a crash or a timeout must not take a worker with it).
 - :mod:`blender_jobs.session`  ``--serve``: many jobs in one Blender, one after another
 - :mod:`blender_jobs.__main__`  the command line of the two
 
-The numbers (camera, placement, checks) come from :mod:`farm.render.geometry`, gathered for
-one job by :func:`farm.render.scene_plan.build_scene_plan`; this package only copies them
+The numbers (camera, placement, checks) come from :mod:`farm.scene.geometry`, gathered for
+one job by :func:`farm.scene.scene_plan.build_scene_plan`; this package only copies them
 into Blender.
 """

@@ -16,8 +16,8 @@ import numpy as np
 
 from blender_jobs.scene import to_matrix
 from farm.contract import BlanketPlacement, ClothSettings
-from farm.render import geometry
-from farm.render.scene_plan import PLAIN, FabricPattern
+from farm.scene import geometry
+from farm.scene.scene_plan import PLAIN, FabricPattern
 
 #: The blanket's UV map: (0, 0) to (1, 1) over the flat grid, fixed per vertex, so a
 #: pattern read through it is woven into the cloth (it folds and moves with the fabric;

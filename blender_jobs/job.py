@@ -3,12 +3,12 @@ render one output frame at a time until a stop reason is reached.
 
 The spec's stage (:class:`~farm.contract.JobStage`) cuts the loop in two where a farm
 wants it cut: ``simulate`` runs everything but the render and writes the blanket of
-every kept frame to a cloth track (:mod:`farm.render.cloth_track`); ``render`` builds
+every kept frame to a cloth track (:mod:`farm.scene.cloth_track`); ``render`` builds
 the same scene with a blanket that has no cloth modifier, poses it from the track at
 each frame (:func:`render_from_track`) and renders, so the stop rules, the settle and
 the checks ran once, in the simulation, and a variant differs only in its seed.
 
-The numbers come first, without bpy: :func:`farm.render.scene_plan.build_scene_plan`
+The numbers come first, without bpy: :func:`farm.scene.scene_plan.build_scene_plan`
 places camera, bed, blanket, sun and bodies. This module only applies that plan:
 :func:`build_scene` copies it into Blender, :func:`settle_cloth` lets the blanket come
 to rest and :func:`render_frames` runs the video, while a
@@ -50,10 +50,10 @@ from farm.contract import (
     SceneSettings,
     StopReason,
 )
-from farm.render import geometry
-from farm.render.cloth_track import ClothTrack, read_track
-from farm.render.job_inputs import JobInputs, output_frame_count
-from farm.render.scene_plan import ScenePlan, build_scene_plan, check_inputs
+from farm.scene import geometry
+from farm.scene.cloth_track import ClothTrack, read_track
+from farm.scene.job_inputs import JobInputs, output_frame_count
+from farm.scene.scene_plan import ScenePlan, build_scene_plan, check_inputs
 
 #: Samples of the diagnostic layers. The silhouette's alpha is thresholded at 0.5 by
 #: the camera-alignment test: with 2 samples a pixel half covered by one sample reads

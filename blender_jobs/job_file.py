@@ -45,7 +45,7 @@ from farm.contract import (
 from farm.errors import DataError, SettingsError
 
 if TYPE_CHECKING:
-    from farm.render.job_inputs import JobInputs
+    from farm.scene.job_inputs import JobInputs
 
 #: Set by SIGTERM; the frame loop stops at its next safe point. The handler must not
 #: raise: an exception raised while Cycles' Python render callback runs is swallowed
@@ -101,7 +101,7 @@ def _body_cache(spec: JobSpec) -> JobInputs | None:
     came from a file: no '..' out of it); a track of the same video made from a dataset
     elsewhere is not used (the inputs are computed from this one)."""
     from farm.contract import JobStage
-    from farm.render.cloth_track import read_track
+    from farm.scene.cloth_track import read_track
 
     if spec.stage is not JobStage.RENDER or spec.cloth_track is None:
         return None
@@ -125,7 +125,7 @@ def _load_inputs(spec: JobSpec) -> tuple[JobInputs, Path]:
 
     Runs before ``bpy`` is imported. An OSError reading or writing ``inputs.npz`` is
     left to :func:`main`, which calls it a storage failure."""
-    from farm.render.job_inputs import (
+    from farm.scene.job_inputs import (
         INPUTS_FILE,
         JobInputs,
         check_source_images,
@@ -150,7 +150,7 @@ def _load_inputs(spec: JobSpec) -> tuple[JobInputs, Path]:
             raise
         assert spec.cloth_track is not None  # only a render has a body cache
         return cached, spec.cloth_track
-    from farm.render.job_inputs import prepare_job_inputs
+    from farm.scene.job_inputs import prepare_job_inputs
 
     inputs = prepare_job_inputs(spec)  # checks the images of the frames to render
     try:

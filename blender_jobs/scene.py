@@ -15,7 +15,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
-from farm.render import geometry
+from farm.scene import geometry
 
 BODY, BED, BLANKET = "Body", "Bed", "Blanket"
 #: The sequence's other subjects: held out wherever the blanket is rendered, never colliders.

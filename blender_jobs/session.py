@@ -101,9 +101,9 @@ def serve(lines: TextIO) -> int:
 def _warm_up() -> None:
     """Import what every job imports, in a fresh job's order (the job's inputs before
     ``bpy``), so that no job pays for it after the session's first."""
-    import farm.render.cloth_track
-    import farm.render.job_inputs
-    import farm.render.scene_plan  # noqa: F401
+    import farm.scene.cloth_track
+    import farm.scene.job_inputs
+    import farm.scene.scene_plan  # noqa: F401
     from blender_jobs.threads import import_bpy
 
     import_bpy()  # under the worker's thread cap, for every job of the session

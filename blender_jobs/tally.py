@@ -24,7 +24,7 @@ from farm.contract import (
     StageTimings,
     StopReason,
 )
-from farm.render.scene_plan import ScenePlan
+from farm.scene.scene_plan import ScenePlan
 
 Emit = Callable[[dict[str, Any]], None]
 #: Returns the name of the signal that asked the job to stop, or None.

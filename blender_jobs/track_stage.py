@@ -9,9 +9,9 @@ import numpy as np
 from blender_jobs.tally import JobTally
 from farm.contract import JobResult, JobSpec
 from farm.errors import DataError
-from farm.render.cloth_track import ClothTrack, write_track
-from farm.render.job_inputs import JobInputs
-from farm.render.scene_plan import ScenePlan
+from farm.scene.cloth_track import ClothTrack, write_track
+from farm.scene.job_inputs import JobInputs
+from farm.scene.scene_plan import ScenePlan
 
 
 def save_track(

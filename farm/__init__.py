@@ -6,7 +6,7 @@ Stages, each in its own package, bottom layer first (ARCHITECTURE.md draws the f
 - ``farm.contract``, ``farm.errors``, ``farm.settings``, ``farm.util``  the core
 - ``farm.dataset``     read and validate 3DPW sequences and SMPL models
 - ``farm.sample``      generate a small dataset in the exact 3DPW / SMPL formats
-- ``farm.render``      the render stage without bpy: job inputs, geometry, compositing
+- ``farm.scene``      the render stage without bpy: job inputs, geometry, compositing
 - ``farm.storage``     output roots, the video layout and manifest, every derived path
 - ``farm.broker``      Redis URLs, the embedded Redis, the Celery app and publishing
 - ``farm.labels``      per-frame ground truth and occlusion labels (worker and export)

@@ -42,8 +42,8 @@ from farm.contract import (
 )
 from farm.dataset.body import BodyModel
 from farm.dataset.safe_pickle import load_restricted_pickle
-from farm.render import geometry
-from farm.render.job_inputs import INPUTS_FILE, prepare_job_inputs
+from farm.scene import geometry
+from farm.scene.job_inputs import INPUTS_FILE, prepare_job_inputs
 from farm.storage.layout import promote, read_manifest, staging_dir, video_dir
 from farm.worker.execute import execute_job
 

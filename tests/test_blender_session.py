@@ -37,6 +37,7 @@ from farm_testing import FAST, small_run, stop_workers, wait_for
 from typer.testing import CliRunner
 
 from farm.cli import app
+from farm.compositing import FRAME_NAME, MASK_DIR, MASK_NAME
 from farm.contract import (
     EXIT_SESSION_UNCLEAN,
     JOB_END_PREFIX,
@@ -47,7 +48,6 @@ from farm.contract import (
     JobSpec,
     JobStage,
 )
-from farm.render.compositing import FRAME_NAME, MASK_DIR, MASK_NAME
 from farm.storage.layout import read_manifest
 from farm.worker.blender_call import BlenderCall
 from farm.worker.blender_session import BlenderSession

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from farm_testing import verify_checksums
 
+from farm.compositing import alpha_over
 from farm.contract import JobResult, JobSpec, StopReason
 from farm.errors import DataError
-from farm.render import compositing
 from farm.storage.layout import (
     ManifestFrame,
     promote,
@@ -38,7 +38,7 @@ def _render(h: int, w: int) -> np.ndarray:
 def test_alpha_over_values() -> None:
     photo = _photo()
     rgba = _render(40, 30).astype(np.float32) / 255.0
-    comp, alpha = compositing.alpha_over(rgba, photo)
+    comp, alpha = alpha_over.alpha_over(rgba, photo)
     np.testing.assert_array_equal(comp[:, :10], photo[:, :10])  # no blanket: the photo
     np.testing.assert_array_equal(comp[:, 20:], np.broadcast_to([255, 0, 0], (40, 10, 3)))
     a = 128 / 255
@@ -49,7 +49,7 @@ def test_alpha_over_values() -> None:
 
 def test_alpha_over_resizes_a_smaller_render() -> None:
     photo = _photo(80, 60)
-    comp, alpha = compositing.alpha_over(_render(40, 30).astype(np.float32) / 255.0, photo)
+    comp, alpha = alpha_over.alpha_over(_render(40, 30).astype(np.float32) / 255.0, photo)
     assert comp.shape == photo.shape and alpha.shape == (80, 60)
     np.testing.assert_array_equal(comp[:, :15], photo[:, :15])
     # premultiplied resize: no dark fringe where opaque blue meets transparent
@@ -67,21 +67,21 @@ def test_composite_video_writes_frames_masks_preview(tmp_path: Path) -> None:
         cv2.imwrite(str(p), _photo())
         paths.append(p)
     out = tmp_path / "video"
-    done = compositing.composite_video(renders, "render_{frame:05d}.png", [7, 8, 9], paths, out)
+    done = alpha_over.composite_video(renders, "render_{frame:05d}.png", [7, 8, 9], paths, out)
     assert [c.frame for c in done] == [7, 8, 9]
     for c in done:
         assert (out / c.image).name == f"image_{c.frame:05d}.jpg"
         mask = cv2.imread(str(out / c.mask), cv2.IMREAD_UNCHANGED)
         assert mask.shape == (40, 30) and mask[:, :10].max() == 0 and mask[:, 20:].min() == 255
         assert c.coverage == pytest.approx((10 * 128 / 255 + 10) / 30, abs=0.01)
-    assert cv2.imread(str(out / compositing.PREVIEW_NAME)) is not None
+    assert cv2.imread(str(out / alpha_over.PREVIEW_NAME)) is not None
 
 
 def test_missing_source_frame_is_named(tmp_path: Path) -> None:
     cv2.imwrite(str(tmp_path / "render_00000.png"), _render(4, 4))
     missing = tmp_path / "nope" / "image_00000.jpg"
     with pytest.raises(DataError, match="nope/image_00000.jpg"):
-        compositing.composite_frame(tmp_path / "render_00000.png", missing, 0, tmp_path / "o")
+        alpha_over.composite_frame(tmp_path / "render_00000.png", missing, 0, tmp_path / "o")
 
 
 def _spec(tmp_path: Path) -> JobSpec:

@@ -20,9 +20,9 @@ import numpy as np
 import pytest
 from farm_testing import copy_dataset_root, raw_sequence, tiny_run
 
+from farm.compositing import FRAME_NAME, MASK_DIR, MASK_NAME
 from farm.dataset.threedpw import image_path, load_sequence
 from farm.errors import DataError
-from farm.render.compositing import FRAME_NAME, MASK_DIR, MASK_NAME
 
 PAIR = "courtyard_pair_00"
 SOLO = "outdoors_solo_00"

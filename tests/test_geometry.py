@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from farm.contract import BlanketPlacement
-from farm.render import geometry as g
+from farm.scene import geometry as g
 
 
 def _blender_project(cam: g.BlenderCamera, M: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -15,7 +15,7 @@ def _blender_project(cam: g.BlenderCamera, M: np.ndarray, X: np.ndarray) -> np.n
 
     Re-implements Blender's view-plane computation (BKE_camera_params_compute_viewplane)
     from lens, sensor, fit, shift and pixel aspect, independently of how
-    :func:`farm.render.geometry.blender_camera` derived them, so a wrong derivation fails.
+    :func:`farm.scene.geometry.blender_camera` derived them, so a wrong derivation fails.
     """
     winx, winy = cam.resolution_x, cam.resolution_y
     ycor = cam.pixel_aspect_y / cam.pixel_aspect_x

@@ -14,7 +14,7 @@ import torch
 
 from farm.contract import JobSpec
 from farm.errors import DataError
-from farm.render.job_inputs import INPUTS_FILE, JobInputs, prepare_job_inputs
+from farm.scene.job_inputs import INPUTS_FILE, JobInputs, prepare_job_inputs
 
 PAIR = "courtyard_pair_00"
 SOLO = "outdoors_solo_00"

@@ -20,7 +20,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("farm", "farm.contract", "farm.errors", "farm.settings", "farm.util"),
     ("farm.dataset",),
     ("farm.sample",),
-    ("farm.render", "farm.storage", "farm.broker"),
+    ("farm.scene", "farm.compositing", "farm.storage", "farm.broker"),
     ("farm.labels",),
     ("blender_jobs",),
     ("farm.scheduler",),

@@ -18,9 +18,9 @@ from farm.contract import (
     StopReason,
 )
 from farm.errors import DataError
-from farm.render import geometry
-from farm.render.job_inputs import JobInputs, output_frame_count
-from farm.render.scene_plan import ScenePlan, build_scene_plan, check_inputs
+from farm.scene import geometry
+from farm.scene.job_inputs import JobInputs, output_frame_count
+from farm.scene.scene_plan import ScenePlan, build_scene_plan, check_inputs
 
 N_FRAMES = 12
 START = 30

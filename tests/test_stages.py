@@ -28,9 +28,9 @@ from typer.testing import CliRunner
 from farm.cli import app
 from farm.contract import JobResult, JobSpec, JobStage, variant_seed, video_name
 from farm.errors import DataError
-from farm.render.cloth_track import ClothTrack, read_track, write_track
-from farm.render.geometry import BedAxes
-from farm.render.job_inputs import JobInputs
+from farm.scene.cloth_track import ClothTrack, read_track, write_track
+from farm.scene.geometry import BedAxes
+from farm.scene.job_inputs import JobInputs
 from farm.storage.layout import read_manifest
 
 PAIR = "courtyard_pair_00"
@@ -121,7 +121,7 @@ def test_a_track_carries_its_bed_axes_and_body_cache_under_its_checksum(
         read_track(path)
     # A track of another layout version (version 1 had neither the axes nor the cache)
     # is refused, naming the file, the field and the version expected.
-    monkeypatch.setattr("farm.render.cloth_track.TRACK_VERSION", 1)
+    monkeypatch.setattr("farm.scene.cloth_track.TRACK_VERSION", 1)
     write_track(path, _track())
     monkeypatch.undo()
     expected = r"seq\.npz, key 'version': expected cloth track version 2 .*, got 1$"

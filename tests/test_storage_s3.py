@@ -57,8 +57,8 @@ from farm.broker.embedded_redis import EmbeddedRedis
 from farm.contract import JobResult, JobSpec, JobStage, StopReason
 from farm.errors import DataError, SettingsError
 from farm.local.run import LocalWorker, start_local_worker
-from farm.render.cloth_track import ClothTrack, read_track, write_track
 from farm.sample import SampleInfo
+from farm.scene.cloth_track import ClothTrack, read_track, write_track
 from farm.scheduler.connection import connect
 from farm.scheduler.ledger import JobRecord, JobState, Ledger
 from farm.scheduler.plan import RunSettings, is_simulation, make_job

@@ -32,8 +32,8 @@ from typer.testing import CliRunner
 from farm.cli import app
 from farm.cli.run_options import RunOptions
 from farm.contract import JobSpec, JobStage, SceneSettings, variant_seed
-from farm.render import geometry
-from farm.render.scene_plan import (
+from farm.scene import geometry
+from farm.scene.scene_plan import (
     CHECKS_PER_M,
     FABRIC_KINDS,
     HEATHER_PER_M,
@@ -252,8 +252,8 @@ import json, sys
 import numpy as np
 from blender_jobs import cloth, scene
 from farm.contract import BlanketPlacement, ClothSettings
-from farm.render import geometry
-from farm.render.scene_plan import PLAIN, FabricPattern
+from farm.scene import geometry
+from farm.scene.scene_plan import PLAIN, FabricPattern
 
 scene.new_empty_scene()
 col = scene.make_collections(__import__("bpy").context.scene)[scene.BLANKET]

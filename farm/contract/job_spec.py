@@ -39,7 +39,7 @@ class JobStage(StrEnum):
 
     ``all`` simulates the cloth and renders it in one process (one job per video);
     ``simulate`` runs the cloth solver only and writes the blanket's vertices at every
-    output frame to the spec's ``cloth_track`` (:mod:`farm.render.cloth_track`);
+    output frame to the spec's ``cloth_track`` (:mod:`farm.scene.cloth_track`);
     ``render`` reads that track, poses the blanket from it without any cloth solver,
     and renders (and the worker composites) the video. One track can feed several
     renders, each a variant with its own seed: its own colour and noise.

@@ -138,7 +138,7 @@ class SceneSettings(FrozenModel):
     bed_axes: Literal["camera_ray", "camera_axes", "body_axis"] = Field(
         "body_axis",
         description=(
-            "How the paper's axes at the farthest vertex are read (farm.render.geometry.bed_axes):"
+            "How the paper's axes at the farthest vertex are read (farm.scene.geometry.bed_axes):"
             " ``camera_ray`` (away = the ray from the camera through that vertex),"
             " ``camera_axes`` (the camera's forward and up axes: the bed parallel to the"
             " image plane) or ``body_axis`` (up = the body's long axis, away = the camera's"
@@ -186,7 +186,7 @@ class SceneSettings(FrozenModel):
         le=1,
         description=(
             "Beyond the paper: the video also stops when the blanket hides less than this"
-            " share of the subject's torso and leg joints (farm.render.geometry.TORSO_LEG_JOINTS,"
+            " share of the subject's torso and leg joints (farm.scene.geometry.TORSO_LEG_JOINTS,"
             " seen from the camera) for ``coverage_frames`` frames in a row (a blanket slid"
             " down to the feet passes the fall-off check but occludes nothing). Those frames"
             " are left out of the video, so every output frame is an occlusion example;"
@@ -241,7 +241,7 @@ class SceneSettings(FrozenModel):
             " (plain, stripes, checks or heather, in the blanket's UV space so it folds with"
             " the cloth, its second colour and scale drawn too) and the light (the sun within"
             " 30 degrees of the direction above, never below 15 degrees over the bed, its"
-            " strength x0.6-1.4, the grey world's fill x0.6-1.8): farm.render.scene_plan."
+            " strength x0.6-1.4, the grey world's fill x0.6-1.8): farm.scene.scene_plan."
             "draw_look. The colour of a seed is the same with either; the simulation is too,"
             " so the variants of one simulation (--variants) differ in their whole look."
         ),

@@ -25,11 +25,11 @@ from urllib.parse import quote
 
 from fastapi import Depends, HTTPException, Request
 
+from farm.compositing import PREVIEW_NAME
 from farm.dashboard.files import relative_url_path
 from farm.errors import DataError
 from farm.operator.logs import latest_render
 from farm.operator.tracker import JobRow, RunTracker
-from farm.render.compositing import PREVIEW_NAME
 from farm.scheduler.connection import LedgerConnection
 from farm.scheduler.ledger import JobRecord, JobState
 from farm.scheduler.plan import RunSettings

@@ -11,7 +11,7 @@ This module holds what both share: the interface, what a promotion did, the spel
 of a location (a path or a URL, checked before anything is opened) and the check of a
 relative name inside a root. :func:`farm.storage.roots.open_root` picks the backend.
 
-A split run's cloth tracks (:mod:`farm.render.cloth_track`) live at the same relative
+A split run's cloth tracks (:mod:`farm.scene.cloth_track`) live at the same relative
 name in both kinds of root, ``.farm/tracks/<run>/<split>/<video>.npz``
 (:func:`farm.storage.paths.cloth_track_rel`). Under a path, Blender writes and reads
 the file in place (it writes beside and renames, so a track is whole or absent). In an

@@ -1,5 +1,5 @@
 """A rendered job's video in its staging folder: the renders composited onto their
-source frames with masks (:mod:`farm.render.compositing`), the labels the export reads
+source frames with masks (:mod:`farm.compositing`), the labels the export reads
 (:mod:`farm.labels`), and the manifest that makes it a video.
 """
 
@@ -11,11 +11,11 @@ from typing import TYPE_CHECKING
 
 import cv2
 
+from farm.compositing import alpha_over
 from farm.contract import RENDER_PATTERN, FailureClass, JobResult, JobSpec, StopReason
 from farm.errors import DataError, StorageError
 from farm.labels.gt_check import check_labels
-from farm.render import compositing
-from farm.render.job_inputs import INPUTS_FILE, JobInputs
+from farm.scene.job_inputs import INPUTS_FILE, JobInputs
 from farm.storage.layout import ManifestFrame, write_manifest
 
 if TYPE_CHECKING:
@@ -116,7 +116,7 @@ def composite_result(spec: JobSpec, result: JobResult, staging: Path) -> list[Ma
     missing = [f for f in result.frames_written if f not in by_frame]
     if missing:
         raise DataError(inputs_path, "frames", f"source images for frames {missing}")
-    done = compositing.composite_video(
+    done = alpha_over.composite_video(
         Path(spec.output_dir),
         RENDER_PATTERN,
         result.frames_written,

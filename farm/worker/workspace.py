@@ -15,7 +15,7 @@ import redis
 
 from farm.contract import JobResult, JobSpec, JobStage
 from farm.errors import DataError
-from farm.render.cloth_track import read_track
+from farm.scene.cloth_track import read_track
 from farm.scheduler.ledger import JobRecord, Ledger
 from farm.scheduler.plan import RunSettings, is_simulation
 from farm.settings import FarmSettings

@@ -21,12 +21,12 @@ import numpy as np
 from fastapi import APIRouter, HTTPException
 from fastapi.responses import Response
 
+from farm.compositing import FRAME_NAME
 from farm.dashboard.evidence import NoEvidence, draw_evidence, encode_jpeg
 from farm.dashboard.files import Forbidden, inside_root
 from farm.dashboard.state import Dashboard, DashboardDep
 from farm.errors import DataError
 from farm.labels.labels_file import LABELS_FILE, VideoLabels, parse_labels, read_labels
-from farm.render.compositing import FRAME_NAME
 from farm.scheduler.ledger import JobRecord
 from farm.storage.layout import VideoKey
 from farm.storage.roots import OutputRoot, StorageError

@@ -3,7 +3,7 @@
 Everything the paper's positioning step computes lives here so it can be tested
 without Blender; :mod:`blender_jobs` only copies these numbers into bpy. Conventions:
 
-- World coordinates are those of :class:`farm.render.job_inputs.JobInputs`: the subject's
+- World coordinates are those of :class:`farm.scene.job_inputs.JobInputs`: the subject's
   root is at the origin and cameras are world-to-camera ``x_cam = R X + t`` in OpenCV
   axes (x right, y down, z forward). Blender's world is used as is (no axis swap):
   only gravity gives it a "down", and gravity is set explicitly from the bed.

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from farm.errors import DataError
-from farm.render.geometry import BedAxes
-from farm.render.job_inputs import JobInputs
+from farm.scene.geometry import BedAxes
+from farm.scene.job_inputs import JobInputs
 
 #: Bumped when the layout changes; a reader refuses any other version.
 TRACK_VERSION = 2

@@ -1,7 +1,7 @@
 """One job's scene as plain numbers: what the Blender job builds, before any bpy.
 
 :func:`build_scene_plan` turns a :class:`~farm.contract.JobSpec` and its
-:class:`~farm.render.job_inputs.JobInputs` into a :class:`ScenePlan`: the camera, the bed
+:class:`~farm.scene.job_inputs.JobInputs` into a :class:`ScenePlan`: the camera, the bed
 and blanket placement, gravity, the sun, the bodies' tracks, the blanket's colour and
 the scene's frame numbering, and the blanket's look (:class:`Look`: plain fabric in the
 default sun, or with ``SceneSettings.look = "varied"`` a fabric pattern and a sun of
@@ -26,8 +26,8 @@ import numpy as np
 
 from farm.contract import BlanketPlacement, ClothSettings, JobSpec, SceneSettings
 from farm.errors import DataError
-from farm.render import geometry
-from farm.render.job_inputs import JobInputs, output_frame_count
+from farm.scene import geometry
+from farm.scene.job_inputs import JobInputs, output_frame_count
 
 
 # eq=False: the fields hold numpy arrays, whose == is elementwise, not a truth value.

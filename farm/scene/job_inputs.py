@@ -11,7 +11,7 @@ Blender side only places what it is given:
   ``J0(betas) + trans``), and the camera is moved to keep the relative pose:
   ``t' = R c + t`` with ``c`` the root's world position.
 - Cameras stay in OpenCV convention (x right, y down, z forward); the conversion to
-  Blender's camera axes happens in :mod:`farm.render.geometry`.
+  Blender's camera axes happens in :mod:`farm.scene.geometry`.
 - The sequence's other subjects (``others``) are put in the same frame: their world
   bodies minus *this* subject's root of that frame, so the shifted camera sees them
   where the original camera saw them. The Blender job holds them out (no collision:
