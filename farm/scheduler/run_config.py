@@ -298,7 +298,7 @@ HEADER = """\
 # A run's settings: farm run / farm submit / farm job --config run.toml
 #
 # Every table and key is optional: a key left out keeps its default, which is the
-# value written here. Each table is one model of farm/contract.py and takes exactly
+# value written here. Each table is one model of farm/contract/ and takes exactly
 # its fields; an unknown table or key, or a value out of range, is refused with the
 # file, the key and what was expected.
 #
