@@ -34,6 +34,7 @@ from farm.contract import (
 )
 from farm.sample import write_sample
 from farm.scene.job_inputs import INPUTS_FILE, prepare_job_inputs
+from farm.worker.blender_call import BlenderCall
 from farm.worker.execute import execute_job
 
 SEQUENCE = "courtyard_pair_00"
@@ -54,7 +55,7 @@ def _case(
     spec.output_dir.mkdir(parents=True)
     shutil.copy(base.output_dir / INPUTS_FILE, spec.output_dir / INPUTS_FILE)
     t0 = time.perf_counter()
-    result = execute_job(spec, out / "video", log_path=out / "job.log")
+    result = execute_job(spec, out / "video", BlenderCall(log_path=out / "job.log"))
     wall = time.perf_counter() - t0
     if not result.ok:
         raise SystemExit(f"{name}: job failed: {result.message}")

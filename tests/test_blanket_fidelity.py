@@ -30,6 +30,7 @@ from farm.contract import (
     StopReason,
 )
 from farm.storage.layout import read_manifest, staging_dir
+from farm.worker.blender_call import BlenderCall
 from farm.worker.execute import execute_job
 
 pytestmark = pytest.mark.blender
@@ -60,7 +61,7 @@ def _spec(sample, out: Path, sequence: str, scene: SceneSettings, **kw: object) 
 
 def _run(spec: JobSpec, out: Path) -> tuple[JobResult, Path]:
     staging = staging_dir(out, spec.video_name, "t")
-    result = execute_job(spec, staging, log_path=out / "job.log")
+    result = execute_job(spec, staging, BlenderCall(log_path=out / "job.log"))
     return result, staging
 
 

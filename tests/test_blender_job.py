@@ -45,6 +45,8 @@ from farm.dataset.safe_pickle import load_restricted_pickle
 from farm.scene import geometry
 from farm.scene.job_inputs import INPUTS_FILE, prepare_job_inputs
 from farm.storage.layout import promote, read_manifest, staging_dir, video_dir
+from farm.storage.run_roots import read_run_roots
+from farm.worker.blender_call import BlenderCall
 from farm.worker.execute import execute_job
 
 pytestmark = pytest.mark.blender
@@ -87,7 +89,8 @@ def make_spec(
 def run_job(spec: JobSpec, out: Path, **kw) -> Run:
     events: list[dict] = []
     staging = staging_dir(out, spec.video_name, "t")
-    result = execute_job(spec, staging, on_progress=events.append, log_path=out / "job.log", **kw)
+    call = BlenderCall(on_progress=events.append, log_path=out / "job.log", **kw)
+    result = execute_job(spec, staging, call)
     final = None
     if result.ok:
         final = video_dir(out / "videos", spec.split, spec.sequence, spec.video_name)
@@ -520,7 +523,7 @@ def test_cancel_kills_the_job(sample_root, main_run: Run, tmp_path: Path) -> Non
         if event.get("stage") == "settle":
             cancel.set()
 
-    r = execute_job(spec, tmp_path / "staging", on_progress=on_progress, cancel=cancel)
+    r = execute_job(spec, tmp_path / "staging", BlenderCall(on_progress=on_progress, cancel=cancel))
     assert r.failure_class is FailureClass.KILLED, r.message
     assert any(e.get("stage") == "settle" for e in events)
     assert not any(e.get("stage") == "frame" and e["done"] == 4 for e in events)
@@ -565,6 +568,14 @@ def test_farm_job_command_promotes_a_video(sample_root, tmp_path: Path) -> None:
     assert m.spec.scene.cloth.settle_frames == 24 and m.spec.profile.name == "fast"
     assert m.spec.split == "test"
     assert verify_checksums(video) == []
+    # Its manifest names no folder of this machine: paths relative to the run's roots,
+    # which the output root records once per run.
+    text = (video / "meta.json").read_text()
+    assert str(tmp_path) not in text and str(sample_root.dataset_root) not in text
+    assert not [s for s in _strings(json.loads(text)) if s.startswith("/")]
+    assert m.spec.dataset_root == Path(".") and m.attempt
+    roots = read_run_roots(out, m.spec.run)
+    assert roots and Path(roots.dataset_root) == sample_root.dataset_root.resolve()
     assert not list((out / ".staging").iterdir())  # promoted, nothing half-written left
     # the same video again is refused rather than overwritten
     again = CliRunner().invoke(app, args)
@@ -590,3 +601,14 @@ def test_farm_job_command_reports_bad_input(sample_root, tmp_path: Path) -> None
     assert not (out / "test").exists()
     unknown = CliRunner().invoke(app, [*args[:5], "nope_00", *args[6:]])
     assert unknown.exit_code == 2 and "nope_00.pkl" in unknown.output
+
+
+def _strings(value: object) -> list[str]:
+    """Every string in a JSON document."""
+    if isinstance(value, str):
+        return [value]
+    if isinstance(value, dict):
+        return [s for v in value.values() for s in _strings(v)]
+    if isinstance(value, list):
+        return [s for v in value for s in _strings(v)]
+    return []

@@ -156,7 +156,7 @@ def test_the_output_root_holds_exactly_the_succeeded_videos(local_run: tuple) ->
         (attempt,) = led.attempts(r.id)
         assert attempt.outcome == "succeeded"
         m = read_manifest(Path(r.output))
-        assert attempt.token in str(m.spec.output_dir)  # written by its one attempt
+        assert attempt.token in m.attempt  # written by its one attempt
         assert m.spec.seed == r.spec.seed and m.spec.run == "sample"
     work = run.work_root()
     assert not work.exists() or not any(p.is_file() for p in work.rglob("*")), "work dirs left"
@@ -253,7 +253,7 @@ def test_sigkill_of_a_worker_mid_job_another_worker_finishes_it(
     # The video is complete, written once (by attempt 2), with no staging leftovers.
     m = read_manifest(Path(done.output))  # type: ignore[union-attr]
     assert [f.frame for f in m.frames] == list(range(16))
-    assert att[1].token in str(m.spec.output_dir)
+    assert att[1].token in m.attempt
     succeeded_events = [e for e in led.job_events("kill", first) if e.type == "succeeded"]
     assert len(succeeded_events) == 1
     recs = _records(led, "kill")
@@ -300,7 +300,7 @@ def test_a_duplicate_delivery_of_a_running_job_renders_nothing_twice(
     assert len(dropped) == 1 and dropped[0].fields["reason"].startswith("owned")
     assert dropped[0].fields["worker"] != owner
     m = read_manifest(Path(led.job(job).output))  # type: ignore[union-attr]
-    assert att[0].token in str(m.spec.output_dir)
+    assert att[0].token in m.attempt
     logs = sorted((out / ".farm" / "logs" / "dup" / "train").glob("outdoors_solo_00_s0_f00000.*"))
     assert [p.name for p in logs] == ["outdoors_solo_00_s0_f00000.attempt1.log"]
     _assert_outputs_match_ledger(out, _records(led, "dup"))

@@ -84,7 +84,7 @@ def test_full_cycle_with_events_and_attempts(r: redis.Redis) -> None:
     assert rec and rec.state is JobState.RUNNING and rec.owner == "w1" and rec.frames_done == 2
     assert rec.lease_deadline and rec.lease_deadline > led.server_time() + 20
     follow = make_job(RUN, "train", "seqA", 0, 48, 100, 10_000, previous=job.job_id)
-    ok, created = led.complete(
+    ok, created, _ = led.complete(
         job.job_id,
         tok,
         {"stop_reason": "blanket_fell_off", "stop_frame": 31, "frames_done": 31},
@@ -92,7 +92,7 @@ def test_full_cycle_with_events_and_attempts(r: redis.Redis) -> None:
     )
     assert ok and created == follow.job_id
     # A retried completion with the same token is accepted and creates nothing new.
-    assert led.complete(job.job_id, tok, {}, follow_up=follow) == (True, follow.job_id)
+    assert led.complete(job.job_id, tok, {}, follow_up=follow)[:2] == (True, follow.job_id)
     rec = led.job(job.job_id)
     assert rec and rec.state is JobState.SUCCEEDED and rec.stop_frame == 31 and rec.token is None
     assert rec.follow_up == follow.job_id
@@ -132,7 +132,7 @@ def test_fencing_a_stale_token_is_refused(r: redis.Redis) -> None:
     res = led.claim(job.job_id, "w-new", new)
     assert res.ok and res.attempt == 2
     assert not led.heartbeat(job.job_id, old)
-    assert led.complete(job.job_id, old, {"stop_reason": "end_of_sequence"}) == (False, None)
+    assert not led.complete(job.job_id, old, {"stop_reason": "end_of_sequence"}).accepted
     assert led.fail(job.job_id, old, FailureClass.RENDER, "late") is None
     assert not led.release(job.job_id, old, "late")
     assert led.heartbeat(job.job_id, new)

@@ -133,7 +133,8 @@ def _claim(led: Ledger, job: str, worker: str = "w1") -> str:
 
 
 def _complete(led: Ledger, job: str, token: str, timings: dict[str, float]) -> None:
-    ok, _ = led.complete(job, token, {"timings": timings, "frames_done": 3, "stop_reason": "end"})
+    fields = {"timings": timings, "frames_done": 3, "stop_reason": "end"}
+    ok = led.complete(job, token, fields).accepted
     assert ok
 
 

@@ -40,6 +40,7 @@ from farm.labels.labels_file import read_labels
 from farm.scene import geometry
 from farm.scene.job_inputs import prepare_job_inputs
 from farm.storage.layout import promote, read_manifest, staging_dir, video_dir
+from farm.worker.blender_call import BlenderCall
 from farm.worker.execute import execute_job
 
 PAIR = "courtyard_pair_00"
@@ -241,7 +242,7 @@ def _run(sample, out: Path, subject: int, start: int, other_subjects: str) -> Ru
         output_dir=out / "work",
     )
     staging = staging_dir(out, spec.video_name, "t")
-    result = execute_job(spec, staging, log_path=out / "job.log")
+    result = execute_job(spec, staging, BlenderCall(log_path=out / "job.log"))
     assert result.ok, result.message
     final = video_dir(out / "videos", spec.split, spec.sequence, spec.video_name)
     assert promote(staging, final)

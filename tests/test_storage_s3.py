@@ -823,7 +823,7 @@ def test_a_worker_killed_during_its_upload_leaves_no_manifest_and_the_job_is_red
         assert done.content_failures == 0  # type: ignore[union-attr]
         m = root.read_manifest(key)
         assert m is not None and [f.frame for f in m.frames] == list(range(12))
-        assert att[1].token in str(m.spec.output_dir)  # written by the redo
+        assert att[1].token in m.attempt  # written by the redo
         root.fetch_video(key, tmp_path / "fetched")  # every file matches its checksum
         stored_files = {p.relative_to(stored).as_posix() for p in stored.rglob("*") if p.is_file()}
         assert stored_files == {*m.checksums, MANIFEST}  # no leftovers of A's upload
@@ -1081,10 +1081,8 @@ def test_a_split_run_of_two_variants_keeps_its_tracks_and_videos_in_the_object_s
             assert m is not None and r.output == f"{url}/{r.split}/{r.sequence}/{r.video}"
             assert m.result.stage is JobStage.RENDER and m.result.cloth_track_sha256 == digest
             assert len(m.frames) == int(r.raw["frames_written"]) >= 1
-            # Its Blender read the download in the render worker's own work folder.
-            assert m.spec.cloth_track is not None and str(work / "s3render") in str(
-                m.spec.cloth_track
-            )
+            # Its manifest names the track by its key in the root, not the download.
+            assert m.spec.cloth_track == Path(rel) and str(work) not in m.model_dump_json()
             colours.add(m.result.blanket_color)
         assert len(colours) == 2, "the variants share a colour"
     stored = s3.objects(f"{prefix}/.farm/tracks")

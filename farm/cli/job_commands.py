@@ -43,6 +43,9 @@ from farm.errors import FarmError
 from farm.scheduler.plan import SIM_SUFFIX, make_job
 from farm.storage.layout import promote, staging_dir
 from farm.storage.paths import cloth_track_path, job_work_dir, video_location
+from farm.storage.roots import LocalRoot
+from farm.storage.run_roots import record_run_roots
+from farm.worker.blender_call import BlenderCall
 from farm.worker.execute import execute_job
 
 #: The run name of a one-off job: JobSpec's default, so seeds are ``derive_seed("local",
@@ -255,14 +258,14 @@ def job(
                     info=f"frame {event['frame']}  d={event['min_distance_m']:.3f} m",
                 )
 
-        result = execute_job(
-            spec, staging, on_progress=on_progress, timeout_s=timeout, log_path=log_path
-        )
+        call = BlenderCall(on_progress=on_progress, timeout_s=timeout, log_path=log_path)
+        result = execute_job(spec, staging, call)
     promoted = None
     if spec.stage is JobStage.SIMULATE:
         if result.ok:
             console.print(f"cloth track: {spec.cloth_track} ({len(result.frames_written)} frames)")
     elif result.ok and result.frames_written:  # a video of no frames is not promoted
+        record_run_roots(LocalRoot(out), spec)  # what its manifest is relative to
         if promote(staging, final):
             promoted = final
         else:

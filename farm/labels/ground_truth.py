@@ -22,7 +22,7 @@ import torch
 from farm.dataset.body import BodyModel
 from farm.dataset.smpl_model import find_smpl_model
 from farm.dataset.threedpw import Sequence, load_sequence, sequence_path
-from farm.errors import DataError
+from farm.errors import DataError, SettingsError
 from farm.labels import camera
 from farm.labels.video import LabelledVideo
 from farm.storage.layout import sha256_file
@@ -81,10 +81,17 @@ class GroundTruthInputs:
         self.__init__(state["dataset_root"], state["smpl_dir"])
 
     def roots(self, entry: LabelledVideo) -> tuple[Path, Path]:
-        return (
-            self.dataset_root or Path(entry.dataset_root),
-            self.smpl_dir or Path(entry.smpl_dir),
-        )
+        """The 3DPW root and SMPL folder of the video: given here, or its run's
+        recorded roots (``.farm/runs/<run>/roots.json`` of its output root)."""
+        dataset = self.dataset_root or (Path(entry.dataset_root) if entry.dataset_root else None)
+        smpl = self.smpl_dir or (Path(entry.smpl_dir) if entry.smpl_dir else None)
+        if dataset is None or smpl is None:
+            raise SettingsError(
+                f"{entry.split}/{entry.video}: its run recorded no dataset root or SMPL"
+                " folder (.farm/runs/<run>/roots.json in the output root); give them"
+                " with --dataset-root and --smpl"
+            )
+        return dataset, smpl
 
     def sequence_file(self, entry: LabelledVideo) -> Path:
         return sequence_path(self.roots(entry)[0], entry.split, entry.sequence)

@@ -16,6 +16,7 @@ from pathlib import Path
 from farm.contract import SPLITS, StopReason
 from farm.errors import DataError
 from farm.storage.layout import MANIFEST, read_manifest
+from farm.storage.run_roots import read_run_roots
 
 
 @dataclass(frozen=True)
@@ -115,6 +116,7 @@ def entry_from_manifest(path: Path, digest: str) -> VideoEntry:
         )
     frames = tuple(f.frame for f in m.frames)
     gt = m.result.ground_truth
+    roots = read_run_roots(folder.parents[2], m.spec.run)  # <root>/<split>/<seq>/<video>
     if list(frames) != list(m.result.frames_written):
         raise DataError(
             path, "frames", "one entry per frame in result.frames_written", f"{len(frames)}"
@@ -131,8 +133,8 @@ def entry_from_manifest(path: Path, digest: str) -> VideoEntry:
         frames=frames,
         images=tuple(f.image for f in m.frames),
         masks=tuple(f.mask for f in m.frames),
-        dataset_root=str(m.spec.dataset_root),
-        smpl_dir=str(m.spec.smpl_dir),
+        dataset_root=roots.dataset_root if roots else "",
+        smpl_dir=roots.smpl_dir if roots else "",
         ok=m.result.stop_reason is not StopReason.ERROR,
         stop_reason=str(m.result.stop_reason),
         failure_class=str(m.result.failure_class) if m.result.failure_class else None,

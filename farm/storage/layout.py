@@ -139,7 +139,10 @@ class VideoManifest(BaseModel):
     split: str
     sequence: str
     subject: int
+    #: The job's spec, its paths relative to the run's roots (``farm.storage.run_roots``).
     spec: JobSpec
+    #: The attempt folder that rendered it (``attempt<N>.<token>``): which attempt won.
+    attempt: str = ""
     result: JobResult
     settings: dict = Field(description="Scene and render settings used (also inside spec).")
     versions: dict[str, str]
@@ -154,6 +157,7 @@ def write_manifest(
     result: JobResult,
     frames: list[ManifestFrame],
     *,
+    attempt: str = "",
     extra_versions: dict[str, str] | None = None,
 ) -> VideoManifest:
     """Checksum every file in ``video_root`` and write its ``meta.json``."""
@@ -169,6 +173,7 @@ def write_manifest(
         sequence=spec.sequence,
         subject=spec.subject,
         spec=spec,
+        attempt=attempt,
         result=result,
         settings={
             "scene": spec.scene.model_dump(mode="json"),

@@ -62,6 +62,13 @@ class LocalRoot(OutputRoot):
             shutil.copyfile(local, target)
         return str(target)
 
+    def write_bytes(self, rel: str, data: bytes) -> None:
+        target = self.path / check_rel(rel)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+        tmp.write_bytes(data)
+        tmp.replace(target)
+
     def local_track_path(self, work: Path, rel: str) -> Path:
         # In place: Blender's write (beside, then renamed) makes it whole or absent, and
         # every render worker mounts the root.

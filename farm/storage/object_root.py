@@ -160,6 +160,12 @@ class ObjectRoot(OutputRoot):
         Path(local).unlink(missing_ok=True)  # the store has it; scratch disks fill up
         return self.location_of(rel)
 
+    def write_bytes(self, rel: str, data: bytes) -> None:
+        try:  # one PUT: the object appears whole or not at all
+            self.fs.pipe_file(self._key(rel), data)
+        except self._errors as exc:
+            raise self._fail(f"could not write {rel}", exc) from exc
+
     def local_track_path(self, work: Path, rel: str) -> Path:
         # In the attempt's work folder, so it goes with it (a killed attempt's too: the
         # next attempt of the job removes the work folders of earlier ones).

@@ -25,6 +25,7 @@ store makes an object visible whole or not at all, so no render reads half a tra
 from __future__ import annotations
 
 import contextlib
+import json
 import re
 import shutil
 from abc import ABC, abstractmethod
@@ -38,7 +39,7 @@ from pydantic import PlainSerializer, PlainValidator, WithJsonSchema
 from farm.contract import SPLITS
 from farm.errors import SettingsError
 from farm.storage.layout import MANIFEST, VideoKey, VideoManifest
-from farm.storage.paths import FARM_DIR, LOGS_DIR
+from farm.storage.paths import FARM_DIR, LOGS_DIR, run_roots_rel
 
 if TYPE_CHECKING:
     pass
@@ -176,6 +177,10 @@ class OutputRoot(ABC):
         """Make a finished attempt's log available at ``rel``; returns its location."""
 
     @abstractmethod
+    def write_bytes(self, rel: str, data: bytes) -> None:
+        """Write a small file at ``rel`` under the root, whole or not at all."""
+
+    @abstractmethod
     def local_track_path(self, work: Path, rel: str) -> Path:
         """Where this attempt's Blender writes (a simulation) or reads (a render) the
         cloth track that lives at ``rel`` under the root; ``work`` is the attempt's
@@ -280,11 +285,14 @@ class OutputRoot(ABC):
         dest.mkdir(parents=True, exist_ok=True)
         wanted = self.videos()
         keep: set[str] = set()
+        runs: set[str] = set()
         for key in wanted:
             keep.add(key.rel)
             data = self.manifest_bytes(key)
             if data is None:  # gone since the listing
                 continue
+            with contextlib.suppress(ValueError, KeyError, TypeError):
+                runs.add(str(json.loads(data)["spec"]["run"]))
             local = dest / key.rel
             with contextlib.suppress(OSError):
                 if (local / MANIFEST).read_bytes() == data:
@@ -297,7 +305,20 @@ class OutputRoot(ABC):
                 shutil.rmtree(folder, ignore_errors=True)
         for tmp in dest.glob("*/*/.*.fetch"):  # a download that was cut off
             shutil.rmtree(tmp, ignore_errors=True)
+        self._mirror_run_roots(runs, dest)
         return dest
+
+    def _mirror_run_roots(self, runs: set[str], dest: Path) -> None:
+        """The recorded roots of the mirrored videos' runs, which their manifests are
+        relative to (a run that recorded none is left without)."""
+        for run in sorted(runs):
+            rel = run_roots_rel(run)
+            try:
+                data = self.read_bytes(rel)
+            except FileNotFoundError:
+                continue
+            (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+            (dest / rel).write_bytes(data)
 
     @abstractmethod
     def check(self) -> None:

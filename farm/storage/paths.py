@@ -25,6 +25,7 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
+from farm.contract import JobSpec
 from farm.storage.layout import VideoKey, video_dir
 
 FARM_DIR = ".farm"
@@ -143,3 +144,20 @@ def video_location(output_root: Path | str, split: str, sequence: str, video: st
     if isinstance(output_root, str):
         return f"{output_root.rstrip('/')}/{VideoKey(split, sequence, video).rel}"
     return video_dir(output_root, split, sequence, video)
+
+
+def run_roots_rel(run: str) -> str:
+    """Where a run's roots (its dataset root and SMPL folder) are recorded, once per
+    run: its videos' manifests hold paths relative to them."""
+    return f"{FARM_DIR}/runs/{run}/roots.json"
+
+
+def spec_relative_to_roots(spec: JobSpec) -> JobSpec:
+    """The spec as a finished video records it: the dataset root, the SMPL folder and
+    the work folder are ``.`` (the run's roots, :func:`run_roots_rel`) and the cloth
+    track is its key in the output root, so a manifest names no folder of the machine
+    that made it."""
+    update: dict[str, Path] = {p: Path(".") for p in ("dataset_root", "smpl_dir", "output_dir")}
+    if spec.cloth_track is not None:
+        update["cloth_track"] = Path(cloth_track_rel(spec.run, spec.split, spec.track_name))
+    return spec.model_copy(update=update)

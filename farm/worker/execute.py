@@ -11,10 +11,9 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any
 
 from farm.contract import JobResult, JobSpec, JobStage
-from farm.worker.blender_call import BlenderCall, BlenderRunner
+from farm.worker.blender_call import NO_OPTIONS, BlenderCall, BlenderRunner
 from farm.worker.supervise import run_blender
 from farm.worker.video_output import finish_video
 
@@ -22,10 +21,9 @@ from farm.worker.video_output import finish_video
 def execute_job(
     spec: JobSpec,
     video_staging_dir: Path,
-    call: BlenderCall | None = None,
+    call: BlenderCall = NO_OPTIONS,
     *,
     session: BlenderRunner | None = None,
-    **options: Any,
 ) -> JobResult:
     """Render one job and composite it into ``video_staging_dir`` with its manifest
     (a simulate job only runs Blender: it writes the spec's cloth track).
@@ -34,17 +32,13 @@ def execute_job(
     ``meta.json``, ``preview.jpg``), ready for :func:`farm.storage.layout.promote`.
     A failed job leaves it without a manifest and returns the error result.
 
-    ``call`` holds the run's options; a caller that builds none may pass its fields
-    as keywords instead (``options``: ``on_progress=...``, ``log_path=...``).
+    ``call`` holds the run's options (progress, cancel, timeout, log).
 
     With a ``session`` (``farm worker --blender-session``) a render-stage job runs in
     that long-lived Blender process instead of a fresh one; simulations and combined
     jobs always get a fresh process (a cloth solver's state is heavy, and the
     combined path stays as it is).
     """
-    if call is not None and options:
-        raise TypeError("execute_job takes a BlenderCall or its fields, not both")
-    call = BlenderCall(**options) if call is None else call
     t_start = time.monotonic()
     if session is not None and spec.stage is JobStage.RENDER:
         result = session.run(spec, call)

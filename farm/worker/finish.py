@@ -22,6 +22,7 @@ from farm.scheduler.ledger import JobState, Ledger
 from farm.scheduler.plan import follow_up_job, render_jobs
 from farm.settings import FarmSettings
 from farm.storage.roots import OutputRoot, Promotion, StorageError
+from farm.storage.run_roots import record_run_roots
 from farm.worker.identity import WorkerIdentity
 from farm.worker.job_outcome import JobOutcome, Outcome
 from farm.worker.lease import OwnedJob, patient
@@ -192,7 +193,7 @@ class JobFinisher:
         fields["frames_done"] = 0  # frames are counted by the videos rendered from it
         ok, created, new_renders = patient(
             self.settings,
-            lambda: self.ledger.complete_with_renders(
+            lambda: self.ledger.complete(
                 rec.id, job.token, fields, follow_up=follow, renders=renders
             ),
         )
@@ -212,6 +213,7 @@ class JobFinisher:
         # becomes visible).
         started = time.monotonic()
         try:
+            record_run_roots(job.root, job.planned)  # what its manifest is relative to
             promoted = job.root.promote(
                 stage,
                 job.key,
@@ -256,7 +258,7 @@ class JobFinisher:
             )
         )
         fields = result_fields(result, output=job.final, log_path=log_path)
-        ok, created = patient(
+        ok, created, _ = patient(
             self.settings,
             lambda: self.ledger.complete(
                 rec.id, job.token, fields, outcome=outcome, follow_up=follow

@@ -17,6 +17,7 @@ from farm.errors import DataError, StorageError
 from farm.labels.gt_check import check_labels
 from farm.scene.job_inputs import INPUTS_FILE, JobInputs
 from farm.storage.layout import ManifestFrame, write_manifest
+from farm.storage.paths import spec_relative_to_roots
 
 if TYPE_CHECKING:
     from farm.labels.labels_file import VideoLabels
@@ -59,7 +60,14 @@ def finish_video(spec: JobSpec, result: JobResult, staging: Path, t_start: float
     # manifest is written, so meta.json and the ledger (complete's gt_suspect) carry it.
     result = result.model_copy(update={"ground_truth": check_labels(labels, spec.subject)})
     try:
-        write_manifest(staging, spec, result, frames, extra_versions={"opencv": cv2.__version__})
+        write_manifest(
+            staging,
+            spec_relative_to_roots(spec),
+            result,
+            frames,
+            attempt=spec.output_dir.name,
+            extra_versions={"opencv": cv2.__version__},
+        )
     except OSError as exc:
         return result.model_copy(
             update={

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import NamedTuple
 
 from farm.contract import GroundTruthCheck, JobSpec
 from farm.errors import FarmError
@@ -29,6 +30,15 @@ LOST_TOO_OFTEN = "lost_too_often"
 
 class LedgerError(FarmError):
     """The ledger refused an operation (e.g. a run re-submitted with other settings)."""
+
+
+class Completion(NamedTuple):
+    """What :meth:`Ledger.complete` did: whether the owner's completion was accepted,
+    the follow-up job it created (None: none, or it existed) and the render jobs."""
+
+    accepted: bool
+    follow_up: str | None
+    renders: list[str]
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ from typing import Any
 
 from farm.contract import INFRASTRUCTURE_FAILURES, FailureClass
 from farm.scheduler.ledger.base import LedgerBase, flat_fields
-from farm.scheduler.ledger.records import ClaimResult, JobState, job_fields
+from farm.scheduler.ledger.records import ClaimResult, Completion, JobState, job_fields
 from farm.scheduler.plan import PlannedJob
 
 
@@ -54,38 +54,20 @@ class TransitionsMixin(LedgerBase):
         *,
         outcome: str = "succeeded",
         follow_up: PlannedJob | None = None,
-    ) -> tuple[bool, str | None]:
-        """Mark the job succeeded; atomically create its follow-up job (queued).
-
-        Returns (accepted, follow-up id if it was newly created). Refused (False) when
-        the token no longer owns the job.
-        """
-        ok, follow, _ = self.complete_with_renders(
-            job_id, token, fields, outcome=outcome, follow_up=follow_up
-        )
-        return ok, follow
-
-    def complete_with_renders(
-        self,
-        job_id: str,
-        token: str,
-        fields: dict[str, Any],
-        *,
-        outcome: str = "succeeded",
-        follow_up: PlannedJob | None = None,
         renders: Sequence[PlannedJob] = (),
-    ) -> tuple[bool, str | None, list[str]]:
-        """:meth:`complete`, and for a finished simulation its render jobs (queued), all
-        in one step. Returns (accepted, follow-up id if new, render ids newly created)."""
+    ) -> Completion:
+        """Mark the job succeeded; in the same step create its follow-up job and, for a
+        finished simulation, its render jobs (queued). Refused (``accepted`` False)
+        when the token no longer owns the job."""
         args: list[Any] = [job_id, token, json.dumps(flat_fields(fields)), outcome]
         args += [follow_up.job_id, json.dumps(job_fields(follow_up))] if follow_up else ["", ""]
         if renders:
             args.append(json.dumps([[r.job_id, json.dumps(job_fields(r))] for r in renders]))
         status, follow, *rest = self._call("complete", *args)
         if status != "ok":
-            return False, None, []
+            return Completion(False, None, [])
         created = json.loads(rest[0]) if rest and rest[0] else []
-        return True, (follow or None), created
+        return Completion(True, follow or None, created)
 
     def fail(
         self,
