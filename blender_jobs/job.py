@@ -1,25 +1,6 @@
 """One job's frame loop: build the scene, settle the blanket, then simulate, check and
-render one output frame at a time until a stop reason is reached.
-
-The spec's stage (:class:`~farm.contract.JobStage`) cuts the loop in two where a farm
-wants it cut: ``simulate`` runs everything but the render and writes the blanket of
-every kept frame to a cloth track (:mod:`farm.scene.cloth_track`); ``render`` builds
-the same scene with a blanket that has no cloth modifier, poses it from the track at
-each frame (:func:`render_from_track`) and renders, so the stop rules, the settle and
-the checks ran once, in the simulation, and a variant differs only in its seed.
-
-The numbers come first, without bpy: :func:`farm.scene.scene_plan.build_scene_plan`
-places camera, bed, blanket, sun and bodies. This module only applies that plan:
-:func:`build_scene` copies it into Blender, :func:`settle_cloth` lets the blanket come
-to rest and :func:`render_frames` runs the video, while a
-:class:`~blender_jobs.tally.JobTally` keeps what the job's
-:class:`~farm.contract.JobResult` reports.
-
-Scene frames: 1 is the blanket's start state, frames 2 .. S + 1 settle it on the body
-held in its start pose, and scene frame ``S + 1 + k`` is output frame ``k`` (source
-frame ``inputs.frames[k]``). S is at least ``settle_frames`` (the paper's 24) and grows
-until the blanket is at rest, at most to ``settle_max_frames``: the body's point cache
-holds the start pose that long and is rewritten once S is known.
+render one output frame at a time until a stop reason is reached (ARCHITECTURE.md,
+"A job's frame loop").
 """
 
 from __future__ import annotations

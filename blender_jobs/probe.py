@@ -1,27 +1,6 @@
 """``python -m blender_jobs.probe --device cpu|cuda|optix [--gpu N] [--threads N]``:
-does this machine's render device work? One tiny Cycles render answers it.
-
-A worker whose GPU is missing, hidden or broken fails every job it takes within
-seconds, and so drains the queue into failed jobs (fault 5, "a sick GPU worker eats
-the queue"). The worker runs this probe before it takes any job: a fresh process (as
-for a job), a tiny scene (a plane with an emission shader seen by an orthographic
-camera, 16x16 pixels, 2 samples), the device chosen by the very
-:func:`blender_jobs.render.select_device` that jobs use (so the GPU index,
-``CUDA_VISIBLE_DEVICES`` and the injected drill fault behave as in a job), one frame
-rendered by :func:`blender_jobs.render.render_layer` to a float EXR, read back and
-checked: every value finite, the plane where it should be, its colour the emission's.
-
-Output: one line on stdout, ``FARM-PROBE {json}`` with ``ok``, ``requested``,
-``device`` (what :func:`select_device` returned, None on failure), ``devices`` (the
-names of the devices of the requested type Cycles sees), ``seconds`` (this process,
-bpy import included), ``render_seconds``, ``blender`` and ``error`` (None when ok).
-Blender's own output may come before it; the caller looks for the prefix.
-Exit status: 0 the device works, 1 it does not (or the probe failed), 2 bad arguments.
-
-The probe has no timeout of its own (a hung driver call cannot be interrupted from
-Python): the caller, :func:`farm.worker.device_probe.probe_device`, applies one and
-kills the process group. ``bpy`` is imported inside :func:`main`, so that a broken
-Blender install is reported in the JSON line like any other failure.
+does this machine's render device work? One tiny Cycles render answers it, before a
+worker takes any job (ARCHITECTURE.md, "The device probe").
 """
 
 from __future__ import annotations

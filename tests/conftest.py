@@ -1,27 +1,6 @@
-"""Shared fixtures and the suite's shape.
-
-Fixtures (what is expensive and read-only is made once per pytest process):
-
-- ``sample_root``: one small generated sample (3DPW layout + SMPL models), written once
-  with :func:`farm.sample.write_sample`; its :class:`~farm.sample.SampleInfo` has
-  ``dataset_root``, ``smpl_dir`` and the sequences. Read-only: copy files before
-  damaging them.
-- ``sample60``: the same sample with 60 frames, long enough for the 48-frame restart
-  rule's follow-up jobs (the farm-run, fault, S3 and shutdown tests share it).
-- ``redis_server``: a real redis-server of the test's own (an embedded one on a unix
-  socket under the test's tmp folder: about 10 ms to start, nothing shared between
-  tests, so no test sees another's keys or workers).
-
-The suite runs in parallel (pytest-xdist, ``-n`` and ``--dist loadfile`` in
-pyproject.toml): each test file runs whole in one pytest process, so a module fixture
-(a finished farm run that many tests read) is made once. Every port (``free_port``),
-socket and folder (``tmp_path``) is per test, so files never collide. The heaviest
-files are handed out first (:data:`HEAVY_FIRST`), so that the run does not end with
-one long file on one process while the others idle.
-
-Markers say what a test needs (pyproject.toml lists them): ``blender``, ``redis``,
-``browser``, ``cluster``, ``slow``; ``smoke`` marks the few real end-to-end tests the
-quick tier keeps (README: "The quick tier").
+"""Shared fixtures and the suite's shape: the sample (``sample_root``, ``sample60``), Redis
+(``redis_server``, ``server``/``r``), the heaviest files first under xdist, and the
+markers (``browser`` added from the fixtures); README, "Tests".
 """
 
 from __future__ import annotations

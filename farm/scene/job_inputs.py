@@ -1,24 +1,6 @@
-"""Per-job inputs for the Blender process: the subject's body per frame and the camera.
-
-This is where the paper's positioning convention is applied once, in numpy, so the
-Blender side only places what it is given:
-
-- 3DPW gives world-to-camera poses ``x_cam = R X + t`` and the body in world
-  coordinates ``X = SMPL(pose, betas) + trans``.
-- The subject is fixed at the origin: the body's vertices are shifted so that its
-  root joint (pelvis) sits at (0, 0, 0) in every frame (this is the paper's
-  centre-offset correction; smplx rotates about the rest-pose pelvis, so the shift is
-  ``J0(betas) + trans``), and the camera is moved to keep the relative pose:
-  ``t' = R c + t`` with ``c`` the root's world position.
-- Cameras stay in OpenCV convention (x right, y down, z forward); the conversion to
-  Blender's camera axes happens in :mod:`farm.scene.geometry`.
-- The sequence's other subjects (``others``) are put in the same frame: their world
-  bodies minus *this* subject's root of that frame, so the shifted camera sees them
-  where the original camera saw them. The Blender job holds them out (no collision:
-  the paper's one body per video) so a nearer person hides the blanket.
-
-The arrays are saved as one ``.npz`` next to the job spec so the Blender process needs
-neither torch nor the dataset reader (it prepares them itself if the file is absent).
+"""Per-job inputs for the Blender process: the subject's body per frame and the camera,
+with the paper's positioning convention applied once, in numpy (ARCHITECTURE.md,
+"Job inputs").
 """
 
 from __future__ import annotations

@@ -1,25 +1,6 @@
-"""The output root: where finished videos live, on a filesystem or in an object store.
-
-One concept, two kinds of place, each a backend of :class:`OutputRoot`:
-
-- a **path** (local disk, or a shared filesystem such as NFS or Lustre that every
-  worker mounts at the same path): :class:`~farm.storage.local_root.LocalRoot`;
-- an **object-store URL**, ``s3://bucket/prefix``, written through fsspec (s3fs), so a
-  cloud cluster needs no shared filesystem: :class:`~farm.storage.object_root.ObjectRoot`.
-
-This module holds what both share: the interface, what a promotion did, the spelling
-of a location (a path or a URL, checked before anything is opened) and the check of a
-relative name inside a root. :func:`farm.storage.roots.open_root` picks the backend.
-
-A split run's cloth tracks (:mod:`farm.scene.cloth_track`) live at the same relative
-name in both kinds of root, ``.farm/tracks/<run>/<split>/<video>.npz``
-(:func:`farm.storage.paths.cloth_track_rel`). Under a path, Blender writes and reads
-the file in place (it writes beside and renames, so a track is whole or absent). In an
-object store, Blender writes and reads a copy in the attempt's work folder
-(:meth:`OutputRoot.local_track_path`); the worker uploads a finished simulation's track
-(:meth:`OutputRoot.publish_track`) before it completes the simulation, and downloads
-it before a render (:meth:`OutputRoot.fetch_track`). One PUT per track: an object
-store makes an object visible whole or not at all, so no render reads half a track.
+"""The output root's interface: where finished videos live, on a filesystem or in an
+object store (:mod:`~farm.storage.local_root`, :mod:`~farm.storage.object_root`), what
+a promotion did, and the spelling of a location (ARCHITECTURE.md, "Output roots").
 """
 
 from __future__ import annotations

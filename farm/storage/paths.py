@@ -1,23 +1,5 @@
-"""Every path the farm derives from an output root, spelled once.
-
-The videos themselves follow the design's layout (:mod:`farm.storage.layout`:
-``<out>/<split>/<sequence>/<video>``). Beside them the farm keeps its own folder,
-``<out>/.farm/``::
-
-    <out>/.farm/redis/                          a local run's embedded Redis data
-    <out>/.farm/redis.json                      how to reach the live server, its owner
-    <out>/.farm/operator.lock                   serialises operators that start it
-    <out>/.farm/logs/<run>/<split>/<video>.attempt<N>.log   each attempt's Blender log
-    <out>/.farm/tracks/<run>/<split>/<video>.npz            a simulation's cloth track
-    <out>/.farm/work/<run>/<split>/<video>/attempt<N>.<token>/   an attempt's scratch space
-    <out>/.work/<video>.<token>/                a one-off ``farm job``'s scratch space
-
-Object-store roots keep the logs and the cloth tracks at the same relative names
-under their prefix; their scratch space is on the worker's own disk
-(:func:`run_work_root`), or under a worker's own ``--work-dir``
-(:func:`worker_run_root`). The dashboard, the operator views, the local run and the
-worker all ask here rather than joining names themselves, so a change of layout is a
-change of this module.
+"""Every path the farm derives from an output root, spelled once (ARCHITECTURE.md,
+"The output root's own folder").
 """
 
 from __future__ import annotations

@@ -1,35 +1,6 @@
-"""A Blender session: one long-lived Blender process that runs render jobs in turn.
-
-A render-stage job can take a few seconds of Cycles on a GPU, while a fresh
-``python -m blender_jobs JOB.json`` first pays Python's start, ``import bpy`` and the
-farm's imports (about two seconds on a CPU host). ``farm worker --blender-session``
-keeps one ``python -m blender_jobs --serve`` process per worker slot
-(:func:`blender_jobs.session.serve`) and hands it each render job's spec path on its
-stdin; simulations and combined jobs keep a process each
-(:func:`farm.worker.execute.execute_job` decides).
-
-A job through the session is supervised exactly as a fresh process's
-(:func:`farm.worker.supervise.supervise_blender`: work dir, log, OOM evidence,
-:func:`~farm.worker.blender_outcome.job_result_of`); only who runs it differs:
-
-- the session's output (stdout and stderr merged, so the log keeps their order) is read
-  by one thread per process into a queue; a job takes the lines from its start to its
-  end line (:data:`~farm.contract.pipe.JOB_END_PREFIX`) into its own log, so a
-  job's log holds its own output only (and, for a new session's first job, the
-  session's start-up, as a fresh process's log holds its own);
-- a cancel or a timeout kills the session's whole process group as a fresh process's
-  (SIGTERM: the job stops at its next safe point and writes its result; SIGKILL after
-  the grace), and the session is gone: the next job starts a new one;
-- a session that died between jobs (a crash, a kill, the OOM killer) or that refused a
-  job because its reset left data of an earlier one is replaced transparently: the
-  job is sent again, once, to a new session. A session that dies *during* a job ends
-  that job as a fresh process's death would (killed / out_of_memory / internal);
-- after :data:`DEFAULT_MAX_JOBS` jobs a session is retired and the next job starts a
-  new one, which bounds whatever a long-lived Blender leaks.
-
-The session is started from the process's starter thread
-(:func:`farm.util.child_process.popen_owned`): its parent-death signal must follow
-the worker process, not the thread that happened to run its first job.
+"""A Blender session: one long-lived Blender process that runs render jobs in turn,
+supervised as a fresh process is and replaced when it dies or has run its share
+(ARCHITECTURE.md, "The Blender session").
 """
 
 from __future__ import annotations

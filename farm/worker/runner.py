@@ -1,34 +1,6 @@
-"""``farm worker``: one Celery worker process, plus the farm's housekeeping beside it.
-
-The process tree of one worker::
-
-    farm worker            this module: registry heartbeat, reaper, reconciliation,
-     |                     signal handling
-     +- celery worker      Celery's main process (prefork pool, concurrency 1)
-         +- pool child     runs the task: ledger checks, heartbeat thread, promotion
-             +- python -m blender_jobs   own session; dies with the pool child
-                                         (one per job; with --blender-session one
-                                         --serve process for the render jobs in turn)
-
-The housekeeping lives in the parent rather than inside Celery's main process so that
-no thread exists in the process Celery forks its pool children from, and so that one
-``kill -KILL -<pgid>`` of the worker's process group takes the whole worker down the way
-a lost machine would (Blender follows through its parent-death signal).
-
-SIGTERM or SIGINT to ``farm worker`` is passed to Celery's main process (warm shutdown:
-no new messages) and to the pool children, whose task then kills Blender, removes the
-staging folder and hands the job back to the queue, so another worker starts it at once.
-
-Before anything is registered the render device is probed (a tiny Cycles render on
-it, :mod:`farm.worker.device_probe`): a worker whose GPU, driver or OptiX is broken
-exits with the probe's error instead of failing every job it takes.
-
-A worker must never look healthy while it takes no work. The parent watches its
-Celery consumer: when the queue has held messages for ``consumer_stuck_s`` while this
-worker was idle and took none (seen after an acknowledgement failed on a connection
-whose password changed: kombu's consumer never asks for another message), Celery is
-restarted, the health file stops being touched until the new consumer is up, and the
-registry counts the restart.
+"""``farm worker``: one Celery worker process, plus the farm's housekeeping beside it
+(registry heartbeat, reaper, reconciliation, the device probe, the watch on its
+consumer, signal handling; ARCHITECTURE.md, "A worker's processes").
 """
 
 from __future__ import annotations
