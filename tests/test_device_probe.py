@@ -1,4 +1,4 @@
-"""The render-device probe (fault 5: a sick GPU worker must not eat the queue).
+"""The render-device probe (a sick GPU worker must not eat the queue).
 
 Real Blender throughout: ``python -m blender_jobs.probe`` renders one 16x16 Cycles
 frame, run through :func:`farm.worker.device_probe.probe_device` exactly as a worker

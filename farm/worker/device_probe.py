@@ -2,7 +2,7 @@
 
 A worker whose GPU is missing, hidden by ``CUDA_VISIBLE_DEVICES``, or broken fails
 every job it takes within seconds, and a fast-failing worker takes jobs faster than
-healthy ones: it drains the queue into failed attempts (fault 5, "a sick GPU worker
+healthy ones: it drains the queue into failed attempts ("a sick GPU worker
 eats the queue"). :func:`check_device` runs ``python -m blender_jobs.probe`` (one
 16x16 Cycles frame on the requested device, chosen by the same ``select_device`` as
 the jobs, so the GPU index, ``CUDA_VISIBLE_DEVICES`` and the drill hook
