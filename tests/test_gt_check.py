@@ -37,10 +37,10 @@ from farm.labels.gt_check import (
     check_video,
     frame_errors,
 )
-from farm.labels.video import StagedVideo
 from farm.sample import GtDisplacement, SampleInfo, write_sample
 from farm.sample.sequence import DISPLACEMENTS_FILE
 from farm.scheduler.plan import next_start, segments
+from farm.storage.finished_videos import VideoFolder
 
 FRAMES = 96  # two 48-frame restarts per stretch
 WIDTH, HEIGHT = 180, 320
@@ -70,11 +70,11 @@ def _tracks(sample: SampleInfo) -> dict[tuple[str, int], Track]:
     for split, name, path in find_sequences(sample.dataset_root):
         seq = load_sequence(path, split)
         frames = tuple(range(seq.n_frames))
-        entry = StagedVideo(
+        entry = VideoFolder(
             split=split,
             sequence=name,
             video=f"{name}_whole",
-            folder=sample.root,
+            folder=str(sample.root),
             frames=frames,
             masks=(),
             dataset_root=str(sample.dataset_root),

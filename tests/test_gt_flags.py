@@ -136,7 +136,7 @@ def _in_front(uvd: np.ndarray) -> np.ndarray:
 
 def _blank_video(sample, folder: Path, name: str, frames: range, dataset_root: Path):
     """A staged video of ``frames`` with blank masks (labels need masks, not renders)."""
-    from farm.labels.video import StagedVideo
+    from farm.storage.finished_videos import VideoFolder
 
     seq = sample.sequence(name)
     (folder / "masks").mkdir(parents=True)
@@ -144,11 +144,11 @@ def _blank_video(sample, folder: Path, name: str, frames: range, dataset_root: P
     for f in frames:
         masks.append(f"masks/image_{f:05d}.png")
         cv2.imwrite(str(folder / masks[-1]), np.zeros((sample.height, sample.width), np.uint8))
-    return StagedVideo(
+    return VideoFolder(
         split=seq.split,
         sequence=name,
         video=f"{name}_s0_f{frames[0]:05d}",
-        folder=folder,
+        folder=str(folder),
         frames=tuple(frames),
         masks=tuple(masks),
         dataset_root=str(dataset_root),

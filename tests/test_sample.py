@@ -16,9 +16,9 @@ from farm_testing import displaced_frames
 from scipy.spatial.transform import Rotation
 
 from farm.dataset.body import BodyModel
-from farm.dataset.threedpw import image_path, load_sequence
+from farm.dataset.threedpw import PER_SUBJECT_KEYS, image_path, load_sequence
 from farm.sample import DisplacementError, GtDisplacement, images, write_sample
-from farm.sample.sequence import DISPLACEMENTS_FILE, PER_SUBJECT_KEYS
+from farm.sample.sequence import DISPLACEMENTS_FILE
 
 PAIR = "courtyard_pair_00"
 SOLO = "outdoors_solo_00"

@@ -40,6 +40,10 @@ SUBJECT_KEYS: tuple[str, ...] = (
 )
 #: Per-subject 60 Hz keys that ``img_frame_ids`` indexes: checked where present.
 SUBJECT_60HZ_KEYS: tuple[str, ...] = ("poses_60Hz", "trans_60Hz")
+#: Per-subject keys of a real 3DPW file that the farm does not read (clothed models).
+SUBJECT_UNREAD_KEYS: tuple[str, ...] = ("betas_clothed", "v_template_clothed", "texture_maps")
+#: Every key of a real 3DPW sequence file, the per-subject ones each a list over subjects.
+PER_SUBJECT_KEYS: tuple[str, ...] = (*SUBJECT_KEYS, *SUBJECT_60HZ_KEYS, *SUBJECT_UNREAD_KEYS)
 
 _ROTATION_TOL = 1e-3
 _BOTTOM_ROW_TOL = 1e-6

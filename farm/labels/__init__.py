@@ -1,7 +1,6 @@
 """A video's per-frame ground truth, used alike by the worker (which writes it as
 ``labels.npz`` right after compositing) and by the export (which formats it).
 
-- :mod:`~farm.labels.video`: what a labelled video is (finished or still staged);
 - :mod:`~farm.labels.ground_truth`: the inputs (3DPW sequences, SMPL models, H36M
   regressor) and the camera-frame bodies evaluated from them;
 - :mod:`~farm.labels.camera`: camera-frame SMPL parameters and pinhole projection;

@@ -36,13 +36,13 @@ from farm.labels.occlusion import (
     read_mask,
     visibility_at,
 )
-from farm.labels.video import LabelledVideo
+from farm.storage.finished_videos import VideoFolder
 
 #: Intrinsics (pixels) closer than this to the ground truth's count as the same camera.
 CAMERA_ATOL_PX = 1e-3
 
 
-def compute_video_labels(dataset: GroundTruthInputs, entry: LabelledVideo) -> VideoLabels:
+def compute_video_labels(dataset: GroundTruthInputs, entry: VideoFolder) -> VideoLabels:
     """Every subject's geometry and labels in every frame of a video, from its masks
     (what the worker writes as ``labels.npz``).
 
@@ -161,7 +161,7 @@ class Reference:
 
 
 def reference_labels(
-    dataset: GroundTruthInputs, entry: LabelledVideo, *, use_file: bool = True, strict: bool = False
+    dataset: GroundTruthInputs, entry: VideoFolder, *, use_file: bool = True, strict: bool = False
 ) -> Reference:
     """The video's ``labels.npz`` when it was made from the current inputs; else labels
     computed now (smplx and the masks); else, when the sequence files or models cannot
@@ -190,7 +190,7 @@ class JointLabeler:
 
     def __init__(
         self,
-        entry: LabelledVideo,
+        entry: VideoFolder,
         reference: Reference,
         mesh: Callable[[], tuple[list[SubjectFrames], np.ndarray] | None] | None = None,
     ):

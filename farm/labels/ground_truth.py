@@ -24,7 +24,7 @@ from farm.dataset.smpl_model import find_smpl_model
 from farm.dataset.threedpw import Sequence, load_sequence, sequence_path
 from farm.errors import DataError, SettingsError
 from farm.labels import camera
-from farm.labels.video import LabelledVideo
+from farm.storage.finished_videos import VideoFolder
 from farm.storage.layout import sha256_file
 
 H36M_REGRESSOR = "J_regressor_h36m.npy"
@@ -80,7 +80,7 @@ class GroundTruthInputs:
     def __setstate__(self, state: dict) -> None:
         self.__init__(state["dataset_root"], state["smpl_dir"])
 
-    def roots(self, entry: LabelledVideo) -> tuple[Path, Path]:
+    def roots(self, entry: VideoFolder) -> tuple[Path, Path]:
         """The 3DPW root and SMPL folder of the video: given here, or its run's
         recorded roots (``.farm/runs/<run>/roots.json`` of its output root)."""
         dataset = self.dataset_root or (Path(entry.dataset_root) if entry.dataset_root else None)
@@ -93,10 +93,10 @@ class GroundTruthInputs:
             )
         return dataset, smpl
 
-    def sequence_file(self, entry: LabelledVideo) -> Path:
+    def sequence_file(self, entry: VideoFolder) -> Path:
         return sequence_path(self.roots(entry)[0], entry.split, entry.sequence)
 
-    def sequence(self, entry: LabelledVideo) -> Sequence:
+    def sequence(self, entry: VideoFolder) -> Sequence:
         path = self.sequence_file(entry)
         seq = self._sequences.get(path)
         if seq is None:
@@ -108,7 +108,7 @@ class GroundTruthInputs:
                 self._sequences.popitem(last=False)
         return seq
 
-    def model(self, entry: LabelledVideo, gender: str) -> BodyModel:
+    def model(self, entry: VideoFolder, gender: str) -> BodyModel:
         if not _bodies_allowed:
             raise BodiesNotHere(entry.key)
         smpl_dir = self.roots(entry)[1]
@@ -120,7 +120,7 @@ class GroundTruthInputs:
             self._models[key] = BodyModel.from_dir(smpl_dir, gender, dtype=torch.float64)
         return self._models[key]
 
-    def h36m_regressor(self, entry: LabelledVideo) -> np.ndarray:
+    def h36m_regressor(self, entry: VideoFolder) -> np.ndarray:
         smpl_dir = self.roots(entry)[1]
         if smpl_dir not in self._h36m:
             path = smpl_dir / H36M_REGRESSOR
@@ -145,7 +145,7 @@ class GroundTruthInputs:
                 files.append(find_smpl_model(smpl_dir, gender))
         return files
 
-    def input_key(self, entry: LabelledVideo) -> str:
+    def input_key(self, entry: VideoFolder) -> str:
         """Sizes and times of every file the computed records depend on."""
         smpl_dir = self.roots(entry)[1]
         parts = [stat_key(self.sequence_file(entry)), stat_key(smpl_dir / H36M_REGRESSOR)]
@@ -164,7 +164,7 @@ class GroundTruthInputs:
             self._file_sha[key] = sha256_file(path) if path.is_file() else "missing"
         return self._file_sha[key]
 
-    def geometry_digest(self, entry: LabelledVideo) -> str:
+    def geometry_digest(self, entry: VideoFolder) -> str:
         """Digest of the *content* of the files the bodies come from (sequence file,
         SMPL models, H36M regressor), comparable across machines."""
         key = self.input_key(entry)
@@ -176,7 +176,7 @@ class GroundTruthInputs:
         return self._geometry_digests[key]
 
 
-def frame_indices(seq: Sequence, entry: LabelledVideo) -> np.ndarray:
+def frame_indices(seq: Sequence, entry: VideoFolder) -> np.ndarray:
     """Positions in the sequence of the video's frames.
 
     A job's frame numbers are positions in the sequence (``prepare_job_inputs`` tracks
@@ -211,7 +211,7 @@ class SubjectFrames:
 
 
 def subject_frames(
-    dataset: GroundTruthInputs, entry: LabelledVideo, seq: Sequence, idx: np.ndarray
+    dataset: GroundTruthInputs, entry: VideoFolder, seq: Sequence, idx: np.ndarray
 ) -> list[SubjectFrames]:
     """Every subject of the sequence over the video's frames, in the camera frame."""
     if not _bodies_allowed:

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from farm.dataset.body import BodyFrames, BodyModel
-from farm.dataset.threedpw import IMAGE_DIR, SEQUENCE_DIR, image_path
+from farm.dataset.threedpw import IMAGE_DIR, PER_SUBJECT_KEYS, SEQUENCE_DIR, image_path
 from farm.sample import images, motion
 from farm.sample.body_mesh import vertex_normals
 from farm.sample.body_model import write_smpl_models
@@ -29,22 +29,6 @@ INVALID_STRETCH = 6
 JPEG_QUALITY = 92
 #: Written in the sample's root when ground truth was displaced: what was changed.
 DISPLACEMENTS_FILE = "displaced_ground_truth.json"
-
-#: The per-subject keys of a real 3DPW sequence file, each a list over subjects.
-PER_SUBJECT_KEYS: tuple[str, ...] = (
-    "genders",
-    "poses",
-    "trans",
-    "betas",
-    "campose_valid",
-    "poses2d",
-    "jointPositions",
-    "poses_60Hz",
-    "trans_60Hz",
-    "betas_clothed",
-    "v_template_clothed",
-    "texture_maps",
-)
 
 #: OpenPose's 18 keypoints (3DPW's poses2d order) from smplx's 45 output joints.
 OPENPOSE18_FROM_SMPLX: tuple[int, ...] = (

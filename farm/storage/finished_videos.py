@@ -20,22 +20,39 @@ from farm.storage.run_roots import read_run_roots
 
 
 @dataclass(frozen=True)
-class VideoEntry:
-    """What the export needs to know about one video folder of the farm output."""
+class VideoFolder:
+    """A video's folder and what its labels are computed from: which frames of which
+    sequence, where its masks are (relative to the folder) and its run's roots. A video
+    in its staging folder (the worker labels it right after compositing) is one; a
+    finished video found by its manifest is a :class:`VideoEntry`."""
 
     split: str
     sequence: str
     video: str
-    subject: int
-    start_frame: int
-    run: str
-    folder: str  # absolute path of the farm's video folder
-    manifest_sha256: str
+    folder: str  # absolute path of the video's folder
     frames: tuple[int, ...]
-    images: tuple[str, ...]  # relative to the folder
     masks: tuple[str, ...]
     dataset_root: str
     smpl_dir: str
+
+    @property
+    def key(self) -> str:
+        return f"{self.split}/{self.video}"
+
+    @property
+    def path(self) -> Path:
+        return Path(self.folder)
+
+
+@dataclass(frozen=True)
+class VideoEntry(VideoFolder):
+    """What the export needs to know about one video folder of the farm output."""
+
+    subject: int
+    start_frame: int
+    run: str
+    manifest_sha256: str
+    images: tuple[str, ...]  # relative to the folder
     ok: bool
     stop_reason: str
     failure_class: str | None
@@ -46,14 +63,6 @@ class VideoEntry:
     gt_checked: bool = False
     gt_suspect: bool = False
     gt_reason: str = ""
-
-    @property
-    def key(self) -> str:
-        return f"{self.split}/{self.video}"
-
-    @property
-    def path(self) -> Path:
-        return Path(self.folder)
 
     def to_json(self) -> dict:
         # Not dataclasses.asdict: it deep-copies every tuple, a second per 1,000 videos.

@@ -16,6 +16,7 @@ from farm.contract import RENDER_PATTERN, FailureClass, JobResult, JobSpec, Stop
 from farm.errors import DataError, StorageError
 from farm.labels.gt_check import check_labels
 from farm.scene.job_inputs import INPUTS_FILE, JobInputs
+from farm.storage.finished_videos import VideoFolder
 from farm.storage.layout import ManifestFrame, write_manifest
 from farm.storage.paths import spec_relative_to_roots
 
@@ -93,13 +94,12 @@ def write_frame_labels(
     from farm.labels.compute import compute_video_labels
     from farm.labels.ground_truth import GroundTruthInputs
     from farm.labels.labels_file import write_labels
-    from farm.labels.video import StagedVideo
 
-    video = StagedVideo(
+    video = VideoFolder(
         split=spec.split,
         sequence=spec.sequence,
         video=spec.video_name,
-        folder=staging,
+        folder=str(staging),
         frames=tuple(f.frame for f in frames),
         masks=tuple(f.mask for f in frames),
         dataset_root=str(spec.dataset_root),
