@@ -22,7 +22,7 @@ import torch
 from farm.dataset.body import BodyModel
 from farm.dataset.smpl_model import find_smpl_model
 from farm.dataset.threedpw import Sequence, load_sequence, sequence_path
-from farm.errors import DataError, SettingsError
+from farm.errors import DataError
 from farm.labels import camera
 from farm.storage.finished_videos import VideoFolder
 from farm.storage.layout import sha256_file
@@ -86,10 +86,12 @@ class GroundTruthInputs:
         dataset = self.dataset_root or (Path(entry.dataset_root) if entry.dataset_root else None)
         smpl = self.smpl_dir or (Path(entry.smpl_dir) if entry.smpl_dir else None)
         if dataset is None or smpl is None:
-            raise SettingsError(
-                f"{entry.split}/{entry.video}: its run recorded no dataset root or SMPL"
-                " folder (.farm/runs/<run>/roots.json in the output root); give them"
-                " with --dataset-root and --smpl"
+            raise DataError(
+                entry.path / "meta.json",
+                "spec.dataset_root",
+                "its run's recorded roots (.farm/runs/<run>/roots.json in the output"
+                " root), or the roots given here (farm export --dataset-root, --smpl)",
+                "none",
             )
         return dataset, smpl
 

@@ -12,14 +12,14 @@ from __future__ import annotations
 import contextlib
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from farm.contract import FailureClass, JobResult, JobStage
 from farm.scheduler.backoff import retry_backoff_s
 from farm.scheduler.ledger import JobState, Ledger
-from farm.scheduler.plan import follow_up_job, render_jobs
+from farm.scheduler.plan import PlannedJob, follow_up_job, render_jobs
 from farm.settings import FarmSettings
 from farm.storage.roots import OutputRoot, Promotion, StorageError
 from farm.storage.run_roots import record_run_roots
@@ -191,17 +191,9 @@ class JobFinisher:
         )
         fields = result_fields(result, output=track, log_path=published_log)
         fields["frames_done"] = 0  # frames are counted by the videos rendered from it
-        ok, created, new_renders = patient(
-            self.settings,
-            lambda: self.ledger.complete(
-                rec.id, job.token, fields, follow_up=follow, renders=renders
-            ),
+        return self._record_success(
+            job, result, fields, Outcome.SUCCEEDED, follow, renders=renders, frames=0
         )
-        if not ok:
-            return JobOutcome(rec.id, Outcome.LOST, "lease lost before completion")
-        self.publish(([created] if created else []) + new_renders)
-        self.count(succeeded=True)
-        return JobOutcome(rec.id, Outcome.SUCCEEDED, result.stop_reason.value, created)
 
     def promote_and_complete(
         self, job: OwnedJob, stage: Path, result: JobResult, published_log: str | None
@@ -258,18 +250,36 @@ class JobFinisher:
             )
         )
         fields = result_fields(result, output=job.final, log_path=log_path)
-        ok, created, _ = patient(
+        frames = len(result.frames_written)
+        return self._record_success(job, result, fields, outcome, follow, frames=frames)
+
+    def _record_success(
+        self,
+        job: OwnedJob,
+        result: JobResult,
+        fields: dict[str, Any],
+        outcome: Outcome,
+        follow: PlannedJob | None,
+        *,
+        renders: Sequence[PlannedJob] = (),
+        frames: int,
+    ) -> JobOutcome:
+        """Complete the job with its follow-up (and a simulation's renders) in one
+        ledger step, then publish the jobs it created and count it."""
+        rec = job.rec
+        done = patient(
             self.settings,
             lambda: self.ledger.complete(
-                rec.id, job.token, fields, outcome=outcome, follow_up=follow
+                rec.id, job.token, fields, outcome=outcome, follow_up=follow, renders=renders
             ),
         )
-        if not ok:
+        if not done.accepted:
             return JobOutcome(rec.id, Outcome.LOST, "lease lost before completion")
+        created = ([done.follow_up] if done.follow_up else []) + done.renders
         if created:
-            self.publish([created])
-        self.count(succeeded=True, frames=len(result.frames_written))
-        return JobOutcome(rec.id, outcome, result.stop_reason.value, created)
+            self.publish(created)
+        self.count(succeeded=True, frames=frames)
+        return JobOutcome(rec.id, outcome, result.stop_reason.value, done.follow_up)
 
     def count(self, *, succeeded: bool, frames: int = 0) -> None:
         """This worker's own tally in the registry (informational: never fails a job)."""

@@ -24,6 +24,12 @@ if TYPE_CHECKING:
     from farm.labels.labels_file import VideoLabels
 
 
+def failed(result: JobResult, failure: FailureClass, message: str) -> JobResult:
+    """The render's result as a failure of ``failure`` (a step after Blender failed)."""
+    update = {"stop_reason": StopReason.ERROR, "failure_class": failure, "message": message}
+    return result.model_copy(update=update)
+
+
 def finish_video(spec: JobSpec, result: JobResult, staging: Path, t_start: float) -> JobResult:
     """Composite a successful render into ``staging``, label it, check its ground truth
     and write its manifest; the result with those timings and the check, or an error
@@ -34,21 +40,9 @@ def finish_video(spec: JobSpec, result: JobResult, staging: Path, t_start: float
         staging.mkdir(parents=True, exist_ok=True)
         frames = composite_result(spec, result, staging)
     except DataError as exc:
-        return result.model_copy(
-            update={
-                "stop_reason": StopReason.ERROR,
-                "failure_class": FailureClass.BAD_INPUT,
-                "message": f"compositing failed: {exc}",
-            }
-        )
+        return failed(result, FailureClass.BAD_INPUT, f"compositing failed: {exc}")
     except (OSError, StorageError) as exc:
-        return result.model_copy(
-            update={
-                "stop_reason": StopReason.ERROR,
-                "failure_class": FailureClass.STORAGE,
-                "message": f"compositing failed: {exc}",
-            }
-        )
+        return failed(result, FailureClass.STORAGE, f"compositing failed: {exc}")
     timings = result.timings.model_copy(
         update={
             "composite_s": time.monotonic() - t0,
@@ -70,13 +64,7 @@ def finish_video(spec: JobSpec, result: JobResult, staging: Path, t_start: float
             extra_versions={"opencv": cv2.__version__},
         )
     except OSError as exc:
-        return result.model_copy(
-            update={
-                "stop_reason": StopReason.ERROR,
-                "failure_class": FailureClass.STORAGE,
-                "message": f"could not write the manifest: {exc}",
-            }
-        )
+        return failed(result, FailureClass.STORAGE, f"could not write the manifest: {exc}")
     return result
 
 
