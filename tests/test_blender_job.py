@@ -45,6 +45,7 @@ from farm.dataset.safe_pickle import load_restricted_pickle
 from farm.scene import geometry
 from farm.scene.job_inputs import INPUTS_FILE, prepare_job_inputs
 from farm.storage.layout import promote, read_manifest, staging_dir, video_dir
+from farm.storage.paths import spec_relative_to_roots
 from farm.storage.run_roots import read_run_roots
 from farm.worker.blender_call import BlenderCall
 from farm.worker.execute import execute_job
@@ -198,7 +199,8 @@ def test_normal_job_completes_and_is_promoted(main_run: Run) -> None:
     ]
     assert (video / "preview.jpg").is_file()
     m = read_manifest(video)
-    assert m.result.frames_written == r.frames_written and m.spec == main_run.spec
+    assert m.result.frames_written == r.frames_written
+    assert m.spec == spec_relative_to_roots(main_run.spec)
     assert m.settings["scene"]["cloth"]["grid"] == 16
     assert verify_checksums(video) == []
     for f in range(4):

@@ -43,6 +43,8 @@ from farm.labels.labels_file import LABELS_FILE, read_labels
 from farm.labels.occlusion import rasterize_silhouette
 from farm.scheduler.plan import make_job
 from farm.storage.layout import promote, read_manifest, staging_dir
+from farm.storage.roots import LocalRoot
+from farm.storage.run_roots import record_run_roots
 from farm.worker.execute import execute_job
 
 pytestmark = pytest.mark.blender
@@ -74,6 +76,7 @@ def farm_run(sample_root, tmp_path_factory) -> FarmRun:
             job = dataclasses.replace(job, spec=job.spec.model_copy(update={"scene": scene}))
         result = execute_job(job.spec, staging_dir(root, job.spec.video_name, "t"))
         assert result.ok and len(result.frames_written) == frames, result
+        record_run_roots(LocalRoot(root), job.spec)  # as the worker does before promoting
         assert promote(staging_dir(root, job.spec.video_name, "t"), job.output)
         jobs.append(job)
         videos[f"{split}/{job.spec.video_name}"] = job.output

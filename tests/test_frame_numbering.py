@@ -207,6 +207,8 @@ def numbered_job(sample_root, tmp_path_factory):
     from farm.dataset.threedpw import load_sequence as load
     from farm.scheduler.plan import make_job
     from farm.storage.layout import promote, staging_dir
+    from farm.storage.roots import LocalRoot
+    from farm.storage.run_roots import record_run_roots
     from farm.worker.execute import execute_job
 
     root = tmp_path_factory.mktemp("numbering")
@@ -223,6 +225,7 @@ def numbered_job(sample_root, tmp_path_factory):
     result = execute_job(job.spec, staging)
     assert result.ok, result.message
     assert result.frames_written == list(range(START, START + FRAMES))
+    record_run_roots(LocalRoot(root), job.spec)  # as the worker does before promoting
     assert promote(staging, job.output)
     return root, Path(job.output), result
 

@@ -132,7 +132,7 @@ def test_sigterm_mid_job_releases_it_and_another_worker_finishes_it_at_once(
     assert verify_checksums(video) == []
     m = read_manifest(video)
     assert [f.frame for f in m.frames] == list(range(16))
-    assert second.token in str(m.spec.output_dir) and token_a not in str(m.spec.output_dir)
+    assert second.token in m.attempt and token_a not in m.attempt
     assert sorted(p.parent for p in out.glob("train/outdoors_solo_00/*/meta.json")) == sorted(
         Path(r.output) for r in led.jobs(list(led.iter_jobs("term")))
     )

@@ -298,8 +298,12 @@ class OutputRoot(ABC):
                 data = self.read_bytes(rel)
             except FileNotFoundError:
                 continue
-            (dest / rel).parent.mkdir(parents=True, exist_ok=True)
-            (dest / rel).write_bytes(data)
+            local = dest / rel
+            with contextlib.suppress(OSError):
+                if local.read_bytes() == data:
+                    continue
+            local.parent.mkdir(parents=True, exist_ok=True)
+            local.write_bytes(data)
 
     @abstractmethod
     def check(self) -> None:
