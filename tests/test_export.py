@@ -83,6 +83,12 @@ def farm_run(sample_root, tmp_path_factory) -> FarmRun:
     return FarmRun(root, sample_root, run, jobs, videos)
 
 
+def _farm_scratch(folder: str, names: list[str]) -> set[str]:
+    """What a copy of a farm root leaves out: the farm's scratch (work folders, logs,
+    Redis), not the runs' recorded roots."""
+    return {"work", "logs", "redis"} & set(names) if Path(folder).name == ".farm" else set()
+
+
 def _export(farm: FarmRun, out: Path, **kw) -> object:
     source = kw.pop("source", None) or ComputedSource(GroundTruthInputs())
     return export(farm.root, out, source, **kw)
@@ -354,7 +360,7 @@ def test_damaged_records_cache_rebuilds_that_video(farm_run, tmp_path) -> None:
 
 def test_changed_manifest_rebuilds_only_that_video(farm_run, tmp_path) -> None:
     farm = tmp_path / "farm"
-    shutil.copytree(farm_run.root, farm, symlinks=True, ignore=shutil.ignore_patterns(".farm"))
+    shutil.copytree(farm_run.root, farm, symlinks=True, ignore=_farm_scratch)
     copy = FarmRun(farm, farm_run.sample, farm_run.run, farm_run.jobs, {})
     out = tmp_path / "out"
     _export(copy, out)
@@ -376,7 +382,7 @@ def test_a_ground_truth_suspect_is_counted_kept_and_left_out_on_request(
     from farm.labels.gt_check import FRAME_THRESHOLD, check_video
 
     farm = tmp_path / "farm"
-    shutil.copytree(farm_run.root, farm, symlinks=True, ignore=shutil.ignore_patterns(".farm"))
+    shutil.copytree(farm_run.root, farm, symlinks=True, ignore=_farm_scratch)
     copy = FarmRun(farm, farm_run.sample, farm_run.run, farm_run.jobs, {})
     meta = next(farm.glob(f"test/{PAIR}/*/meta.json"))
     key = f"test/{meta.parent.name}"
@@ -680,7 +686,7 @@ def test_parallel_export_equals_serial_and_hands_smplx_back(farm_run, exported, 
     such video) or in spawned processes (several)."""
     out, _ = exported
     farm = tmp_path / "farm"
-    shutil.copytree(farm_run.root, farm, symlinks=True, ignore=shutil.ignore_patterns(".farm"))
+    shutil.copytree(farm_run.root, farm, symlinks=True, ignore=_farm_scratch)
     labels = sorted(farm.glob(f"*/*/*/{LABELS_FILE}"))
     labels[0].unlink()
     copy = FarmRun(farm, farm_run.sample, farm_run.run, farm_run.jobs, {})
@@ -714,7 +720,7 @@ def test_export_with_label_files_decodes_no_mask_and_falls_back_without(
     from the blank masks."""
     out, _ = exported
     farm = tmp_path / "farm"
-    shutil.copytree(farm_run.root, farm, symlinks=True, ignore=shutil.ignore_patterns(".farm"))
+    shutil.copytree(farm_run.root, farm, symlinks=True, ignore=_farm_scratch)
     masks = list(farm.glob("*/*/*/masks/*.png"))
     assert masks
     for m in masks:
