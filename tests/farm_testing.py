@@ -166,6 +166,22 @@ def small_run(
     return tiny_run(name, dataset_root, smpl_dir, output_root, **base)  # type: ignore[arg-type]
 
 
+#: The sample's one-subject sequence, which the tests of a single farm job run alone.
+SOLO = "outdoors_solo_00"
+
+
+def solo_run(name: str, sample: Any, out: Path, **kw: object) -> RunSettings:
+    """:func:`small_run` of the sample's :data:`SOLO` sequence alone (6 frames, half scale)."""
+    base: dict[str, object] = {"frame_limit": 6, "sequences": (SOLO,), "resolution_scale": 0.5}
+    base.update(kw)
+    return small_run(name, sample.dataset_root, sample.smpl_dir, out, **base)
+
+
+def solo_job(run: str) -> str:
+    """The id of the first job of a :func:`solo_run` named ``run`` (subject 0, frame 0)."""
+    return f"{run}/train/{SOLO}_s0_f00000"
+
+
 def wait_for(cond: Callable[[], object], timeout: float, what: str, poll: float = 0.2) -> object:
     """Poll ``cond`` until it returns something truthy; fail the test after ``timeout``."""
     deadline = time.monotonic() + timeout

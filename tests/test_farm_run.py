@@ -26,8 +26,11 @@ import psutil
 import pytest
 from farm_testing import (
     FAST,
+    blender_processes,
     kill_worker,
     small_run,
+    solo_job,
+    solo_run,
     stop_workers,
     submit,
     verify_checksums,
@@ -40,7 +43,7 @@ from farm.broker.connection import parse_redis_url
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.contract import MIN_RESTART_GAP
 from farm.dataset.safe_pickle import load_restricted_pickle
-from farm.local.run import LocalRunReport, run_local, start_local_worker
+from farm.local.run import LocalRunReport, LocalWorker, run_local, start_local_worker
 from farm.sample import SampleInfo
 from farm.scheduler.ledger import JobRecord, JobState, Ledger
 from farm.scheduler.plan import RunSettings, next_start
@@ -74,15 +77,6 @@ def _assert_outputs_match_ledger(out: Path, recs: list[JobRecord]) -> None:
         assert int(r.raw["frames_written"]) == len(frames) == r.frames_done
     staging = out / STAGING
     assert not staging.exists() or list(staging.iterdir()) == [], "staging leftovers"
-
-
-def _blender_processes(marker: str) -> list[psutil.Process]:
-    out = []
-    for p in psutil.process_iter(["cmdline"]):
-        cmd = p.info.get("cmdline") or []
-        if "blender_jobs" in cmd and any(marker in c for c in cmd):
-            out.append(p)
-    return out
 
 
 # -- a local run of the sample ----------------------------------------------------------
@@ -210,28 +204,38 @@ def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Embedded
     srv.close()
 
 
+def _cluster_worker(cluster: tuple[EmbeddedRedis, Path], name: str) -> LocalWorker:
+    """A ``farm worker`` named ``name`` on the cluster's Redis, logging under its folder."""
+    srv, base = cluster
+    return start_local_worker(srv.url, name, FAST, base / "logs")
+
+
+def _submit_solo(
+    cluster: tuple[EmbeddedRedis, Path], sample60: SampleInfo, name: str, **kw: object
+) -> tuple[Path, RunSettings, Ledger, str]:
+    """Submit a :func:`solo_run` named ``name`` to the cluster's Redis, into its own
+    output root: that root, the run, its ledger and its first job."""
+    srv, base = cluster
+    out = base / f"{name}-out"
+    run = solo_run(name, sample60, out, **kw)
+    return out, run, submit(srv.url, run), solo_job(name)
+
+
 def test_sigkill_of_a_worker_mid_job_another_worker_finishes_it(
     sample60: SampleInfo, cluster: tuple[EmbeddedRedis, Path]
 ) -> None:
-    srv, base = cluster
-    out = base / "kill-out"
-    run = small_run(
-        "kill", sample60.dataset_root, sample60.smpl_dir, out, frame_limit=16,
-        sequences=("outdoors_solo_00",), resolution_scale=0.5,
-    )  # fmt: skip
-    led = submit(srv.url, run)
-    first = "kill/train/outdoors_solo_00_s0_f00000"
-    a = start_local_worker(srv.url, "kill-a", FAST, base / "logs")
+    out, run, led, first = _submit_solo(cluster, sample60, "kill", frame_limit=16)
+    a = _cluster_worker(cluster, "kill-a")
     b = None
     try:
         rec = wait_rendering(led, first, 120, a.log_path)
         assert rec.frames_done < 16, "the job must still be running when its worker is killed"  # type: ignore[union-attr]
         token_a = rec.token  # type: ignore[union-attr]
-        assert _blender_processes(token_a), "worker A's Blender process should be running"
+        assert blender_processes(token_a), "worker A's Blender process should be running"
         kill_worker(a)
         # Blender dies with its worker (parent-death signal): nothing renders for A.
-        wait_for(lambda: not _blender_processes(token_a), 20, "A's Blender process to die")
-        b = start_local_worker(srv.url, "kill-b", FAST, base / "logs")
+        wait_for(lambda: not blender_processes(token_a), 20, "A's Blender process to die")
+        b = _cluster_worker(cluster, "kill-b")
         done = wait_for(
             lambda: (r := led.job(first)) and r.state is JobState.SUCCEEDED and r,
             180,
@@ -270,13 +274,10 @@ def test_a_duplicate_delivery_of_a_running_job_renders_nothing_twice(
 ) -> None:
     srv, base = cluster
     out = base / "dup-out"
-    run = small_run(
-        "dup", sample60.dataset_root, sample60.smpl_dir, out, frame_limit=6,
-        sequences=("outdoors_solo_00",),
-    )  # fmt: skip
-    a = start_local_worker(srv.url, "dup-a", FAST, base / "logs")
-    b = start_local_worker(srv.url, "dup-b", FAST, base / "logs")
-    job = "dup/train/outdoors_solo_00_s0_f00000"
+    run = solo_run("dup", sample60, out, resolution_scale=0.25)
+    a = _cluster_worker(cluster, "dup-a")
+    b = _cluster_worker(cluster, "dup-b")
+    job = solo_job("dup")
     try:
         led = submit(srv.url, run)
         rec = wait_for(
@@ -309,15 +310,8 @@ def test_a_duplicate_delivery_of_a_running_job_renders_nothing_twice(
 def test_sigterm_hands_the_running_job_back_at_once(
     sample60: SampleInfo, cluster: tuple[EmbeddedRedis, Path]
 ) -> None:
-    srv, base = cluster
-    out = base / "term-out"
-    run = small_run(
-        "term", sample60.dataset_root, sample60.smpl_dir, out, frame_limit=16,
-        sequences=("outdoors_solo_00",), resolution_scale=0.5,
-    )  # fmt: skip
-    led = submit(srv.url, run)
-    job = "term/train/outdoors_solo_00_s0_f00000"
-    a = start_local_worker(srv.url, "term-a", FAST, base / "logs")
+    out, _, led, job = _submit_solo(cluster, sample60, "term", frame_limit=16)
+    a = _cluster_worker(cluster, "term-a")
     b = None
     try:
         rec = wait_rendering(led, job, 120, a.log_path)
@@ -330,9 +324,9 @@ def test_sigterm_hands_the_running_job_back_at_once(
         handed_back_s = time.monotonic() - t0
         assert handed_back_s < FAST.lease_s  # not by the reaper: the lease never expired
         assert a.proc.wait(timeout=60) == 0
-        assert not _blender_processes(token_a)
+        assert not blender_processes(token_a)
         assert not (out / STAGING).exists() or list((out / STAGING).iterdir()) == []
-        b = start_local_worker(srv.url, "term-b", FAST, base / "logs")
+        b = _cluster_worker(cluster, "term-b")
         wait_for(lambda: led.summary("term").done, 180, "worker B to finish the run")
     finally:
         stop_workers(b, a)

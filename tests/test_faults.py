@@ -28,7 +28,16 @@ from pathlib import Path
 
 import psutil
 import pytest
-from farm_testing import FAST, small_run, stop_workers, verify_checksums, wait_for
+from farm_testing import (
+    FAST,
+    SOLO,
+    solo_job,
+    solo_run,
+    stop_workers,
+    verify_checksums,
+    wait_for,
+    wait_rendering,
+)
 
 from farm.broker.celery_app import make_celery, publish_jobs
 from farm.broker.connection import parse_redis_url
@@ -50,8 +59,7 @@ from farm.storage.roots import LocalRoot
 
 pytestmark = [pytest.mark.redis]
 
-SEQ = "outdoors_solo_00"
-JOB = f"{{run}}/train/{SEQ}_s0_f00000"
+SEQ = SOLO
 
 
 def _connect(srv: EmbeddedRedis, settings: FarmSettings) -> tuple[Ledger, object]:
@@ -66,12 +74,6 @@ def _submit(led: Ledger, app: object, run: RunSettings, settings: FarmSettings) 
     return res.added
 
 
-def _run(name: str, sample60: SampleInfo, out: Path, **kw: object) -> RunSettings:
-    base: dict[str, object] = {"frame_limit": 6, "sequences": (SEQ,), "resolution_scale": 0.5}
-    base.update(kw)
-    return small_run(name, sample60.dataset_root, sample60.smpl_dir, out, **base)
-
-
 def _log(w: object) -> str:
     return Path(w.log_path).read_text(errors="replace")[-4000:]  # type: ignore[attr-defined]
 
@@ -84,16 +86,16 @@ def test_a_second_run_writing_the_same_videos_into_one_output_root_is_refused(
 ) -> None:
     led, app = _connect(redis_server, FAST)
     out = tmp_path / "out"
-    first = _submit(led, app, _run("first", sample60, out), FAST)
+    first = _submit(led, app, solo_run("first", sample60, out), FAST)
     assert first
     with pytest.raises(LedgerError) as err:
-        _submit(led, app, _run("second", sample60, out), FAST)
+        _submit(led, app, solo_run("second", sample60, out), FAST)
     msg = str(err.value)
     assert "first" in msg and str(out) in msg and "--out" in msg and f"train/{SEQ}_s0" in msg
     assert "second" not in led.runs(), "a refused run leaves nothing in the ledger"
     # The same run again is a resubmission (idempotent), and another root is fine.
-    assert _submit(led, app, _run("first", sample60, out), FAST) == []
-    assert _submit(led, app, _run("second", sample60, tmp_path / "elsewhere"), FAST)
+    assert _submit(led, app, solo_run("first", sample60, out), FAST) == []
+    assert _submit(led, app, solo_run("second", sample60, tmp_path / "elsewhere"), FAST)
 
 
 @pytest.mark.blender
@@ -108,7 +110,7 @@ def test_an_attempt_removes_only_its_own_jobs_leftovers_and_is_promoted_complete
     probed = FAST.model_copy(update={"device_probe": True})
     led, app = _connect(redis_server, probed)
     out = tmp_path / "out"
-    run = _run("iso", sample60, out)
+    run = solo_run("iso", sample60, out)
     video = f"{SEQ}_s0_f00000"
     other_old = out / STAGING / f"{video}.deadbeef"  # the layout before runs had folders
     other_new = out / STAGING / "other" / f"{video}.attempt1.deadbeef"
@@ -121,7 +123,7 @@ def test_an_attempt_removes_only_its_own_jobs_leftovers_and_is_promoted_complete
     w = start_local_worker(redis_server.url, "iso-w", probed, tmp_path / "logs")
     try:
         rec = wait_for(
-            lambda: (r := led.job(JOB.format(run="iso"))) and r.terminal and r,
+            lambda: (r := led.job(solo_job("iso"))) and r.terminal and r,
             300,
             f"the job to finish (log {w.log_path})",
         )
@@ -203,17 +205,12 @@ def test_a_full_disk_pauses_the_worker_and_the_job_is_retried_once_space_is_back
     )
     led, app = _connect(redis_server, settings)
     out = small_disk / "out"  # the output root, its work dirs and logs: all on the tmpfs
-    run = _run("disk", sample60, out, frame_limit=12)
-    job = JOB.format(run="disk")
+    run = solo_run("disk", sample60, out, frame_limit=12)
+    job = solo_job("disk")
     _submit(led, app, run, settings)
     w = start_local_worker(redis_server.url, "disk-w", settings, tmp_path / "logs")
     try:
-        wait_for(
-            lambda: (r := led.job(job)) and r.state is JobState.RUNNING and r.frames_done >= 1,
-            300,
-            f"the first frame (log {w.log_path})",
-            poll=0.05,
-        )
+        wait_rendering(led, job, 300, w.log_path)
         ballast = _fill(small_disk)
         paused = wait_for(
             lambda: next(
@@ -263,17 +260,12 @@ def test_a_redis_outage_longer_than_the_lease_cancels_no_render(
 ) -> None:
     srv = EmbeddedRedis(tmp_path / "redis").start()
     led, app = _connect(srv, FAST)
-    run = _run("outage", sample60, tmp_path / "out", frame_limit=24)
-    job = JOB.format(run="outage")
+    run = solo_run("outage", sample60, tmp_path / "out", frame_limit=24)
+    job = solo_job("outage")
     _submit(led, app, run, FAST)
     w = start_local_worker(srv.url, "outage-w", FAST, tmp_path / "logs")
     try:
-        wait_for(
-            lambda: (r := led.job(job)) and r.state is JobState.RUNNING and r.frames_done >= 1,
-            300,
-            f"the first frame (log {w.log_path})",
-            poll=0.05,
-        )
+        wait_rendering(led, job, 300, w.log_path)
         # This worker's Blender (not another test's, running beside it under xdist).
         blender = [p for p in psutil.Process(w.proc.pid).children(recursive=True)
                    if "blender_jobs" in p.cmdline()]  # fmt: skip
@@ -313,18 +305,13 @@ def test_a_worker_whose_ack_failed_works_again(sample60: SampleInfo, tmp_path: P
     # below lasts until the worker's log shows the failed acknowledgement (its last
     # frames, then its patience with an unreachable ledger: a lease, then retries), so
     # a loaded machine makes it longer, never too short.
-    first = _run("ack", sample60, tmp_path / "out", frame_limit=4)
+    first = solo_run("ack", sample60, tmp_path / "out", frame_limit=4)
     _submit(led, app, first, settings)
-    job = JOB.format(run="ack")
+    job = solo_job("ack")
     w = start_local_worker(srv.url, "ack-w", settings, tmp_path / "logs")
     admin = srv.client()
     try:
-        wait_for(
-            lambda: (r := led.job(job)) and r.state is JobState.RUNNING and r.frames_done >= 1,
-            300,
-            f"the first frame (log {w.log_path})",
-            poll=0.05,
-        )
+        wait_rendering(led, job, 300, w.log_path)
         # No process of the worker carries the password on its command line (any user
         # can read /proc/PID/cmdline), and Blender does not even have it in its
         # environment.
@@ -349,9 +336,9 @@ def test_a_worker_whose_ack_failed_works_again(sample60: SampleInfo, tmp_path: P
         admin.config_set("requirepass", "old-secret")
         wait_for(lambda: (r := led.job(job)) and r.terminal, 300, f"the job (log {w.log_path})")
         # New work: the worker must take it.
-        second = _run("ack2", sample60, tmp_path / "out2")
+        second = solo_run("ack2", sample60, tmp_path / "out2")
         _submit(led, app, second, settings)
-        job2 = JOB.format(run="ack2")
+        job2 = solo_job("ack2")
         wait_for(
             lambda: (r := led.job(job2)) and r.state is JobState.SUCCEEDED and r,
             240,
@@ -404,7 +391,7 @@ def test_a_device_that_fails_after_start_quarantines_the_worker(
     w = start_local_worker(redis_server.url, "sick", settings, tmp_path / "logs")
     wait_for(lambda: any(x.name == "sick" for x in led.workers()), 120, "the probe to pass")
     fault.touch()  # the device fails from now on
-    run = _run("sick", sample60, tmp_path / "out", sequences=(SEQ, "courtyard_pair_00"))
+    run = solo_run("sick", sample60, tmp_path / "out", sequences=(SEQ, "courtyard_pair_00"))
     ids = _submit(led, app, run, settings)
     healthy = None
     try:

@@ -12,15 +12,21 @@ import time
 from pathlib import Path
 
 import pytest
-from farm_testing import FAST, blender_processes, small_run, stop_workers, wait_for, wait_rendering
+from farm_testing import (
+    FAST,
+    blender_processes,
+    solo_job,
+    solo_run,
+    stop_workers,
+    submit,
+    wait_for,
+    wait_rendering,
+)
 
-from farm.broker.celery_app import make_celery, publish_jobs
-from farm.broker.connection import parse_redis_url
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.local.run import start_local_worker
 from farm.sample import SampleInfo
-from farm.scheduler.ledger import JobState, Ledger
-from farm.scheduler.submit import submit_run
+from farm.scheduler.ledger import JobState
 
 pytestmark = [pytest.mark.redis, pytest.mark.blender]
 
@@ -36,21 +42,14 @@ def _farm(url: str, *args: str) -> subprocess.CompletedProcess[str]:
 def test_a_paused_run_starts_nothing_until_it_is_resumed(
     tmp_path: Path, sample60: SampleInfo
 ) -> None:
-    sample = sample60
     srv = EmbeddedRedis(tmp_path / "redis").start()
-    target = parse_redis_url(srv.url)
-    led = Ledger(target.client(), FAST)
-    app = make_celery(target, FAST)
-    run = small_run(
-        "ctl", sample.dataset_root, sample.smpl_dir, tmp_path / "out", frame_limit=6,
-        sequences=("outdoors_solo_00",), resolution_scale=0.5,
-    )  # fmt: skip
-    job = "ctl/train/outdoors_solo_00_s0_f00000"
+    run = solo_run("ctl", sample60, tmp_path / "out")
+    job = solo_job("ctl")
     w = None
     try:
         missing = _farm(srv.url, "pause", "--run", "ctl", "--by", "erin")
         assert missing.returncode != 0 and "ctl" in missing.stderr, missing  # no such run yet
-        submit_run(led, run, lambda ids: publish_jobs(app, ids, FAST.queue))
+        led = submit(srv.url, run)
         res = _farm(srv.url, "pause", "--run", "ctl", "--by", "erin")
         assert res.returncode == 0 and "paused" in res.stdout, res.stderr
         w = start_local_worker(srv.url, "ctl-w", FAST, tmp_path / "logs")
@@ -89,18 +88,10 @@ def test_a_paused_run_starts_nothing_until_it_is_resumed(
 def test_a_cancelled_running_job_stops_at_once_and_can_be_requeued(
     tmp_path: Path, sample60: SampleInfo
 ) -> None:
-    sample = sample60
     srv = EmbeddedRedis(tmp_path / "redis").start()
-    target = parse_redis_url(srv.url)
-    led = Ledger(target.client(), FAST)
-    app = make_celery(target, FAST)
     out = tmp_path / "out"
-    run = small_run(
-        "cx", sample.dataset_root, sample.smpl_dir, out, frame_limit=24,
-        sequences=("outdoors_solo_00",), resolution_scale=0.5,
-    )  # fmt: skip
-    job = "cx/train/outdoors_solo_00_s0_f00000"
-    submit_run(led, run, lambda ids: publish_jobs(app, ids, FAST.queue))
+    led = submit(srv.url, solo_run("cx", sample60, out, frame_limit=24))
+    job = solo_job("cx")
     w = start_local_worker(srv.url, "cx-w", FAST, tmp_path / "logs")
     try:
         rec = wait_rendering(led, job, 300, w.log_path)

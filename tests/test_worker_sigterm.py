@@ -15,10 +15,11 @@ import signal
 import time
 from pathlib import Path
 
-import psutil
 import pytest
 from farm_testing import (
-    small_run,
+    blender_processes,
+    solo_job,
+    solo_run,
     stop_workers,
     submit,
     verify_checksums,
@@ -48,26 +49,13 @@ LONG = FarmSettings(
 STOP_WITHIN_S = 60.0
 
 
-def _blender_processes(marker: str) -> list[psutil.Process]:
-    """Blender job processes whose command line names ``marker`` (an attempt token)."""
-    out = []
-    for p in psutil.process_iter(["cmdline"]):
-        cmd = p.info.get("cmdline") or []
-        if "blender_jobs" in cmd and any(marker in c for c in cmd):
-            out.append(p)
-    return out
-
-
 def test_sigterm_mid_job_releases_it_and_another_worker_finishes_it_at_once(
     sample60: SampleInfo, redis_server: EmbeddedRedis, tmp_path: Path
 ) -> None:
     srv = redis_server
     out = tmp_path / "out"
-    run = small_run(
-        "term", sample60.dataset_root, sample60.smpl_dir, out, frame_limit=16,
-        sequences=("outdoors_solo_00",), resolution_scale=0.5,
-    )  # fmt: skip
-    job = "term/train/outdoors_solo_00_s0_f00000"
+    run = solo_run("term", sample60, out, frame_limit=16)
+    job = solo_job("term")
     led = submit(srv.url, run, LONG)
     logs = tmp_path / "logs"
     a = start_local_worker(srv.url, "term-a", LONG, logs)
@@ -78,7 +66,7 @@ def test_sigterm_mid_job_releases_it_and_another_worker_finishes_it_at_once(
         assert rec.owner.startswith("term-a:")  # type: ignore[union-attr]
         assert rec.frames_done < 16, "the job must still be rendering when A is stopped"  # type: ignore[union-attr]
         assert rec.lease_deadline - time.time() > 500  # type: ignore[operator, union-attr]
-        assert _blender_processes(token_a), "A's Blender process should be running"
+        assert blender_processes(token_a), "A's Blender process should be running"
         # B is up and idle before A is stopped: the job can only reach it by a release.
         b = start_local_worker(srv.url, "term-b", LONG, logs)
         wait_for(lambda: any(w.name == "term-b" for w in led.workers()), 60, "worker B to register")
@@ -87,7 +75,7 @@ def test_sigterm_mid_job_releases_it_and_another_worker_finishes_it_at_once(
         os.kill(a.proc.pid, signal.SIGTERM)
         rc = a.proc.wait(timeout=STOP_WITHIN_S)
         a_exit_s = time.time() - stopped_at
-        assert not _blender_processes(token_a), "A's Blender process outlived the stop"
+        assert not blender_processes(token_a), "A's Blender process outlived the stop"
 
         after = led.job(job)
         assert after is not None and after.token != token_a
