@@ -245,6 +245,37 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def start_dashboard(
+    source: list[str], token: str, log: Path, env: dict[str, str] | None = None
+) -> tuple[subprocess.Popen[bytes], str]:
+    """``farm dashboard`` on ``source`` (``--redis URL`` or ``--farm-out DIR``) on a free
+    port, FARM_REDIS_URL unset, ``env`` added, output in ``log``: its process and URL."""
+    port = free_port()
+    environ = {k: v for k, v in os.environ.items() if k != "FARM_REDIS_URL"}
+    environ.update(env or {})
+    with log.open("w") as fh:
+        proc = subprocess.Popen(
+            [*FARM, "dashboard", *source, "--port", str(port), "--token", token, "--poll", "1"],
+            stdout=fh, stderr=subprocess.STDOUT, env=environ,
+        )  # fmt: skip
+    return proc, f"http://127.0.0.1:{port}"
+
+
+def wait_dashboard_answers(proc: subprocess.Popen[bytes], url: str, log: Path) -> None:
+    """Wait until the dashboard at ``url`` answers below 500; fail at once if it exits."""
+    import httpx
+
+    def up() -> bool:
+        if proc.poll() is not None:
+            raise AssertionError(f"farm dashboard exited:\n{log.read_text()}")
+        try:
+            return httpx.get(url, timeout=2).status_code < 500
+        except httpx.HTTPError:
+            return False
+
+    wait_for(up, 60, "the dashboard to answer")
+
+
 def blender_processes(token: str) -> list:
     """The live Blender job processes of one attempt (its token is in their command)."""
     import psutil

@@ -31,7 +31,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from farm_testing import FARM, free_port, wait_for
+from farm_testing import FARM, free_port, start_dashboard, wait_dashboard_answers, wait_for
 
 from farm.broker.celery_app import broker_job_ids
 from farm.broker.connection import parse_redis_url
@@ -108,26 +108,9 @@ class Served:
 @pytest.fixture(scope="module")
 def served(finished_run: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
     """``farm dashboard --farm-out OUT`` on a free port (it serves the ended run's data)."""
-    port = free_port()
     log = tmp_path_factory.mktemp("dashlog") / "dashboard.log"
-    env = {k: v for k, v in os.environ.items() if k != "FARM_REDIS_URL"}
-    with log.open("w") as fh:
-        proc = subprocess.Popen(
-            [*FARM, "dashboard", "--farm-out", str(finished_run), "--port", str(port),
-             "--token", TOKEN, "--poll", "1"],
-            stdout=fh, stderr=subprocess.STDOUT, env=env,
-        )  # fmt: skip
-    url = f"http://127.0.0.1:{port}"
-
-    def up() -> bool:
-        if proc.poll() is not None:
-            raise AssertionError(f"farm dashboard exited:\n{log.read_text()}")
-        try:
-            return httpx.get(url + "/", timeout=2).status_code < 500
-        except httpx.HTTPError:
-            return False
-
-    wait_for(up, 60, "the dashboard to answer")
+    proc, url = start_dashboard(["--farm-out", str(finished_run)], TOKEN, log)
+    wait_dashboard_answers(proc, url + "/", log)
     info = json.loads((finished_run / ".farm" / "redis.json").read_text())
     assert info["owner_pid"] == proc.pid and info["held_by"] == "farm dashboard"
     client = parse_redis_url(info["url"]).client()

@@ -20,16 +20,21 @@ window must still be there at the end).
 
 from __future__ import annotations
 
-import os
-import subprocess
 import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
-import httpx
 import pytest
-from farm_testing import FARM, FAST, blender_processes, free_port, small_run, stop_workers, wait_for
+from farm_testing import (
+    FAST,
+    blender_processes,
+    small_run,
+    start_dashboard,
+    stop_workers,
+    wait_dashboard_answers,
+    wait_for,
+)
 
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.local.run import start_local_worker
@@ -50,28 +55,10 @@ SCREENSHOTS = Path(__file__).resolve().parents[1] / "test-artifacts" / "screensh
 def dashboard(tmp_path: Path) -> Iterator[tuple[str, str]]:
     """A redis-server and ``farm dashboard --redis URL`` on it: (dashboard URL, Redis URL)."""
     srv = EmbeddedRedis(tmp_path / "redis").start()
-    port = free_port()
-    env = {k: v for k, v in os.environ.items() if k != "FARM_REDIS_URL"}
-    env.update(FAST.as_env())
     log = tmp_path / "dashboard.log"
-    with log.open("w") as fh:
-        proc = subprocess.Popen(
-            [*FARM, "dashboard", "--redis", srv.url, "--port", str(port), "--token", TOKEN,
-             "--poll", "1"],
-            stdout=fh, stderr=subprocess.STDOUT, env=env,
-        )  # fmt: skip
-    url = f"http://127.0.0.1:{port}"
-
-    def up() -> bool:
-        if proc.poll() is not None:
-            raise AssertionError(f"farm dashboard exited:\n{log.read_text()}")
-        try:
-            return httpx.get(url + "/login", timeout=2).status_code < 500
-        except httpx.HTTPError:
-            return False
-
+    proc, url = start_dashboard(["--redis", srv.url], TOKEN, log, FAST.as_env())
     try:
-        wait_for(up, 60, "the dashboard to answer")
+        wait_dashboard_answers(proc, url + "/login", log)
         yield url, srv.url
     finally:
         proc.terminate()
