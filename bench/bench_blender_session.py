@@ -51,10 +51,10 @@ import numpy as np
 from farm_jobs import (
     VIDEO,
     add_job_bench_options,
-    cloth_toml,
+    add_profile_options,
     ensure_sample,
     farm_cmd,
-    job_args,
+    profile_job_args,
     run_logged,
     ssim,
     work_folder,
@@ -63,7 +63,7 @@ from farm_jobs import (
 from rich.console import Console
 from rich.table import Table
 
-from farm.contract import RENDER_PROFILES, SPEC_FILE, JobResult, JobSpec
+from farm.contract import SPEC_FILE, JobResult, JobSpec
 from farm.worker.blender_call import BlenderCall
 from farm.worker.blender_session import BlenderSession
 from farm.worker.supervise import run_blender
@@ -192,8 +192,7 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=6, help="jobs each way (N)")
     ap.add_argument("--frames", type=int, default=4, help="output frames per job")
     ap.add_argument("--grid", type=int, default=30, help="blanket grid (paper: 75)")
-    ap.add_argument("--profile", default="fast", choices=tuple(RENDER_PROFILES))
-    ap.add_argument("--scale", type=float, help="render resolution scale (default: the profile's)")
+    add_profile_options(ap)
     ap.add_argument("--settle", type=int, default=6, help="settle frames of the simulation")
     ap.add_argument("--seed", type=int, default=1)
     add_job_bench_options(ap)
@@ -209,12 +208,7 @@ def main() -> None:
         n = max(SAMPLE_FRAMES, args.frames)
         root = args.sample or work / f"sample-{n}"
         ensure_sample(farm, root, n, work / "logs" / "sample.log")
-        cfg = work / "cloth.toml"
-        cfg.write_text(cloth_toml(args.settle, args.settle))
-        common = job_args(root, args.frames, args.grid, args.seed, args.device)
-        common += ["--profile", args.profile, "--config", str(cfg)]
-        if args.scale is not None:
-            common += ["--scale", str(args.scale)]
+        common = profile_job_args(args, root, work, args.settle)
         console.print("the render job: farm job --stage simulate, then --stage render ...")
         template = render_spec(work, farm, common)
 

@@ -34,8 +34,8 @@ import uuid
 from pathlib import Path
 
 import numpy as np
+from result_table import result_table
 from rich.console import Console
-from rich.table import Table
 
 from farm.broker.celery_app import make_celery, publish_jobs, publish_jobs_one_by_one
 from farm.broker.connection import parse_redis_url
@@ -398,13 +398,9 @@ def main() -> None:
             ]
         finally:
             srv.close()
-    table = Table(title="bench_ledger (embedded Redis 6.2, unix socket, AOF everysec)")
-    table.add_column("measure")
-    table.add_column("before (old path, this run)", justify="right")
-    table.add_column("after", justify="right")
-    for r in rows:
-        table.add_row(*r)
-    console.print(table)
+    title = "bench_ledger (embedded Redis 6.2, unix socket, AOF everysec)"
+    columns = ("measure", "before (old path, this run)", "after")
+    console.print(result_table(title, columns, rows))
     console.print(
         "before: a per-job add_jobs script and one send_task per job (on the current "
         "common.lua, so with its counters); after: batched script + one LPUSH "

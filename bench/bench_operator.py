@@ -39,8 +39,8 @@ import warnings
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+from result_table import result_table
 from rich.console import Console
-from rich.table import Table
 
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.contract import FailureClass
@@ -302,13 +302,9 @@ def main() -> None:
         for label, _ in pages:
             row(label, times[label][True], times[label][False])
 
-    table = Table(title=f"operator surfaces on {len(ids)} jobs (median)")
-    table.add_column("what")
-    table.add_column("before (scan, old reads)", justify="right")
-    table.add_column("after (counters)", justify="right")
-    for r in rows:
-        table.add_row(*r)
-    console.print(table)
+    title = f"operator surfaces on {len(ids)} jobs (median)"
+    columns = ("what", "before (scan, old reads)", "after (counters)")
+    console.print(result_table(title, columns, rows))
 
 
 if __name__ == "__main__":

@@ -47,10 +47,10 @@ from farm_jobs import (
     SEQUENCE,
     VIDEO,
     add_job_bench_options,
-    cloth_toml,
+    add_profile_options,
     ensure_sample,
     farm_cmd,
-    job_args,
+    profile_job_args,
     promoted_result,
     run_logged,
     ssim,
@@ -62,7 +62,7 @@ from rich.console import Console
 from rich.table import Table
 
 from farm.compositing import FRAME_NAME, MASK_DIR, MASK_NAME
-from farm.contract import RENDER_PROFILES, JobResult
+from farm.contract import JobResult
 from farm.scene.cloth_track import ClothTrack, read_track, write_track
 
 STAGES = ("prepare_s", "scene_s", "settle_s", "simulate_s", "render_s", "composite_s")
@@ -263,8 +263,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=12, help="output frames per video")
     ap.add_argument("--grid", type=int, default=75, help="blanket grid (paper: 75)")
     ap.add_argument("--variants", type=int, default=GOAL_VARIANTS_K, help="K renders of one track")
-    ap.add_argument("--profile", default="fast", choices=tuple(RENDER_PROFILES))
-    ap.add_argument("--scale", type=float, help="render resolution scale (default: the profile's)")
+    add_profile_options(ap)
     ap.add_argument("--settle", type=int, help="settle frames, at least (default: the paper's 24)")
     ap.add_argument("--settle-max", type=int, help="settle frames, at most (default 72)")
     ap.add_argument("--seed", type=int, default=1, help="the job's seed (variant 0's too)")
@@ -286,12 +285,7 @@ def main() -> None:
         root = args.sample or work / f"sample-{max(8, args.frames)}{tag}"
         ensure_sample(farm, root, max(8, args.frames), work / "logs" / "sample.log", size)
 
-        cfg = work / "cloth.toml"
-        cfg.write_text(cloth_toml(args.settle, args.settle_max))
-        common = job_args(root, args.frames, args.grid, args.seed, args.device)
-        common += ["--profile", args.profile, "--config", str(cfg)]
-        if args.scale is not None:
-            common += ["--scale", str(args.scale)]
+        common = profile_job_args(args, root, work, args.settle_max)
         logs = work / "logs"
 
         # (a) combined ---------------------------------------------------------------------

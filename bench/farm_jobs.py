@@ -6,7 +6,9 @@ import it as a sibling (``python bench/NAME.py`` puts ``bench/`` on ``sys.path``
 - ``farm sample`` and ``farm job`` as subprocesses: :func:`farm_cmd`, :func:`run_logged`
   (output in a log, wall-clock seconds, exit on failure), :func:`ensure_sample`,
   :func:`job_args` (one job of the sample's :data:`SEQUENCE`, subject 0, from frame 0),
-  :func:`cloth_toml` / :func:`toml_table` (a ``--config`` file);
+  :func:`add_profile_options` / :func:`profile_job_args` (those with the bench's
+  --profile, --scale and settle frames), :func:`cloth_toml` / :func:`toml_table` (a
+  ``--config`` file);
 - what a job leaves under its ``--out`` folder: :func:`video_path`,
   :func:`promoted_result` (the promoted video's ``meta.json``), :func:`work_result`
   (``.work/<job>/result.json``), :func:`video_result` (the first, else the second);
@@ -36,7 +38,7 @@ import cv2
 import numpy as np
 from rich.console import Console
 
-from farm.contract import JobResult
+from farm.contract import RENDER_PROFILES, JobResult
 from farm.storage.layout import read_manifest
 
 #: The sample's sequence and split the benches' job runs on (``farm sample`` writes it).
@@ -180,6 +182,26 @@ def job_args(root: Path, frames: int, grid: int, seed: int, device: str) -> list
     args += ["--subject", "0", "--start", "0", "--frames", str(frames)]
     args += ["--grid", str(grid), "--seed", str(seed), "--device", device]
     return args
+
+
+def add_profile_options(ap: argparse.ArgumentParser) -> None:
+    """The options of the jobs' render profile: --profile (a named one) and --scale."""
+    ap.add_argument("--profile", default="fast", choices=tuple(RENDER_PROFILES))
+    ap.add_argument("--scale", type=float, help="render resolution scale (default: the profile's)")
+
+
+def profile_job_args(
+    args: argparse.Namespace, root: Path, work: Path, settle_max: int | None
+) -> list[str]:
+    """:func:`job_args` from the bench's options, with its --profile, --scale and a
+    ``work/cloth.toml`` --config of its settle frames (``args.settle`` to ``settle_max``)."""
+    cfg = work / "cloth.toml"
+    cfg.write_text(cloth_toml(args.settle, settle_max))
+    common = job_args(root, args.frames, args.grid, args.seed, args.device)
+    common += ["--profile", args.profile, "--config", str(cfg)]
+    if args.scale is not None:
+        common += ["--scale", str(args.scale)]
+    return common
 
 
 def toml_table(name: str, values: dict[str, object]) -> str:
