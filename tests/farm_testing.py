@@ -182,6 +182,25 @@ def solo_job(run: str) -> str:
     return f"{run}/train/{SOLO}_s0_f00000"
 
 
+def farm_job_on_pair(sample: Any, out: Path, *args: str) -> str:
+    """``farm job`` in this process on the sample's two-subject sequence (subject 0 from
+    frame 0, profile fast, 6 settle frames) into ``out``; its output, once it succeeded."""
+    from typer.testing import CliRunner
+
+    from farm.cli import app
+
+    config = out.parent / "settle-6.toml"
+    config.write_text("[cloth]\nsettle_frames = 6\nsettle_max_frames = 6\n")
+    res = CliRunner().invoke(
+        app,
+        ["job", str(sample.dataset_root), "--smpl", str(sample.smpl_dir),
+         "--sequence", "courtyard_pair_00", "--subject", "0", "--start", "0", "--out", str(out),
+         "--profile", "fast", "--config", str(config), *args],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    return res.output
+
+
 def wait_for(cond: Callable[[], object], timeout: float, what: str, poll: float = 0.2) -> object:
     """Poll ``cond`` until it returns something truthy; fail the test after ``timeout``."""
     deadline = time.monotonic() + timeout

@@ -156,6 +156,20 @@ def layout(world: World) -> Layout:
     return Layout(near, far, start)
 
 
+def _pair_spec(sample, subject: int, start: int, output_dir: Path, **kw: object) -> JobSpec:
+    """A job of ``subject`` of the sample's two-subject sequence from frame ``start``."""
+    return JobSpec(
+        dataset_root=sample.dataset_root,
+        smpl_dir=sample.smpl_dir,
+        split="test",
+        sequence=PAIR,
+        subject=subject,
+        start_frame=start,
+        output_dir=output_dir,
+        **kw,  # type: ignore[arg-type]
+    )
+
+
 # --- job inputs ----------------------------------------------------------------------
 
 
@@ -164,16 +178,7 @@ def test_job_inputs_carry_the_other_subject(sample_root, world, tmp_path, subjec
     """The other subject, shifted by this subject's root, projects through the shifted
     camera exactly where its world body projects through the original camera."""
     start = 3
-    spec = JobSpec(
-        dataset_root=sample_root.dataset_root,
-        smpl_dir=sample_root.smpl_dir,
-        split="test",
-        sequence=PAIR,
-        subject=subject,
-        start_frame=start,
-        seed=1,
-        output_dir=tmp_path / "job",
-    )
+    spec = _pair_spec(sample_root, subject, start, tmp_path / "job", seed=1)
     inputs = prepare_job_inputs(spec)
     other = 1 - subject
     n = world.n_frames - start
@@ -227,19 +232,16 @@ class Run:
 
 
 def _run(sample, out: Path, subject: int, start: int, other_subjects: str) -> Run:
-    spec = JobSpec(
-        dataset_root=sample.dataset_root,
-        smpl_dir=sample.smpl_dir,
-        split="test",
-        sequence=PAIR,
-        subject=subject,
-        start_frame=start,
+    spec = _pair_spec(
+        sample,
+        subject,
+        start,
+        out / "work",
         frame_limit=N_FRAMES,
         seed=77,
         profile=PROFILE,
         scene=SceneSettings(cloth=CLOTH, blanket=BIG_BLANKET, other_subjects=other_subjects),
         diagnostics=Diagnostics(body_silhouette=True, blanket_without_holdout=True),
-        output_dir=out / "work",
     )
     staging = staging_dir(out, spec.video_name, "t")
     result = execute_job(spec, staging, BlenderCall(log_path=out / "job.log"))

@@ -23,9 +23,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from farm_testing import farm_job_on_pair
 
-from farm.cli import app
 from farm.contract import JobResult, JobSpec, JobStage, variant_seed, video_name
 from farm.errors import DataError
 from farm.scene.cloth_track import ClothTrack, read_track, write_track
@@ -146,17 +145,9 @@ def test_a_stage_job_needs_a_track_and_a_variant_has_its_own_seed_and_name() -> 
 
 
 def _job(sample_root, out: Path, *extra: str) -> str:
-    config = out.parent / "run.toml"
-    config.write_text("[cloth]\nsettle_frames = 6\nsettle_max_frames = 6\n")
-    args = [
-        "job", str(sample_root.dataset_root), "--smpl", str(sample_root.smpl_dir),
-        "--sequence", PAIR, "--subject", "0", "--start", "0", "--out", str(out),
-        "--frames", str(FRAMES), "--profile", "fast", "--grid", "12", "--scale", "0.5",
-        "--config", str(config), *extra,
-    ]  # fmt: skip
-    res = CliRunner().invoke(app, args)
-    assert res.exit_code == 0, res.output
-    return res.output
+    """``farm job`` of this file's :data:`FRAMES` (grid 12, half scale) into ``out``."""
+    args = ["--frames", str(FRAMES), "--grid", "12", "--scale", "0.5", *extra]
+    return farm_job_on_pair(sample_root, out, *args)
 
 
 def _job_dir(out: Path, name: str) -> Path:

@@ -24,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from farm_testing import farm_job_on_pair
 from test_scene_plan import _fields_equal
 from test_scene_plan import _inputs as scene_plan_inputs
 from test_scene_plan import _spec as scene_plan_spec
@@ -325,16 +326,9 @@ def _first_variant(want: Callable[[FabricPattern], bool]) -> int:
 
 
 def _job(sample_root, out: Path, *extra: str) -> None:
-    config = out.parent / "look.toml"
-    config.write_text("[cloth]\nsettle_frames = 6\nsettle_max_frames = 6\n")
-    args = [
-        "job", str(sample_root.dataset_root), "--smpl", str(sample_root.smpl_dir),
-        "--sequence", PAIR, "--subject", "0", "--start", "0", "--out", str(out),
-        "--frames", str(FRAMES), "--profile", "fast", "--grid", "16", "--scale", "1.0",
-        "--seed", str(SEED), "--look", "varied", "--config", str(config), *extra,
-    ]  # fmt: skip
-    res = CliRunner().invoke(app, args)
-    assert res.exit_code == 0, res.output
+    """``farm job`` of :data:`SEED` with the varied look (grid 16, full scale) into ``out``."""
+    args = ["--frames", str(FRAMES), "--grid", "16", "--scale", "1.0", "--seed", str(SEED)]
+    farm_job_on_pair(sample_root, out, *args, "--look", "varied", *extra)
 
 
 def _interior_edges(image: np.ndarray, inside: np.ndarray) -> float:
