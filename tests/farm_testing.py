@@ -295,6 +295,20 @@ def wait_dashboard_answers(proc: subprocess.Popen[bytes], url: str, log: Path) -
     wait_for(up, 60, "the dashboard to answer")
 
 
+def job_pids(job_file: Path) -> list[int]:
+    """Processes whose command line names ``job_file`` (the job's Blender process)."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if str(job_file).encode() in cmd.split(b"\0"):
+                found.append(int(d.name))
+    return found
+
+
 def blender_processes(token: str) -> list:
     """The live Blender job processes of one attempt (its token is in their command)."""
     import psutil

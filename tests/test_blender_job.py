@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from farm_testing import verify_checksums
+from farm_testing import job_pids, verify_checksums
 
 from farm.contract import (
     NO_HOLDOUT_PATTERN,
@@ -489,24 +489,11 @@ def test_missing_gpu_is_a_clear_error(sample_root, main_run: Run, tmp_path: Path
 # --- the runner: timeout and cancel kill the whole process group ------------------------
 
 
-def _processes_running(job_file: Path) -> list[int]:
-    found = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                cmd = (d / "cmdline").read_bytes()
-            except OSError:
-                continue
-            if str(job_file).encode() in cmd:
-                found.append(int(d.name))
-    return found
-
-
 def test_timeout_kills_the_job(sample_root, main_run: Run, tmp_path: Path) -> None:
     spec = main_run.spec.model_copy(update={"output_dir": tmp_path / "work"})
     r = run_job(spec, tmp_path, timeout_s=1.5).result
     assert r.failure_class is FailureClass.TIMEOUT and r.stop_reason is StopReason.ERROR
-    assert _processes_running(spec.output_dir / "job.json") == []
+    assert job_pids(spec.output_dir / "job.json") == []
 
 
 def test_cancel_kills_the_job(sample_root, main_run: Run, tmp_path: Path) -> None:
@@ -527,7 +514,7 @@ def test_cancel_kills_the_job(sample_root, main_run: Run, tmp_path: Path) -> Non
     assert r.failure_class is FailureClass.KILLED, r.message
     assert any(e.get("stage") == "settle" for e in events)
     assert not any(e.get("stage") == "frame" and e["done"] == 4 for e in events)
-    assert _processes_running(spec.output_dir / "job.json") == []
+    assert job_pids(spec.output_dir / "job.json") == []
     assert not (tmp_path / "staging" / "meta.json").exists()
 
 

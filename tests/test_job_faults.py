@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import shutil
@@ -28,6 +29,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from farm_testing import job_pids
 
 from farm.cli.job_commands import job_exit_code
 from farm.contract import (
@@ -88,20 +90,6 @@ def copy_dataset(sample, dst: Path) -> Path:
     shutil.copy(seq.path, pkl)
     shutil.copytree(sample.dataset_root / "imageFiles" / PAIR, root / "imageFiles" / PAIR)
     return root
-
-
-def job_pids(job_file: Path) -> list[int]:
-    """Processes whose command line names ``job_file`` (the job's Blender process)."""
-    found = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                cmd = (d / "cmdline").read_bytes()
-            except OSError:
-                continue
-            if str(job_file).encode() in cmd.split(b"\0"):
-                found.append(int(d.name))
-    return found
 
 
 def wait_for_job_process(job_file: Path, timeout: float = 60.0) -> int:
@@ -306,27 +294,29 @@ def unmount(path: Path) -> None:
         subprocess.run(["umount", "-l", str(path)], check=False)  # a child still holds a file
 
 
+@contextlib.contextmanager
+def mounted_tmpfs(path: Path, size: str) -> Iterator[SmallDisk]:
+    """A tmpfs of ``size`` mounted on ``path`` for the ``with`` block, unmounted after it."""
+    mount_tmpfs(path, size)
+    try:
+        yield SmallDisk(path)
+    finally:
+        unmount(path)
+
+
 @pytest.fixture
 def small_disk(tmp_path: Path) -> Iterator[SmallDisk]:
     """A 64 KiB tmpfs: room for a job's spec, not for its inputs."""
-    mnt = tmp_path / "small_disk"
-    mount_tmpfs(mnt, "64k")
-    try:
-        yield SmallDisk(mnt)
-    finally:
-        unmount(mnt)
+    with mounted_tmpfs(tmp_path / "small_disk", "64k") as disk:
+        yield disk
 
 
 @pytest.fixture
 def work_disk(tmp_path: Path) -> Iterator[SmallDisk]:
     """A 32 MiB tmpfs: room for a tiny job of the sample (inputs.npz, the bodies' point
     caches, the renders) until a test fills it."""
-    mnt = tmp_path / "work_disk"
-    mount_tmpfs(mnt, "32m")
-    try:
-        yield SmallDisk(mnt)
-    finally:
-        unmount(mnt)
+    with mounted_tmpfs(tmp_path / "work_disk", "32m") as disk:
+        yield disk
 
 
 def _chatty_child(lines: int) -> subprocess.Popen:
