@@ -34,6 +34,14 @@ def _jobs(
     return [make_job(run, split, seq, 0, 100 * i, 100 * i + 100, 10_000) for i in range(n)]
 
 
+def _one_queued_job(led: Ledger) -> PlannedJob:
+    """Create :data:`RUN` in ``led`` with one job, queued; that job."""
+    led.create_run(RUN)
+    (job,) = _jobs(1)
+    led.add_jobs([job], enqueue=True)
+    return job
+
+
 def _token() -> str:
     return uuid.uuid4().hex
 
@@ -119,9 +127,7 @@ def test_full_cycle_with_events_and_attempts(r: redis.Redis) -> None:
 
 def test_fencing_a_stale_token_is_refused(r: redis.Redis) -> None:
     led = _ledger(r, lease_s=0.3)
-    led.create_run(RUN)
-    (job,) = _jobs(1)
-    led.add_jobs([job], enqueue=True)
+    job = _one_queued_job(led)
     old = _running(led, job.job_id, "w-old")
     # A duplicate message while the lease is live: refused, names the owner.
     dup = led.claim(job.job_id, "w-dup", _token())
@@ -170,9 +176,7 @@ def test_reaper_requeues_expired_leases_as_infrastructure_failures(r: redis.Redi
 
 def test_a_job_lost_too_often_is_failed_and_flagged(r: redis.Redis) -> None:
     led = _ledger(r, lease_s=0.1, lost_cap=3)
-    led.create_run(RUN)
-    (job,) = _jobs(1)
-    led.add_jobs([job], enqueue=True)
+    job = _one_queued_job(led)
     for i in range(3):
         _running(led, job.job_id, f"w{i}")
         time.sleep(0.15)
@@ -189,9 +193,7 @@ def test_a_job_lost_too_often_is_failed_and_flagged(r: redis.Redis) -> None:
 
 def test_content_failures_use_the_attempt_cap_and_infrastructure_does_not(r: redis.Redis) -> None:
     led = _ledger(r, attempt_cap=3, lost_cap=10)
-    led.create_run(RUN)
-    (job,) = _jobs(1)
-    led.add_jobs([job], enqueue=True)
+    job = _one_queued_job(led)
     seq = [
         (FailureClass.SIMULATION, JobState.QUEUED),
         (FailureClass.OUT_OF_MEMORY, JobState.QUEUED),  # infrastructure: not counted
@@ -218,9 +220,7 @@ def test_content_failures_use_the_attempt_cap_and_infrastructure_does_not(r: red
 
 def test_bad_input_fails_at_once(r: redis.Redis) -> None:
     led = _ledger(r)
-    led.create_run(RUN)
-    (job,) = _jobs(1)
-    led.add_jobs([job], enqueue=True)
+    job = _one_queued_job(led)
     tok = _running(led, job.job_id)
     msg = "/d/seqA.pkl, key 'poses': expected an (N, 72) array"
     assert led.fail(job.job_id, tok, FailureClass.BAD_INPUT, msg) is JobState.FAILED
@@ -230,9 +230,7 @@ def test_bad_input_fails_at_once(r: redis.Redis) -> None:
 
 def test_release_hands_the_job_back_without_counting(r: redis.Redis) -> None:
     led = _ledger(r)
-    led.create_run(RUN)
-    (job,) = _jobs(1)
-    led.add_jobs([job], enqueue=True)
+    job = _one_queued_job(led)
     tok = _running(led, job.job_id)
     assert led.release(job.job_id, tok, "worker shutting down (SIGTERM)")
     rec = led.job(job.job_id)
@@ -420,9 +418,7 @@ def test_a_failed_job_waits_out_its_back_off_in_the_ledger(r: redis.Redis) -> No
     from farm.scheduler.maintenance import Maintenance
 
     led = _ledger(r, reconcile_grace_s=0.0)
-    led.create_run(RUN)
-    (job,) = _jobs(1)
-    led.add_jobs([job], enqueue=True)
+    job = _one_queued_job(led)
     published: list[str] = []
     maint = Maintenance(led, published.extend, led.settings)
     tok = _running(led, job.job_id)
@@ -454,9 +450,7 @@ def test_a_failed_job_waits_out_its_back_off_in_the_ledger(r: redis.Redis) -> No
 
 def test_reaping_holds_for_one_lease_after_the_ledger_was_out_of_reach(r: redis.Redis) -> None:
     led = _ledger(r, lease_s=1.0, heartbeat_s=0.25, reaper_interval_s=0.1)
-    led.create_run(RUN)
-    (job,) = _jobs(1)
-    led.add_jobs([job], enqueue=True)
+    job = _one_queued_job(led)
     _running(led, job.job_id)
     assert led.reap() == ([], []) and led.reap_held_until is None  # stamps the ledger
     time.sleep(1.2)  # no reaper for longer than the gap, and the lease ran out
