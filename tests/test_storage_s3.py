@@ -445,8 +445,9 @@ def test_a_missing_server_or_wrong_credentials_are_storage_errors(
 @pytest.fixture
 def ledger_with_a_job(
     s3: S3Server, sample60: SampleInfo, tmp_path: Path
-) -> Iterator[tuple[Ledger, JobRecord, str]]:
-    """A real Redis ledger holding one queued job of a run whose output root is in S3."""
+) -> Iterator[tuple[Ledger, JobRecord, ObjectRoot]]:
+    """A real Redis ledger holding one queued job of a run whose output root is in S3;
+    the ledger, the job's record and that output root."""
     prefix = f"procedure/{tmp_path.name}"
     run = small_run(
         "proc", sample60.dataset_root, sample60.smpl_dir, f"s3://{BUCKET}/{prefix}",  # type: ignore[arg-type]
@@ -459,7 +460,7 @@ def ledger_with_a_job(
         (job_id,) = list(led.iter_jobs("proc"))
         rec = led.job(job_id)
         assert rec is not None
-        yield led, rec, prefix
+        yield led, rec, _root(s3, prefix)
     finally:
         srv.close()
 
@@ -507,10 +508,9 @@ def _stage_for(rec: JobRecord, staging: Path, *, stop_frame: int = 2) -> None:
 
 
 def test_a_job_whose_video_is_already_in_the_store_completes_from_its_manifest(
-    s3: S3Server, ledger_with_a_job: tuple[Ledger, JobRecord, str], tmp_path: Path
+    s3: S3Server, ledger_with_a_job: tuple[Ledger, JobRecord, ObjectRoot], tmp_path: Path
 ) -> None:
-    led, rec, prefix = ledger_with_a_job
-    root = _root(s3, prefix)
+    led, rec, root = ledger_with_a_job
     key = VideoKey(rec.split, rec.sequence, rec.video)
     _stage_for(rec, tmp_path / "earlier")  # an attempt that died after its upload
     assert root.promote(tmp_path / "earlier", key) is Promotion.PROMOTED
@@ -526,10 +526,9 @@ def test_a_job_whose_video_is_already_in_the_store_completes_from_its_manifest(
 
 
 def test_a_different_video_in_the_store_fails_the_job_and_is_left_alone(
-    s3: S3Server, ledger_with_a_job: tuple[Ledger, JobRecord, str], tmp_path: Path
+    s3: S3Server, ledger_with_a_job: tuple[Ledger, JobRecord, ObjectRoot], tmp_path: Path
 ) -> None:
-    led, rec, prefix = ledger_with_a_job
-    root = _root(s3, prefix)
+    led, rec, root = ledger_with_a_job
     key = VideoKey(rec.split, rec.sequence, rec.video)
     _stage_video(tmp_path / "other", sequence=rec.sequence)  # the same name, another spec
     # The other video's files, placed where this job's video belongs.
@@ -543,7 +542,7 @@ def test_a_different_video_in_the_store_fails_the_job_and_is_left_alone(
 
 
 def test_an_unreachable_store_is_an_infrastructure_failure_and_the_job_is_retried(
-    ledger_with_a_job: tuple[Ledger, JobRecord, str], tmp_path: Path
+    ledger_with_a_job: tuple[Ledger, JobRecord, ObjectRoot], tmp_path: Path
 ) -> None:
     led, rec, _ = ledger_with_a_job
     away = led.settings.model_copy(update={"s3_endpoint": f"http://127.0.0.1:{free_port()}"})
