@@ -34,6 +34,9 @@ if TYPE_CHECKING:
     from farm.sample.sequence import SampleSequence
     from farm.scheduler.ledger import Ledger
 
+#: The checkout these tests run from (the repository's root).
+ROOT = Path(__file__).resolve().parents[1]
+
 #: ``farm`` as a user types it, run by this interpreter (the checkout's code and venv).
 FARM = [sys.executable, "-c", "from farm.cli import app; app(prog_name='farm')"]
 
@@ -322,7 +325,7 @@ def blender_processes(token: str) -> list:
 
 
 #: The Slurm how-to, whose shell blocks the Slurm tests run as written.
-SLURM_HOWTO = Path(__file__).resolve().parents[1] / "deploy" / "slurm" / "README.md"
+SLURM_HOWTO = ROOT / "deploy" / "slurm" / "README.md"
 
 
 def howto_block(needle: str, howto: Path = SLURM_HOWTO) -> str:
@@ -386,7 +389,7 @@ def displaced_frames(seq: SampleSequence, subject: int) -> tuple[int, ...]:
 # -- deployment files ----------------------------------------------------------------------
 
 #: The compose file (docker/compose.yaml), as the deployment tests resolve it.
-COMPOSE = Path(__file__).resolve().parents[1] / "docker" / "compose.yaml"
+COMPOSE = ROOT / "docker" / "compose.yaml"
 
 
 def tool(name: str) -> str:

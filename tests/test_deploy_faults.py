@@ -24,6 +24,7 @@ from pathlib import Path
 import pytest
 from farm_testing import (
     FAST,
+    ROOT,
     free_port,
     start_redis,
     start_worker,
@@ -40,7 +41,6 @@ from farm.scheduler.ledger import JobState
 from farm.scheduler.submit import submit_run
 from farm.storage.layout import read_manifest
 
-ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
 K8S = ROOT / "deploy" / "k8s"
 ENTRYPOINT = DOCKER / "farm-entrypoint.sh"

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from farm_testing import FAST, stop_workers, tiny_run, wait_for
+from farm_testing import FAST, ROOT, stop_workers, tiny_run, wait_for
 from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
 from prometheus_client.samples import Sample
@@ -51,7 +51,6 @@ from farm.storage.layout import read_manifest
 
 pytestmark = [pytest.mark.redis]
 
-ROOT = Path(__file__).resolve().parents[1]
 MONITORING = ROOT / "deploy" / "monitoring"
 TOKEN = "metrics-test-token-" + uuid.uuid4().hex
 

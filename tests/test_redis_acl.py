@@ -25,6 +25,7 @@ import yaml
 from farm_testing import (
     FARM,
     FAST,
+    ROOT,
     redis_answers,
     start_worker,
     stop_workers,
@@ -35,7 +36,6 @@ from farm_testing import (
 from farm.broker.embedded_redis import EmbeddedRedis, bundled_redis_server
 from farm.scheduler.ledger import Ledger
 
-ROOT = Path(__file__).resolve().parents[1]
 ACL_SCRIPT = ROOT / "docker" / "redis-acl.sh"
 ROLES = ("admin", "worker", "operator", "submit")
 #: The farm's users (the admin is Redis's own operator, never a farm component's).

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 import typer
+from farm_testing import ROOT
 from pydantic import BaseModel
 from typer.testing import CliRunner
 
@@ -42,7 +43,6 @@ from farm.scheduler.run_config import (
     settings_tables,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "run.toml"
 PAIR = "courtyard_pair_00"
 

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import psutil
 import pytest
-from farm_testing import FAST, free_port, howto_block, howto_line, verify_checksums, wait_for
+from farm_testing import FAST, ROOT, free_port, howto_block, howto_line, verify_checksums, wait_for
 
 from farm.scheduler.connection import LedgerConnection, connect
 from farm.scheduler.ledger import JobState
@@ -50,7 +50,6 @@ pytestmark = [
     pytest.mark.blender,
 ]
 
-ROOT = Path(__file__).resolve().parents[1]
 #: The how-to's CPU partition name, so that its sbatch line needs no change there.
 PARTITION = "cpu"
 RUN = "3dpw-full"

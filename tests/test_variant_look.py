@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from farm_testing import farm_job_on_pair
+from farm_testing import ROOT, farm_job_on_pair
 from test_scene_plan import _fields_equal
 from test_scene_plan import _inputs as scene_plan_inputs
 from test_scene_plan import _spec as scene_plan_spec
@@ -53,7 +53,6 @@ from farm.scene.scene_plan import (
 )
 from farm.scheduler.run_config import RunConfigError, effective_settings, parse_run_config
 
-ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "test-artifacts" / "look"
 VARIED = SceneSettings(look="varied")
 #: Fields a look may change; every other field of the plan is the default look's.
