@@ -1,6 +1,8 @@
-"""Helpers shared by the farm's tests: real Redis servers, ``farm worker`` processes,
-small run settings and fast farm settings; the linters and the compose file that the
-deployment tests (tests/deploy/, test_deploy_faults.py) share.
+"""Helpers shared by the farm's tests: real Redis servers, ``farm worker`` and ``farm
+dashboard`` processes, small run settings (the one-subject :func:`solo_run` among them),
+fast farm settings, ``farm job`` on the sample and the job processes it leaves; the
+linters and the compose file that the deployment tests (tests/deploy/,
+test_deploy_faults.py) share.
 
 Not collected by pytest (no ``test_`` prefix); test modules import it directly.
 """

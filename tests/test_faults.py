@@ -59,8 +59,6 @@ from farm.storage.roots import LocalRoot
 
 pytestmark = [pytest.mark.redis]
 
-SEQ = SOLO
-
 
 def _connect(srv: EmbeddedRedis, settings: FarmSettings) -> tuple[Ledger, object]:
     target = parse_redis_url(srv.url)
@@ -91,7 +89,7 @@ def test_a_second_run_writing_the_same_videos_into_one_output_root_is_refused(
     with pytest.raises(LedgerError) as err:
         _submit(led, app, solo_run("second", sample60, out), FAST)
     msg = str(err.value)
-    assert "first" in msg and str(out) in msg and "--out" in msg and f"train/{SEQ}_s0" in msg
+    assert "first" in msg and str(out) in msg and "--out" in msg and f"train/{SOLO}_s0" in msg
     assert "second" not in led.runs(), "a refused run leaves nothing in the ledger"
     # The same run again is a resubmission (idempotent), and another root is fine.
     assert _submit(led, app, solo_run("first", sample60, out), FAST) == []
@@ -111,7 +109,7 @@ def test_an_attempt_removes_only_its_own_jobs_leftovers_and_is_promoted_complete
     led, app = _connect(redis_server, probed)
     out = tmp_path / "out"
     run = solo_run("iso", sample60, out)
-    video = f"{SEQ}_s0_f00000"
+    video = f"{SOLO}_s0_f00000"
     other_old = out / STAGING / f"{video}.deadbeef"  # the layout before runs had folders
     other_new = out / STAGING / "other" / f"{video}.attempt1.deadbeef"
     dead_own = out / STAGING / "iso" / f"{video}.attempt0.cafe"
@@ -139,7 +137,7 @@ def test_an_attempt_removes_only_its_own_jobs_leftovers_and_is_promoted_complete
     assert (other_old / "frame.jpg").is_file() and (other_new / "frame.jpg").is_file()
     assert (other_work / "frame.jpg").is_file(), "another run's work dir was removed"
     assert not dead_own.exists(), "a dead attempt of this job should have been cleaned up"
-    final = out / "train" / SEQ / video
+    final = out / "train" / SOLO / video
     manifest = read_manifest(final)
     assert sorted(f.frame for f in manifest.frames) == sorted(manifest.result.frames_written)
     assert len(manifest.frames) == 6 and verify_checksums(final) == []
@@ -157,7 +155,7 @@ def test_an_attempt_removes_only_its_own_jobs_leftovers_and_is_promoted_complete
     root = LocalRoot(tmp_path / "root2")
     from farm.storage.layout import VideoKey
 
-    key = VideoKey("train", SEQ, video)
+    key = VideoKey("train", SOLO, video)
     with pytest.raises(IncompleteVideo):
         root.promote(copy, key, frames=manifest.result.frames_written)
     assert not root.occupied(key)
@@ -247,7 +245,7 @@ def test_a_full_disk_pauses_the_worker_and_the_job_is_retried_once_space_is_back
     assert status.returncode == 0, status.stderr
     shown = json.loads(status.stdout)
     assert any(x["name"] == "disk-w" and x["state"] == "paused" for x in shown["workers"]), shown
-    final = out / "train" / SEQ / f"{SEQ}_s0_f00000"
+    final = out / "train" / SOLO / f"{SOLO}_s0_f00000"
     assert verify_checksums(final) == [] and len(read_manifest(final).frames) == 12
 
 
@@ -391,7 +389,7 @@ def test_a_device_that_fails_after_start_quarantines_the_worker(
     w = start_local_worker(redis_server.url, "sick", settings, tmp_path / "logs")
     wait_for(lambda: any(x.name == "sick" for x in led.workers()), 120, "the probe to pass")
     fault.touch()  # the device fails from now on
-    run = solo_run("sick", sample60, tmp_path / "out", sequences=(SEQ, "courtyard_pair_00"))
+    run = solo_run("sick", sample60, tmp_path / "out", sequences=(SOLO, "courtyard_pair_00"))
     ids = _submit(led, app, run, settings)
     healthy = None
     try:
