@@ -1,6 +1,8 @@
-"""Helpers shared by the farm's tests: real Redis servers, ``farm worker`` processes,
-small run settings and fast farm settings; the linters and the compose file that the
-deployment tests (tests/deploy/, test_deploy_faults.py) share.
+"""Helpers shared by the farm's tests: real Redis servers, ``farm worker`` and ``farm
+dashboard`` processes, small run settings (the one-subject :func:`solo_run` among them),
+fast farm settings, ``farm job`` on the sample and the job processes it leaves; the
+linters and the compose file that the deployment tests (tests/deploy/,
+test_deploy_faults.py) share.
 
 Not collected by pytest (no ``test_`` prefix); test modules import it directly.
 """
@@ -33,6 +35,9 @@ if TYPE_CHECKING:
     from farm.local.run import LocalWorker
     from farm.sample.sequence import SampleSequence
     from farm.scheduler.ledger import Ledger
+
+#: The checkout these tests run from (the repository's root).
+ROOT = Path(__file__).resolve().parents[1]
 
 #: ``farm`` as a user types it, run by this interpreter (the checkout's code and venv).
 FARM = [sys.executable, "-c", "from farm.cli import app; app(prog_name='farm')"]
@@ -166,6 +171,41 @@ def small_run(
     return tiny_run(name, dataset_root, smpl_dir, output_root, **base)  # type: ignore[arg-type]
 
 
+#: The sample's one-subject sequence, which the tests of a single farm job run alone.
+SOLO = "outdoors_solo_00"
+
+
+def solo_run(name: str, sample: Any, out: Path, **kw: object) -> RunSettings:
+    """:func:`small_run` of the sample's :data:`SOLO` sequence alone (6 frames, half scale)."""
+    base: dict[str, object] = {"frame_limit": 6, "sequences": (SOLO,), "resolution_scale": 0.5}
+    base.update(kw)
+    return small_run(name, sample.dataset_root, sample.smpl_dir, out, **base)
+
+
+def solo_job(run: str) -> str:
+    """The id of the first job of a :func:`solo_run` named ``run`` (subject 0, frame 0)."""
+    return f"{run}/train/{SOLO}_s0_f00000"
+
+
+def farm_job_on_pair(sample: Any, out: Path, *args: str) -> str:
+    """``farm job`` in this process on the sample's two-subject sequence (subject 0 from
+    frame 0, profile fast, 6 settle frames) into ``out``; its output, once it succeeded."""
+    from typer.testing import CliRunner
+
+    from farm.cli import app
+
+    config = out.parent / "settle-6.toml"
+    config.write_text("[cloth]\nsettle_frames = 6\nsettle_max_frames = 6\n")
+    res = CliRunner().invoke(
+        app,
+        ["job", str(sample.dataset_root), "--smpl", str(sample.smpl_dir),
+         "--sequence", "courtyard_pair_00", "--subject", "0", "--start", "0", "--out", str(out),
+         "--profile", "fast", "--config", str(config), *args],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    return res.output
+
+
 def wait_for(cond: Callable[[], object], timeout: float, what: str, poll: float = 0.2) -> object:
     """Poll ``cond`` until it returns something truthy; fail the test after ``timeout``."""
     deadline = time.monotonic() + timeout
@@ -229,6 +269,51 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def start_dashboard(
+    source: list[str], token: str, log: Path, env: dict[str, str] | None = None
+) -> tuple[subprocess.Popen[bytes], str]:
+    """``farm dashboard`` on ``source`` (``--redis URL`` or ``--farm-out DIR``) on a free
+    port, FARM_REDIS_URL unset, ``env`` added, output in ``log``: its process and URL."""
+    port = free_port()
+    environ = {k: v for k, v in os.environ.items() if k != "FARM_REDIS_URL"}
+    environ.update(env or {})
+    with log.open("w") as fh:
+        proc = subprocess.Popen(
+            [*FARM, "dashboard", *source, "--port", str(port), "--token", token, "--poll", "1"],
+            stdout=fh, stderr=subprocess.STDOUT, env=environ,
+        )  # fmt: skip
+    return proc, f"http://127.0.0.1:{port}"
+
+
+def wait_dashboard_answers(proc: subprocess.Popen[bytes], url: str, log: Path) -> None:
+    """Wait until the dashboard at ``url`` answers below 500; fail at once if it exits."""
+    import httpx
+
+    def up() -> bool:
+        if proc.poll() is not None:
+            raise AssertionError(f"farm dashboard exited:\n{log.read_text()}")
+        try:
+            return httpx.get(url, timeout=2).status_code < 500
+        except httpx.HTTPError:
+            return False
+
+    wait_for(up, 60, "the dashboard to answer")
+
+
+def job_pids(job_file: Path) -> list[int]:
+    """Processes whose command line names ``job_file`` (the job's Blender process)."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if str(job_file).encode() in cmd.split(b"\0"):
+                found.append(int(d.name))
+    return found
+
+
 def blender_processes(token: str) -> list:
     """The live Blender job processes of one attempt (its token is in their command)."""
     import psutil
@@ -242,7 +327,7 @@ def blender_processes(token: str) -> list:
 
 
 #: The Slurm how-to, whose shell blocks the Slurm tests run as written.
-SLURM_HOWTO = Path(__file__).resolve().parents[1] / "deploy" / "slurm" / "README.md"
+SLURM_HOWTO = ROOT / "deploy" / "slurm" / "README.md"
 
 
 def howto_block(needle: str, howto: Path = SLURM_HOWTO) -> str:
@@ -306,7 +391,7 @@ def displaced_frames(seq: SampleSequence, subject: int) -> tuple[int, ...]:
 # -- deployment files ----------------------------------------------------------------------
 
 #: The compose file (docker/compose.yaml), as the deployment tests resolve it.
-COMPOSE = Path(__file__).resolve().parents[1] / "docker" / "compose.yaml"
+COMPOSE = ROOT / "docker" / "compose.yaml"
 
 
 def tool(name: str) -> str:
