@@ -38,7 +38,7 @@ from farm.scheduler.maintenance import Maintenance
 from farm.scheduler.plan import RunSettings, is_simulation
 from farm.scheduler.submit import SubmitResult, submit_run
 from farm.settings import FarmSettings
-from farm.storage.paths import farm_dir, redis_info_path
+from farm.storage.paths import farm_dir, local_workers_log_dir, redis_info_path
 from farm.util.child_process import child_preexec
 
 
@@ -231,7 +231,7 @@ def run_local(
         result = _submit(ledger, run, conn.publisher, console)
         farm.start_maintenance(ledger, conn.publisher, settings)
         farm.start_workers(
-            workers, settings, fdir / "logs" / "workers", device=device, gpu=gpu, threads=threads
+            workers, settings, local_workers_log_dir(out), device=device, gpu=gpu, threads=threads
         )
         if on_started is not None:
             on_started(ledger, farm.workers)

@@ -34,13 +34,13 @@ from farm.contract import SPLITS
 from farm.errors import DataError, SettingsError, StorageError
 from farm.storage.layout import (
     MANIFEST,
-    STAGING,
     VideoKey,
     VideoManifest,
     check_complete,
     sha256_file,
 )
 from farm.storage.output_root import URL, OutputRoot, Promotion, check_rel, split_url
+from farm.storage.paths import scratch_log_path, scratch_staging_dir
 
 if TYPE_CHECKING:
     from fsspec import AbstractFileSystem
@@ -147,10 +147,10 @@ class ObjectRoot(OutputRoot):
 
     def staging_dir(self, scratch: Path, run: str, video: str, token: str) -> Path:
         # On the worker's disk, one folder per run (a worker may serve several runs).
-        return Path(scratch) / STAGING / check_rel(run) / check_rel(f"{video}.{token}")
+        return scratch_staging_dir(scratch, check_rel(run), check_rel(video), check_rel(token))
 
     def local_log_path(self, work_root: Path, rel: str) -> Path:
-        return Path(work_root) / ".logs" / check_rel(rel)
+        return scratch_log_path(work_root, check_rel(rel))
 
     def publish_log(self, local: Path, rel: str) -> str:
         try:

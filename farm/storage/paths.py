@@ -115,6 +115,22 @@ def cloth_track_location(output_root: Path | str, run: str, split: str, track: s
     return cloth_track_path(output_root, run, split, track)
 
 
+def local_workers_log_dir(output_root: Path) -> Path:
+    """``<out>/.farm/logs/workers/``: the logs of a local run's worker processes."""
+    return farm_dir(output_root) / LOGS_DIR / "workers"
+
+
+def scratch_staging_dir(scratch: Path, run: str, video: str, token: str) -> Path:
+    """Where a worker stages a video for an object-store root, on its own disk: one
+    folder per run (a worker may serve several runs), one per attempt."""
+    return Path(scratch) / ".staging" / run / f"{video}.{token}"
+
+
+def scratch_log_path(work_root: Path, rel: str) -> Path:
+    """Where a worker writes a log on its own disk before uploading it to ``rel``."""
+    return Path(work_root) / ".logs" / rel
+
+
 def job_work_dir(out: Path, video: str, token: str) -> Path:
     """The scratch folder of one ``farm job`` (no run, no ledger)."""
     return Path(out) / JOB_WORK_DIR / f"{video}.{token}"
