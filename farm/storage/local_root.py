@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 
 from farm.contract import SPLITS
@@ -20,7 +20,6 @@ from farm.storage.layout import (
     MANIFEST,
     VideoKey,
     VideoManifest,
-    check_complete,
     staging_dir,
     video_dir,
 )
@@ -100,17 +99,8 @@ class LocalRoot(OutputRoot):
             shutil.copyfile(source, dest)
         return dest
 
-    def promote(
-        self,
-        staging: Path,
-        key: VideoKey,
-        *,
-        still_owner: Callable[[], bool] | None = None,
-        frames: Sequence[int] | None = None,
-    ) -> Promotion:
-        if frames is not None:
-            check_complete(staging, frames)
-        if still_owner is not None and not still_owner():
+    def _place(self, staging: Path, key: VideoKey, still_owner: Callable[[], bool]) -> Promotion:
+        if not still_owner():
             return Promotion.LOST
         try:
             done = promote_by_rename(staging, self.video_path(key))

@@ -24,7 +24,7 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING, Any
 
@@ -36,7 +36,6 @@ from farm.storage.layout import (
     MANIFEST,
     VideoKey,
     VideoManifest,
-    check_complete,
     sha256_file,
 )
 from farm.storage.output_root import URL, OutputRoot, Promotion, check_rel, split_url
@@ -198,20 +197,10 @@ class ObjectRoot(OutputRoot):
         tmp.replace(dest)  # never a half-downloaded track under the name Blender reads
         return dest
 
-    def promote(
-        self,
-        staging: Path,
-        key: VideoKey,
-        *,
-        still_owner: Callable[[], bool] | None = None,
-        frames: Sequence[int] | None = None,
-    ) -> Promotion:
-        staging = Path(staging)
+    def _place(self, staging: Path, key: VideoKey, still_owner: Callable[[], bool]) -> Promotion:
         manifest_file = staging / MANIFEST
         if not manifest_file.is_file():
             raise ValueError(f"{staging} has no {MANIFEST}: only complete videos are promoted")
-        if frames is not None:
-            check_complete(staging, frames)
         if self.occupied(key):
             return Promotion.EXISTS
         files = sorted(p for p in staging.rglob("*") if p.is_file() and p != manifest_file)
@@ -229,7 +218,7 @@ class ObjectRoot(OutputRoot):
             stale = [p for p in self._find(base) if p[len(base) + 1 :] not in ours]
         except self._errors as exc:
             raise self._fail(f"could not upload {staging} to {key.rel}", exc) from exc
-        if still_owner is not None and not still_owner():
+        if not still_owner():
             return Promotion.LOST
         try:
             if stale:

@@ -19,7 +19,7 @@ from pydantic import PlainSerializer, PlainValidator, WithJsonSchema
 
 from farm.contract import SPLITS
 from farm.errors import SettingsError
-from farm.storage.layout import MANIFEST, VideoKey, VideoManifest
+from farm.storage.layout import MANIFEST, VideoKey, VideoManifest, check_complete
 from farm.storage.paths import FARM_DIR, LOGS_DIR, run_roots_rel
 
 if TYPE_CHECKING:
@@ -180,7 +180,6 @@ class OutputRoot(ABC):
         the track's location, when there is no track at ``rel``; StorageError when the
         root could not be read."""
 
-    @abstractmethod
     def promote(
         self,
         staging: Path,
@@ -198,6 +197,13 @@ class OutputRoot(ABC):
         that lacks one of them, or any file its manifest lists, raises
         :class:`~farm.storage.layout.IncompleteVideo` and nothing is promoted.
         """
+        if frames is not None:
+            check_complete(staging, frames)
+        return self._place(Path(staging), key, still_owner or (lambda: True))
+
+    @abstractmethod
+    def _place(self, staging: Path, key: VideoKey, still_owner: Callable[[], bool]) -> Promotion:
+        """The backend's part of :meth:`promote`, once the staged video is complete."""
 
     @abstractmethod
     def occupied(self, key: VideoKey) -> bool:
