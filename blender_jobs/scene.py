@@ -64,21 +64,31 @@ def setup_view_layers(
     main.layer_collection.children[BED].holdout = True
     main.layer_collection.children[OTHERS].holdout = True
     if silhouette:
-        layer = scene.view_layers.new(SILHOUETTE_LAYER)
-        layer.layer_collection.children[BLANKET].exclude = True
-        layer.layer_collection.children[BED].exclude = True
-        layer.layer_collection.children[OTHERS].exclude = True
-        layer.samples = silhouette_samples
-        layer.cycles.use_denoising = False
+        _check_layer(scene, SILHOUETTE_LAYER, silhouette_samples, exclude=(BLANKET, BED, OTHERS))
     if no_holdout:
-        layer = scene.view_layers.new(NO_HOLDOUT_LAYER)
-        layer.layer_collection.children[BODY].exclude = True
-        layer.layer_collection.children[BED].holdout = True
-        layer.layer_collection.children[OTHERS].holdout = True
-        layer.samples = no_holdout_samples
-        layer.cycles.use_denoising = False
+        _check_layer(scene, NO_HOLDOUT_LAYER, no_holdout_samples, exclude=(BODY,),
+                     holdout=(BED, OTHERS))  # fmt: skip
     # The simulation runs in the window's view layer: the main one, with every collider.
     bpy.context.window.view_layer = main
+
+
+def _check_layer(
+    scene: bpy.types.Scene,
+    name: str,
+    samples: int,
+    *,
+    exclude: tuple[str, ...] = (),
+    holdout: tuple[str, ...] = (),
+) -> None:
+    """A view layer rendered only to check the main one (no denoising): ``exclude``'s
+    collections left out, ``holdout``'s held out."""
+    layer = scene.view_layers.new(name)
+    for collection in exclude:
+        layer.layer_collection.children[collection].exclude = True
+    for collection in holdout:
+        layer.layer_collection.children[collection].holdout = True
+    layer.samples = samples
+    layer.cycles.use_denoising = False
 
 
 def add_camera(scene: bpy.types.Scene, cam: geometry.BlenderCamera) -> bpy.types.Object:

@@ -131,24 +131,18 @@ def load_predictions(path: Path) -> Predictions:
 def match(pred: Predictions, gt_ids: np.ndarray, gt_source: str) -> np.ndarray:
     """Rows of ``pred`` in ground-truth order; an error if the id sets differ."""
     gt_set = np.asarray(gt_ids, dtype=np.int64)
-    missing = np.setdiff1d(gt_set, pred.ids)
-    if len(missing):
-        shown = ", ".join(str(i) for i in missing[:_SHOWN_IDS])
-        raise _fail(
-            pred.path,
-            "predictions",
-            f"one entry per annotation of {gt_source} ({len(gt_set)} ids)",
-            f"{len(missing)} ids missing, e.g. {shown}",
-        )
-    unknown = np.setdiff1d(pred.ids, gt_set)
-    if len(unknown):
-        shown = ", ".join(str(i) for i in unknown[:_SHOWN_IDS])
-        raise _fail(
-            pred.path,
-            "predictions",
-            f"only annotation ids of {gt_source}",
-            f"{len(unknown)} unknown ids, e.g. {shown} (another split or export?)",
-        )
+    checks = (
+        (np.setdiff1d(gt_set, pred.ids), f"one entry per annotation of {gt_source}"
+         f" ({len(gt_set)} ids)", "ids missing"),
+        (np.setdiff1d(pred.ids, gt_set), f"only annotation ids of {gt_source}",
+         "unknown ids"),
+    )  # fmt: skip
+    for ids, expected, what in checks:
+        if len(ids):
+            shown = ", ".join(str(i) for i in ids[:_SHOWN_IDS])
+            hint = " (another split or export?)" if what == "unknown ids" else ""
+            got = f"{len(ids)} {what}, e.g. {shown}{hint}"
+            raise _fail(pred.path, "predictions", expected, got)
     return pred.rows_for(gt_set)
 
 

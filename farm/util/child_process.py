@@ -98,6 +98,16 @@ def secret_free_env() -> dict[str, str]:
     return env
 
 
+#: One line-buffered text pipe of a child's stdout and stderr together, in its order.
+OUTPUT_PIPE: dict[str, Any] = {
+    "stdout": subprocess.PIPE,
+    "stderr": subprocess.STDOUT,
+    "text": True,
+    "errors": "replace",
+    "bufsize": 1,
+}
+
+
 def popen_group(argv: Sequence[str]) -> subprocess.Popen[str]:
     """A child in its own session and process group (one ``killpg`` reaches all of
     it), killed if this process dies (a worker killed mid-job must not leave Blender
@@ -106,14 +116,10 @@ def popen_group(argv: Sequence[str]) -> subprocess.Popen[str]:
     from a thread that lives as long as the child should."""
     return subprocess.Popen(
         list(argv),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
         stdin=subprocess.DEVNULL,
-        text=True,
-        errors="replace",
-        bufsize=1,
         preexec_fn=child_preexec(new_session=True, death_signal=signal.SIGKILL),
         env=secret_free_env(),
+        **OUTPUT_PIPE,
     )
 
 

@@ -27,7 +27,7 @@ from farm.contract import (
     JobResult,
     JobSpec,
 )
-from farm.util.child_process import popen_owned, secret_free_env, stop_group
+from farm.util.child_process import OUTPUT_PIPE, popen_owned, secret_free_env, stop_group
 from farm.worker.blender_call import NO_OPTIONS, BlenderCall, ExecuteJob
 from farm.worker.execute import execute_job
 from farm.worker.job_output import JobOutput
@@ -62,12 +62,8 @@ class _Process:
                 [sys.executable, "-m", "blender_jobs", SERVE_FLAG],
                 death_signal=signal.SIGKILL,
                 stdin=subprocess.PIPE,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT,
-                text=True,
-                errors="replace",
-                bufsize=1,
                 env=secret_free_env(),
+                **OUTPUT_PIPE,
             ),
         )
         self.pid = self.proc.pid

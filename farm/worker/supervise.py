@@ -100,21 +100,13 @@ def supervise_blender(spec: JobSpec, drive: Drive, call: BlenderCall) -> JobResu
         at = result_file
         result_file.unlink(missing_ok=True)  # never read a previous attempt's result
     except OSError as exc:
-        return JobResult.failure(
-            spec,
-            FailureClass.STORAGE,
-            f"could not prepare the job's work dir: {os_error_text(exc, at)}",
-            time.monotonic() - started,
-        )
+        why = f"could not prepare the job's work dir: {os_error_text(exc, at)}"
+        return JobResult.failure(spec, FailureClass.STORAGE, why, time.monotonic() - started)
     try:
         log = JobLog(call.log_path)
     except OSError as exc:
-        return JobResult.failure(
-            spec,
-            FailureClass.STORAGE,
-            f"could not open the job's log: {os_error_text(exc, call.log_path)}",
-            time.monotonic() - started,
-        )
+        why = f"could not open the job's log: {os_error_text(exc, call.log_path)}"
+        return JobResult.failure(spec, FailureClass.STORAGE, why, time.monotonic() - started)
 
     oom_before = cgroup_oom_counter(call.cgroup_root)
     output = JobOutput(log, call.on_progress)
