@@ -276,13 +276,19 @@ def test_a_split_run_on_an_object_store_is_accepted_and_names_its_track_by_key()
     assert one.split and one.variants == 1
 
 
-def test_a_combined_job_keeps_its_digest_and_a_render_ignores_where_its_track_was_read() -> None:
+def test_a_videos_digest_ignores_its_roots_and_where_its_track_was_read() -> None:
+    from farm.storage.paths import spec_relative_to_roots
     from farm.worker.procedure import canonical_digest
 
     combined = make_job(_run(), "train", "seqA", 0, 0, 600, 600).spec
     assert combined.stage is JobStage.ALL and combined.cloth_track is None
-    bare = combined.model_copy(update={"output_dir": Path("/"), "device": DeviceSettings()})
-    assert canonical_digest(combined) == bare.digest()  # as before the stage split
+    bare = spec_relative_to_roots(combined).model_copy(update={"device": DeviceSettings()})
+    assert canonical_digest(combined) == bare.digest()  # the spec its manifest records
+    elsewhere = combined.model_copy(
+        update={"dataset_root": Path("/mnt/3dpw"), "smpl_dir": Path("/mnt/smpl")}
+    )
+    assert canonical_digest(elsewhere) == canonical_digest(combined)
+    assert canonical_digest(combined.model_copy(update={"seed": 7})) != canonical_digest(combined)
     run = _run(variants=2)
     sim = make_job(run, "train", "seqA", 0, 0, 600, 600)
     (v0, v1) = render_jobs(
