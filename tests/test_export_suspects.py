@@ -39,6 +39,9 @@ from farm.labels.gt_check import FRAME_THRESHOLD, check_video
 from farm.scheduler.plan import make_job
 from farm.storage.finished_videos import VideoEntry, entry_from_manifest
 from farm.storage.layout import MANIFEST, ManifestFrame, promote, staging_dir, write_manifest
+from farm.storage.paths import spec_relative_to_roots
+from farm.storage.roots import LocalRoot
+from farm.storage.run_roots import record_run_roots
 
 PAIR = "courtyard_pair_00"
 SOLO = "outdoors_solo_00"
@@ -85,7 +88,9 @@ def _stage(sample, root: Path, split: str, seq: str, subject: int, errors: list[
         blanket_color=(0.2, 0.3, 0.4),
         ground_truth=None if errors is None else check_video(frames, np.array(errors)),
     )
-    write_manifest(staging, spec, result, listed)
+    # As the worker writes it: the spec relative to the run's roots, recorded once.
+    write_manifest(staging, spec_relative_to_roots(spec), result, listed)
+    record_run_roots(LocalRoot(root), spec)
     assert promote(staging, job.output)
     return f"{split}/{spec.video_name}", result
 
