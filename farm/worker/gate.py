@@ -11,8 +11,10 @@ import logging
 import threading
 import time
 
+import redis
+
 from farm.contract import JobResult
-from farm.scheduler.ledger import JobRecord, Ledger
+from farm.scheduler.ledger import JobRecord, JobState, Ledger, WorkerCommand, WorkerControl
 from farm.settings import FarmSettings
 from farm.storage.roots import StorageError
 from farm.worker.disk_guard import DiskGuard
@@ -23,6 +25,9 @@ from farm.worker.lease import OwnedJob, Shutdown
 from farm.worker.workspace import RunPlaces
 
 log = logging.getLogger("farm.worker")
+
+#: How often a pool process that holds off (drained, quarantined) reads its control key.
+CONTROL_POLL_S = 1.0
 
 
 class ClaimGate:
@@ -42,6 +47,8 @@ class ClaimGate:
         self.disks = DiskGuard(settings.min_free_mb)
         self.device_failures = 0  # in a row; reset by any job that got past its device
         self.quarantined: str | None = None  # why, once quarantined
+        self.quarantined_at_ms = 0
+        self._started_at_ms: int | None = None  # the worker's, from its registry entry
 
     def set_worker_state(self, state: str, reason: str = "") -> None:
         """The worker's state in the registry (``paused``, ``quarantined``, or "")."""
@@ -99,12 +106,63 @@ class ClaimGate:
         log.info("job %s: a %s job, sent to its own queue", rec.id, rec.spec.stage.value)
         return JobOutcome(rec.id, Outcome.DROPPED, "rerouted")
 
+    def operator_hold(self) -> WorkerControl | None:
+        """The operator's drain or stop of this worker, if one is in force. A drain holds
+        until a resume, across restarts of a worker of the same name; a stop only for
+        the process it was given to (a worker restarted under its name runs)."""
+        ctl = self.ledger.worker_control(self.identity.name)
+        if ctl is None or ctl.command is WorkerCommand.RESUME:
+            return None
+        if ctl.command is WorkerCommand.STOP and ctl.at_ms < self._worker_started_at_ms():
+            return None
+        return ctl
+
+    def _worker_started_at_ms(self) -> int:
+        if self._started_at_ms is None:
+            raw = self.ledger.worker_fields(self.identity.name).get("started_at", "")
+            self._started_at_ms = int(raw) if raw.isdigit() else 0
+        return self._started_at_ms
+
+    def hold_while_drained(
+        self, rec: JobRecord, cancel: threading.Event, shutdown: Shutdown
+    ) -> JobOutcome | None:
+        """Claim nothing while an operator has drained this worker (or is stopping it).
+        The job's message is published again first, so it waits in the queue for
+        another worker and nothing is lost (the message this process took is acked
+        only after that); then this pool process waits, taking no other message, until
+        the worker is resumed or stopped. None: no hold, go on."""
+        try:
+            ctl = self.operator_hold()
+        except redis.RedisError:
+            return None  # the claim that follows meets the same Redis, and says so
+        if ctl is None:
+            return None
+        if rec.state is JobState.QUEUED:  # a running job's duplicate message is dropped
+            self._send_back(rec, "dropped", f"worker {ctl.command.value} (by {ctl.by})")
+        log.info("%s: %s by %s: job %s left to others", self.identity.name, ctl.command.value,
+                 ctl.by, rec.id)  # fmt: skip
+        while not shutdown.requested and not cancel.wait(CONTROL_POLL_S):
+            with contextlib.suppress(Exception):  # a Redis away: keep holding
+                if self.operator_hold() is None:
+                    log.warning("%s: resumed, claiming again", self.identity.name)
+                    break
+        return JobOutcome(rec.id, Outcome.DROPPED, f"worker {ctl.command.value}")
+
     def stay_quarantined(self, job_id: str, cancel: threading.Event) -> JobOutcome:
         """A quarantined worker takes no job: the message goes back to the queue, and
-        this pool process waits for the worker to be stopped (an operator looks at the
-        device, then restarts it), so it does not take the next message either."""
+        this pool process waits, so it does not take the next message either, until
+        the worker is stopped or an operator resumes it (``farm workers resume``) and
+        its device probe passes again (the worker's main process runs it and notes
+        ``probe_passed_at`` in its registry entry)."""
         self.publish([job_id])
-        cancel.wait()  # set by SIGTERM
+        while not cancel.wait(CONTROL_POLL_S):  # set by SIGTERM
+            with contextlib.suppress(Exception):
+                raw = self.ledger.worker_fields(self.identity.name).get("probe_passed_at", "")
+                if raw.isdigit() and int(raw) > self.quarantined_at_ms:
+                    log.warning("%s: device probe passed again, claiming", self.identity.name)
+                    why = self.quarantined
+                    self.quarantined, self.device_failures = None, 0
+                    return JobOutcome(job_id, Outcome.DROPPED, f"was quarantined: {why}")
         return JobOutcome(job_id, Outcome.DROPPED, f"quarantined: {self.quarantined}")
 
     def device_failed(self, job: OwnedJob, result: JobResult) -> JobOutcome:
@@ -116,6 +174,7 @@ class ClaimGate:
         log.error("%s: device failure %d of %d in a row: %s", self.identity.name, n, cap, reason)
         if n >= cap:
             self.quarantined = f"{n} device failures in a row; last: {reason}"
+            self.quarantined_at_ms = int(time.time() * 1000)
             self.set_worker_state("quarantined", self.quarantined)
         handed_back = self.ledger.release(
             job.job_id, job.token, f"device failure on {self.identity.name}: {reason}"

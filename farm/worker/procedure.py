@@ -3,7 +3,8 @@
 1. Read the ledger. A job that is done, excluded, not queued or owned by a live
    attempt is dropped: the message is a duplicate (Celery delivers at least once).
    Before the claim, the gate (:mod:`farm.worker.gate`) may send the job elsewhere,
-   pause on a full disk, or refuse it once the worker is quarantined.
+   refuse it once the worker is quarantined, or drained by an operator (the job goes
+   back to the queue), or pause on a full disk.
 2. Claim it: the ledger hands this attempt a fencing token and a lease
    (:mod:`farm.worker.lease`).
 3. If its video was already promoted, complete it from the manifest without rendering.
@@ -116,6 +117,9 @@ class JobProcessor:
             return self.gate.reroute(rec)
         if self.gate.quarantined is not None:
             return self.gate.stay_quarantined(job_id, cancel)
+        held = self.gate.hold_while_drained(rec, cancel, shutdown)
+        if held is not None:
+            return held
         paused = self.gate.pause_while_disks_are_full(rec, cancel, shutdown)
         if paused is not None:
             return paused

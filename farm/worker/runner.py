@@ -28,7 +28,7 @@ from farm.broker.celery_app import broker_message_count, worker_queues
 from farm.broker.connection import RedisTarget
 from farm.contract import thread_cap_env
 from farm.scheduler.connection import LedgerConnection
-from farm.scheduler.ledger import JobState, Ledger
+from farm.scheduler.ledger import JobState, Ledger, WorkerCommand, WorkerControl
 from farm.scheduler.maintenance import Maintenance
 from farm.settings import FarmSettings, WorkerSettings
 from farm.util.child_process import child_preexec
@@ -240,16 +240,20 @@ class _Supervisor:
         self.escalated = 0  # 0: warm shutdown asked; 1: cold shutdown; 2: killed
         self.watch = ConsumerWatch(settings.consumer_stuck_s)
         self.restarts = 0
+        started = ledger.worker_fields(worker.name).get("started_at", "")
+        self.started_ms = int(started) if started.isdigit() else int(time.time() * 1000)
+        self.resumed_ms = 0  # the last operator's resume acted on (its ``at``)
 
     def on_signal(self, signum: int, frame: FrameType | None) -> None:
+        self.begin_stop(signal.Signals(signum).name)
+
+    def begin_stop(self, why: str) -> None:
+        """Hand the current job back and exit: SIGTERM to Celery's tree, whose tasks
+        release their jobs (warm shutdown), escalated if it hangs (:meth:`_escalate`)."""
         if self.stopping_since is not None:
             return
         self.stopping_since = time.monotonic()
-        log.warning(
-            "%s: stopping (%s): handing the current job back",
-            self.worker.name,
-            signal.Signals(signum).name,
-        )
+        log.warning("%s: stopping (%s): handing the current job back", self.worker.name, why)
         _signal_tree(self.proc.pid, signal.SIGTERM)
 
     def run(self) -> None:
@@ -278,6 +282,7 @@ class _Supervisor:
                     self._restart_consumer()
                     return  # healthy again only once the new consumer takes work
                 self.ledger.worker_heartbeat(self.worker.name, celery_pid=self.proc.pid)
+                self._obey_operator()
                 self.redis_lost_since = None
                 self._write_health(HEALTH_OK, "ledger heartbeat written")
         except redis.RedisError as exc:
@@ -293,6 +298,64 @@ class _Supervisor:
                 else "redis-error"  # answering, but refusing (a full Redis: OOM)
             )
             self._write_health(HEALTH_DEGRADED, f"{what} since {since}: {exc}")
+
+    def _obey_operator(self) -> None:
+        """The operator's command in this worker's control key (``farm workers``), read
+        at each beat; what it did is noted in its own registry entry (``state`` and
+        ``control_*``: the control key is the operator's, read-only to a worker). The
+        pool processes read the key too, before each claim (:mod:`farm.worker.gate`)."""
+        ctl = self.ledger.worker_control(self.worker.name)
+        if ctl is None:
+            return
+        state = self.ledger.worker_fields(self.worker.name).get("state", "")
+        if ctl.command is WorkerCommand.STOP and ctl.at_ms >= self.started_ms:
+            self._note_state(ctl, "stopping", f"stop asked by {ctl.by}")
+            self.begin_stop(f"farm workers stop, by {ctl.by}")
+        elif ctl.command is WorkerCommand.DRAIN and state not in ("draining", "quarantined"):
+            log.warning("%s: drained by %s: claiming no more jobs", self.worker.name, ctl.by)
+            self._note_state(ctl, "draining", f"drain asked by {ctl.by}")
+        elif ctl.command is WorkerCommand.RESUME and ctl.at_ms > self.resumed_ms:
+            self.resumed_ms = ctl.at_ms
+            if state == "quarantined":
+                self._probe_again(ctl)
+            elif state == "draining":
+                log.warning("%s: resumed by %s: claiming again", self.worker.name, ctl.by)
+                self._note_state(ctl, "", "")
+            else:
+                self._note_state(ctl, state, None)
+
+    def _note_state(
+        self, ctl: WorkerControl, state: str, reason: str | None, **more: object
+    ) -> None:
+        """The worker's state and its acknowledgement of ``ctl`` in its registry entry
+        (``reason`` None: the state's reason is left as it is)."""
+        fields: dict[str, object] = {
+            "control_command": ctl.command.value,
+            "control_by": ctl.by,
+            "control_at": ctl.at_ms,
+            "control_done_at": int(time.time() * 1000),
+            **more,
+        }
+        if reason is not None:
+            since = int(time.time() * 1000) if state else ""
+            fields.update(state=state, state_reason=reason, state_since=since)
+        self.ledger.set_worker_fields(self.worker.name, **fields)
+
+    def _probe_again(self, ctl: WorkerControl) -> None:
+        """A quarantined worker that an operator resumed takes jobs again only once its
+        device probe passes again (with probing off, on the operator's word)."""
+        log.warning("%s: resumed by %s: probing the device again", self.worker.name, ctl.by)
+        try:
+            probe = _probe(self.worker, self.settings)
+        except DeviceProbeFailed as exc:
+            log.error("%s: still quarantined: %s", self.worker.name, exc)
+            reason = f"resumed by {ctl.by}, but the device probe failed again: {exc}"
+            self._note_state(ctl, "quarantined", reason[:500])
+            return
+        passed = "" if probe is None else f"{probe.device} ({probe.seconds:.1f} s)"
+        self._note_state(
+            ctl, "", "", probe_passed_at=int(time.time() * 1000), probe=passed or "skipped"
+        )
 
     def _write_health(self, state: str, detail: str) -> None:
         """The health file (FARM_HEARTBEAT_FILE): its age says this loop is alive
@@ -312,9 +375,8 @@ class _Supervisor:
     def _consumer_stuck(self) -> bool:
         """Has this worker taken no message for too long while the queue holds some?"""
         fields = self.ledger.worker_fields(self.worker.name)
-        busy = fields.get("state") in ("paused", "quarantined") or self._owns(
-            fields.get("current_job") or ""
-        )
+        held = ("paused", "quarantined", "draining", "stopping")
+        busy = fields.get("state") in held or self._owns(fields.get("current_job") or "")
         own = worker_queues(self.settings.queue, self.worker.stages)
         waiting = broker_message_count(self.ledger.r, self.settings.queue, only=own) > 0
         return self.watch.update(

@@ -33,6 +33,11 @@ from farm.scheduler.ledger.records import (
 from farm.scheduler.ledger.registry import WorkerRegistryMixin
 from farm.scheduler.ledger.runs import RunsMixin
 from farm.scheduler.ledger.transitions import TransitionsMixin
+from farm.scheduler.ledger.worker_control import (
+    WorkerCommand,
+    WorkerControl,
+    WorkerControlMixin,
+)
 
 __all__ = [
     "LOST_TOO_OFTEN",
@@ -49,6 +54,8 @@ __all__ = [
     "LedgerError",
     "RunStats",
     "RunSummary",
+    "WorkerCommand",
+    "WorkerControl",
     "WorkerInfo",
     "job_fields",
 ]
@@ -63,6 +70,7 @@ class Ledger(
     CountersMixin,
     EventsMixin,
     WorkerRegistryMixin,
+    WorkerControlMixin,
 ):
     """All reads and atomic writes of the job ledger, over one redis-py client: the
     concepts of the package's modules on one connection (:class:`LedgerBase`).
