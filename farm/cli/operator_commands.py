@@ -1,5 +1,5 @@
 """``farm status``, ``requeue``, ``exclude``, ``include``, ``cancel``, ``pause``,
-``resume``, ``priority``, ``logs``: registered here, in the order ``farm --help`` lists
+``resume``, ``priority``, ``logs``, ``workers``: registered here, in the order ``farm --help`` lists
 them; each group of commands lives in a module of its own.
 
 Every command reads the ledger the workers write: ``--redis URL`` on a cluster,
@@ -20,6 +20,7 @@ from farm.cli.operator_logs import logs_command
 from farm.cli.operator_requeue import requeue_command
 from farm.cli.operator_runs import pause_command, priority_command, resume_command
 from farm.cli.operator_status import status_command
+from farm.cli.operator_workers import workers_app
 
 app.command("status")(status_command)
 app.command("requeue")(requeue_command)
@@ -30,3 +31,4 @@ app.command("pause")(pause_command)
 app.command("resume")(resume_command)
 app.command("priority")(priority_command)
 app.command("logs")(logs_command)
+app.add_typer(workers_app, name="workers")

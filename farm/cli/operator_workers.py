@@ -1,0 +1,172 @@
+"""``farm workers``: the workers' table, and an operator's drain, resume and stop of one
+worker by name, recorded under the operator's name (:mod:`farm.operator.workers`).
+
+The commands go through the ledger (the worker's control key), so they reach a worker
+wherever it runs; it acts at its next heartbeat (a few seconds).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Group
+from rich.table import Table
+from rich.text import Text
+
+from farm.cli.operator_common import console, open_ledger, print_json, report, when
+from farm.cli.options import ByOpt, FarmOutOpt, JsonOpt, RedisOpt
+from farm.operator import actions
+from farm.operator.views import format_duration
+from farm.operator.workers import WorkerCommand, WorkerStatus, command_worker, worker_statuses
+
+workers_app = typer.Typer(
+    help="The workers: their table (no command), or drain, resume or stop one by name.",
+    no_args_is_help=False,
+)
+
+WorkerArg = Annotated[str, typer.Argument(help="The worker's name (as `farm workers` lists it).")]
+
+#: How many of the last commands to workers the table shows under it.
+HISTORY_SHOWN = 10
+
+_STYLES = {
+    "paused": "yellow",
+    "draining": "yellow",
+    "stopping": "yellow",
+    "quarantined": "red",
+    "silent": "red",
+    "working": "green",
+}
+
+
+@workers_app.callback(invoke_without_command=True)
+def workers_command(
+    ctx: typer.Context,
+    redis_url: RedisOpt = None,
+    farm_out: FarmOutOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Every registered worker: state, current job, jobs done, frames per minute, uptime,
+    versions, and the operator's last command to it; then the last commands given."""
+    if ctx.invoked_subcommand is not None:
+        return
+    with open_ledger(redis_url, farm_out) as conn:
+        rows = worker_statuses(conn.ledger)
+        history = conn.ledger.worker_control_history(HISTORY_SHOWN)
+    if as_json:
+        print_json(
+            {
+                "workers": [r.model_dump(exclude={"fields"}) for r in rows],
+                "history": [
+                    {"worker": h.worker, "command": h.command.value, "by": h.by, "at": h.at}
+                    for h in history
+                ],
+            }
+        )
+        return
+    parts: list[Table | Text] = [_table(rows)]
+    if history:
+        lines = [f"{when(h.at)}  {h.command.value:<6}  {h.worker}  by {h.by}" for h in history]
+        parts.append(Text("last commands to workers:\n" + "\n".join(lines)))
+    console.print(Group(*parts))
+
+
+def _table(rows: list[WorkerStatus]) -> Table:
+    t = Table(title="workers", title_justify="left")
+    cols = ("worker", "host", "state", "current job", "jobs done", "frames/min", "uptime")
+    for col in (*cols, "versions", "asked"):
+        t.add_column(col, overflow="fold")  # names and job ids whole, on more lines
+    for w in rows:
+        state = w.state + (f": {w.state_reason}" if w.state_reason else "")
+        t.add_row(
+            w.name,
+            w.host,
+            Text(state, style=_STYLES.get(w.state, "")),
+            w.current_job or "-",
+            str(w.jobs_done),
+            "-" if w.frames_per_min is None else f"{w.frames_per_min:.1f}",
+            "-" if w.uptime_s is None else format_duration(w.uptime_s),
+            ", ".join(f"{k} {v}" for k, v in w.versions.items()),
+            _asked(w),
+        )
+    if not rows:
+        t.add_row("(none registered)", *[""] * 8)
+    return t
+
+
+def _asked(w: WorkerStatus) -> str:
+    if not w.control:
+        return "-"
+    seen = "done" if w.control_done_at is not None else "not yet seen"
+    return f"{w.control} by {w.control_by} at {when(w.control_at)} ({seen})"
+
+
+_SAYS = {
+    WorkerCommand.DRAIN: "finishes its current job and claims no more; `farm workers resume`"
+    " to go on",
+    WorkerCommand.RESUME: "claims jobs again (a quarantined worker once its device probe"
+    " passes again)",
+    WorkerCommand.STOP: "hands its current job back and exits",
+}
+
+
+def _command(
+    command: WorkerCommand,
+    name: str,
+    by: str | None,
+    redis_url: str | None,
+    farm_out: Path | None,
+    as_json: bool,
+) -> None:
+    who = by or actions.default_operator()
+    with open_ledger(redis_url, farm_out) as conn:
+        ctl = command_worker(conn, name, command, who=who)
+    report(
+        as_json,
+        {"worker": name, "command": command.value, "by": who, "at": ctl.at},
+        f"[bold]{command.value}[/bold] {name} (by {who}): it {_SAYS[command]}.",
+    )
+
+
+@workers_app.command("drain")
+def drain_command(
+    name: WorkerArg,
+    by: ByOpt = None,
+    redis_url: RedisOpt = None,
+    farm_out: FarmOutOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Let the worker finish its current job and claim no more.
+
+    Messages it receives meanwhile go back to the queue for other workers."""
+    _command(WorkerCommand.DRAIN, name, by, redis_url, farm_out, as_json)
+
+
+@workers_app.command("resume")
+def resume_command(
+    name: WorkerArg,
+    by: ByOpt = None,
+    redis_url: RedisOpt = None,
+    farm_out: FarmOutOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Let a drained or quarantined worker claim jobs again.
+
+    A quarantined worker re-runs its device probe first and claims only if it passes."""
+    _command(WorkerCommand.RESUME, name, by, redis_url, farm_out, as_json)
+
+
+@workers_app.command("stop")
+def stop_command(
+    name: WorkerArg,
+    by: ByOpt = None,
+    redis_url: RedisOpt = None,
+    farm_out: FarmOutOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Hand the worker's current job back, as SIGTERM does, and make it exit.
+
+    Another worker takes the job at once."""
+    _command(WorkerCommand.STOP, name, by, redis_url, farm_out, as_json)
