@@ -1,5 +1,6 @@
 """The actions: exclude, include, re-queue and cancel a job, pause, resume and set the
-priority of a run: the only requests that change the ledger.
+priority of a run, drain, resume and stop a worker: the only requests that change the
+ledger.
 
 Each is a JSON POST under ``/api/`` and the whole router sits behind
 :func:`require_token` (the ``X-Farm-Token`` header, and a same-origin check; see
@@ -22,6 +23,7 @@ from farm.dashboard.routes.api import job_json
 from farm.dashboard.state import DashboardDep, dashboard_of
 from farm.errors import FarmError
 from farm.operator import actions
+from farm.operator.workers import WorkerCommand, command_worker
 from farm.scheduler.ledger import LedgerError
 from farm.scheduler.priority import RunPriority
 
@@ -61,6 +63,11 @@ class CancelBody(BaseModel):
 
 class RunBody(BaseModel):
     run: str = Field(min_length=1, max_length=64)
+    who: str = Field("", max_length=80)
+
+
+class WorkerBody(BaseModel):
+    worker: str = Field(min_length=1, max_length=200)
     who: str = Field("", max_length=80)
 
 
@@ -199,5 +206,19 @@ def api_priority(request: Request, dash: DashboardDep, body: PriorityBody) -> An
             "moved": moved,
             "by": who,
         }
+
+    return _act(go)
+
+
+@router.post("/api/workers/{command}")
+def api_worker(
+    request: Request, dash: DashboardDep, command: WorkerCommand, body: WorkerBody
+) -> Any:
+    """Drain, resume or stop a worker (``farm workers drain|resume|stop``)."""
+
+    def go() -> Any:
+        ctl = command_worker(dash.conn, body.worker, command, who=_who(request, body.who))
+        return {"ok": True, "worker": ctl.worker, "command": ctl.command.value, "by": ctl.by,
+                "at": ctl.at}  # fmt: skip
 
     return _act(go)

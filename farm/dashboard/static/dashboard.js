@@ -288,6 +288,25 @@
     const btn = e.target.closest("[data-run-action]");
     if (btn) runAction(btn.dataset.runAction);
   });
+  // -- a worker's drain, resume and stop (the workers page) ---------------------------
+  const workerSays = {
+    drain: "finishes its current job and claims no more",
+    resume: "claims again (a quarantined worker once its device probe passes)",
+    stop: "hands its current job back and exits",
+  };
+  async function workerAction(act, worker) {
+    if (act === "stop" && !confirm(`Stop ${worker}? Its current job goes back to the queue.`)) return;
+    const data = await post(`/api/workers/${act}`, { worker, who: who() });
+    if (!data) return;
+    toast(`${act} ${worker} (by ${data.by}): it ${workerSays[act]}`);
+    const live = $("[data-poll]");
+    if (live) live.dispatchEvent(new CustomEvent("farm:poll-now"));
+  }
+  document.addEventListener("click", (e) => {
+    const btn = e.target.closest("[data-worker-action]");
+    const row = btn && btn.closest("[data-worker]");
+    if (row) workerAction(btn.dataset.workerAction, row.dataset.worker);
+  });
   document.addEventListener("change", (e) => {
     if (e.target.id === "priority-select") runAction("priority", { priority: e.target.value });
   });
