@@ -183,6 +183,29 @@ def test_a_worker_password_cannot_pause_a_run(acl_redis: AclRedis) -> None:
 
 
 @pytest.mark.redis
+def test_a_worker_password_cannot_write_a_workers_control_key(acl_redis: AclRedis) -> None:
+    """An operator's drain, resume or stop of a worker lives in the control keys: the
+    worker reads its own (each heartbeat, each claim) but cannot write it, nor the
+    history of those commands; it acknowledges in its registry entry instead."""
+    operator = Ledger(acl_redis.client("farm-operator"), FAST)
+    operator.set_worker_control("w1", "drain", who="erin")
+    worker = Ledger(acl_redis.client("farm-worker"), FAST)
+    with pytest.raises(redis.exceptions.NoPermissionError):
+        worker.set_worker_control("w1", "resume", who="mallory")
+    with pytest.raises(redis.exceptions.NoPermissionError):
+        worker.r.hset("bg:ctl:worker:w1", "command", "resume")
+    with pytest.raises(redis.exceptions.NoPermissionError):
+        worker.r.delete("bg:ctl:worker:w1")
+    with pytest.raises(redis.exceptions.NoPermissionError):
+        worker.r.execute_command("EVAL", "return redis.call('HSET', KEYS[1], 'command', 'resume')",
+                                 1, "bg:ctl:worker:w1")  # fmt: skip
+    ctl = worker.worker_control("w1")  # reading is allowed
+    assert ctl is not None and (ctl.command.value, ctl.by) == ("drain", "erin")
+    assert [h.by for h in worker.worker_control_history()] == ["erin"]
+    worker.set_worker_fields("w1", control_command="drain", state="draining")  # its own entry
+
+
+@pytest.mark.redis
 def test_a_worker_password_cannot_change_a_runs_priority(acl_redis: AclRedis) -> None:
     """The priority lives in the control keys too: workers read it (each publish
     carries it), the operator and `farm submit --priority` set it."""
