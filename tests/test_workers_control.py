@@ -151,6 +151,7 @@ def test_the_workers_page_has_the_controls_and_they_need_the_token(
 
 
 @pytest.mark.blender
+@pytest.mark.slow
 def test_drain_stops_claiming_after_the_current_job_and_resume_claims_again(
     sample60: SampleInfo, redis_server: EmbeddedRedis, tmp_path: Path
 ) -> None:
@@ -207,6 +208,7 @@ def test_drain_stops_claiming_after_the_current_job_and_resume_claims_again(
 
 
 @pytest.mark.blender
+@pytest.mark.slow
 def test_stop_hands_the_running_job_back_and_another_worker_finishes_it(
     sample60: SampleInfo, redis_server: EmbeddedRedis, tmp_path: Path
 ) -> None:
