@@ -71,6 +71,8 @@ def _headline(ov: RunOverview) -> Text:
         eta = f"paused by {ov.paused_by} at {when(ov.paused_at)} (farm resume)"
     elif ov.nobody_working:
         eta = "no live worker: queued jobs wait until one is started (farm worker / farm run)"
+    elif any(a.stalled for a in ov.alerts):
+        eta = "stalled: see the alerts above"
     else:
         eta = f"ETA {format_duration(ov.eta_s)} (at least)"
     text = Text()
@@ -85,6 +87,19 @@ def _headline(ov: RunOverview) -> Text:
             ": succeeded videos whose ground truth is off the 2D detections; review them"
             " (farm exclude VIDEO --reason gt_error)"
         )
+    return text
+
+
+def _alerts(ov: RunOverview) -> Text | None:
+    """One line per alert (:mod:`farm.operator.alerts`), red for a stall, yellow for a
+    warning, above the tables."""
+    if not ov.alerts:
+        return None
+    text = Text()
+    for i, a in enumerate(ov.alerts):
+        since = f" (since {when(a.since)})" if a.since is not None else ""
+        style = "bold red" if a.severity == "critical" else "yellow"
+        text.append(("\n" if i else "") + f"! {a.kind}: {a.message}{since}", style=style)
     return text
 
 
@@ -124,7 +139,9 @@ def _failures_table(ov: RunOverview) -> Table:
 
 
 def status_renderable(ov: RunOverview, *, sequences: bool = True) -> Group:
-    parts: list[Any] = [_headline(ov), _group_table("by split", ov.splits, "split")]
+    alerts = _alerts(ov)
+    parts: list[Any] = [] if alerts is None else [alerts]
+    parts += [_headline(ov), _group_table("by split", ov.splits, "split")]
     if sequences:
         parts.append(_group_table("by sequence", ov.sequences, "split/sequence"))
     parts.append(_workers_table(ov))
@@ -177,7 +194,8 @@ def status_command(
     as_json: JsonOpt = False,
 ) -> None:
     """Jobs by state per split and sequence, frames, throughput, ETA, workers, failures,
-    and the succeeded videos whose ground truth the 2D check flagged (gt_suspect)."""
+    the succeeded videos whose ground truth the 2D check flagged (gt_suspect), and the
+    alerts of a stalled run (queued work no alive worker can take)."""
     with open_ledger(redis_url, farm_out) as conn:
         tracker = RunTracker(conn.ledger, pick_run(conn.ledger, run))
         ov = overview(tracker, failures=failures)

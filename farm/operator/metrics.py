@@ -27,8 +27,9 @@ from prometheus_client.core import (
 from prometheus_client.utils import floatToGoString
 
 from farm.contract import StageTimings
+from farm.operator.alerts import ALERT_KINDS, run_alerts
 from farm.operator.tracker import RunTracker
-from farm.operator.views import worker_rows
+from farm.operator.views import WorkerRow, worker_rows
 from farm.scheduler.ledger import JobState, Ledger
 
 #: The least time between two scans of one run's attempts and timings (seconds).
@@ -256,6 +257,36 @@ class FarmCollector:
             t = self._own_trackers[run] = RunTracker(ledger, run)
         return t
 
+    @staticmethod
+    def _alerts(
+        f: _Families,
+        ledger: Ledger,
+        run: str,
+        by_state: dict[str, int],
+        workers: list[WorkerRow],
+        now: float,
+    ) -> None:
+        """The run's alerts (:func:`~farm.operator.alerts.run_alerts`): stalled stages
+        (each of the run's stages, 0 or 1) and alerts by kind (every kind, 0 included)."""
+        settings = ledger.get_run(run)
+        split = bool(settings is not None and settings.split)
+        alerts = run_alerts(
+            ledger,
+            run,
+            by_state,
+            workers,
+            now=now,
+            paused=ledger.run_paused(run) is not None,
+            split=split,
+        )
+        stalled = {a.stage for a in alerts if a.stalled}
+        stages = ("simulate", "render") if split else ("all",)
+        for stage in (*stages, *sorted(stalled - set(stages))):
+            f.run_stalled.add_metric([run, stage], 1 if stage in stalled else 0)
+        kinds = Counter(a.kind for a in alerts)
+        for kind in (*ALERT_KINDS, *sorted(set(kinds) - set(ALERT_KINDS))):
+            f.alerts.add_metric([run, kind], kinds.get(kind, 0))
+
     def _read(self, ledger: Ledger) -> _Families:
         if ledger is not self._scans_of:  # another connection: read everything again
             self._scans, self._scans_of = {}, ledger
@@ -263,6 +294,8 @@ class FarmCollector:
         runs = ledger.runs()
         for gone in set(self._scans) - set(runs):
             del self._scans[gone]
+        now = time.time()
+        workers = worker_rows(ledger, now=now)
         for run in runs:
             summary = ledger.summary(run)
             f.run_jobs.add_metric([run], summary.total)
@@ -270,6 +303,7 @@ class FarmCollector:
                 f.jobs.add_metric([run, state], n)
             f.run_done.add_metric([run], 1 if summary.done else 0)
             f.gt_suspect.add_metric([run], summary.gt_suspect)
+            self._alerts(f, ledger, run, summary.by_state, workers, now)
 
             written = rendering = expected = 0
             failed: Counter[str] = Counter()
@@ -301,7 +335,6 @@ class FarmCollector:
             f.scan_age.add_metric([run], time.monotonic() - (scan.scanned_at or 0.0))
             f.scan_seconds.add_metric([run], scan.duration_s)
 
-        workers = worker_rows(ledger)
         by_state = Counter(w.state for w in workers)
         f.workers_alive.add_metric([], sum(1 for w in workers if w.alive))
         for state in (*WORKER_STATES, *sorted(set(by_state) - set(WORKER_STATES))):
@@ -349,6 +382,17 @@ class _Families:
             "farm_stage_seconds",
             "Stage timings of the succeeded jobs (seconds).",
             labels=["run", "stage"],
+        )
+        self.run_stalled = g(
+            "farm_run_stalled",
+            "1 while queued jobs of the stage cannot go on: no alive worker can take them, or"
+            " nothing was claimed for several leases (stage any).",
+            labels=["run", "stage"],
+        )
+        self.alerts = g(
+            "farm_alerts",
+            "The run's alerts by kind (farm status lists them).",
+            labels=["run", "kind"],
         )
         self.workers_alive = g(
             "farm_workers_alive", "Registered workers with a heartbeat younger than a lease."

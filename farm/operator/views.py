@@ -21,6 +21,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
+from farm.operator.alerts import Alert, run_alerts
 from farm.operator.tracker import JobRow, RunTracker, int_field
 from farm.scheduler.ledger import TERMINAL_STATES, Event, GroupStats, JobState, Ledger
 from farm.scheduler.priority import RunPriority
@@ -113,6 +114,10 @@ class RunOverview(BaseModel):
     #: one is started. ``farm status`` says so instead of an ETA, and so do the
     #: dashboard and ``farm requeue``.
     nobody_working: bool = False
+    #: What stops the run (:mod:`farm.operator.alerts`): queued work no alive worker can
+    #: take, or nothing claimed for several leases; and workers out of work while
+    #: others still take it. ``farm status``, the dashboard and ``/metrics`` show them.
+    alerts: list[Alert] = []
     #: Who paused the run (``farm pause``) and since when; None while it runs.
     paused_by: str | None = None
     paused_at: float | None = None
@@ -247,13 +252,26 @@ def _live_fields(tracker: RunTracker, failures: int, by_state: dict[str, int]) -
     stream: one read), the workers, the run's settings, pause and priority."""
     ledger, run = tracker.ledger, tracker.run
     events = tracker.recent_failures(failures)
-    workers = worker_rows(ledger)
+    now = time.time()
+    workers = worker_rows(ledger, now=now)
+    control = _run_control(ledger, run)
+    settings = ledger.get_run(run)
+    alerts = run_alerts(
+        ledger,
+        run,
+        by_state,
+        workers,
+        now=now,
+        paused="paused_by" in control,
+        split=bool(settings is not None and settings.split),
+    )
     return {
         "recent_failures": _failure_items(events),
         "workers": workers,
         "nobody_working": nobody_working(by_state, workers),
-        "settings": run_settings_tables(ledger, run),
-        **_run_control(ledger, run),
+        "alerts": alerts,
+        "settings": {} if settings is None else settings_tables(settings),
+        **control,
     }
 
 
@@ -267,7 +285,8 @@ def overview(tracker: RunTracker, *, failures: int = 10) -> RunOverview:
     ledger, run = tracker.ledger, tracker.run
     st = ledger.run_stats(run, window_s=THROUGHPUT_WINDOW_S)
     now = st.at
-    window = max(now - st.since, 1e-3)
+    # A finished run's window ends at its last job, so its throughput stays put.
+    window = max(st.until - st.since, 1e-3)
     remaining = st.frames_expected - st.frames_done
     throughput, eta = _throughput(window, st.succeeded_since, st.frames_since, remaining, st.done)
     return RunOverview(
@@ -327,10 +346,15 @@ def overview_by_scan(tracker: RunTracker, *, failures: int = 10) -> RunOverview:
         elif row.state is JobState.EXCLUDED:
             excluded_by_reason[row.exclude_reason or "unknown"] += 1
 
-    created = ledger.run_created_at(run) or now - THROUGHPUT_WINDOW_S
-    since = max(now - THROUGHPUT_WINDOW_S, created)
-    window = max(now - since, 1e-3)
-    recent = [r for r in rows.values() if r.state is JobState.SUCCEEDED and r.entered_at >= since]
+    until = now
+    if summary.done:
+        until = min(now, max((r.entered_at for r in rows.values()), default=now))
+    created = ledger.run_created_at(run) or until - THROUGHPUT_WINDOW_S
+    since = max(until - THROUGHPUT_WINDOW_S, created)
+    window = max(until - since, 1e-3)
+    recent = [
+        r for r in rows.values() if r.state is JobState.SUCCEEDED and since <= r.entered_at <= until
+    ]
     recent_frames = sum(r.frames_done for r in recent)
     throughput, eta = _throughput(window, len(recent), recent_frames, remaining, summary.done)
 

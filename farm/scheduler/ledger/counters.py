@@ -62,7 +62,7 @@ class CountersMixin(LedgerBase):
         one script, whatever the run's size."""
         window_ms = int(min(max(window_s, 0.0), self.STATS_WINDOW_MAX_S) * 1000)
         reply = json.loads(self._call("run_stats", run, window_ms))
-        now, since, counts, tally, failed, _excluded, suspects, jobs, frames = reply
+        now, since, counts, tally, failed, _excluded, suspects, jobs, frames, until = reply
         t = flat_pairs(tally)
         raw = {k: int(v) for k, v in flat_pairs(counts).items()}
         by_state = {s.value: raw.get(s.value, 0) for s in JobState}
@@ -85,6 +85,7 @@ class CountersMixin(LedgerBase):
             run=run,
             at=int(now) / 1000.0,
             since=int(since) / 1000.0,
+            until=int(until) / 1000.0,
             total=raw.get("total", 0),
             by_state=by_state,
             groups=groups,

@@ -290,6 +290,7 @@ class RunStats(_RunTotals):
     run: str
     at: float  # the server's time (seconds since the epoch)
     since: float  # start of the throughput window (seconds)
+    until: float  # its end: now, or a finished run's last terminal job
     total: int
     by_state: dict[str, int]
     groups: dict[str, GroupStats]  # "<split>/<sequence>" -> its numbers
