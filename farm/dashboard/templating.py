@@ -100,9 +100,13 @@ def fragment(request: Request, name: str, ctx: dict[str, Any]) -> Response:
 
 def error_page(request: Request, status: int, detail: Any) -> HTMLResponse:
     """``error.html``, without touching the ledger (it may be why we are here)."""
+    # A logged-in reviewer keeps the page's token (no "read-only" badge): it is the
+    # dashboard's own, not the ledger's.
+    dash = getattr(request.app.state, "dashboard", None)
+    token = dash.token if dash is not None and auth.cookie_ok(request, dash.token) else None
     return templates_of(request).TemplateResponse(
         request,
         "error.html",
-        {"status": status, "detail": detail, "token": None, "runs": []},
+        {"status": status, "detail": detail, "token": token, "runs": []},
         status_code=status,
     )

@@ -107,6 +107,25 @@
     }
     el.dispatchEvent(new CustomEvent("farm:live", { bubbles: true }));
   }
+  // A poll that fails (the ledger's Redis does not answer: 503; or the dashboard
+  // itself is gone) must not leave the page looking current: a banner says since when
+  // it is stale, and the region is greyed until a poll gets through again.
+  const down = $("#ledger-down");
+  let downSince = null;
+  function pollFailed(el, what) {
+    if (downSince === null) downSince = new Date();
+    const at = downSince.toTimeString().slice(0, 8);
+    if (down) {
+      down.textContent = `${what} since ${at}: this page shows what it read before then.`;
+      down.hidden = false;
+    }
+    el.classList.add("stale");
+  }
+  function pollOk(el) {
+    downSince = null;
+    if (down) down.hidden = true;
+    el.classList.remove("stale");
+  }
   for (const el of $$("[data-poll]")) {
     const url = el.dataset.poll;
     let etag = null;
@@ -122,11 +141,21 @@
           credentials: "same-origin",
           headers: etag ? { "If-None-Match": etag } : {},
         });
-        if (r.status === 304 || !r.ok) return;
+        if (r.status === 304) { pollOk(el); return; }
+        if (!r.ok) {
+          let detail = "";
+          try { detail = (await r.json()).error || ""; } catch (_) { /* not JSON */ }
+          if (r.status === 503) pollFailed(el, `Ledger unreachable${detail ? ` (${detail})` : ""}`);
+          else pollFailed(el, `The dashboard answers ${r.status}${detail ? ` (${detail})` : ""}`);
+          return;
+        }
         etag = r.headers.get("ETag");
+        pollOk(el);
         swapRegion(el, await r.text());
         if ($("[data-terminal]", el)) clearInterval(timer); // the job is over
-      } catch (_) { /* try again next time */ } finally { busy = false; }
+      } catch (_) {
+        pollFailed(el, "The dashboard does not answer"); // try again next time
+      } finally { busy = false; }
     };
     const timer = setInterval(tick, pollMs);
     el.addEventListener("farm:poll-now", () => { etag = null; busy = false; tick(); });
