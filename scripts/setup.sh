@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Set up everything blanketgen-farm needs on a fresh Debian machine, idempotently:
 # system packages (Redis server, Chromium for the dashboard tests, Slurm and munge for
-# tests/test_slurm_cluster.py, which starts a single-node cluster of its own), a virtual
+# tests/test_slurm_cluster.py, which starts a single-node cluster of its own; Prometheus
+# for the promtool that tests/test_alert_rules.py checks deploy/monitoring/ with), a virtual
 # environment in .venv with the CPU build of torch (installed before smplx so that a
 # multi-GB CUDA build is not pulled in), and the project itself with its test extras.
 set -euo pipefail
@@ -10,7 +11,7 @@ cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3.11}
 command -v "$PYTHON" >/dev/null 2>&1 || PYTHON=python3
 
-apt_packages=(redis-server chromium slurm-wlm munge)
+apt_packages=(redis-server chromium slurm-wlm munge prometheus)
 missing=()
 for p in "${apt_packages[@]}"; do
     dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")

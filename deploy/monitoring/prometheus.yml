@@ -14,6 +14,10 @@ global:
   scrape_interval: 30s
   evaluation_interval: 30s
 
+# The farm's alerting rules, next to this file (route them with your Alertmanager).
+rule_files:
+  - alerts.yml
+
 scrape_configs:
   - job_name: blanketgen-farm
     metrics_path: /metrics
