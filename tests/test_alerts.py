@@ -151,8 +151,8 @@ def test_status_metrics_and_overview_show_a_split_run_nobody_can_simulate(
     assert "3 queued simulate jobs" in a["message"] and "render-1" in a["message"]
     code, out = _status(server, "--no-sequences")
     flat = " ".join(out.split())
-    assert code == 0 and "! no_workers: 3 queued simulate jobs" in flat, out
-    assert flat.index("! no_workers") < flat.index("by split") and "stalled" in flat
+    assert code == 0 and "! stalled (no_workers): 3 queued simulate jobs" in flat, out
+    assert flat.index("! stalled (no_workers)") < flat.index("by split") and "stalled" in flat
 
     conn = connect(server.url, settings=FarmSettings())
     try:

@@ -99,7 +99,8 @@ def _alerts(ov: RunOverview) -> Text | None:
     for i, a in enumerate(ov.alerts):
         since = f" (since {when(a.since)})" if a.since is not None else ""
         style = "bold red" if a.severity == "critical" else "yellow"
-        text.append(("\n" if i else "") + f"! {a.kind}: {a.message}{since}", style=style)
+        head = f"stalled ({a.kind})" if a.stalled else f"warning ({a.kind})"
+        text.append(("\n" if i else "") + f"! {head}: {a.message}{since}", style=style)
     return text
 
 

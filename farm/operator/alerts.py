@@ -143,14 +143,13 @@ def _stage_alert(
             since=max((s for w in out if (s := _state_since(w)) is not None), default=None),
         )
     kind = kinds.pop() if len(kinds) == 1 else "stalled"
-    who = "the only worker" if len(out) == 1 else f"all {len(out)} workers"
+    who = "the only worker that takes" if len(out) == 1 else f"all {len(out)} workers that take"
     return Alert(
         kind=kind,
         severity="critical",
         stalled=True,
         stage=stage,
-        message=f"stalled: {_jobs(stage, queued)} and {who} that take them cannot:"
-        f" {_names(out, reasons=True)}",
+        message=f"{_jobs(stage, queued)} and {who} them cannot: {_names(out, reasons=True)}",
         workers=[w.name for w in out],
         since=max((s for w in out if (s := _state_since(w)) is not None), default=None),
     )
@@ -196,7 +195,7 @@ def stall_alerts(
                 severity="critical",
                 stalled=True,
                 stage="any",
-                message=f"stalled: {claimable} queued job{'s' if claimable != 1 else ''} and"
+                message=f"{claimable} queued job{'s' if claimable != 1 else ''} and"
                 f" {last} for {idle_s:.0f} s ({STALL_AFTER_LEASES:g} leases) although"
                 f" {len(able)} worker{'s' if len(able) != 1 else ''} could take them"
                 + (f": {_names(able)}" if able else ""),
