@@ -241,7 +241,15 @@ def run_alerts(
     if split is None:
         settings = ledger.get_run(run)
         split = bool(settings is not None and settings.split)
-    per_stage = queued_by_stage(ledger, run, queued, split=split)
+    able = [w for w in workers if w.alive and w.state not in UNAVAILABLE]
+    healthy = all(w.state not in UNAVAILABLE for w in workers if w.alive)
+    if split and healthy and all(any(serves(worker_stages(w), st) for w in able)
+                                 for st in ("simulate", "render")):  # fmt: skip
+        # Every stage has a taker and no worker is out: no stage can be stalled, so the
+        # queue of a big split run is not read (the idle check needs its total only).
+        per_stage = {"render": queued}
+    else:
+        per_stage = queued_by_stage(ledger, run, queued, split=split)
     running = by_state.get(JobState.RUNNING.value, 0)
     lease_s = ledger.settings.lease_s
     alerts = stall_alerts(per_stage, workers, now=now, lease_s=lease_s, running=1)
