@@ -123,7 +123,7 @@ def test_example_file_has_every_field_with_its_default() -> None:
 
 def test_written_settings_read_back_the_same() -> None:
     profile = RenderProfile.named("fast").model_copy(
-        update={"name": "mine", "max_samples": 7, "resolution_scale": 0.3}
+        update={"max_samples": 7, "resolution_scale": 0.3}
     )
     scene = SceneSettings(
         bed_axes="camera_ray",
@@ -158,6 +158,11 @@ def test_written_settings_read_back_the_same() -> None:
         ("[scene]\nbed_axes = 'up'\n", "scene.bed_axes", ["'camera_ray'", "got 'up'"]),
         ("[scene]\nbed_size_m = [1.0, 'x', 0.3]\n", "scene.bed_size_m[1]", ["number"]),
         ("[render]\nname = 5\n", "render.name", ["valid string"]),
+        (
+            "[render]\nname = 'fats'\n",
+            "render.name",
+            ["unknown render profile 'fats'", "did you mean 'fast'", "paper, fast"],
+        ),
         ("[cloth]\ngrid = 12\n[cloth]\n", None, ["not valid TOML"]),
     ],
 )

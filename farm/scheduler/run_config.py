@@ -140,6 +140,17 @@ def _unknown_table(path: Path, name: str, value: object) -> RunConfigError:
     return RunConfigError(path, name, f"unknown {what}; {hint}the file's tables are {tables}")
 
 
+def _unknown_profile(path: Path, name: str) -> RunConfigError:
+    """``[render] name`` that is not a preset: refused like ``--profile`` is."""
+    close = difflib.get_close_matches(name, list(RENDER_PROFILES), n=1)
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    return RunConfigError(
+        path,
+        "render.name",
+        f"unknown render profile {name!r}; {hint}choose one of {', '.join(RENDER_PROFILES)}",
+    )
+
+
 def parse_run_config(text: str, path: Path | str = "<run config>") -> RunConfig:
     """Validate a run config's text (``path`` names it in errors)."""
     path = Path(path)
@@ -174,7 +185,9 @@ def parse_run_config(text: str, path: Path | str = "<run config>") -> RunConfig:
     if "render" in keys:
         table = keys["render"]
         name = table.get("name")
-        base = RENDER_PROFILES.get(name, RenderProfile()) if isinstance(name, str) else None
+        if isinstance(name, str) and name not in RENDER_PROFILES:
+            raise _unknown_profile(path, name)
+        base = RENDER_PROFILES[name] if isinstance(name, str) else None
         data = {**base.model_dump(), **table} if base is not None else table
         render = _validate(path, "render", RenderProfile, data)
     return RunConfig(path=path, keys=keys, scene=scene, blanket=blanket, cloth=cloth, render=render)
@@ -330,7 +343,7 @@ TABLE_NOTES = {
     "render": (
         "Cycles settings (farm.contract.RenderProfile). When `name` is a preset"
         f" ({', '.join(RENDER_PROFILES)}), that preset's values fill the keys this table"
-        " leaves out; any other name is a label of your own over the paper profile."
+        " leaves out; any other name is refused."
     ),
 }
 
