@@ -267,13 +267,24 @@ RUN_OPTIONS: Mapping[str, Any] = {
 
 # -- ``farm job``'s options -------------------------------------------------------------
 # The job renders one video, so it has no run name, window or split/sequence filters
-# (its --split and --sequence pick the one video), and it predates --settle and
-# --samples.
+# (its --split and --sequence pick the one video) and no variants or stage split (its
+# --stage and --variant pick one stage); every setting of the video is the run's.
 
 #: The fields ``farm job`` offers; the others keep their defaults.
 JOB_OPTIONS: Mapping[str, Any] = {
     name: RUN_OPTIONS[name]
-    for name in ("config", "frames", "profile", "blanket", "look", "grid", "scale")
+    for name in (
+        "config",
+        "frames",
+        "profile",
+        "blanket",
+        "look",
+        "grid",
+        "settle",
+        "settle_max",
+        "scale",
+        "samples",
+    )
 }
 
 R = TypeVar("R")
