@@ -3,6 +3,7 @@ sequence or split), with a dry run; excluded jobs are never re-queued."""
 
 from __future__ import annotations
 
+import difflib
 from typing import Annotated
 
 import typer
@@ -13,6 +14,29 @@ from farm.cli.options import ByOpt, FarmOutOpt, JsonOpt, RedisOpt, RunOpt
 from farm.cli.run_options import SplitName
 from farm.operator import actions
 from farm.operator.views import pick_run, worker_rows
+from farm.scheduler.ledger import Ledger
+
+
+def run_sequences(ledger: Ledger, run: str) -> list[str]:
+    """The ``split/sequence`` names of a run's jobs, sorted."""
+    ids = list(ledger.iter_jobs(run))
+    rows = ledger.field_rows(ids, ("split", "sequence"))
+    return sorted({f"{f['split']}/{f['sequence']}" for f in rows if f["sequence"]})
+
+
+def check_sequence(sequence: str, known: list[str], run: str) -> None:
+    """Refuse a ``--sequence`` that names none of the run's sequences (``split/sequence``
+    as ``farm status`` prints them, or the sequence alone), with the run's sequences and
+    the closest one."""
+    plain = {k.split("/", 1)[1] for k in known}
+    if sequence in known or sequence in plain:
+        return
+    close = difflib.get_close_matches(sequence, [*known, *sorted(plain)], n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    shown = ", ".join(known[:20]) + (f" and {len(known) - 20} more" if len(known) > 20 else "")
+    raise LookupError(
+        f"run {run!r} has no sequence {sequence!r}{hint}; its sequences: {shown or '(none)'}"
+    )
 
 
 def requeue_command(
@@ -24,7 +48,12 @@ def requeue_command(
     farm_out: FarmOutOpt = None,
     run: RunOpt = None,
     sequence: Annotated[
-        str | None, typer.Option("--sequence", help="Only failed jobs of this sequence.")
+        str | None,
+        typer.Option(
+            "--sequence",
+            help="Only failed jobs of this sequence: split/sequence (as farm status prints"
+            " it) or the sequence alone.",
+        ),
     ] = None,
     split: Annotated[
         SplitName | None, typer.Option("--split", help="Only failed jobs of this split.")
@@ -46,6 +75,8 @@ def requeue_command(
             run_name = run or "(by id)"
         else:
             run_name = pick_run(conn.ledger, run)
+            if sequence:  # a LookupError: a usage error (open_ledger)
+                check_sequence(sequence, run_sequences(conn.ledger, run_name), run_name)
             ids = actions.failed_jobs(conn, run_name, sequence=sequence, split=split)
         if dry_run:
             recs = conn.ledger.jobs(ids)
