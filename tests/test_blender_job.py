@@ -586,7 +586,7 @@ def test_farm_job_command_reports_bad_input(sample_root, tmp_path: Path) -> None
     ]  # fmt: skip
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 2, res.output
-    assert "bad_input" in res.output and f"{PAIR}.pkl" in res.output
+    assert f"{PAIR}.pkl" in res.output  # refused before Blender starts
     assert not (out / "test").exists()
     unknown = CliRunner().invoke(app, [*args[:5], "nope_00", *args[6:]])
     assert unknown.exit_code == 2 and "nope_00.pkl" in unknown.output

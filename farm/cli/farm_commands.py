@@ -153,19 +153,30 @@ def submit_command(
     from farm.operator.actions import default_operator
     from farm.scheduler.connection import connect
     from farm.scheduler.maintenance import Maintenance
+    from farm.scheduler.plan import plan_run
     from farm.scheduler.submit import submit_run
 
     try:
         settings = FarmSettings()
         rs = opts.run_settings(dataset_root, smpl, out)
-        open_root(rs.output_root, settings).check()
+        root = open_root(rs.output_root, settings)
+        root.check()
+        plan = plan_run(rs)  # its inputs checked before the ledger hears of it
         with connect(redis_url, settings=settings) as conn:
             result = submit_run(
-                conn.ledger, rs, conn.publisher, priority=priority, by=by or default_operator()
+                conn.ledger,
+                rs,
+                conn.publisher,
+                plan=plan,
+                priority=priority,
+                by=by or default_operator(),
+                output=root,
             )
             Maintenance(conn.ledger, conn.publisher, settings).reconcile(force=True)
     except (FarmError, ValueError) as exc:
         raise _fail(exc) from None
+    if result.relocated:
+        console.print(f"run {rs.name}: {result.relocated}", highlight=False, soft_wrap=True)
     for s, q, why in result.bad_sequences:
         console.print(f"[yellow]unreadable sequence {s}/{q}: its job will fail:[/yellow] {why}")
     console.print(

@@ -40,6 +40,7 @@ from farm.contract import (
     RenderDevice,
 )
 from farm.errors import FarmError
+from farm.scheduler.inputs import check_job_inputs
 from farm.scheduler.plan import SIM_SUFFIX, make_job
 from farm.storage.layout import promote, staging_dir
 from farm.storage.paths import cloth_track_path, job_work_dir, video_location
@@ -204,6 +205,8 @@ def job(
         if split == "auto":
             split = find_split(dataset_root, sequence)
         run = replace(opts, run=JOB_RUN).run_settings(dataset_root, smpl, out)
+        # What the job reads, before Blender starts (seconds) on input it cannot use.
+        check_job_inputs(run.dataset_root, run.smpl_dir, split, sequence, subject, start)
         token = secrets.token_hex(4)
         planned = make_job(
             run,

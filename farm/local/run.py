@@ -35,10 +35,11 @@ from farm.errors import FarmError, SettingsError
 from farm.scheduler.connection import LedgerConnection, serve_local_run
 from farm.scheduler.ledger import JobRecord, JobState, Ledger, RunSummary
 from farm.scheduler.maintenance import Maintenance
-from farm.scheduler.plan import RunSettings, is_simulation
+from farm.scheduler.plan import Plan, RunSettings, is_simulation, plan_run
 from farm.scheduler.submit import SubmitResult, submit_run
 from farm.settings import FarmSettings
 from farm.storage.paths import farm_dir, redis_info_path
+from farm.storage.roots import LocalRoot
 from farm.util.child_process import child_preexec
 
 
@@ -214,6 +215,10 @@ def run_local(
         raise SettingsError(f"--workers must be at least 1, got {workers}")
     console = console or Console()
     settings = settings or FarmSettings()
+    _local_output_root(run)  # an object store is refused before the dataset is read
+    # Planned before anything is written under OUT: input that cannot be used (a missing
+    # SMPL model, sequences that are not there) leaves no ledger behind.
+    plan = plan_run(run)
     out, fdir = _claim_output_root(run)
     # Started and recorded in redis.json under the output root's lock; a dashboard
     # left open on the ended run hands its server over, another live run is refused.
@@ -228,7 +233,7 @@ def run_local(
     try:
         conn = LedgerConnection.for_service(server.url, settings, str(farm.info_path))
         ledger = conn.ledger
-        result = _submit(ledger, run, conn.publisher, console)
+        result = _submit(ledger, run, conn.publisher, console, plan=plan)
         farm.start_maintenance(ledger, conn.publisher, settings)
         farm.start_workers(
             workers, settings, fdir / "logs" / "workers", device=device, gpu=gpu, threads=threads
@@ -247,16 +252,21 @@ def _claim_output_root(run: RunSettings) -> tuple[Path, Path]:
     """The run's output root and its farm dir, refused unless it is a path (the ledger
     lives there). Whether another process serves its ledger is for
     :func:`~farm.scheduler.connection.serve_local_run` to settle, under the lock."""
+    out = _local_output_root(run)
+    fdir = farm_dir(out)
+    fdir.mkdir(parents=True, exist_ok=True)
+    return out, fdir
+
+
+def _local_output_root(run: RunSettings) -> Path:
+    """The run's output root, refused unless it is a path."""
     if not isinstance(run.output_root, Path):
         raise SettingsError(
             f"--out {run.output_root}: a local run keeps its ledger (an embedded Redis) under"
             " its output root, so it needs a path; for an object store, use `farm submit`"
             " and `farm worker`"
         )
-    out = Path(run.output_root)
-    fdir = farm_dir(out)
-    fdir.mkdir(parents=True, exist_ok=True)
-    return out, fdir
+    return Path(run.output_root)
 
 
 @dataclass
@@ -322,10 +332,19 @@ class _LocalFarm:
 
 
 def _submit(
-    ledger: Ledger, run: RunSettings, publish: Callable[[list[str]], None], console: Console
+    ledger: Ledger,
+    run: RunSettings,
+    publish: Callable[[list[str]], None],
+    console: Console,
+    *,
+    plan: Plan | None = None,
 ) -> SubmitResult:
-    """Plan and submit the run (a resumed run adds only what is new) and say so."""
-    result = submit_run(ledger, run, publish)
+    """Submit the run's plan (a resumed run adds only what is new) and say so."""
+    out = run.output_root
+    output = LocalRoot(out) if isinstance(out, Path) else None
+    result = submit_run(ledger, run, publish, plan=plan, output=output)
+    if result.relocated:
+        console.print(f"run {run.name}: {result.relocated}")
     if result.bad_sequences:
         for split, seq, why in result.bad_sequences:
             console.print(f"[yellow]unreadable sequence {split}/{seq}: its job will fail: {why}")

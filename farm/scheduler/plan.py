@@ -9,7 +9,7 @@ the job's place, so planning twice adds nothing (ARCHITECTURE.md, "Planning").
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,6 +30,7 @@ from farm.contract import (
     video_name,
 )
 from farm.errors import DataError
+from farm.scheduler.inputs import check_smpl_models
 from farm.storage.paths import (
     cloth_track_location,
     cloth_track_rel,
@@ -37,6 +38,11 @@ from farm.storage.paths import (
     video_location,
 )
 from farm.storage.roots import OutputLocation
+
+#: The run's input roots: where its jobs read the dataset and the SMPL models. Not part
+#: of the run's identity (:meth:`RunSettings.comparable`): a re-submission with others
+#: relocates the run's unfinished jobs (``Ledger.relocate_run``).
+ROOT_FIELDS: tuple[str, ...] = ("dataset_root", "smpl_dir")
 
 
 class RunSettings(BaseModel):
@@ -79,8 +85,14 @@ class RunSettings(BaseModel):
         return self.split_stages or self.variants > 1
 
     def comparable(self) -> dict[str, object]:
-        """What must match for a re-submission to be "the same run"."""
-        return self.model_dump(mode="json", exclude={"farm_version"})
+        """What must match for a re-submission to be "the same run": everything but the
+        farm's version and the roots (:data:`ROOT_FIELDS`), which say where the inputs
+        are read, not what the videos are; other roots relocate the run."""
+        return self.model_dump(mode="json", exclude={"farm_version", *ROOT_FIELDS})
+
+    def roots(self) -> dict[str, Path]:
+        """The run's dataset root and SMPL folder."""
+        return {f: getattr(self, f) for f in ROOT_FIELDS}
 
     def work_root(self) -> Path:
         """Per-attempt scratch space of this run (:func:`farm.storage.paths.run_work_root`)."""
@@ -362,10 +374,13 @@ class TrackValidity:
 
     n_frames: int
     valid: tuple[np.ndarray, ...]  # one bool array per subject
+    genders: tuple[str, ...] = ()  # one SMPL model gender per subject (empty: not known)
 
 
 SequenceReader = Callable[[Path], TrackValidity]
 SequenceFinder = Callable[[Path, Sequence[str] | None], Iterable[tuple[str, str, Path]]]
+#: Checks the SMPL folder for the models the plan needs (gender -> who needs it).
+ModelCheck = Callable[[Path, Mapping[str, Sequence[str]]], object]
 
 
 def read_track_validity(path: Path) -> TrackValidity:
@@ -379,7 +394,8 @@ def read_track_validity(path: Path) -> TrackValidity:
 
     seq = load_sequence(path)
     valid = tuple(np.asarray(s.campose_valid, dtype=bool) for s in seq.subjects)
-    return TrackValidity(n_frames=int(seq.n_frames), valid=valid)
+    genders = tuple(s.gender for s in seq.subjects)
+    return TrackValidity(n_frames=int(seq.n_frames), valid=valid, genders=genders)
 
 
 def find_dataset_sequences(root: Path, splits: Sequence[str] | None) -> list[tuple[str, str, Path]]:
@@ -394,12 +410,17 @@ def plan_run(
     *,
     finder: SequenceFinder = find_dataset_sequences,
     reader: SequenceReader = read_track_validity,
+    models: ModelCheck | None = check_smpl_models,
 ) -> Plan:
     """Plan every job of a run.
 
     A sequence that cannot be read does not take the run down: it gets one placeholder
     job (subject 0, frame 0) carrying the reader's message, which fails as
-    ``bad_input`` when a worker picks it up, while every other job runs.
+    ``bad_input`` when a worker picks it up, while every other job runs. The SMPL
+    models the planned sequences' subjects need are checked by ``models`` before the
+    plan is returned (:func:`farm.scheduler.inputs.check_smpl_models`: a missing or
+    unreadable model fails every job that needs it, so it is the caller's error,
+    :class:`~farm.scheduler.inputs.SmplModelError`).
     """
     splits = run.splits
     if splits is not None:
@@ -409,6 +430,7 @@ def plan_run(
     plan = Plan(run=run)
     wanted = set(run.sequences) if run.sequences else None
     seen: set[str] = set()
+    needs: dict[str, list[str]] = {}  # gender -> the subjects whose jobs need its model
     for split, name, path in finder(run.dataset_root, splits):
         if wanted is not None and name not in wanted:
             continue
@@ -420,19 +442,26 @@ def plan_run(
             plan.bad_sequences.append((split, name, str(e)))
             plan.jobs.append(make_job(run, split, name, 0, 0, 1, 1, plan_error=str(e)))
             continue
+        planned = len(plan.jobs)
         for subject, valid in enumerate(tv.valid):
             plan.tracks += 1
             plan.jobs += plan_track(run, split, name, subject, valid)
+        if len(plan.jobs) > planned:  # each job evaluates every subject of its sequence
+            for subject, gender in enumerate(tv.genders):
+                needs.setdefault(gender, []).append(f"{split}/{name} subject {subject}")
     if wanted is not None and wanted - seen:
         missing = sorted(wanted - seen)
         raise ValueError(
             f"sequences not found under {run.dataset_root / 'sequenceFiles'}"
             f"{' in splits ' + ', '.join(splits) if splits else ''}: {', '.join(missing)}"
         )
+    if models is not None and needs:
+        models(run.smpl_dir, needs)
     return plan
 
 
 __all__ = [
+    "ROOT_FIELDS",
     "Plan",
     "PlannedJob",
     "RunSettings",

@@ -23,9 +23,11 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from farm.scheduler.ledger import Ledger, LedgerError
-from farm.scheduler.plan import Plan, RunSettings, plan_run
+from farm.scheduler.ledger import JobState, Ledger, LedgerError
+from farm.scheduler.plan import ROOT_FIELDS, Plan, RunSettings, plan_run
 from farm.scheduler.priority import RunPriority
+from farm.storage.output_root import OutputRoot
+from farm.storage.run_roots import relocate_run_roots
 
 
 @dataclass
@@ -37,6 +39,7 @@ class SubmitResult:
     tracks: int = 0
     sequences: int = 0
     bad_sequences: list[tuple[str, str, str]] = field(default_factory=list)
+    relocated: str = ""  # what a relocation changed (other roots than the recorded ones)
 
 
 def _publish_written(wrote: Future[list[str]], publish: Callable[[list[str]], None]) -> list[str]:
@@ -55,17 +58,22 @@ def submit_run(
     batch: int = 500,
     priority: RunPriority | None = None,
     by: str = "",
+    output: OutputRoot | None = None,
 ) -> SubmitResult:
     """Plan ``run`` (unless a plan is given) and enqueue whatever the ledger lacks.
 
     Submitting the same run twice adds nothing; the same name with other settings is
-    refused by :meth:`Ledger.create_run`. ``priority`` (recorded as set ``by``) is the
-    run's before its jobs are published, so their messages carry it.
+    refused by :meth:`Ledger.create_run`. The same settings with another dataset root
+    or SMPL folder relocate the run (:func:`relocate`): its unfinished jobs read from
+    the new ones. ``priority`` (recorded as set ``by``) is the run's before its jobs
+    are published, so their messages carry it. ``output``: the run's output root, whose
+    recorded roots a relocation rewrites.
     """
     if plan is None:
         plan = plan_run(run)
     refuse_shared_videos(ledger, run, plan)
     new_run = ledger.create_run(run)
+    relocated = "" if new_run else relocate(ledger, run, publish, by=by, output=output)
     if priority is not None:
         ledger.set_run_priority(run.name, priority, who=by)
     added: list[str] = []
@@ -100,7 +108,44 @@ def submit_run(
         tracks=plan.tracks,
         sequences=plan.sequences,
         bad_sequences=list(plan.bad_sequences),
+        relocated=relocated,
     )
+
+
+def relocate(
+    ledger: Ledger,
+    run: RunSettings,
+    publish: Callable[[list[str]], None],
+    *,
+    by: str = "",
+    output: OutputRoot | None = None,
+) -> str:
+    """Point an existing run at ``run``'s roots if they are not the recorded ones (a
+    dataset or SMPL folder that moved, or was given wrong): its unfinished jobs are
+    rewritten, those that failed as ``bad_input`` (a missing model, say) are queued
+    again with their failure history cleared and published, the run's record says so
+    (``relocated_at``, ``_by``, ``_from``), and so do the run's recorded roots in
+    ``output``. Returns what changed ("" when nothing did)."""
+    recorded = ledger.get_run(run.name)
+    if recorded is None or recorded.roots() == run.roots():
+        return ""
+    jobs = ledger.relocate_run(run, who=by)
+    failed = [i for i, _ in ledger.state_members(run.name, JobState.FAILED)]
+    rows = ledger.field_rows(failed, ("failure_class",))
+    bad = [i for i, f in zip(failed, rows, strict=True) if f["failure_class"] == "bad_input"]
+    requeued = ledger.requeue(bad, who=by) if bad else []
+    if requeued:
+        publish(requeued)
+    changed = [
+        f"{label} {getattr(recorded, f)} -> {getattr(run, f)}"
+        for f, label in zip(ROOT_FIELDS, ("dataset root", "SMPL folder"), strict=True)
+        if getattr(recorded, f) != getattr(run, f)
+    ]
+    what = "; ".join(changed)
+    if output is not None:
+        relocate_run_roots(output, run.name, run.dataset_root, run.smpl_dir)
+    again = f", {len(requeued)} failed as bad_input queued again" if requeued else ""
+    return f"relocated ({what}): {len(jobs)} unfinished jobs read from there now{again}"
 
 
 _START = re.compile(r"_f\d+$")

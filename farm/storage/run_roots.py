@@ -35,6 +35,17 @@ def record_run_roots(root: OutputRoot, spec: JobSpec) -> None:
         root.write_bytes(rel, (roots.model_dump_json(indent=2) + "\n").encode())
 
 
+def relocate_run_roots(root: OutputRoot, run: str, dataset_root: Path, smpl_dir: Path) -> bool:
+    """Rewrite a run's recorded roots after the run was relocated (its inputs moved);
+    False when it recorded none yet (its next promoted video records the new ones)."""
+    rel = run_roots_rel(run)
+    if not root.exists(rel):
+        return False
+    roots = RunRoots(run=run, dataset_root=str(dataset_root), smpl_dir=str(smpl_dir))
+    root.write_bytes(rel, (roots.model_dump_json(indent=2) + "\n").encode())
+    return True
+
+
 def read_run_roots(farm_out: Path, run: str) -> RunRoots | None:
     """The run's roots recorded under a local output root (or a mirror of one); None
     when the run recorded none."""

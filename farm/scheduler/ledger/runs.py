@@ -2,13 +2,60 @@
 
 from __future__ import annotations
 
+import json
 import time
+from collections.abc import Mapping
 
 from farm.broker.queues import stage_queue
+from farm.contract import JobSpec
 from farm.scheduler.ledger.base import LedgerBase, broker_priority_of
 from farm.scheduler.ledger.records import JobState, LedgerError
-from farm.scheduler.plan import RunSettings, is_simulation
+from farm.scheduler.plan import ROOT_FIELDS, RunSettings, is_simulation
 from farm.scheduler.priority import RunPriority
+
+#: The states of a run's unfinished jobs: those a relocation points at the new roots.
+UNFINISHED = (JobState.PLANNED, JobState.QUEUED, JobState.RUNNING, JobState.FAILED)
+
+
+def _flat(d: Mapping[str, object], prefix: str = "") -> dict[str, object]:
+    """A settings dict as dotted keys (``profile.max_samples``)."""
+    out: dict[str, object] = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def settings_changes(old: RunSettings, new: RunSettings) -> list[tuple[str, object, object]]:
+    """(key, old, new) of each setting that differs, the roots left out."""
+    a, b = _flat(old.comparable()), _flat(new.comparable())
+    missing = object()
+    return [
+        (k, a.get(k, missing), b.get(k, missing))
+        for k in sorted(set(a) | set(b))
+        if a.get(k, missing) != b.get(k, missing)
+    ]
+
+
+def settings_conflict(old: RunSettings, new: RunSettings, *, shown: int = 6) -> str:
+    """The refusal of a re-submission with other settings: a few lines, the keys that
+    differ (old -> new) and the way out."""
+    changes = settings_changes(old, new)
+    lines = [
+        f"run {new.name!r} already exists with other settings"
+        f" ({len(changes)} differ{'s' if len(changes) == 1 else ''}, recorded -> new):"
+    ]
+    for key, a, b in changes[:shown]:
+        lines.append(f"  {key}: {json.dumps(a, default=str)} -> {json.dumps(b, default=str)}")
+    if len(changes) > shown:
+        lines.append(f"  ... and {len(changes) - shown} more")
+    lines.append(
+        "resume it with its own settings, or use another --run name (and another --out if"
+        " it renders the same videos: runs never share them)"
+    )
+    return "\n".join(lines)
 
 
 class RunsMixin(LedgerBase):
@@ -18,7 +65,9 @@ class RunsMixin(LedgerBase):
         """Record a run's settings once. Returns True if it is new.
 
         Re-submitting with the same settings is a no-op; with different settings it is
-        refused, since the jobs already planned would not match the new ones.
+        refused, since the jobs already planned would not match the new ones. The roots
+        (dataset, SMPL folder) are not part of a run's identity: a re-submission with
+        other roots is a relocation (:meth:`relocate_run`, the submitter's part).
         """
         key = self._run_key(run.name)
         payload = run.model_dump_json()
@@ -36,12 +85,50 @@ class RunsMixin(LedgerBase):
             return True
         existing = RunSettings.model_validate_json(self.r.hget(key, "settings"))
         if existing.comparable() != run.comparable():
-            raise LedgerError(
-                f"run {run.name!r} already exists with other settings; use another --run name"
-                " (and another --out if it renders the same videos: runs never share them)"
-                f" (existing: {existing.comparable()}, new: {run.comparable()})"
-            )
+            raise LedgerError(settings_conflict(existing, run))
         return False
+
+    def relocate_run(self, run: RunSettings, *, who: str = "") -> list[str]:
+        """Point an existing run and its unfinished jobs (planned, queued, running,
+        failed) at ``run``'s dataset root and SMPL folder; returns the ids of the jobs
+        rewritten. A running job keeps what it started with; its retry reads the new
+        spec. The relocation is recorded on the run (``relocated_at``, ``_by``,
+        ``_from``: the roots before)."""
+        key = self._run_key(run.name)
+        raw = self.r.hget(key, "settings")
+        if raw is None:
+            raise LookupError(f"no run {run.name!r}")
+        existing = RunSettings.model_validate_json(raw)
+        if existing.comparable() != run.comparable():
+            raise LedgerError(settings_conflict(existing, run))
+        roots = {f: getattr(run, f) for f in ROOT_FIELDS}
+        moved = existing.model_copy(update=roots)
+        members = self.states_members(run.name, UNFINISHED)  # type: ignore[attr-defined]
+        ids = [i for st in UNFINISHED for i, _ in members[st]]
+        rewritten: list[str] = []
+        pipe = self.r.pipeline(transaction=False)
+        for i in range(0, len(ids), 1000):
+            chunk = ids[i : i + 1000]
+            for job_id in chunk:
+                pipe.hget(self._job_key(job_id), "spec")
+            for job_id, raw_spec in zip(chunk, pipe.execute(), strict=True):
+                if raw_spec:
+                    spec = JobSpec.model_validate_json(raw_spec).model_copy(update=roots)
+                    pipe.hset(self._job_key(job_id), "spec", spec.model_dump_json())
+                    rewritten.append(job_id)
+            pipe.execute()
+        before = {f: str(getattr(existing, f)) for f in ROOT_FIELDS}
+        pipe.hset(
+            key,
+            mapping={
+                "settings": moved.model_dump_json(),
+                "relocated_at": int(time.time() * 1000),
+                "relocated_by": who,
+                "relocated_from": json.dumps(before),
+            },
+        )
+        pipe.execute()
+        return rewritten
 
     def get_run(self, name: str) -> RunSettings | None:
         raw = self.r.hget(self._run_key(name), "settings")
