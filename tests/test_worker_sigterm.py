@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 from farm_testing import (
+    LONG,
     blender_processes,
     solo_job,
     solo_run,
@@ -31,20 +32,11 @@ from farm.broker.embedded_redis import EmbeddedRedis
 from farm.local.run import start_local_worker
 from farm.sample import SampleInfo
 from farm.scheduler.ledger import JobState
-from farm.settings import FarmSettings
 from farm.storage.layout import STAGING, read_manifest
 from farm.storage.paths import attempt_dir_under
 
 pytestmark = [pytest.mark.redis, pytest.mark.blender]
 
-#: A lease far longer than the test: an expired lease cannot be what frees the job.
-LONG = FarmSettings(
-    lease_s=600.0,
-    heartbeat_s=2.0,
-    reaper_interval_s=1.0,
-    reconcile_interval_s=600.0,
-    reconcile_grace_s=300.0,
-)
 #: A stopped worker must hand its job back well inside this (the images allow 60 s).
 STOP_WITHIN_S = 60.0
 

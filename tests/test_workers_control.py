@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 from farm_testing import (
     FAST,
+    LONG,
     SOLO,
     solo_job,
     solo_run,
@@ -35,20 +36,8 @@ from farm.operator.workers import command_worker, worker_statuses
 from farm.sample import SampleInfo
 from farm.scheduler.connection import connect
 from farm.scheduler.ledger import JobState, Ledger, WorkerCommand
-from farm.settings import FarmSettings
 
 pytestmark = pytest.mark.redis
-
-#: A lease and a re-publishing far longer than the stop test: only the stopped worker's
-#: hand-back can explain another worker finishing its job within seconds.
-LONG = FarmSettings(
-    lease_s=600.0,
-    heartbeat_s=2.0,
-    reaper_interval_s=1.0,
-    reconcile_interval_s=600.0,
-    reconcile_grace_s=300.0,
-    device_probe=False,
-)
 
 
 def _farm(url: str, *args: str) -> subprocess.CompletedProcess[str]:

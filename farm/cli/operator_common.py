@@ -23,6 +23,7 @@ from rich.markup import escape
 
 from farm.cli.console import stderr_console, stdout_console
 from farm.cli.exit_codes import exit_code_for
+from farm.cli.options import Target
 from farm.errors import FarmError
 from farm.operator import actions
 from farm.operator.views import pick_run
@@ -91,35 +92,26 @@ def report(as_json: bool, doc: dict[str, Any], line: str, *, highlight: bool = F
 
 
 def change_job(
-    video: str,
-    by: str | None,
-    redis_url: str | None,
-    farm_out: Path | None,
-    run: str | None,
-    change: Callable[[LedgerConnection, str, str], str],
+    video: str, target: Target, change: Callable[[LedgerConnection, str, str], str]
 ) -> tuple[str, str, JobRecord]:
     """What exclude, include and cancel share: find the job, apply ``change(conn, job id,
     who)`` under the operator's name, and read the job back for the who and when the
     ledger recorded. Returns the job id, what ``change`` returned and the job after."""
-    with open_ledger(redis_url, farm_out) as conn:
-        rec = actions.resolve_job(conn, video, run)
-        result = change(conn, rec.id, by or actions.default_operator())
+    with open_ledger(target.redis_url, target.farm_out) as conn:
+        rec = actions.resolve_job(conn, video, target.run)
+        result = change(conn, rec.id, target.by or actions.default_operator())
         after = conn.ledger.job(rec.id)
     assert after is not None
     return rec.id, result, after
 
 
 def change_run(
-    by: str | None,
-    redis_url: str | None,
-    farm_out: Path | None,
-    run: str | None,
-    change: Callable[[LedgerConnection, str, str], T],
+    target: Target, change: Callable[[LedgerConnection, str, str], T]
 ) -> tuple[str, str, T]:
     """What pause, resume and priority share: pick the run, apply ``change(conn, run,
     who)`` under the operator's name. Returns the run, who and what ``change`` returned."""
-    with open_ledger(redis_url, farm_out) as conn:
-        name = pick_run(conn.ledger, run)
-        who = by or actions.default_operator()
+    with open_ledger(target.redis_url, target.farm_out) as conn:
+        name = pick_run(conn.ledger, target.run)
+        who = target.by or actions.default_operator()
         result = change(conn, name, who)
     return name, who, result

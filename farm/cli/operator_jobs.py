@@ -9,10 +9,11 @@ from typing import Annotated
 import typer
 
 from farm.cli.operator_common import change_job, report, when
-from farm.cli.options import ByOpt, FarmOutOpt, JobArg, JsonOpt, RedisOpt, RunOpt
+from farm.cli.options import JobArg, Target, with_target
 from farm.operator import actions
 
 
+@with_target()
 def exclude_command(
     video: JobArg,
     reason: Annotated[
@@ -20,23 +21,17 @@ def exclude_command(
         typer.Option("--reason", help="Why the video is taken out.", case_sensitive=False),
     ],
     note: Annotated[str, typer.Option("--note", help="Free text for the record.")] = "",
-    by: ByOpt = None,
-    redis_url: RedisOpt = None,
-    farm_out: FarmOutOpt = None,
-    run: RunOpt = None,
-    as_json: JsonOpt = False,
+    *,
+    target: Target,
 ) -> None:
     """Take a video out of the run (who and when are recorded; export skips it)."""
     job_id, prev, after = change_job(
         video,
-        by,
-        redis_url,
-        farm_out,
-        run,
+        target,
         lambda conn, job_id, who: actions.exclude(conn, job_id, reason, note=note, who=who),
     )
     report(
-        as_json,
+        target.as_json,
         {
             "job": job_id,
             "previous_state": prev,
@@ -52,56 +47,46 @@ def exclude_command(
     )
 
 
+@with_target()
 def include_command(
     video: JobArg,
-    by: ByOpt = None,
-    redis_url: RedisOpt = None,
-    farm_out: FarmOutOpt = None,
-    run: RunOpt = None,
-    as_json: JsonOpt = False,
+    *,
+    target: Target,
 ) -> None:
     """Take an excluded video back into the run."""
     # A refusal (the job is not excluded) is a LedgerError, reported by open_ledger.
     job_id, state, after = change_job(
         video,
-        by,
-        redis_url,
-        farm_out,
-        run,
+        target,
         lambda conn, job_id, who: actions.include(conn, job_id, who=who),
     )
     included_at = after.raw.get("included_at")
     at = int(included_at) / 1000.0 if included_at else None
     who = after.raw.get("included_by")
     report(
-        as_json,
+        target.as_json,
         {"job": job_id, "state": state, "by": who, "at": at},
         f"[green]included[/green] {job_id}: now {state}, by {who} at {when(at)}"
         + (" (message sent to the queue)" if state == "queued" else ""),
     )
 
 
+@with_target()
 def cancel_command(
     video: JobArg,
-    by: ByOpt = None,
-    redis_url: RedisOpt = None,
-    farm_out: FarmOutOpt = None,
-    run: RunOpt = None,
-    as_json: JsonOpt = False,
+    *,
+    target: Target,
 ) -> None:
     """Cancel a queued or running job: its Blender is killed, nothing of it is kept, and
     it ends as failed (cancelled); `farm requeue` brings it back."""
     job_id, prev, after = change_job(
         video,
-        by,
-        redis_url,
-        farm_out,
-        run,
+        target,
         lambda conn, job_id, who: actions.cancel(conn, job_id, who=who),
     )
     who = after.raw.get("cancelled_by")
     report(
-        as_json,
+        target.as_json,
         {"job": job_id, "previous_state": prev, "state": after.state.value, "by": who},
         f"[red]cancelled[/red] {job_id} (was {prev}), by {who}"
         + ("; its worker stops it at its next heartbeat" if prev == "running" else ""),

@@ -7,7 +7,7 @@ wherever it runs; it acts at its next heartbeat (a few seconds).
 
 from __future__ import annotations
 
-from pathlib import Path
+from collections.abc import Callable
 from typing import Annotated
 
 import typer
@@ -16,7 +16,7 @@ from rich.table import Table
 from rich.text import Text
 
 from farm.cli.operator_common import console, open_ledger, print_json, report, when
-from farm.cli.options import ByOpt, FarmOutOpt, JsonOpt, RedisOpt
+from farm.cli.options import FarmOutOpt, JsonOpt, RedisOpt, Target, with_target
 from farm.operator import actions
 from farm.operator.views import format_duration
 from farm.operator.workers import WorkerCommand, WorkerStatus, command_worker, worker_statuses
@@ -112,61 +112,47 @@ _SAYS = {
 }
 
 
-def _command(
-    command: WorkerCommand,
-    name: str,
-    by: str | None,
-    redis_url: str | None,
-    farm_out: Path | None,
-    as_json: bool,
-) -> None:
-    who = by or actions.default_operator()
-    with open_ledger(redis_url, farm_out) as conn:
+def _command(command: WorkerCommand, name: str, target: Target) -> None:
+    who = target.by or actions.default_operator()
+    with open_ledger(target.redis_url, target.farm_out) as conn:
         ctl = command_worker(conn, name, command, who=who)
     report(
-        as_json,
+        target.as_json,
         {"worker": name, "command": command.value, "by": who, "at": ctl.at},
         f"[bold]{command.value}[/bold] {name} (by {who}): it {_SAYS[command]}.",
     )
 
 
-@workers_app.command("drain")
-def drain_command(
-    name: WorkerArg,
-    by: ByOpt = None,
-    redis_url: RedisOpt = None,
-    farm_out: FarmOutOpt = None,
-    as_json: JsonOpt = False,
-) -> None:
-    """Let the worker finish its current job and claim no more.
+def _worker_command(command: WorkerCommand, doc: str) -> Callable[..., None]:
+    """The ``farm workers <command> NAME`` command that gives the worker ``command``."""
 
-    Messages it receives meanwhile go back to the queue for other workers."""
-    _command(WorkerCommand.DRAIN, name, by, redis_url, farm_out, as_json)
+    @with_target(run=False)
+    def give(name: WorkerArg, *, target: Target) -> None:
+        _command(command, name, target)
+
+    give.__doc__ = doc
+    give.__name__ = f"{command.value}_command"
+    return give
 
 
-@workers_app.command("resume")
-def resume_command(
-    name: WorkerArg,
-    by: ByOpt = None,
-    redis_url: RedisOpt = None,
-    farm_out: FarmOutOpt = None,
-    as_json: JsonOpt = False,
-) -> None:
-    """Let a drained or quarantined worker claim jobs again.
+for _command_, _doc in (
+    (
+        WorkerCommand.DRAIN,
+        """Let the worker finish its current job and claim no more.
 
-    A quarantined worker re-runs its device probe first and claims only if it passes."""
-    _command(WorkerCommand.RESUME, name, by, redis_url, farm_out, as_json)
+    Messages it receives meanwhile go back to the queue for other workers.""",
+    ),
+    (
+        WorkerCommand.RESUME,
+        """Let a drained or quarantined worker claim jobs again.
 
+    A quarantined worker re-runs its device probe first and claims only if it passes.""",
+    ),
+    (
+        WorkerCommand.STOP,
+        """Hand the worker's current job back, as SIGTERM does, and make it exit.
 
-@workers_app.command("stop")
-def stop_command(
-    name: WorkerArg,
-    by: ByOpt = None,
-    redis_url: RedisOpt = None,
-    farm_out: FarmOutOpt = None,
-    as_json: JsonOpt = False,
-) -> None:
-    """Hand the worker's current job back, as SIGTERM does, and make it exit.
-
-    Another worker takes the job at once."""
-    _command(WorkerCommand.STOP, name, by, redis_url, farm_out, as_json)
+    Another worker takes the job at once.""",
+    ),
+):
+    workers_app.command(_command_.value)(_worker_command(_command_, _doc))

@@ -20,8 +20,13 @@ The run options of ``farm run``, ``submit`` and ``job`` are in :mod:`farm.cli.ru
 
 from __future__ import annotations
 
+import functools
+import inspect
+import typing
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -53,8 +58,65 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON for scripts.")
 ByOpt = Annotated[str | None, typer.Option("--by", help="Who is recorded (default: user@host).")]
 JobArg = Annotated[str, typer.Argument(help="Job id (run/split/video) or video name.")]
 
+
+@dataclass(frozen=True)
+class Target:
+    """Where an operator command finds the ledger (``--redis`` or ``--farm-out``), which
+    run (``--run``), who acts (``--by``) and how it answers (``--json``)."""
+
+    by: str | None = None
+    redis_url: str | None = None
+    farm_out: Path | None = None
+    run: str | None = None
+    as_json: bool = False
+
+
+#: The options that make a :class:`Target`, as a command declares them.
+_TARGET_OPTIONS: tuple[tuple[str, Any, Any], ...] = (
+    ("by", ByOpt, None),
+    ("redis_url", RedisOpt, None),
+    ("farm_out", FarmOutOpt, None),
+    ("run", RunOpt, None),
+    ("as_json", JsonOpt, False),
+)
+
+
+def with_target(*, run: bool = True) -> Callable[[Callable[..., None]], Callable[..., None]]:
+    """Declare the target options once for a command: ``fn(..., target)`` becomes a
+    command that takes its own parameters, then ``--by``, ``--redis``, ``--farm-out``,
+    ``--run`` (unless ``run`` is False) and ``--json``, and gets them as one
+    :class:`Target`."""
+
+    def wrap(fn: Callable[..., None]) -> Callable[..., None]:
+        hints = typing.get_type_hints(fn, include_extras=True)
+        own = [
+            p.replace(annotation=hints[p.name])
+            for p in inspect.signature(fn).parameters.values()
+            if p.name != "target"
+        ]
+        names = [n for n, _, _ in _TARGET_OPTIONS if run or n != "run"]
+        extra = [
+            inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, default=d, annotation=a)
+            for n, a, d in _TARGET_OPTIONS
+            if n in names
+        ]
+
+        @functools.wraps(fn)
+        def command(*args: Any, **kwargs: Any) -> None:
+            target = Target(**{n: kwargs.pop(n) for n in names})
+            fn(*args, **kwargs, target=target)
+
+        command.__signature__ = inspect.Signature(own + extra, return_annotation=None)  # type: ignore[attr-defined]
+        command.__annotations__ = {p.name: p.annotation for p in own + extra}
+        del command.__wrapped__  # Typer must read the new signature, not fn's
+        return command
+
+    return wrap
+
+
 __all__ = [
     "REDIS_HELP",
+    "Target",
     "ByOpt",
     "FarmOutOpt",
     "JobArg",
@@ -62,4 +124,5 @@ __all__ = [
     "RedisOpt",
     "RequiredRedisOpt",
     "RunOpt",
+    "with_target",
 ]
