@@ -230,13 +230,18 @@ def run_alerts(
     workers: Sequence[WorkerLike],
     *,
     now: float,
-    paused: bool = False,
+    paused: bool | None = None,
     split: bool | None = None,
 ) -> list[Alert]:
     """The run's alerts (:func:`stall_alerts`) from the ledger. A run an operator
-    paused, or one with nothing queued, has none: it waits on purpose, or for nobody."""
+    paused, or one with nothing queued, has none: it waits on purpose, or for nobody.
+    ``paused`` and ``split`` are read from the ledger unless the caller knows them."""
     queued = by_state.get(JobState.QUEUED.value, 0)
-    if paused or queued <= 0:
+    if queued <= 0:
+        return []
+    if paused is None:
+        paused = ledger.run_paused(run) is not None
+    if paused:
         return []
     if split is None:
         settings = ledger.get_run(run)

@@ -270,15 +270,7 @@ class FarmCollector:
         (each of the run's stages, 0 or 1) and alerts by kind (every kind, 0 included)."""
         settings = ledger.get_run(run)
         split = bool(settings is not None and settings.split)
-        alerts = run_alerts(
-            ledger,
-            run,
-            by_state,
-            workers,
-            now=now,
-            paused=ledger.run_paused(run) is not None,
-            split=split,
-        )
+        alerts = run_alerts(ledger, run, by_state, workers, now=now, split=split)
         stalled = {a.stage for a in alerts if a.stalled}
         stages = ("simulate", "render") if split else ("all",)
         for stage in (*stages, *sorted(stalled - set(stages))):

@@ -256,15 +256,9 @@ def _live_fields(tracker: RunTracker, failures: int, by_state: dict[str, int]) -
     workers = worker_rows(ledger, now=now)
     control = _run_control(ledger, run)
     settings = ledger.get_run(run)
-    alerts = run_alerts(
-        ledger,
-        run,
-        by_state,
-        workers,
-        now=now,
-        paused="paused_by" in control,
-        split=bool(settings is not None and settings.split),
-    )
+    split = bool(settings is not None and settings.split)
+    paused = "paused_by" in control
+    alerts = run_alerts(ledger, run, by_state, workers, now=now, paused=paused, split=split)
     return {
         "recent_failures": _failure_items(events),
         "workers": workers,
