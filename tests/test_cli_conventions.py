@@ -6,8 +6,9 @@
   ``farm job`` has no ``--preset``);
 - options that take one of a fixed set list the set from the code's own tables, and
   any other value is a usage error (exit 2) naming the allowed values;
-- tables keep whole names at 80 columns: folded on a terminal, on one line in a pipe
-  (a real redis-server holds a ledger with a long job name);
+- tables keep whole headers and whole names at 80 columns, a name never folded onto
+  two lines, and on one line in a pipe (a real redis-server holds a ledger with a long
+  job name);
 - the progress display of ``farm run`` and ``farm export``: a bar with the count and
   an ETA on a terminal, plain lines otherwise;
 - exit statuses from one enum: usage errors 2, state conflicts 3, documented in
@@ -284,31 +285,66 @@ def test_piped_tables_keep_whole_names_on_one_line_at_80_columns(
     assert any(LONG_WORKER in line for line in res.stdout.splitlines()), res.stdout
 
 
-def _cells(text: str, column: int) -> str:
-    """A box table's ``column`` (0: the first), its lines joined: a folded name whole."""
-    rows = [line.split("│") for line in text.splitlines() if line.count("│") > column + 1]
-    return "".join(r[column + 1].strip() for r in rows)
+def _render(renderable: Any, width: int) -> str:
+    buf = io.StringIO()
+    FarmConsole(file=buf, force_terminal=True, width=width, color_system=None).print(renderable)
+    return buf.getvalue()
+
+
+def _header_cells(text: str) -> list[str]:
+    """The header cells of every box table in ``text`` (the lines between ┏ and ┡)."""
+    cells: list[str] = []
+    inside = False
+    for line in text.splitlines():
+        if line.startswith("┏"):
+            inside = True
+        elif line.startswith("┡"):
+            inside = False
+        elif inside:
+            cells += [c.strip() for c in line.strip("┃ ").split("┃")]
+    return cells
 
 
 @pytest.mark.redis
-def test_on_an_80_column_terminal_long_names_fold_instead_of_being_cut(ledger: _Ledger) -> None:
-    from farm.cli.operator_status import status_renderable
+@pytest.mark.parametrize("width", [80, 120])
+def test_tables_at_80_and_120_columns_keep_whole_headers_and_names(
+    ledger: _Ledger, width: int
+) -> None:
+    from farm.cli.operator_status import STATE_SHORT, _progress, status_renderable
+    from farm.cli.operator_workers import _table
+    from farm.local.run import summary_table
     from farm.operator.tracker import RunTracker
     from farm.operator.views import overview
+    from farm.operator.workers import worker_statuses
 
     ov = overview(RunTracker(ledger.led, RUN))
-    buf = io.StringIO()
-    FarmConsole(file=buf, force_terminal=True, width=80, color_system=None).print(
-        status_renderable(ov)
-    )
-    text = buf.getvalue()
-    assert max(len(line) for line in text.splitlines()) <= 80
-    assert f"train/{LONG_SEQ}" not in text  # it did not fit: folded onto more lines
-    # Headers may be shortened to fit ten columns into 80; the names in the rows never.
-    names = _cells(text, 0)
-    assert f"train/{LONG_SEQ}" in names and LONG_WORKER in names
-    assert ledger.ids["running"] in _cells(text, 3)  # the worker's current job
-    assert "…" not in names + _cells(text, 3)
+    names = (f"train/{LONG_SEQ}", LONG_WORKER, ledger.ids["running"])
+    views = {
+        "status": (status_renderable(ov), names),
+        "watch": (_progress(ov, width), (f"run {RUN}", "train", "validation")),
+        "workers": (_table(worker_statuses(ledger.led)), names[1:]),
+        "run": (summary_table(ledger.led.summary(RUN)), names[:1]),
+    }
+    for view, (renderable, whole) in views.items():
+        text = _render(renderable, width)
+        lines = text.splitlines()
+        assert max(len(line) for line in lines) <= width, (view, text)
+        assert "…" not in text, (view, text)
+        for line in lines:  # no table cut at the right edge
+            assert line[:1] not in "┏┃┡│├└" or line.rstrip()[-1] in "┓┃┩│┤┘", (view, text)
+        for name in whole:  # on one line, never folded onto two
+            if len(name) <= width - 4:
+                assert any(name in line for line in lines), (view, name, text)
+            else:  # longer than the width: whole on the lines of its own reference
+                assert name in "".join(lines), (view, name, text)
+        for head in _header_cells(text):
+            assert head and " " not in head.strip() or head in {"gt suspect", "current job",
+                "jobs done"}, (view, head)  # fmt: skip
+        if view == "watch" and width < 120:
+            assert f"{STATE_SHORT['queued']} 1" in text and "queu" not in text, text
+    # At 80 columns the short headers are explained once, under their table.
+    text = _render(status_renderable(ov), 80)
+    assert "q queued" in text and "ok succeeded" in text, text
 
 
 def test_a_console_off_a_terminal_is_wide_whatever_columns_says(

@@ -2,7 +2,7 @@
 ETA, workers and recent failures, once or live (``--watch``), as Rich tables or JSON.
 
 The numbers are :func:`farm.operator.views.overview`'s; this module only draws them.
-Name columns fold rather than cut a name (:mod:`farm.cli.console`).
+Tables fit their width with whole names and headers (:mod:`farm.util.tables`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import typer
 from rich.console import Group
 from rich.live import Live
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
-from rich.table import Table
+from rich.table import Column
 from rich.text import Text
 
 from farm.cli.operator_common import (
@@ -29,29 +29,42 @@ from farm.cli.options import FarmOutOpt, JsonOpt, RedisOpt, RunOpt
 from farm.operator.tracker import RunTracker
 from farm.operator.views import GroupProgress, RunOverview, format_duration, overview, pick_run
 from farm.scheduler.ledger import JobState
+from farm.util.tables import Col, FitTable
+
+#: The state columns' short headers, as in ``farm run``'s table.
+STATE_SHORT = {
+    "planned": "plan",
+    "queued": "q",
+    "running": "run",
+    "succeeded": "ok",
+    "failed": "fail",
+    "excluded": "excl",
+}
 
 
 def _state_cells(jobs: dict[str, int]) -> list[Text]:
     return [Text(str(jobs.get(s.value, 0) or ""), style=STATE_STYLE[s.value]) for s in JobState]
 
 
-def _group_table(title: str, groups: list[GroupProgress], label: str) -> Table:
-    t = Table(title=title, title_justify="left", expand=False)
-    t.add_column(label, overflow="fold")  # a sequence name, whole
-    t.add_column("done", justify="right")
-    for s in JobState:
-        t.add_column(s.value, justify="right", style=STATE_STYLE[s.value])
-    t.add_column("frames", justify="right")
-    t.add_column("gt suspect", justify="right", style="bold red")
-    for g in groups:
-        t.add_row(
+def _group_table(title: str, groups: list[GroupProgress], label: str) -> FitTable:
+    cols = [
+        Col(label, kind="name"),
+        Col("done"),
+        *(Col(s.value, STATE_SHORT[s.value], style=STATE_STYLE[s.value]) for s in JobState),
+        Col("frames"),
+        Col("gt suspect", "gt?", style="bold red"),
+    ]
+    rows = [
+        [
             g.name,
             f"{g.finished}/{g.total}",
             *_state_cells(g.jobs),
             f"{g.frames_done}/{g.frames_expected}",
             str(g.gt_suspect or ""),
-        )
-    return t
+        ]
+        for g in groups
+    ]
+    return FitTable(title, cols, rows)
 
 
 def _headline(ov: RunOverview) -> Text:
@@ -104,39 +117,57 @@ def _alerts(ov: RunOverview) -> Text | None:
     return text
 
 
-def _workers_table(ov: RunOverview) -> Table:
-    t = Table(title="workers", title_justify="left")
-    for col in ("worker", "host", "device", "current job", "heartbeat", "alive", "state"):
-        t.add_column(col, overflow="fold")  # names and job ids whole, on more lines
+def _workers_table(ov: RunOverview) -> FitTable:
+    cols = [
+        Col("worker", kind="name"),
+        Col("host", kind="name"),
+        Col("device"),
+        Col("current job", "job", kind="name"),
+        Col("heartbeat", "beat"),
+        Col("alive"),
+        Col("state", kind="text"),
+    ]
     styles = {"paused": "yellow", "quarantined": "red", "silent": "red", "working": "green"}
+    rows: list[list[str | Text]] = []
     for w in ov.workers:
         device = w.device + (f":{w.gpu}" if w.gpu != "" else "")
         state = w.state + (f": {w.state_reason}" if w.state_reason else "")
-        t.add_row(
-            w.name,
-            w.host,
-            device,
-            w.current_job or "-",
-            f"{format_duration(w.heartbeat_age_s)} ago",
-            Text("yes", style="green") if w.alive else Text("no", style="red"),
-            Text(state, style=styles.get(w.state, "")),
+        rows.append(
+            [
+                w.name,
+                w.host,
+                device,
+                w.current_job or "-",
+                f"{format_duration(w.heartbeat_age_s)} ago",
+                Text("yes", style="green") if w.alive else Text("no", style="red"),
+                Text(state, style=styles.get(w.state, "")),
+            ]
         )
     if not ov.workers:
-        t.add_row("(none registered)", "", "", "", "", "", "")
-    return t
+        rows.append(["(none registered)", "", "", "", "", "", ""])
+    return FitTable("workers", cols, rows)
 
 
-def _failures_table(ov: RunOverview) -> Table:
+def _failures_table(ov: RunOverview) -> FitTable:
     classes = ", ".join(f"{k} {v}" for k, v in ov.failed_by_class.items()) or "none"
-    t = Table(title=f"recent failures (failed jobs by class: {classes})", title_justify="left")
-    for col in ("when", "job", "what", "class", "message"):
-        t.add_column(col, overflow="fold")
-    for f in ov.recent_failures:
-        style = "red" if f.type == "failed" else "yellow"
-        t.add_row(
-            when(f.ts), f.job, Text(f.type, style=style), f.failure_class, first_line(f.message)
-        )
-    return t
+    cols = [
+        Col("when", kind="number"),
+        Col("job", kind="name"),
+        Col("what"),
+        Col("class"),
+        Col("message", kind="text"),
+    ]
+    rows: list[list[str | Text]] = [
+        [
+            when(f.ts),
+            f.job,
+            Text(f.type, style="red" if f.type == "failed" else "yellow"),
+            f.failure_class,
+            first_line(f.message),
+        ]
+        for f in ov.recent_failures
+    ]
+    return FitTable(f"recent failures (failed jobs by class: {classes})", cols, rows)
 
 
 def status_renderable(ov: RunOverview, *, sequences: bool = True) -> Group:
@@ -155,24 +186,33 @@ def status_renderable(ov: RunOverview, *, sequences: bool = True) -> Group:
     return Group(*parts)
 
 
-def _progress(ov: RunOverview) -> Progress:
-    """Job bars (finished of total) for the run and each split, frames alongside."""
+#: Below this width the ``--watch`` bars are shorter and say the states in short.
+WIDE = 120
+
+
+def _progress(ov: RunOverview, width: int) -> Progress:
+    """Job bars (finished of total) for the run and each split, frames alongside; at
+    ``width`` under :data:`WIDE` a shorter bar and the states' short names (q, run, ok)."""
+    wide = width >= WIDE
+    names = [f"run {ov.run}", *(g.name for g in ov.splits)]
     p = Progress(
-        TextColumn("{task.description:<22}"),
-        BarColumn(bar_width=40),
+        TextColumn("{task.description}", table_column=Column(no_wrap=True)),
+        BarColumn(bar_width=40 if wide else 16),
         MofNCompleteColumn(),
-        TextColumn("jobs  {task.fields[frames]} frames  {task.fields[states]}"),
+        TextColumn("{task.fields[rest]}", table_column=Column(overflow="fold")),
         auto_refresh=False,
     )
 
     def add(name: str, total: int, finished: int, fd: int, fe: int, jobs: dict[str, int]) -> None:
-        states = " ".join(f"{k[:4]} {v}" for k, v in jobs.items() if v)
+        label = (lambda k: k) if wide else (lambda k: STATE_SHORT.get(k, k))
+        states = " ".join(f"{label(k)} {v}" for k, v in jobs.items() if v)
+        rest = f"jobs  {fd}/{fe} frames  {states}" if wide else f"{fd}/{fe} fr  {states}"
         p.add_task(
-            name, total=max(total, 1), completed=finished, frames=f"{fd}/{fe}", states=states
+            name.ljust(max(map(len, names))), total=max(total, 1), completed=finished, rest=rest
         )
 
     terminal = sum(ov.by_state.get(s, 0) for s in ("succeeded", "failed", "excluded"))
-    add(f"run {ov.run}", ov.total, terminal, ov.frames_done, ov.frames_expected, ov.by_state)
+    add(names[0], ov.total, terminal, ov.frames_done, ov.frames_expected, ov.by_state)
     for g in ov.splits:
         add(g.name, g.total, g.finished, g.frames_done, g.frames_expected, g.jobs)
     return p
@@ -213,7 +253,10 @@ def status_command(
                         print_json(ov.model_dump(mode="json"))
                     else:
                         live.update(
-                            Group(_progress(ov), status_renderable(ov, sequences=sequences)),
+                            Group(
+                                _progress(ov, console.width),
+                                status_renderable(ov, sequences=sequences),
+                            ),
                             refresh=True,
                         )
                     if ov.done:

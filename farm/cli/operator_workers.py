@@ -12,7 +12,6 @@ from typing import Annotated
 
 import typer
 from rich.console import Group
-from rich.table import Table
 from rich.text import Text
 
 from farm.cli.operator_common import console, open_ledger, print_json, report, when
@@ -20,6 +19,7 @@ from farm.cli.options import ByOpt, FarmOutOpt, JsonOpt, RedisOpt
 from farm.operator import actions
 from farm.operator.views import format_duration
 from farm.operator.workers import WorkerCommand, WorkerStatus, command_worker, worker_statuses
+from farm.util.tables import Col, FitTable
 
 workers_app = typer.Typer(
     help="The workers: their table (no command), or drain, resume or stop one by name.",
@@ -66,34 +66,44 @@ def workers_command(
             }
         )
         return
-    parts: list[Table | Text] = [_table(rows)]
+    parts: list[FitTable | Text] = [_table(rows)]
     if history:
         lines = [f"{when(h.at)}  {h.command.value:<6}  {h.worker}  by {h.by}" for h in history]
         parts.append(Text("last commands to workers:\n" + "\n".join(lines)))
     console.print(Group(*parts))
 
 
-def _table(rows: list[WorkerStatus]) -> Table:
-    t = Table(title="workers", title_justify="left")
-    cols = ("worker", "host", "state", "current job", "jobs done", "frames/min", "uptime")
-    for col in (*cols, "versions", "asked"):
-        t.add_column(col, overflow="fold")  # names and job ids whole, on more lines
+def _table(rows: list[WorkerStatus]) -> FitTable:
+    cols = [
+        Col("worker", kind="name"),
+        Col("host", kind="name"),
+        Col("state", kind="text"),
+        Col("current job", "job", kind="name"),
+        Col("jobs done", "done"),
+        Col("frames/min", "f/min"),
+        Col("uptime", "up"),
+        Col("versions", kind="text"),
+        Col("asked", kind="text"),
+    ]
+    cells: list[list[str | Text]] = []
     for w in rows:
         state = w.state + (f": {w.state_reason}" if w.state_reason else "")
-        t.add_row(
-            w.name,
-            w.host,
-            Text(state, style=_STYLES.get(w.state, "")),
-            w.current_job or "-",
-            str(w.jobs_done),
-            "-" if w.frames_per_min is None else f"{w.frames_per_min:.1f}",
-            "-" if w.uptime_s is None else format_duration(w.uptime_s),
-            ", ".join(f"{k} {v}" for k, v in w.versions.items()),
-            _asked(w),
+        cells.append(
+            [
+                w.name,
+                w.host,
+                Text(state, style=_STYLES.get(w.state, "")),
+                w.current_job or "-",
+                str(w.jobs_done),
+                "-" if w.frames_per_min is None else f"{w.frames_per_min:.1f}",
+                "-" if w.uptime_s is None else format_duration(w.uptime_s),
+                ", ".join(f"{k} {v}" for k, v in w.versions.items()),
+                _asked(w),
+            ]
         )
     if not rows:
-        t.add_row("(none registered)", *[""] * 8)
-    return t
+        cells.append(["(none registered)", *[""] * 8])
+    return FitTable("workers", cols, cells)
 
 
 def _asked(w: WorkerStatus) -> str:

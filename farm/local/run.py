@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rich.console import Console
-from rich.table import Table
+from rich.text import Text
 
 from farm.broker.embedded_redis import EmbeddedRedis, read_live_info
 from farm.errors import FarmError, SettingsError
@@ -41,6 +41,7 @@ from farm.settings import FarmSettings
 from farm.storage.paths import farm_dir, local_workers_log_dir, redis_info_path
 from farm.storage.roots import LocalRoot
 from farm.util.child_process import child_preexec
+from farm.util.tables import Col, FitTable
 
 
 def read_redis_info(output_root: Path) -> dict[str, object] | None:
@@ -173,17 +174,23 @@ def progress_line(s: RunSummary) -> str:
     )
 
 
-def summary_table(summary: RunSummary) -> Table:
-    t = Table(title=f"run {summary.run}: {summary.total} jobs")
-    t.add_column("split/sequence", overflow="fold")  # whole names, folded to fit
+#: The state columns' short headers at a narrow width (their legend under the table).
+_STATE_SHORT = {"planned": "plan", "queued": "q", "running": "run", "succeeded": "ok"}
+
+
+def summary_table(summary: RunSummary) -> FitTable:
+    """Jobs by state per split/sequence and in total; whole names at any width."""
     states = [s.value for s in JobState]
-    for st in states:
-        t.add_column(st, justify="right")
+    cols = [
+        Col("split/sequence", kind="name"),
+        *(Col(st, _STATE_SHORT.get(st, st[:4])) for st in states),
+    ]
+    rows: list[list[str | Text]] = []
     for group in sorted(summary.by_sequence):
         row = summary.by_sequence[group]
-        t.add_row(group, *(str(row.get(st, 0) or "") for st in states))
-    t.add_section()
-    t.add_row("total", *(str(summary.by_state.get(st, 0)) for st in states))
+        rows.append([group, *(str(row.get(st, 0) or "") for st in states)])
+    t = FitTable(f"run {summary.run}: {summary.total} jobs", cols, rows)
+    t.add_total(["total", *(str(summary.by_state.get(st, 0)) for st in states)])
     return t
 
 
