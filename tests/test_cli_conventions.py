@@ -206,6 +206,23 @@ def test_an_unknown_option_is_a_usage_error() -> None:
     assert res.exit_code == ExitCode.USAGE == 2
 
 
+def test_usage_errors_and_farm_errors_print_in_one_style(tmp_path: Path) -> None:
+    """``error: ...`` on stderr, no box; a usage error adds its usage line."""
+    usage = _invoke("status", "--no-such-option", columns=80)
+    bad_value = _invoke("status", "--interval", "0", columns=80)
+    farm = _invoke("status", "--farm-out", str(tmp_path / "nothing"), columns=80)
+    for res in (usage, bad_value, farm):
+        assert res.exit_code == ExitCode.USAGE, res.output
+        assert res.stderr.startswith("error: "), res.stderr
+        assert not set("╭╮╰╯│─") & set(res.stderr), res.stderr
+    assert usage.stderr.splitlines()[:2] == [
+        "error: No such option: --no-such-option",
+        "Usage: farm status [OPTIONS]",
+    ], usage.stderr
+    assert "--interval" in bad_value.stderr and "Usage: farm status" in bad_value.stderr
+    assert "no local run" in farm.stderr and "Usage:" not in farm.stderr
+
+
 # -- against a real ledger: conflicts and whole names -------------------------------------
 
 RUN = "conv"

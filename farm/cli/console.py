@@ -3,7 +3,8 @@
 Rich fits everything into the console's width, 80 columns when it cannot ask a
 terminal, and cuts what does not fit with "…": a job id or video name cut short in
 ``farm status | grep`` or a CI log is a name nobody can paste back into ``farm logs``.
-So on a terminal the tables keep names whole (:mod:`farm.util.tables`), and when the output is not a terminal the console is
+So on a terminal the tables keep names whole (:mod:`farm.util.tables`), and when
+the output is not a terminal the console is
 :data:`PIPE_WIDTH` wide, whatever ``COLUMNS`` says, so every row stays whole on one
 line. A width given explicitly (tests) is kept as given.
 """
