@@ -16,7 +16,9 @@ the new one an output root of its own.
 
 from __future__ import annotations
 
+import getpass
 import re
+import socket
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -49,6 +51,15 @@ def _publish_written(wrote: Future[list[str]], publish: Callable[[list[str]], No
     return ids
 
 
+def submitter() -> str:
+    """``user@host``: who submits, when no name is given."""
+    try:
+        user = getpass.getuser()
+    except (KeyError, OSError):
+        user = "unknown"
+    return f"{user}@{socket.gethostname()}"
+
+
 def submit_run(
     ledger: Ledger,
     run: RunSettings,
@@ -72,7 +83,7 @@ def submit_run(
     if plan is None:
         plan = plan_run(run)
     refuse_shared_videos(ledger, run, plan)
-    new_run = ledger.create_run(run)
+    new_run = ledger.create_run(run, who=by or submitter())
     relocated = "" if new_run else relocate(ledger, run, publish, by=by, output=output)
     if priority is not None:
         ledger.set_run_priority(run.name, priority, who=by)

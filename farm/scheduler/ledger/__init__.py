@@ -8,6 +8,7 @@ of each transition.
 
 from __future__ import annotations
 
+from farm.scheduler.ledger.archive import ArchiveMixin, RunArchive
 from farm.scheduler.ledger.counters import CountersMixin
 from farm.scheduler.ledger.decisions import DecisionsMixin
 from farm.scheduler.ledger.events import EventsMixin
@@ -52,6 +53,7 @@ __all__ = [
     "JobState",
     "Ledger",
     "LedgerError",
+    "RunArchive",
     "RunStats",
     "RunSummary",
     "WorkerCommand",
@@ -71,6 +73,7 @@ class Ledger(
     EventsMixin,
     WorkerRegistryMixin,
     WorkerControlMixin,
+    ArchiveMixin,
 ):
     """All reads and atomic writes of the job ledger, over one redis-py client: the
     concepts of the package's modules on one connection (:class:`LedgerBase`).

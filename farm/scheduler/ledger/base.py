@@ -83,6 +83,7 @@ class LedgerBase:
                 "changes",
                 "fields",
                 "members",
+                "archive_run",
             )
         }
 

@@ -61,8 +61,9 @@ def settings_conflict(old: RunSettings, new: RunSettings, *, shown: int = 6) -> 
 class RunsMixin(LedgerBase):
     """A run's settings and its operator controls: pause, priority, routes."""
 
-    def create_run(self, run: RunSettings) -> bool:
-        """Record a run's settings once. Returns True if it is new.
+    def create_run(self, run: RunSettings, *, who: str = "") -> bool:
+        """Record a run's settings once (and ``who`` submitted it, ``created_by``).
+        Returns True if it is new.
 
         Re-submitting with the same settings is a no-op; with different settings it is
         refused, since the jobs already planned would not match the new ones. The roots
@@ -78,6 +79,7 @@ class RunsMixin(LedgerBase):
                 mapping={
                     "name": run.name,
                     "created_at": int(time.time() * 1000),
+                    "created_by": who,
                     "stages": "split" if run.split else "combined",
                 },
             )
@@ -140,6 +142,10 @@ class RunsMixin(LedgerBase):
     def run_created_at(self, run: str) -> float | None:
         v = self.r.hget(self._run_key(run), "created_at")
         return int(v) / 1000.0 if v else None
+
+    def run_created_by(self, run: str) -> str:
+        """Who submitted the run ('' where that was not recorded)."""
+        return self.r.hget(self._run_key(run), "created_by") or ""
 
     def _ctl_key(self, run: str) -> str:
         """The run's operator-only control hash (pause flags). Apart from the run's own
