@@ -18,6 +18,7 @@ from farm.cli.exit_codes import exit_code_for
 from farm.cli.options import FarmOutOpt, RedisOpt, RunOpt
 from farm.contract import SPLITS
 from farm.errors import FarmError, SettingsError
+from farm.operator.views import several_runs
 
 console = stdout_console()
 err_console = stderr_console()
@@ -91,10 +92,11 @@ def _exclusions(
         ledger = conn.ledger
         if run is None:
             runs = ledger.runs()
-            if len(runs) != 1:
-                raise SettingsError(
-                    f"the ledger at {conn.source} holds runs {runs or 'none'}: pass --run NAME"
-                )
+            if not runs:
+                raise SettingsError(f"the ledger at {conn.source} holds no runs")
+            if len(runs) > 1:
+                held = f"the ledger at {conn.source} holds several runs"
+                raise SettingsError(several_runs(runs, held))
             run = runs[0]
         settings = ledger.get_run(run)
         if settings is None:

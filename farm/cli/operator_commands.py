@@ -1,4 +1,4 @@
-"""``farm status``, ``requeue``, ``exclude``, ``include``, ``cancel``, ``pause``,
+"""``farm runs``, ``status``, ``requeue``, ``exclude``, ``include``, ``cancel``, ``pause``,
 ``resume``, ``priority``, ``logs``, ``workers``: registered here, in the order ``farm --help`` lists
 them; each group of commands lives in a module of its own.
 
@@ -18,10 +18,12 @@ from farm.cli.app import app
 from farm.cli.operator_jobs import cancel_command, exclude_command, include_command
 from farm.cli.operator_logs import logs_command
 from farm.cli.operator_requeue import requeue_command
+from farm.cli.operator_runlist import runs_app
 from farm.cli.operator_runs import pause_command, priority_command, resume_command
 from farm.cli.operator_status import status_command
 from farm.cli.operator_workers import workers_app
 
+app.add_typer(runs_app, name="runs")
 app.command("status")(status_command)
 app.command("requeue")(requeue_command)
 app.command("exclude")(exclude_command)

@@ -17,6 +17,7 @@ from enum import StrEnum
 
 from farm.broker.celery_app import reprioritise
 from farm.contract import SPLITS
+from farm.operator.views import several_runs
 from farm.scheduler.connection import LedgerConnection
 from farm.scheduler.ledger import JobRecord, JobState, LedgerError
 from farm.scheduler.priority import RunPriority
@@ -62,8 +63,9 @@ def resolve_job(conn: LedgerConnection, ref: str, run: str | None = None) -> Job
             " like <sequence>_s<subject>_f<start>"
         )
     if len(found) > 1:
-        ids = ", ".join(r.id for r in found)
-        raise LookupError(f"video {ref!r} is in several runs ({ids}); pick one with --run")
+        raise LookupError(
+            several_runs(sorted({r.run for r in found}), f"video {ref!r} is in several runs")
+        )
     return found[0]
 
 

@@ -377,6 +377,11 @@ def overview_by_scan(tracker: RunTracker, *, failures: int = 10) -> RunOverview:
     )
 
 
+def several_runs(runs: list[str], what: str = "several runs") -> str:
+    """The one message of every command that needs ``--run`` and was not given it."""
+    return f"{what}: give --run NAME (runs: {', '.join(runs)})"
+
+
 def pick_run(ledger: Ledger, run: str | None) -> str:
     """The run an operator means: the one named, or the only one in the ledger."""
     runs = ledger.runs()
@@ -391,7 +396,7 @@ def pick_run(ledger: Ledger, run: str | None) -> str:
             "the ledger has no runs yet (submit one with `farm run` or `farm submit`)"
         )
     if len(runs) > 1:
-        raise LookupError(f"the ledger holds several runs; pick one with --run: {', '.join(runs)}")
+        raise LookupError(several_runs(runs))
     return runs[0]
 
 
