@@ -262,6 +262,36 @@ def test_a_worker_password_cannot_exclude_a_video(acl_redis: AclRedis, tmp_path:
     assert worker.state(b) == "excluded" and set(worker.exclusions("r1")) == {b}
 
 
+@pytest.mark.redis
+def test_the_operator_archives_a_run_and_a_worker_password_cannot(
+    acl_redis: AclRedis, tmp_path: Path
+) -> None:
+    """A run's archive record and its archived keys are control keys: a worker's
+    password is refused the archive before anything moves; the operator's moves the
+    run's keys (its jobs', its control keys) with no ACL denial."""
+    from farm.scheduler.plan import make_job
+
+    run = tiny_run("r1", tmp_path / "data", tmp_path / "smpl", tmp_path / "out")
+    submit = Ledger(acl_redis.client("farm-submit"), FAST)
+    submit.create_run(run, who="ci")
+    jobs = [make_job(run, "test", "seq", 0, 48 * i, 48 * i + 48, 200) for i in range(2)]
+    submit.add_jobs(jobs, enqueue=True)
+    operator = Ledger(acl_redis.client("farm-operator"), FAST)
+    operator.pause_run("r1", who="erin")
+    operator.exclude(jobs[0].job_id, "gt_error", who="erin")
+    worker = Ledger(acl_redis.client("farm-worker"), FAST)
+    with pytest.raises(redis.exceptions.ResponseError, match="can't access|NOPERM"):
+        worker.archive_run("r1", who="mallory")
+    assert worker.runs() == ["r1"] and worker.run_archive("r1") is None
+    with pytest.raises(redis.exceptions.NoPermissionError):
+        worker.r.hset("bg:ctl:archive:r1", "by", "mallory")
+    archive = operator.archive_run("r1", who="erin")
+    assert (archive.by, archive.jobs) == ("erin", 2)
+    assert operator.runs() == [] and operator.job(jobs[0].job_id) is None
+    assert worker.run_archive("r1") == archive  # reading is allowed
+    assert {d["username"] for d in acl_redis.denials()} == {"farm-worker"}
+
+
 def _farm(srv: AclRedis, user: str, *args: str) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, **FAST.as_env(), "FARM_REDIS_URL": srv.url(user)}
     res = subprocess.run([*FARM, *args], env=env, capture_output=True, text=True, timeout=180)
