@@ -1,9 +1,11 @@
 """``farm logs``: one job's attempt history and the tail of its Blender log, read
 where its run's workers left it (the output root's folder, or the object store they
-uploaded it to)."""
+uploaded it to); ``--follow`` follows the running attempt's log as it grows, and
+``--worker NAME`` shows a worker's own log."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated
 
@@ -20,15 +22,91 @@ from farm.cli.operator_common import (
     print_json,
     when,
 )
-from farm.cli.options import FarmOutOpt, JobArg, JsonOpt, RedisOpt, RunOpt
+from farm.cli.options import FarmOutOpt, JsonOpt, RedisOpt, RunOpt
+from farm.errors import SettingsError
 from farm.operator import actions
-from farm.operator.logs import job_logs, store_logs, tail
+from farm.operator.logs import follow, job_logs, store_logs, tail, worker_log_path
 from farm.operator.views import format_duration
+from farm.scheduler.connection import LedgerConnection
+from farm.scheduler.ledger import JobState, LedgerError
 from farm.storage.roots import open_root
+
+#: How often ``--follow`` looks for new lines (seconds).
+FOLLOW_POLL_S = 0.5
+
+
+def _print_lines(lines: Iterator[str] | list[str]) -> None:
+    for line in lines:
+        console.print(line, markup=False, highlight=False)
+        console.file.flush()
+
+
+def _follow_job(conn: LedgerConnection, job: str, run: str | None, lines: int) -> None:
+    """Follow the log of the job's newest attempt until that attempt ends."""
+    led = conn.ledger
+    rec = actions.resolve_job(conn, job, run)
+    run_settings = led.get_run(rec.run)
+    if run_settings is None:
+        raise LookupError(f"run {rec.run!r} of job {rec.id} is not in the ledger")
+    if not isinstance(run_settings.output_root, Path):
+        raise SettingsError(
+            f"run {rec.run!r} writes to an object store: a running attempt's log is on its"
+            " worker's disk until the attempt ends (`farm logs` shows it then)"
+        )
+    attempts = led.attempts(rec.id)
+    if not attempts:
+        raise LedgerError(f"job {rec.id} is {rec.state.value} and has not started: no log yet")
+    log = job_logs(run_settings.output_root, rec, attempts)[-1]
+
+    def going_on() -> bool:
+        now = led.job(rec.id)
+        return now is not None and now.state is JobState.RUNNING and now.attempts == log.attempt
+
+    running = going_on()
+    console.print(
+        f"--- attempt {log.attempt} of {rec.id}: {log.path}"
+        + (" (following; Ctrl-C stops) ---" if running else " (it has ended) ---"),
+        markup=False,
+        highlight=False,
+        soft_wrap=True,
+    )
+    _print_lines(follow(log.path, going_on, lines=lines, poll_s=FOLLOW_POLL_S))
+    if running:
+        after = led.job(rec.id)
+        state = after.state.value if after is not None else "gone from the ledger"
+        console.print(f"--- attempt {log.attempt} ended: {state} ---", highlight=False)
+
+
+def _worker_log(
+    conn: LedgerConnection, name: str, farm_out: Path | None, lines: int, follow_it: bool
+) -> None:
+    """A worker's own log: its tail, or followed while the worker is registered."""
+    info = next((w for w in conn.ledger.workers() if w.name == name), None)
+    path = worker_log_path(name, info.fields.get("log") if info else None, farm_out)
+    if path is None:
+        known = "registered" if info is not None else "not registered"
+        raise LookupError(
+            f"no log of worker {name!r} here ({known}): a local run's are under"
+            " OUT/.farm/logs/workers/ (give --farm-out OUT); a cluster worker logs to its"
+            " stdout (docker compose logs, kubectl logs, the Slurm job's output file)"
+        )
+    console.print(f"--- worker {name}: {path} ---", markup=False, highlight=False)
+    if not follow_it:
+        _print_lines(tail(path, lines))
+        return
+
+    def going_on() -> bool:
+        w = next((w for w in conn.ledger.workers() if w.name == name), None)
+        return w is not None and not w.fields.get("stopped_at")
+
+    _print_lines(follow(path, going_on, lines=lines, poll_s=FOLLOW_POLL_S))
 
 
 def logs_command(
-    job: JobArg,
+    job: Annotated[
+        str | None,
+        typer.Argument(help="Job id (run/split/video) or video name (not with --worker)."),
+    ] = None,
     redis_url: RedisOpt = None,
     farm_out: FarmOutOpt = None,
     run: RunOpt = None,
@@ -36,9 +114,39 @@ def logs_command(
     attempt: Annotated[
         int | None, typer.Option("--attempt", min=1, help="Which attempt's log (default: last).")
     ] = None,
+    follow_log: Annotated[
+        bool,
+        typer.Option(
+            "--follow",
+            "-f",
+            help="Follow the log of the job's current attempt as it grows, until the attempt"
+            " ends (or Ctrl-C); with --worker, the worker's log.",
+        ),
+    ] = False,
+    worker: Annotated[
+        str | None,
+        typer.Option("--worker", help="A worker's own log instead of a job's (its name)."),
+    ] = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """The attempt history of one job and the tail of its Blender log."""
+    """The attempt history of one job and the tail of its Blender log; or follow the
+    log as the job runs (--follow), or a worker's own log (--worker NAME)."""
+    if (job is None) == (worker is None):
+        raise fail(SettingsError("give a job (id or video name) or --worker NAME, not both"))
+    if as_json and (follow_log or worker):
+        raise fail(SettingsError("--json prints a job's logs; not with --follow or --worker"))
+    if follow_log or worker:
+        try:
+            with open_ledger(redis_url, farm_out) as conn:
+                if worker is not None:
+                    _worker_log(conn, worker, farm_out, lines, follow_log)
+                else:
+                    assert job is not None
+                    _follow_job(conn, job, run, lines)
+        except KeyboardInterrupt:  # the way a follow ends, as tail -f's
+            console.print()
+        return
+    assert job is not None
     with open_ledger(redis_url, farm_out) as conn:
         rec = actions.resolve_job(conn, job, run)
         attempts = conn.ledger.attempts(rec.id)

@@ -13,13 +13,15 @@ thumbnail.
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from farm.contract import RENDER_PATTERN
 from farm.scheduler.ledger import Attempt, JobRecord, JobState
-from farm.storage.paths import attempt_log_path, attempt_work_dir
+from farm.storage.paths import attempt_log_path, attempt_work_dir, local_workers_log_dir
 
 if TYPE_CHECKING:
     from farm.storage.roots import OutputRoot
@@ -91,6 +93,62 @@ def tail(path: Path, lines: int = 60) -> list[str]:
     if size > TAIL_BYTES and out:
         out = out[1:]  # the first line is cut
     return out[-lines:] if lines > 0 else []
+
+
+def follow(
+    path: Path,
+    going_on: Callable[[], bool],
+    *,
+    lines: int = 40,
+    poll_s: float = 0.5,
+    sleep: Callable[[float], None] = time.sleep,
+) -> Iterator[str]:
+    """The last ``lines`` lines of a log, then each line written to it, as ``tail -f``
+    (polled every ``poll_s``); ends once ``going_on()`` is false and what was written
+    until then is read. A log not there yet is waited for; a line still being written
+    comes whole, and the last one, unended, when the log ends."""
+    pos: int | None = None  # where the next read starts; None: not read yet
+    pending = b""
+    while True:
+        ended = not going_on()  # asked before the read: nothing written before is lost
+        if path.is_file():
+            with path.open("rb") as fh:
+                size = fh.seek(0, 2)
+                first = pos is None
+                if pos is None:  # the first read: the log's end only
+                    pos = max(0, size - TAIL_BYTES)
+                elif size < pos:  # the log was cut or replaced: from its start
+                    pos, pending = 0, b""
+                fh.seek(pos)
+                data = fh.read(size - pos)
+            cut = first and pos > 0
+            pos += len(data)
+            *whole, pending = (pending + data).split(b"\n")
+            if first:
+                whole = whole[1:] if cut else whole  # the first line of the end is cut
+                whole = whole[-lines:] if lines > 0 else []
+            for line in whole:
+                yield line.decode("utf-8", errors="replace").rstrip("\r")
+        elif pos is None:
+            pos = 0  # a log that appears later is read from its start
+        if ended:
+            if pending:
+                yield pending.decode("utf-8", errors="replace")
+            return
+        sleep(poll_s)
+
+
+def worker_log_path(name: str, recorded: str | None, local_out: Path | None = None) -> Path | None:
+    """Where a worker's own log is: a local run's worker log (``--farm-out``:
+    ``<out>/.farm/logs/workers/<name>.log``), else the file the worker recorded in the
+    registry (``log``: its stdout, where that is a file); None: not known here."""
+    if local_out is not None:
+        path = local_workers_log_dir(local_out) / f"{name}.log"
+        if path.is_file():
+            return path
+    if recorded and Path(recorded).is_file():
+        return Path(recorded)
+    return None
 
 
 def latest_render(output_root: Path, job: JobRecord) -> Path | None:

@@ -129,6 +129,16 @@ def _farm_version() -> str:
         return "unknown"
 
 
+def _stdout_file() -> str:
+    """The file this process's stdout goes to ('' for a terminal, pipe or socket): where
+    the worker's own log is, for `farm logs --worker` (a local run's workers, Slurm)."""
+    try:
+        target = os.readlink("/proc/self/fd/1")
+    except OSError:
+        return ""
+    return target if target.startswith("/") and os.path.isfile(target) else ""
+
+
 def _register(
     ledger: Ledger,
     worker: WorkerSettings,
@@ -150,6 +160,7 @@ def _register(
             "stages": worker.stages,
             "blender_session": int(worker.blender_session),
             "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES", ""),
+            "log": _stdout_file(),
             "probe": "" if probe is None else f"{probe.device} ({probe.seconds:.1f} s)",
             "version_farm": _farm_version(),
             "version_blender": "" if probe is None else (probe.blender or ""),
