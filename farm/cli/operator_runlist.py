@@ -69,10 +69,11 @@ def archive_command(
     farm_out: FarmOutOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Move a run out of the ledger's way: it leaves `farm runs`, status and the dashboard;
-    its videos stay. Its keys are kept under the archive (ARCHITECTURE.md).
+    """Move a run out of the ledger's way (its videos stay).
 
-    Refused while a job of it runs, and while jobs wait in it unless it is paused."""
+    The run leaves `farm runs`, status and the dashboard; its keys are kept under the
+    archive (ARCHITECTURE.md). Refused while a job of it runs, and while jobs wait in it
+    unless it is paused."""
     with open_ledger(redis_url, farm_out) as conn:
         if run not in conn.ledger.runs():
             raise LookupError(f"no run {run!r} in the ledger")
