@@ -62,14 +62,10 @@ FAST = FarmSettings(
 
 #: A lease and a re-publishing far longer than a test: an expired lease or the
 #: maintenance cannot be what frees a job, only its worker's hand-back.
-LONG = FarmSettings(
-    lease_s=600.0,
-    heartbeat_s=2.0,
-    reaper_interval_s=1.0,
-    reconcile_interval_s=600.0,
-    reconcile_grace_s=300.0,
-    device_probe=False,
-)
+LONG = FAST.model_copy(
+    update={"lease_s": 600.0, "heartbeat_s": 2.0, "reconcile_interval_s": 600.0,
+            "reconcile_grace_s": 300.0}
+)  # fmt: skip
 
 
 def start_redis(tmp: Path, **kw: object) -> EmbeddedRedis:

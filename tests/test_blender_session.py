@@ -70,7 +70,7 @@ quality_steps = 3
 collision_steps = 2
 
 [render]
-name = "tiny"
+name = "fast"
 max_samples = 4
 denoise = false
 resolution_scale = 0.25

@@ -20,7 +20,7 @@ from farm.cli import app
 from farm.cli.exit_codes import ExitCode
 from farm.operator.logs import follow, worker_log_path
 from farm.scheduler.ledger import Ledger
-from farm.scheduler.plan import RunSettings, make_job
+from farm.scheduler.plan import PlannedJob, RunSettings, make_job
 from farm.settings import FarmSettings
 from farm.storage.paths import attempt_log_path, local_workers_log_dir
 
@@ -85,21 +85,30 @@ def _until(q: queue.Queue[str | None], text: str, timeout: float = 60.0) -> list
             return seen
 
 
-def test_logs_follow_shows_new_lines_and_ends_when_the_attempt_ends(
-    r: redis.Redis, server: EmbeddedRedis, tmp_path: Path
-) -> None:
+def _running_job_with_log(
+    r: redis.Redis, out: Path, name: str, text: str
+) -> tuple[Ledger, PlannedJob, str, Path]:
+    """A run ``name`` with one job claimed by a worker, its first attempt's log holding
+    ``text``: the ledger, the job, the attempt's token and the log."""
     led = Ledger(r, FarmSettings())
-    run = RunSettings(
-        name="fol", dataset_root=Path("/d"), smpl_dir=Path("/m"), output_root=tmp_path
-    )
+    run = RunSettings(name=name, dataset_root=Path("/d"), smpl_dir=Path("/m"), output_root=out)
     job = make_job(run, "train", "seqA", 0, 0, 40, 40)
     led.create_run(run)
     led.add_jobs([job], enqueue=True)
     tok = uuid.uuid4().hex
     assert led.claim(job.job_id, "w1", tok).ok
-    log = attempt_log_path(tmp_path, "fol", "train", job.video, 1)
+    log = attempt_log_path(out, name, "train", job.video, 1)
     log.parent.mkdir(parents=True)
-    log.write_text("Blender 4.2 starting\nframe 1\n")
+    log.write_text(text)
+    return led, job, tok, log
+
+
+def test_logs_follow_shows_new_lines_and_ends_when_the_attempt_ends(
+    r: redis.Redis, server: EmbeddedRedis, tmp_path: Path
+) -> None:
+    led, job, tok, log = _running_job_with_log(
+        r, tmp_path, "fol", "Blender 4.2 starting\nframe 1\n"
+    )
 
     proc = subprocess.Popen(
         [*FARM, "logs", job.job_id, "--follow", "--redis", server.url],
@@ -133,18 +142,7 @@ def test_logs_follow_shows_new_lines_and_ends_when_the_attempt_ends(
 def test_logs_follow_of_a_finished_attempt_prints_its_end_and_returns(
     r: redis.Redis, server: EmbeddedRedis, tmp_path: Path
 ) -> None:
-    led = Ledger(r, FarmSettings())
-    run = RunSettings(
-        name="fin", dataset_root=Path("/d"), smpl_dir=Path("/m"), output_root=tmp_path
-    )
-    job = make_job(run, "train", "seqA", 0, 0, 40, 40)
-    led.create_run(run)
-    led.add_jobs([job], enqueue=True)
-    tok = uuid.uuid4().hex
-    assert led.claim(job.job_id, "w1", tok).ok
-    log = attempt_log_path(tmp_path, "fin", "train", job.video, 1)
-    log.parent.mkdir(parents=True)
-    log.write_text("done here\n")
+    led, job, tok, log = _running_job_with_log(r, tmp_path, "fin", "done here\n")
     assert led.complete(job.job_id, tok, {"frames_done": 40})[0]
     res = CliRunner().invoke(app, ["logs", job.job_id, "-f", "--redis", server.url])
     assert res.exit_code == 0, res.stderr

@@ -10,8 +10,6 @@ it; an excluded job comes back only through :func:`include`. Every job that move
 
 from __future__ import annotations
 
-import getpass
-import socket
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -21,6 +19,7 @@ from farm.operator.views import several_runs
 from farm.scheduler.connection import LedgerConnection
 from farm.scheduler.ledger import JobRecord, JobState, LedgerError
 from farm.scheduler.priority import RunPriority
+from farm.scheduler.submit import submitter
 
 
 class ExcludeReason(StrEnum):
@@ -32,12 +31,8 @@ class ExcludeReason(StrEnum):
 
 
 def default_operator() -> str:
-    """``user@host``: who is recorded when no name is given."""
-    try:
-        user = getpass.getuser()
-    except (KeyError, OSError):
-        user = "unknown"
-    return f"{user}@{socket.gethostname()}"
+    """``user@host``: who is recorded when no name is given (as for a submit)."""
+    return submitter()
 
 
 def resolve_job(conn: LedgerConnection, ref: str, run: str | None = None) -> JobRecord:
