@@ -73,7 +73,7 @@ from farm.storage.roots import (
     StorageError,
     open_root,
 )
-from farm.util.child_process import child_preexec
+from farm.util.child_process import child_preexec, end_process
 from farm.worker.blender_call import BlenderCall
 
 KEY, SECRET = "farmtestkey", "farmtestsecret-0123456789"
@@ -136,12 +136,7 @@ class S3Server:
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+            end_process(self.proc)
         self.proc = None
 
     def objects(self, prefix: str) -> Path:

@@ -40,7 +40,7 @@ from redis.retry import Retry
 
 from farm.broker.connection import parse_redis_url
 from farm.errors import FarmError
-from farm.util.child_process import popen_owned
+from farm.util.child_process import end_process, popen_owned
 
 
 class EmbeddedRedisError(FarmError):
@@ -267,12 +267,7 @@ class EmbeddedRedis:
             try:
                 self.proc.wait(timeout=timeout_s)
             except subprocess.TimeoutExpired:
-                self.proc.terminate()
-                try:
-                    self.proc.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    self.proc.kill()
-                    self.proc.wait()
+                end_process(self.proc)
         self.proc = None
 
     def kill(self) -> None:

@@ -123,6 +123,16 @@ def popen_group(argv: Sequence[str]) -> subprocess.Popen[str]:
     )
 
 
+def end_process(proc: subprocess.Popen[Any], grace_s: float = 10.0) -> None:
+    """SIGTERM, then SIGKILL if it is still there after ``grace_s``; reaped either way."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 def stop_group(proc: subprocess.Popen[Any], grace_s: float, wait_s: float | None = None) -> bool:
     """SIGTERM the child's process group, SIGKILL whatever is left after ``grace_s``,
     and reap it: within ``wait_s`` if given (False if the leader is still there then: a
