@@ -250,6 +250,8 @@ def run_local(
         if progress is None and show_progress:
             progress = _line_printer(console)
         interrupted = _wait_for_end(ledger, run.name, farm.workers, console, progress, poll_s)
+        if interrupted:  # the report counts the jobs after the workers handed them back
+            farm.stop_workers()
         return _report(ledger, run, result, started, interrupted)
     finally:
         farm.shut_down()
@@ -322,15 +324,27 @@ class _LocalFarm:
                 )
             )
 
-    def shut_down(self) -> None:
+    def stop_workers(self) -> None:
         """Every worker is signalled before any is waited for, so they hand their jobs
-        back in parallel; then the maintenance thread and the server stop."""
-        for w in self.workers:
-            if w.proc.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.kill(w.proc.pid, signal.SIGTERM)
-        for w in self.workers:
-            stop_local_worker(w)
+        back in parallel. A Ctrl-C meanwhile kills what is left of them at once (their
+        jobs come back when their leases expire)."""
+        try:
+            for w in self.workers:
+                if w.proc.poll() is None:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(w.proc.pid, signal.SIGTERM)
+            for w in self.workers:
+                stop_local_worker(w)
+        except KeyboardInterrupt:
+            for w in self.workers:
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(w.pgid, signal.SIGKILL)
+                w.proc.wait()
+
+    def shut_down(self) -> None:
+        """The workers stop (:meth:`stop_workers`), then the maintenance thread and the
+        server."""
+        self.stop_workers()
         self.stop.set()
         if self.maint_thread is not None:
             self.maint_thread.join(timeout=10)
@@ -386,8 +400,10 @@ def _wait_for_end(
             time.sleep(poll_s)
     except KeyboardInterrupt:
         console.print(
-            "[yellow]interrupted: handing running jobs back; resume with the same command"
+            "[yellow]stopping: the workers hand their running jobs back (Ctrl-C again to"
+            " kill them); resume with the same command"
         )
+        console.file.flush()
         return True
 
 
