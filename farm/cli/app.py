@@ -55,7 +55,7 @@ class FarmGroup(TyperGroup):
         except click.exceptions.ClickException as exc:
             print_click_error(exc)
             sys.exit(exc.exit_code)
-        except click.exceptions.Abort:
+        except typer.Abort:
             print_error("aborted")
             sys.exit(ExitCode.FAILED)
         sys.exit(rv if isinstance(rv, int) else 0)
