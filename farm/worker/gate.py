@@ -17,7 +17,7 @@ from farm.contract import JobResult
 from farm.scheduler.ledger import JobRecord, JobState, Ledger, WorkerCommand, WorkerControl
 from farm.settings import FarmSettings
 from farm.storage.roots import StorageError
-from farm.worker.disk_guard import DiskGuard
+from farm.worker.disk_guard import DiskFault, DiskGuard
 from farm.worker.finish import Publish
 from farm.worker.identity import WorkerIdentity
 from farm.worker.job_outcome import JobOutcome, Outcome
@@ -71,24 +71,33 @@ class ClaimGate:
             folders = self.places.work_folders(self.places.run(rec.run))
         except (LookupError, StorageError):
             return None  # the claim path reports these
-        problem = self.disks.problem(folders)
-        if problem is None:
+        found = self.disks.fault(folders)
+        if found is None:
             return None
+        fault, problem = found
         log.error("%s: pausing, %s", self.identity.name, problem)
         self._send_back(rec, "dropped", f"worker paused: {problem}")
         self.set_worker_state("paused", problem)
-        while problem is not None and not shutdown.requested:
+        while found is not None and not shutdown.requested:
             cancel.wait(self.settings.disk_check_interval_s)
-            problem = self.disks.problem(folders)
+            found = self.disks.fault(folders)
+            if found is not None and found[0] is not fault:  # say what it waits for now
+                fault, problem = found
+                self.set_worker_state("paused", problem)
         self.set_worker_state("")
-        if problem is None:
-            log.warning("%s: disks have room again, resuming", self.identity.name)
-        return JobOutcome(rec.id, Outcome.DROPPED, "paused: disks full")
+        if found is None:
+            again = "have room" if fault is DiskFault.FULL else "are writable"
+            log.warning("%s: disks %s again, resuming", self.identity.name, again)
+        if fault is DiskFault.FULL:
+            return JobOutcome(rec.id, Outcome.DROPPED, "paused: disks full")
+        return JobOutcome(rec.id, Outcome.DROPPED, "paused: disks not writable")
 
-    def ran_out_of_room(self, run: str) -> None:
-        """A job of ``run`` ran out of room: the next claim waits for more than it had."""
+    def ran_out_of_room(self, run: str, fault: DiskFault = DiskFault.FULL) -> None:
+        """A job of ``run`` met a full (or unwritable) disk: after a full one the next
+        claim waits for more room than it had; an unwritable one only has to take writes
+        again."""
         with contextlib.suppress(LookupError, StorageError, OSError):
-            self.disks.ran_out(self.places.work_folders(self.places.run(run)))
+            self.disks.ran_out(self.places.work_folders(self.places.run(run)), fault)
 
     def _send_back(self, rec: JobRecord, event: str, reason: str) -> None:
         """Publish the job's message again, unrun (the ledger routes it to its stage's

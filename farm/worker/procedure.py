@@ -33,7 +33,7 @@ from farm.scheduler.ledger import JobRecord, JobState, Ledger
 from farm.settings import FarmSettings
 from farm.storage.roots import StorageError
 from farm.worker.blender_call import BlenderCall, ExecuteJob
-from farm.worker.disk_guard import is_disk_error, says_disk_full
+from farm.worker.disk_guard import disk_fault, message_fault
 from farm.worker.finish import JobFinisher, Publish, publish_log
 from farm.worker.gate import ClaimGate
 from farm.worker.identity import WorkerIdentity
@@ -146,8 +146,9 @@ class JobProcessor:
         except (StorageError, OSError) as exc:  # a disk or the store: retry later
             log.warning("job %s: storage failure: %s", job_id, exc)
             message = str(exc) if isinstance(exc, StorageError) else _describe_os_error(exc)
-            if is_disk_error(exc) or says_disk_full(message):
-                self.gate.ran_out_of_room(rec.run)
+            fault = disk_fault(exc) or message_fault(message)
+            if fault is not None:
+                self.gate.ran_out_of_room(rec.run, fault)
             return self.finish.fail(job_id, token, claim.attempt, FailureClass.STORAGE, message)
         finally:
             with contextlib.suppress(Exception):
@@ -231,8 +232,9 @@ class JobProcessor:
                 self.finish.count(succeeded=False)
                 return self.gate.device_failed(job, result)
             self.gate.device_failures = 0
-            if result.failure_class is FailureClass.STORAGE and says_disk_full(result.message):
-                self.gate.ran_out_of_room(job.rec.run)
+            fault = message_fault(result.message)
+            if result.failure_class is FailureClass.STORAGE and fault is not None:
+                self.gate.ran_out_of_room(job.rec.run, fault)
             return self.finish.record_render_failure(job, result, published_log)
         self.gate.device_failures = 0
         self.gate.disks.job_fit()
