@@ -13,6 +13,9 @@ Redis transport need (see the queue-reliability notes):
   so a shorter one would hand a running job to a second worker. The ledger's lease
   guards against that anyway; this keeps it from happening in normal operation.
 - no result backend: results live in the ledger.
+- kombu's Redis transport with a parser that drops a corrupt queue entry (not JSON,
+  not an envelope, a body its encoding cannot decode), logged and counted, instead of
+  letting it stop the worker (:mod:`farm.broker.transport`).
 
 ``celery -A farm.broker.celery_app worker`` builds the app from ``FARM_REDIS_URL``;
 the publishing side (``farm submit``, the reaper) builds one with :func:`make_celery`.
@@ -46,6 +49,8 @@ from farm.broker.queues import (
     stage_queue,
     worker_queues,
 )
+from farm.broker.transport import TRANSPORT
+from farm.broker.transport import broker_url as farm_broker_url
 from farm.settings import FarmSettings
 
 #: The one task: its only argument is a job id.
@@ -55,7 +60,8 @@ TASK_ID_SEP = "#"
 
 
 def make_celery(target: RedisTarget, settings: FarmSettings) -> Celery:
-    app = Celery("blanketgen", broker=target.broker_url, include=["farm.worker.tasks"])
+    broker = farm_broker_url(target.broker_url)
+    app = Celery("blanketgen", broker=broker, include=["farm.worker.tasks"])
     app.conf.update(
         broker_use_ssl=target.broker_use_ssl,
         broker_transport_options={
@@ -64,7 +70,10 @@ def make_celery(target: RedisTarget, settings: FarmSettings) -> Celery:
             "socket_connect_timeout": 10,
             "health_check_interval": 15,
             "retry_on_timeout": True,
+            "farm_key_prefix": settings.key_prefix,  # the drop counter's (transport.py)
         },
+        # kombu's Redis transport, which drops a corrupt queue entry instead of dying.
+        broker_transport=TRANSPORT,
         broker_connection_retry_on_startup=True,
         broker_connection_max_retries=None,  # ride out a Redis restart
         accept_content=["json"],

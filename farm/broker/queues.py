@@ -17,6 +17,12 @@ def queue_key(queue: str, priority: int) -> str:
     return f"{queue}{_PRIORITY_SEP}{step}" if step else queue
 
 
+def dropped_key(prefix: str) -> str:
+    """The ledger's hash of the broker entries workers dropped as corrupt, by reason
+    (:mod:`farm.broker.transport`): ``<prefix>:broker:dropped``."""
+    return f"{prefix}:broker:dropped"
+
+
 def queue_keys(queue: str) -> list[str]:
     """Every list of ``queue``, in the order a worker takes from them."""
     return [queue_key(queue, p) for p in PRIORITY_STEPS]
