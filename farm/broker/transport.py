@@ -115,9 +115,7 @@ class Channel(kombu_redis.Channel):  # type: ignore[misc]
         the transport's :meth:`Transport._deliver`, which drop a poisoned one."""
         try:
             try:
-                dest__item = self.client.parse_response(
-                    self.client.connection, "BRPOP", **options
-                )
+                dest__item = self.client.parse_response(self.client.connection, "BRPOP", **options)
             except self.connection_errors:
                 self.client.connection.disconnect()
                 raise

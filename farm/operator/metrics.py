@@ -26,6 +26,7 @@ from prometheus_client.core import (
 )
 from prometheus_client.utils import floatToGoString
 
+from farm.broker.transport import DROP_REASONS
 from farm.contract import StageTimings
 from farm.operator.alerts import ALERT_KINDS, run_alerts
 from farm.operator.tracker import RunTracker
@@ -333,6 +334,9 @@ class FarmCollector:
             f.workers.add_metric([state], by_state.get(state, 0))
         for w in workers:
             f.worker_state.add_metric([w.name, w.host, w.state], 1)
+        dropped = ledger.broker_dropped()
+        for reason in (*DROP_REASONS, *sorted(set(dropped) - set(DROP_REASONS))):
+            f.broker_dropped.add_metric([reason], dropped.get(reason, 0))
         f.ledger_up.add_metric([], 1)
         return f
 
@@ -402,6 +406,13 @@ class _Families:
             "farm_metrics_scan_seconds",
             "How long the last read of the attempt and stage figures took.",
             labels=["run"],
+        )
+
+        self.broker_dropped = c(
+            "farm_broker_messages_dropped",
+            "Corrupt broker entries the workers dropped (not JSON, not a message"
+            " envelope, a body its encoding cannot decode), by reason.",
+            labels=["reason"],
         )
 
     def all(self) -> list[Metric]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
+from farm.broker.queues import dropped_key
 from farm.scheduler.ledger.base import LedgerBase
 from farm.scheduler.ledger.records import WorkerInfo
 
@@ -73,6 +74,12 @@ class WorkerRegistryMixin(LedgerBase):
     def worker_took_task(self, name: str) -> None:
         """Count a message this worker's pool took (the consumer watch reads it)."""
         self.r.hincrby(f"{self.p}:worker:{name}", "tasks_seen", 1)
+
+    def broker_dropped(self) -> dict[str, int]:
+        """The broker entries the workers dropped as corrupt, by reason (counted by
+        their transport, :mod:`farm.broker.transport`)."""
+        raw = self.r.hgetall(dropped_key(self.p))
+        return {str(k): int(v) for k, v in raw.items()}
 
     def set_worker_fields(self, name: str, **fields: Any) -> None:
         """Fields of a worker's registry entry (its state: paused, quarantined, ...)."""
