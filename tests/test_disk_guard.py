@@ -20,6 +20,7 @@ from types import SimpleNamespace
 from typing import Any
 
 import pytest
+from farm_testing import real_tmpfs
 
 from farm.worker import disk_guard
 from farm.worker.disk_guard import (
@@ -55,12 +56,17 @@ class FakeDisk:
             raise OSError(code, os.strerror(code), str(where))
 
 
+def _ten_mib_free(
+    monkeypatch: pytest.MonkeyPatch, folder: Path
+) -> tuple[FakeDisk, DiskGuard, list[Path]]:
+    """A fake disk with 10 MiB free under ``folder`` and a guard that wants 4 MiB."""
+    return FakeDisk(monkeypatch, free_mb=10), DiskGuard(min_free_mb=4), [folder]
+
+
 def test_a_read_only_disk_resumes_once_writable_although_free_space_is_low(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
-    disk = FakeDisk(monkeypatch, free_mb=10)
-    guard = DiskGuard(min_free_mb=4)
-    folders = [tmp_path]
+    disk, guard, folders = _ten_mib_free(monkeypatch, tmp_path)
     erofs = OSError(errno.EROFS, "Read-only file system")
     # What the worker does after a job failed on it (procedure.py, gate.ran_out_of_room).
     guard.ran_out(folders, disk_fault(erofs) or DiskFault.FULL)
@@ -77,9 +83,7 @@ def test_a_read_only_disk_resumes_once_writable_although_free_space_is_low(
 def test_a_full_disk_still_waits_for_twice_the_room(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
-    disk = FakeDisk(monkeypatch, free_mb=10)
-    guard = DiskGuard(min_free_mb=4)
-    folders = [tmp_path]
+    disk, guard, folders = _ten_mib_free(monkeypatch, tmp_path)
     guard.ran_out(folders, disk_fault(OSError(errno.ENOSPC, "No space left on device")))
     found = guard.fault(folders)
     assert found is not None and found[0] is DiskFault.FULL, found
@@ -185,14 +189,8 @@ def test_the_gate_pauses_as_read_only_and_resumes_when_writable(
 @pytest.fixture
 def tmpfs(tmp_path: Path) -> Iterator[Path]:
     """A real small tmpfs (root only, asserted)."""
-    assert os.geteuid() == 0, "this test mounts a tmpfs and must run as root (as CI does)"
-    mnt = tmp_path / "disk"
-    mnt.mkdir()
-    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(mnt)], check=True)
-    try:
+    with real_tmpfs(tmp_path / "disk", "8m") as mnt:
         yield mnt
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 def test_a_real_read_only_remount_pauses_and_a_writable_one_resumes(tmpfs: Path) -> None:

@@ -31,6 +31,7 @@ import pytest
 from farm_testing import (
     FAST,
     SOLO,
+    real_tmpfs,
     solo_job,
     solo_run,
     stop_workers,
@@ -170,14 +171,8 @@ def test_an_attempt_removes_only_its_own_jobs_leftovers_and_is_promoted_complete
 @pytest.fixture
 def small_disk(tmp_path: Path) -> Iterator[Path]:
     """A real 48 MiB tmpfs (the tests run as root, as CI does)."""
-    assert os.geteuid() == 0, "this test mounts a tmpfs and must run as root (as CI does)"
-    mnt = tmp_path / "disk"
-    mnt.mkdir()
-    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=48m", "tmpfs", str(mnt)], check=True)
-    try:
+    with real_tmpfs(tmp_path / "disk", "48m") as mnt:
         yield mnt
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 def _fill(disk: Path) -> Path:
