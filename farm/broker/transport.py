@@ -24,15 +24,13 @@ The app uses it through ``broker_transport``, and through the scheme of a
 from __future__ import annotations
 
 import binascii
+import json
 import logging
-from queue import Empty
 from typing import Any
 
 import redis
 from kombu.transport import TRANSPORT_ALIASES
 from kombu.transport import redis as kombu_redis
-from kombu.utils.encoding import bytes_to_str
-from kombu.utils.json import loads
 
 from farm.broker.queues import dropped_key
 
@@ -48,6 +46,10 @@ DROP_REASONS = (NOT_JSON, NOT_AN_ENVELOPE, BAD_BODY)
 _SHOWN = 200
 
 
+#: What kombu's parse of a popped entry raises when the entry is not JSON text.
+_NOT_JSON = (json.JSONDecodeError, UnicodeDecodeError)
+
+
 class PoisonedEntry(Exception):
     """A broker entry that is no message: dropped, with ``reason`` (a
     :data:`DROP_REASONS` label) and the ``detail`` the log gives."""
@@ -55,6 +57,12 @@ class PoisonedEntry(Exception):
     def __init__(self, reason: str, detail: str, raw: object):
         super().__init__(f"{reason}: {detail}")
         self.reason, self.detail, self.raw = reason, detail, raw
+
+
+def _not_json(exc: ValueError) -> PoisonedEntry:
+    """The entry kombu could not parse, as a poisoned one (its text or bytes kept)."""
+    raw = getattr(exc, "doc", None) or getattr(exc, "object", None)
+    return PoisonedEntry(NOT_JSON, f"{type(exc).__name__}: {exc}", raw)
 
 
 def _shown(raw: object) -> str:
@@ -104,52 +112,22 @@ class Channel(kombu_redis.Channel):  # type: ignore[misc]
         except redis.RedisError as err:
             log.warning("could not count the dropped entry: %s", err)
 
-    def _parse(self, item: bytes | str) -> Any:
-        try:
-            return loads(bytes_to_str(item))
-        except (ValueError, UnicodeError) as exc:
-            raise PoisonedEntry(NOT_JSON, f"{type(exc).__name__}: {exc}", item) from exc
-
     def _brpop_read(self, **options: Any) -> bool:
-        """kombu's (5.x), with the entry parsed by :meth:`_parse` and delivered through
-        the transport's :meth:`Transport._deliver`, which drop a poisoned one."""
+        """kombu's, with an entry that is not JSON dropped (it has left the list; kombu
+        does not say which of the queues it came from)."""
         try:
-            try:
-                dest__item = self.client.parse_response(self.client.connection, "BRPOP", **options)
-            except self.connection_errors:
-                self.client.connection.disconnect()
-                raise
-            if not dest__item:
-                raise Empty()
-            dest, item = dest__item
-            dest = bytes_to_str(dest).rsplit(self.sep, 1)[0]
-            self._queue_cycle.rotate(dest)
-            try:
-                message = self._parse(item)
-            except PoisonedEntry as exc:
-                self.drop(exc, dest)
-            else:
-                self.connection._deliver(message, dest)
+            return bool(super()._brpop_read(**options))
+        except _NOT_JSON as exc:
+            self.drop(_not_json(exc), None)
             return True
-        finally:
-            self._in_poll = None
-            flush = getattr(self, "_flush_brpop_reauth", None)
-            if flush is not None:
-                flush()
 
     def _get(self, queue: str) -> Any:
-        """kombu's polling get (no event loop), skipping entries that are not JSON."""
-        with self.conn_or_acquire() as client:
-            for pri in self.priority_steps:
-                key = self._q_for_pri(queue, pri)
-                while (item := client.rpop(key)) is not None:
-                    self._maybe_update_queues_expire(client, queue)
-                    try:
-                        return self._parse(item)
-                    except PoisonedEntry as exc:
-                        self.drop(exc, queue)
-            self._maybe_update_queues_expire(client, queue)
-            raise Empty()
+        """kombu's polling get, skipping the entries that are not JSON."""
+        while True:
+            try:
+                return super()._get(queue)
+            except _NOT_JSON as exc:
+                self.drop(_not_json(exc), queue)
 
 
 class Transport(kombu_redis.Transport):  # type: ignore[misc]
