@@ -156,7 +156,9 @@ def test_status_metrics_and_overview_show_a_split_run_nobody_can_simulate(
 
     conn = connect(server.url, settings=FarmSettings())
     try:
-        with TestClient(create_app(Dashboard(conn=conn, token="t" * 32))) as client:
+        with TestClient(
+            create_app(Dashboard(conn=conn, token="t" * 32)), base_url="http://localhost"
+        ) as client:
             fams = {f.name: f for f in text_string_to_metric_families(client.get("/metrics").text)}
             stalled = {s.labels["stage"]: s.value for s in fams["farm_run_stalled"].samples}
             assert stalled == {"simulate": 1.0, "render": 0.0}
@@ -207,7 +209,9 @@ def test_a_finished_runs_throughput_stays_put_and_its_fragment_answers_304(
     assert first.throughput.window_s < 5.0
     conn = connect(server.url, settings=FarmSettings())
     try:
-        with TestClient(create_app(Dashboard(conn=conn, token="t" * 32))) as client:
+        with TestClient(
+            create_app(Dashboard(conn=conn, token="t" * 32)), base_url="http://localhost"
+        ) as client:
             res = client.get(f"/runs/{RUN}/partial/overview")
             assert res.status_code == 200
             time.sleep(1.1)

@@ -555,6 +555,87 @@ def test_paths_outside_the_output_root_are_refused(served: Served, tmp_path: Pat
     assert status == 200 and b"BLANKETGEN_PROGRESS" in data
 
 
+def test_links_planted_inside_the_root_to_the_farms_own_files_are_refused(
+    served: Served,
+) -> None:
+    """The served-file rules hold for a link's target too: a ``*.json`` or ``*.txt``
+    link inside a video folder to the embedded Redis's files is refused (it once served
+    the append-only file, i.e. the whole ledger, and the password in redis.json)."""
+    job_id = _videos_with_frames(served)[0]
+    rec = served.ledger.job(job_id)
+    assert rec is not None
+    video = Path(rec.output)
+    farm_dir = served.out / ".farm"
+    targets = [farm_dir / "redis.json", *sorted(p for p in farm_dir.rglob("*") if p.is_file()
+               and "redis" in p.relative_to(farm_dir).parts[0])]  # fmt: skip
+    assert len(targets) >= 3, targets  # redis.json, redis.conf, the append-only file(s)
+    planted = []
+    for i, target in enumerate(targets):
+        link = video / f"planted_{i}.json"
+        link.symlink_to(target)
+        planted.append(link)
+    loop = video / "loop.json"
+    loop.symlink_to(loop)
+    try:
+        rel = video.relative_to(served.out).as_posix()
+        for link in planted:
+            status, data = _raw_get(served.url, f"/files/{RUN}/{rel}/{link.name}")
+            assert status == 403, (link, link.resolve(), status, data[:200])
+            assert b"password" not in data and b"appendonly" not in data
+        # A name the filesystem cannot look up is not there; never a server error.
+        assert _raw_get(served.url, f"/files/{RUN}/{rel}/loop.json")[0] == 404
+        assert _raw_get(served.url, f"/files/{RUN}/{rel}/{'x' * 5000}.json")[0] == 404
+        assert _raw_get(served.url, f"/files/{RUN}/{'d' * 300}/{'x' * 300}.json")[0] == 404
+        # A link to an allowed file inside the root is still served.
+        good = video / "same_preview.jpg"
+        good.symlink_to(video / "preview.jpg")
+        planted.append(good)
+        assert _raw_get(served.url, f"/files/{RUN}/{rel}/same_preview.jpg")[0] == 200
+    finally:
+        for link in [*planted, loop]:
+            link.unlink()
+
+
+def test_only_the_hosts_the_dashboard_serves_are_answered(served: Served) -> None:
+    """DNS rebinding: a page of evil.example re-pointed at 127.0.0.1 sends its own name
+    as Host; every route refuses it (421) before reading anything."""
+    port = served.url.rsplit(":", 1)[1]
+    with httpx.Client(base_url=served.url) as c:
+        for path in ("/", f"/runs/{RUN}/jobs", "/metrics", f"/api/runs/{RUN}/overview"):
+            r = c.get(path, headers={"Host": f"evil.example:{port}"})
+            assert r.status_code == 421, (path, r.status_code, r.text[:200])
+            assert "evil.example" in r.text and "farm" not in r.text.split("host")[0].lower()
+        for host in (f"localhost:{port}", f"127.0.0.1:{port}", "LOCALHOST", f"[::1]:{port}"):
+            assert c.get("/", headers={"Host": host}).status_code in (200, 303), host
+        assert c.get("/", headers={"Host": ""}).status_code in (400, 421)
+        post = c.post("/api/include", json={"job": "x"},
+                      headers={"Host": "evil.example", "X-Farm-Token": TOKEN})  # fmt: skip
+        assert post.status_code == 421
+
+
+def test_a_cross_site_post_without_an_origin_is_refused(served: Served) -> None:
+    """With the token, a browser's cross-site POST is still refused when it says so by
+    Sec-Fetch-Site or by a foreign Referer (no Origin header); a same-site one is judged
+    by the token alone."""
+    target = _videos_with_frames(served)[0]
+    body = {"job": target, "reason": "other"}
+    with httpx.Client(base_url=served.url) as c:
+        for headers in (
+            {"Sec-Fetch-Site": "cross-site"},
+            {"Sec-Fetch-Site": "same-site"},
+            {"Referer": "http://evil.example/page"},
+            {"Origin": "null"},
+        ):
+            r = c.post("/api/exclude", json=body, headers={"X-Farm-Token": TOKEN, **headers})
+            assert r.status_code == 403 and "cross-origin" in r.text, (headers, r.text)
+        own = {"X-Farm-Token": TOKEN, "Sec-Fetch-Site": "same-origin",
+               "Referer": f"{served.url}/runs/{RUN}/review"}  # fmt: skip
+        r = c.post("/api/include", json={"job": target}, headers=own)
+        assert r.status_code != 403, r.text  # reaches the action (not excluded: 409 or 200)
+    after = served.ledger.job(target)
+    assert after is not None and not after.excluded
+
+
 def test_job_table_filters(page, served: Served) -> None:  # noqa: ANN001
     page.goto(f"{served.url}/runs/{RUN}/jobs")
     total = sum(served.ledger.counts(RUN).values())

@@ -29,7 +29,7 @@ def served(tmp_path: Path) -> Iterator[tuple[Ledger, TestClient]]:
     srv = EmbeddedRedis(tmp_path / "redis").start()
     conn = connect(srv.url, settings=FAST)
     dash = Dashboard(conn=conn, token="t" * 32)
-    with TestClient(create_app(dash)) as client:
+    with TestClient(create_app(dash), base_url="http://localhost") as client:
         yield conn.ledger, client
     conn.close()
     srv.close()

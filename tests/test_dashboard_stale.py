@@ -40,7 +40,9 @@ def test_the_503_page_does_not_call_a_logged_in_reviewer_read_only(tmp_path: Pat
     conn = connect(srv.url, settings=FAST)
     try:
         _queued_run(conn.ledger, tmp_path / "out")
-        with TestClient(create_app(Dashboard(conn=conn, token=TOKEN))) as client:
+        with TestClient(
+            create_app(Dashboard(conn=conn, token=TOKEN)), base_url="http://localhost"
+        ) as client:
             assert "read&#8209;only" in client.get(f"/runs/{RUN}").text  # not logged in
             client.get(f"/login?token={TOKEN}", follow_redirects=False)
             assert "read&#8209;only" not in client.get(f"/runs/{RUN}").text

@@ -99,7 +99,7 @@ def served(redis_server: EmbeddedRedis) -> Iterator[tuple[Dashboard, TestClient]
     """The real dashboard app over the real server, as ``farm dashboard --redis`` builds it."""
     conn = connect(redis_server.url, settings=FAST)
     dash = Dashboard(conn=conn, token=TOKEN)
-    with TestClient(create_app(dash)) as client:
+    with TestClient(create_app(dash), base_url="http://localhost") as client:
         yield dash, client
     conn.close()
 

@@ -112,7 +112,9 @@ def test_the_workers_page_has_the_controls_and_they_need_the_token(
     token = "t" * 32
     try:
         conn.ledger.register_worker("w1", {"host": "node7"})
-        with TestClient(create_app(Dashboard(conn=conn, token=token))) as client:
+        with TestClient(
+            create_app(Dashboard(conn=conn, token=token)), base_url="http://localhost"
+        ) as client:
             page = client.get("/workers").text
             assert 'data-worker-action="drain"' in page and 'data-worker-action="stop"' in page
             body = {"worker": "w1", "who": "erin"}

@@ -61,6 +61,10 @@ spec:
               value: 0.0.0.0
             - name: FARM_DASHBOARD_PORT
               value: "8080"
+            # The names browsers and Prometheus reach it by (the Service; add your
+            # Ingress host): any other Host header is refused (DNS rebinding).
+            - name: FARM_DASHBOARD_ALLOWED_HOSTS
+              value: farm-dashboard farm-dashboard.blanketgen-farm.svc farm-dashboard.blanketgen-farm.svc.cluster.local
             - name: AWS_SHARED_CREDENTIALS_FILE
               value: /run/secrets/farm-s3/credentials
           ports:

@@ -104,12 +104,23 @@ def dashboard_command(
     poll: Annotated[
         float, typer.Option("--poll", min=0.5, help="Seconds between live updates.")
     ] = 3.0,
+    allowed_host: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--allowed-host",
+            envvar="FARM_DASHBOARD_ALLOWED_HOSTS",
+            help="A host name browsers reach the dashboard by (repeatable; '*.example.org'"
+            " for a domain); localhost, IP addresses and, on 0.0.0.0, this machine's name"
+            " are always served, any other Host header is refused (DNS rebinding).",
+        ),
+    ] = None,
 ) -> None:
     """Web dashboard: progress, jobs, workers, and review with exclude/include/re-queue."""
     import uvicorn
 
     from farm.dashboard import auth
     from farm.dashboard.app import Dashboard, create_app
+    from farm.dashboard.hosts import allowed_hosts
     from farm.scheduler.connection import connect
 
     token = token or os.environ.get(auth.TOKEN_ENV) or None
@@ -137,6 +148,7 @@ def dashboard_command(
             output_root=output_root.resolve() if output_root else None,
             default_run=run,
             poll_s=poll,
+            hosts=allowed_hosts(host, allowed_host or ()),
         )
         web = create_app(dash)
         shown = f"[{host}]" if ":" in host else host

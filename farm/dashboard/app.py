@@ -9,6 +9,7 @@ from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
 from farm.dashboard.errors import install_error_handlers
+from farm.dashboard.hosts import HostGuard
 from farm.dashboard.routes import ROUTERS
 from farm.dashboard.routes.metrics import router as metrics_router
 from farm.dashboard.state import Dashboard
@@ -23,6 +24,7 @@ def create_app(dash: Dashboard) -> FastAPI:
     app.state.dashboard = dash
     app.state.templates = make_templates(dash)
     install_error_handlers(app)
+    app.add_middleware(HostGuard, allowed=dash.hosts)  # DNS rebinding: farm.dashboard.hosts
     app.mount("/static", StaticFiles(directory=str(HERE / "static")), name="static")
     for router in ROUTERS:
         app.include_router(router)

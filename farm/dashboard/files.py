@@ -5,7 +5,10 @@ has a ``..`` part or a NUL byte, or if, with every symlink resolved, it lands ou
 the output root. Inside the root only what review needs is served: image files, the
 video manifests and the Blender logs; the farm's own folder holds the embedded Redis
 (its data and its password in ``redis.json``), so of ``.farm/`` only ``logs/`` and
-``work/`` (live renders) are reachable.
+``work/`` (live renders) are reachable. The rules hold for the name asked for *and*
+for the file it resolves to: anyone who can write to a shared output root could plant a
+``frame.json`` link to ``.farm/redis/appendonly.aof``. A name the filesystem cannot
+look up (too long, a symlink loop) is simply not there (404), never a server error.
 """
 
 from __future__ import annotations
@@ -45,9 +48,14 @@ def resolve_inside(root: Path, rel: str) -> Path:
     """The file ``rel`` under ``root``; raises Forbidden or FileNotFoundError."""
     p = check_served(rel)
     base = Path(root).resolve(strict=True)
-    full = (base / p).resolve(strict=True)  # follows every symlink; missing -> FileNotFoundError
+    try:
+        full = (base / p).resolve(strict=True)  # follows every symlink
+    except (OSError, RuntimeError) as exc:  # missing, ENAMETOOLONG, ELOOP (RuntimeError < 3.13)
+        raise FileNotFoundError(rel) from exc
     if not full.is_relative_to(base):
         raise Forbidden("path leaves the output root")
+    if full != base / p:
+        check_served(full.relative_to(base).as_posix())  # the link's target obeys the rules too
     if not full.is_file():
         raise FileNotFoundError(rel)
     return full

@@ -46,6 +46,8 @@ class Dashboard:
     conn: LedgerConnection
     token: str
     output_root: Path | None = None  # overrides the run's (a different mount)
+    #: The ``Host`` names served (farm.dashboard.hosts.allowed_hosts; IP literals always).
+    hosts: frozenset[str] = frozenset({"localhost"})
     _stores: dict[str, OutputRoot] = field(default_factory=dict)
     _complete: set[tuple[str, str]] = field(default_factory=set)  # (job id, video rel)
     #: The canonical digest of a manifest's spec, by (path, mtime, size) of meta.json.

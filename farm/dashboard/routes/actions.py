@@ -31,14 +31,31 @@ from farm.scheduler.priority import RunPriority
 def require_token(request: Request) -> None:
     """Refuse (403) a request without the dashboard token or from another site."""
     # Defence in depth next to the token: a browser's cross-site POST says where it
-    # comes from, and that must be this dashboard.
-    origin = request.headers.get("origin")
-    if origin and urlsplit(origin).netloc != request.headers.get("host"):
+    # comes from (Sec-Fetch-Site, Origin, or at least Referer), and that must be here.
+    if not same_origin(request):
         raise HTTPException(403, "cross-origin request refused")
     if not auth.header_ok(request, dashboard_of(request).token):
         raise HTTPException(
             403, "this action needs the dashboard token (open the login link printed at start)"
         )
+
+
+def same_origin(request: Request) -> bool:
+    """False when the browser says the request comes from another site.
+
+    ``Sec-Fetch-Site`` (every current browser) is believed first; without it the
+    ``Origin``, and a POST without an ``Origin`` (older browsers, some form posts) is
+    judged by its ``Referer``. A client that sends none of them (curl, a script) is not
+    a browser tricked by a page, and the token decides."""
+    fetch_site = request.headers.get("sec-fetch-site")
+    if fetch_site is not None and fetch_site not in ("same-origin", "none"):
+        return False
+    host = request.headers.get("host")
+    for header in ("origin", "referer"):
+        value = request.headers.get(header)
+        if value:
+            return value != "null" and urlsplit(value).netloc == host
+    return True
 
 
 router = APIRouter(dependencies=[Depends(require_token)])
