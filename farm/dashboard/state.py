@@ -150,7 +150,7 @@ class Dashboard:
             manifest = store.read_manifest(key)
         except (StorageError, DataError):
             return False
-        if manifest is None or canonical_digest(manifest.spec) != canonical_digest(rec.spec):
+        if manifest is None or canonical_digest(manifest.spec) != _spec_digest(rec):
             return False
         with self._lock:
             self._complete.add((rec.id, key.rel))
@@ -165,7 +165,7 @@ class Dashboard:
         if store is not None:
             return self._object_video_is_own(store, rec)
         digest = self._folder_manifest_digest(self.video_dir(rec))
-        return digest is not None and digest == canonical_digest(rec.spec)
+        return digest is not None and digest == _spec_digest(rec)
 
     def object_store(self, run: str) -> OutputRoot | None:
         """The run's output root when it is an object store (None: a path)."""
@@ -211,3 +211,12 @@ async def _dashboard_dependency(request: Request) -> Dashboard:
 
 #: A route parameter that FastAPI fills with the app's :class:`Dashboard`.
 DashboardDep = Annotated[Dashboard, Depends(_dashboard_dependency)]
+
+
+def _spec_digest(rec: JobRecord) -> str | None:
+    """The canonical digest of the job's spec; None when the ledger's spec does not
+    parse (such a job has failed as bad input, farm.worker.job_record, and owns no video)."""
+    try:
+        return canonical_digest(rec.spec)
+    except ValueError:  # pydantic's ValidationError
+        return None

@@ -38,6 +38,7 @@ from farm.worker.finish import JobFinisher, Publish, publish_log
 from farm.worker.gate import ClaimGate
 from farm.worker.identity import WorkerIdentity
 from farm.worker.job_outcome import JobOutcome, Outcome
+from farm.worker.job_record import UnreadableRecord, fail_unreadable, read_record
 from farm.worker.lease import Heartbeat, OwnedJob, Shutdown
 from farm.worker.same_video import already_promoted, canonical_digest
 from farm.worker.workspace import RunPlaces, Workspace, remove_work_dir, rmtree
@@ -100,7 +101,10 @@ class JobProcessor:
         led = self.ledger
         with contextlib.suppress(Exception):  # the consumer watch's evidence of life
             led.worker_took_task(self.identity.name)
-        rec = led.job(job_id)
+        try:
+            rec = read_record(led, job_id, self.places.run)
+        except UnreadableRecord as bad:
+            return fail_unreadable(led, bad, self.identity.owner())
         if rec is None:
             log.warning("dropping a message for unknown job %s", job_id)
             return JobOutcome(job_id, Outcome.DROPPED, "missing")
