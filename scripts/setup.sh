@@ -2,7 +2,8 @@
 # Set up everything blanketgen-farm needs on a fresh Debian machine, idempotently:
 # system packages (Redis server, Chromium for the dashboard tests, Slurm and munge for
 # tests/test_slurm_cluster.py, which starts a single-node cluster of its own; Prometheus
-# for the promtool that tests/test_alert_rules.py checks deploy/monitoring/ with), a virtual
+# for the promtool that tests/test_alert_rules.py checks deploy/monitoring/ with; faketime,
+# whose libfaketime runs tests/test_clock_skew.py's workers minutes off), a virtual
 # environment in .venv with the CPU build of torch (installed before smplx so that a
 # multi-GB CUDA build is not pulled in), and the project itself with its test extras.
 set -euo pipefail
@@ -11,7 +12,7 @@ cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3.11}
 command -v "$PYTHON" >/dev/null 2>&1 || PYTHON=python3
 
-apt_packages=(redis-server chromium slurm-wlm munge prometheus)
+apt_packages=(redis-server chromium slurm-wlm munge prometheus faketime)
 missing=()
 for p in "${apt_packages[@]}"; do
     dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")

@@ -287,7 +287,7 @@ class FarmCollector:
         runs = ledger.runs()
         for gone in set(self._scans) - set(runs):
             del self._scans[gone]
-        now = time.time()
+        now = ledger.server_time()  # the ledger's clock, not this host's
         workers = worker_rows(ledger, now=now)
         for run in runs:
             summary = ledger.summary(run)

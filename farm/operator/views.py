@@ -14,7 +14,6 @@ run can grow while it runs; the ETA is therefore a lower bound, and says so.
 
 from __future__ import annotations
 
-import time
 from collections import Counter
 from collections.abc import Iterable
 from typing import Any
@@ -169,7 +168,7 @@ def worker_rows(ledger: Ledger, *, now: float | None = None) -> list[WorkerRow]:
     A worker counts as alive while its heartbeat is younger than a job lease: past
     that, the reaper would already hand its job to someone else.
     """
-    now = time.time() if now is None else now
+    now = ledger.server_time() if now is None else now
     out = []
     for w in ledger.workers():
         f = w.fields
@@ -252,7 +251,7 @@ def _live_fields(tracker: RunTracker, failures: int, by_state: dict[str, int]) -
     stream: one read), the workers, the run's settings, pause and priority."""
     ledger, run = tracker.ledger, tracker.run
     events = tracker.recent_failures(failures)
-    now = time.time()
+    now = ledger.server_time()  # the ledger's clock, not this host's
     workers = worker_rows(ledger, now=now)
     control = _run_control(ledger, run)
     settings = ledger.get_run(run)

@@ -9,7 +9,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import threading
-import time
 
 import redis
 
@@ -57,7 +56,7 @@ class ClaimGate:
                 self.identity.name,
                 state=state,
                 state_reason=reason,
-                state_since=int(time.time() * 1000) if state else "",
+                state_since=self.ledger.now_ms() if state else "",
             )
 
     def pause_while_disks_are_full(
@@ -183,7 +182,7 @@ class ClaimGate:
         log.error("%s: device failure %d of %d in a row: %s", self.identity.name, n, cap, reason)
         if n >= cap:
             self.quarantined = f"{n} device failures in a row; last: {reason}"
-            self.quarantined_at_ms = int(time.time() * 1000)
+            self.quarantined_at_ms = self.ledger.now_ms()
             self.set_worker_state("quarantined", self.quarantined)
         handed_back = self.ledger.release(
             job.job_id, job.token, f"device failure on {self.identity.name}: {reason}"

@@ -344,11 +344,11 @@ class _Supervisor:
             "control_command": ctl.command.value,
             "control_by": ctl.by,
             "control_at": ctl.at_ms,
-            "control_done_at": int(time.time() * 1000),
+            "control_done_at": self.ledger.now_ms(),
             **more,
         }
         if reason is not None:
-            since = int(time.time() * 1000) if state else ""
+            since = self.ledger.now_ms() if state else ""
             fields.update(state=state, state_reason=reason, state_since=since)
         self.ledger.set_worker_fields(self.worker.name, **fields)
 
@@ -365,7 +365,7 @@ class _Supervisor:
             return
         passed = "" if probe is None else f"{probe.device} ({probe.seconds:.1f} s)"
         self._note_state(
-            ctl, "", "", probe_passed_at=int(time.time() * 1000), probe=passed or "skipped"
+            ctl, "", "", probe_passed_at=self.ledger.now_ms(), probe=passed or "skipped"
         )
 
     def _write_health(self, state: str, detail: str) -> None:

@@ -101,5 +101,13 @@ class LedgerBase:
         return f"{self.p}:run:{run}" + (f":{suffix}" if suffix else "")
 
     def server_time(self) -> float:
+        """Redis's clock (``TIME``), in seconds: the one clock every host of a farm
+        shares. Leases, the worker registry, events and every "since" are stamped and
+        judged with it, never with a host's own clock, which may be minutes off."""
         s, us = self.r.time()
         return s + us / 1e6
+
+    def now_ms(self) -> int:
+        """:meth:`server_time` in whole milliseconds, the unit the ledger stores."""
+        s, us = self.r.time()
+        return int(s) * 1000 + int(us) // 1000

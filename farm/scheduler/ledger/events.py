@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 from collections.abc import Iterable, Iterator
 from typing import Any
 
@@ -16,7 +15,7 @@ class EventsMixin(LedgerBase):
 
     def note(self, run: str, job_id: str, kind: str, **fields: Any) -> None:
         """Append a non-state event to the run's history (e.g. a dropped duplicate)."""
-        entry = {"job": job_id, "type": kind, "ts": int(time.time() * 1000)}
+        entry = {"job": job_id, "type": kind, "ts": self.now_ms()}
         entry.update({k: str(v) for k, v in fields.items()})
         self.r.xadd(
             self._run_key(run, "events"),

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 from farm.broker.queues import dropped_key
@@ -14,7 +13,7 @@ class WorkerRegistryMixin(LedgerBase):
     """The registry of live workers: their heartbeats, current jobs and counts."""
 
     def register_worker(self, name: str, info: dict[str, Any]) -> None:
-        now_ms = int(time.time() * 1000)
+        now_ms = self.now_ms()
         key = f"{self.p}:worker:{name}"
         pipe = self.r.pipeline()
         pipe.delete(key)
@@ -30,7 +29,7 @@ class WorkerRegistryMixin(LedgerBase):
         pipe.execute()
 
     def worker_heartbeat(self, name: str, **fields: Any) -> None:
-        now_ms = int(time.time() * 1000)
+        now_ms = self.now_ms()
         pipe = self.r.pipeline()
         pipe.hset(
             f"{self.p}:worker:{name}",
@@ -46,15 +45,16 @@ class WorkerRegistryMixin(LedgerBase):
         """Take workers not seen for ``older_than_s`` off the registry (a SIGKILLed or
         lost machine never unregisters); their entries are kept an hour for operators
         who look for them, marked expired. Returns their names."""
-        cutoff = int((time.time() - older_than_s) * 1000)
+        cutoff = self.now_ms() - int(older_than_s * 1000)
         names = self.r.zrangebyscore(f"{self.p}:workers", "-inf", cutoff)
         if names:
+            now_ms = self.now_ms()
             pipe = self.r.pipeline()
             for name in names:
                 pipe.zrem(f"{self.p}:workers", name)
                 pipe.hset(
                     f"{self.p}:worker:{name}",
-                    mapping={"expired_at": int(time.time() * 1000), "current_job": ""},
+                    mapping={"expired_at": now_ms, "current_job": ""},
                 )
                 pipe.expire(f"{self.p}:worker:{name}", 3600)
             pipe.execute()
@@ -90,13 +90,13 @@ class WorkerRegistryMixin(LedgerBase):
         pipe.zrem(f"{self.p}:workers", name)
         pipe.hset(
             f"{self.p}:worker:{name}",
-            mapping={"stopped_at": int(time.time() * 1000), "current_job": ""},
+            mapping={"stopped_at": self.now_ms(), "current_job": ""},
         )
         pipe.execute()
 
     def workers(self, *, alive_within_s: float | None = None) -> list[WorkerInfo]:
         """Registered workers, most recently seen first."""
-        lo = "-inf" if alive_within_s is None else int((time.time() - alive_within_s) * 1000)
+        lo = "-inf" if alive_within_s is None else self.now_ms() - int(alive_within_s * 1000)
         names = self.r.zrevrangebyscore(f"{self.p}:workers", "+inf", lo, withscores=True)
         pipe = self.r.pipeline(transaction=False)
         for name, _ in names:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 from collections.abc import Mapping
 
 from farm.broker.queues import stage_queue
@@ -78,7 +77,7 @@ class RunsMixin(LedgerBase):
                 key,
                 mapping={
                     "name": run.name,
-                    "created_at": int(time.time() * 1000),
+                    "created_at": self.now_ms(),
                     "created_by": who,
                     "stages": "split" if run.split else "combined",
                 },
@@ -124,7 +123,7 @@ class RunsMixin(LedgerBase):
             key,
             mapping={
                 "settings": moved.model_dump_json(),
-                "relocated_at": int(time.time() * 1000),
+                "relocated_at": self.now_ms(),
                 "relocated_by": who,
                 "relocated_from": json.dumps(before),
             },
@@ -170,7 +169,7 @@ class RunsMixin(LedgerBase):
         such run. Their messages are dropped; :meth:`resume_run` publishes them again."""
         if not self.r.exists(self._run_key(name)):
             return False
-        now_ms = int(time.time() * 1000)
+        now_ms = self.now_ms()
         self.r.hset(
             self._ctl_key(name), mapping={"paused": "1", "paused_by": who, "paused_at": now_ms}
         )
@@ -203,7 +202,7 @@ class RunsMixin(LedgerBase):
             raise LookupError(f"no run {name!r}")
         key = self._priority_key(name)
         before = RunPriority.parse(self.r.hget(key, "priority"))
-        now_ms = int(time.time() * 1000)
+        now_ms = self.now_ms()
         self.r.hset(
             key,
             mapping={"priority": priority.value, "priority_by": who, "priority_at": now_ms},

@@ -10,7 +10,6 @@ claim; what it did about it goes into its own registry entry, never into the con
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -57,7 +56,7 @@ class WorkerControlMixin(LedgerBase):
         """Record ``command`` for worker ``name`` (replacing the one before) and in the
         history; the worker acts on it at its next heartbeat."""
         cmd = WorkerCommand(command)
-        now_ms = int(time.time() * 1000)
+        now_ms = self.now_ms()
         pipe = self.r.pipeline()
         pipe.hset(
             self._worker_ctl_key(name), mapping={"command": cmd.value, "by": who, "at": now_ms}
