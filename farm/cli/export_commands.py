@@ -163,6 +163,14 @@ def export_command(
             " manifest). Never by default: the check only points at videos to review.",
         ),
     ] = False,
+    coco_keypoints: Annotated[
+        bool,
+        typer.Option(
+            "--coco-keypoints",
+            help="Also write json/3DPW_<split>_coco_keypoints.json: COCO's 17 keypoints"
+            " from the SMPL body, v=1 under the blanket (for mmpose / ViTPose).",
+        ),
+    ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the statistics as JSON.")] = False,
 ) -> None:
     """Write the augmented dataset as a drop-in replacement for 3DPW in HybrIK.
@@ -204,6 +212,7 @@ def export_command(
                 masks=masks,
                 jobs=jobs,
                 exclude_suspects=exclude_suspects,
+                coco_keypoints=coco_keypoints,
             )
             report = export(
                 root,

@@ -18,7 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from farm.errors import DataError
-from farm.export.layout import records_path
+from farm.export.coco_keypoints import video_keypoints
+from farm.export.layout import keypoint_records_path, records_path
+from farm.export.occlusion_stats import JointOcclusion
 from farm.export.options import ExportOptions
 from farm.export.records_cache import write_records
 from farm.export.sources import AnnotationSource
@@ -119,6 +121,9 @@ def build_video(out: Path, source: AnnotationSource, options: ExportOptions, bui
             done.skipped = missing
             return done
         records = source.records(entry, build.slot)
+        keypoints = None
+        if options.coco_keypoints:
+            keypoints = video_keypoints(source.dataset, entry, build.slot, build.rel_dir)
     except DataError as exc:
         done.skipped = str(exc)
         return done
@@ -135,6 +140,10 @@ def build_video(out: Path, source: AnnotationSource, options: ExportOptions, bui
         shutil.rmtree(final)
     staged.rename(final)
     write_records(records_path(out, entry.key), records)
+    if keypoints is not None:
+        write_records(keypoint_records_path(out, entry.key), keypoints)
+    else:
+        keypoint_records_path(out, entry.key).unlink(missing_ok=True)
     done.label_sources.update(records.label_sources)
     done.info = {
         "digest": build.digest,
@@ -147,6 +156,7 @@ def build_video(out: Path, source: AnnotationSource, options: ExportOptions, bui
         "annotations": len(records.annotations),
         "occluded": sum(1 for a in records.annotations if a.get("occluded")),
         "frames_without_annotation": records.frames_without_annotation,
+        "joint_occlusion": JointOcclusion.from_annotations(records.annotations).to_info(),
     }
     return done
 

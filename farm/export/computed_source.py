@@ -59,6 +59,15 @@ class _Formatted:
         }
 
 
+def has_annotation(entry: VideoEntry, s: SubjectLabels, row: int) -> bool:
+    """Whether subject ``s`` gets an annotation in the video's frame ``row``: the other
+    subject only where its camera pose is valid (else it cannot be placed in the
+    frame), and neither when its body is entirely outside the frame or not finite."""
+    if not s.valid[row] and s.person != entry.subject:
+        return False
+    return not np.isnan(s.bbox[row, 0])
+
+
 def format_records(entry: VideoEntry, labels: VideoLabels, slot: int) -> VideoRecords:
     """The COCO records of a video from its ground truth: one image per frame, one
     annotation per subject in the image (the other subject only where its camera pose
@@ -81,10 +90,8 @@ def format_records(entry: VideoEntry, labels: VideoLabels, slot: int) -> VideoRe
         )  # fmt: skip
         n_before = len(out.annotations)
         for s, f in subjects:
-            if not s.valid[row] and s.person != entry.subject:
-                continue  # the other subject cannot be placed in this frame
-            if np.isnan(s.bbox[row, 0]):
-                continue  # entirely outside the frame, or no finite body
+            if not has_annotation(entry, s, row):
+                continue
             out.annotations.append(
                 ann_mod.annotation_record(
                     ann_id=ann_mod.annotation_id(img_id, s.person), img_id=img_id,

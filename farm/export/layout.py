@@ -22,11 +22,18 @@ STATS_FILE = "stats.json"
 SOURCE_MIRROR = Path(".export") / "source"
 #: Each exported video's COCO records, cached between exports (:func:`records_path`).
 RECORDS_DIR = Path(".export") / "records"
+#: Each video's COCO keypoint records (``--coco-keypoints``): :func:`keypoint_records_path`.
+KEYPOINT_RECORDS_DIR = Path(".export") / "coco_keypoints"
 
 
 def annotation_file(export_dir: Path, split: str) -> Path:
     """Where an export keeps one split's annotations (HybrIK's naming)."""
     return Path(export_dir) / JSON_DIR / f"3DPW_{split}_new.json"
+
+
+def coco_keypoints_file(export_dir: Path, split: str) -> Path:
+    """Where an export keeps one split's COCO keypoints (``farm export --coco-keypoints``)."""
+    return Path(export_dir) / JSON_DIR / f"3DPW_{split}_coco_keypoints.json"
 
 
 def hybrik_cache(annotation: Path) -> Path:
@@ -38,3 +45,9 @@ def records_path(out: Path, key: str) -> Path:
     """The cached records of the video ``key`` (``<split>/<video>``)."""
     split, video = key.split("/", 1)
     return Path(out) / RECORDS_DIR / split / f"{video}.records"
+
+
+def keypoint_records_path(out: Path, key: str) -> Path:
+    """The cached COCO keypoint records of the video ``key`` (``<split>/<video>``)."""
+    split, video = key.split("/", 1)
+    return Path(out) / KEYPOINT_RECORDS_DIR / split / f"{video}.records"

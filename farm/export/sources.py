@@ -17,9 +17,12 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 from farm.storage.finished_videos import VideoEntry
+
+if TYPE_CHECKING:  # torch, seconds: only the sources themselves load it
+    from farm.labels.ground_truth import GroundTruthInputs
 
 #: Bump when the records' content changes, so every video is rebuilt once. 3: a
 #: frame's source file name is image_{k:05d}.jpg (was named by img_frame_ids[k]).
@@ -42,6 +45,8 @@ class VideoRecords:
 
 class AnnotationSource(Protocol):
     description: str
+    #: The sequence files and SMPL models (also what the COCO keypoints are made from).
+    dataset: GroundTruthInputs
 
     def prepare(self) -> None:
         """Load what every video needs (once, before the export's workers fork)."""

@@ -16,6 +16,10 @@ before it have none), *gt_suspect* (generated videos it flagged) and
 *gt_suspect_exported* (flagged videos that are in the export: all of them, unless
 an operator excluded them or the export ran with ``--exclude-suspects``). Frames are
 the videos' frames, as for the other counts.
+
+Beyond the paper, *occlusion* says how varied the blanket's occlusion is, per split:
+each joint's share of the blanket annotations in which it is occluded and the number
+of distinct sets of occluded joints (:mod:`farm.export.occlusion_stats`).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from rich.console import Console
 from rich.table import Table
 
 from farm.contract import SPLITS
+from farm.export.occlusion_stats import JointOcclusion
 
 
 @dataclass
@@ -55,6 +60,8 @@ class SplitStats:
     gt_checked: Count = field(default_factory=Count)
     gt_suspect: Count = field(default_factory=Count)
     gt_suspect_exported: Count = field(default_factory=Count)
+    #: Which joints the blanket hides, over the exported blanket annotations.
+    occlusion: JointOcclusion = field(default_factory=JointOcclusion)
 
     def to_dict(self) -> dict:
         return {
@@ -72,6 +79,7 @@ class SplitStats:
             "gt_checked": self.gt_checked.to_dict(),
             "gt_suspect": self.gt_suspect.to_dict(),
             "gt_suspect_exported": self.gt_suspect_exported.to_dict(),
+            "occlusion": self.occlusion.to_dict(),
         }
 
 
@@ -98,6 +106,7 @@ class DatasetStats:
             t.annotations += s.annotations
             t.occluded_annotations += s.occluded_annotations
             t.failed_jobs += s.failed_jobs
+            t.occlusion.add(s.occlusion)
         return t
 
     def to_dict(self) -> dict:
@@ -146,6 +155,10 @@ def stats_table(stats: DatasetStats) -> Table:
             f"{s.annotations} ({s.occluded_annotations} / {s.annotations - s.occluded_annotations})"
             for s in per
         ),
+    )
+    table.add_row(
+        "distinct sets of occluded joints",
+        *(str(len(s.occlusion.sets)) if s.occlusion.annotations else "–" for s in per),
     )
     return table
 

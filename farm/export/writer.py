@@ -28,6 +28,7 @@ import orjson
 from farm.contract import SPLITS
 from farm.errors import DataError, SettingsError
 from farm.export.builder import Build, Progress, build_all
+from farm.export.coco_keypoints import CATEGORY
 from farm.export.exclusions import ExclusionSource, NoExclusions, Verdict
 from farm.export.layout import (
     IMAGE_ROOT,
@@ -35,9 +36,12 @@ from farm.export.layout import (
     SOURCE_MIRROR,
     STATS_FILE,
     annotation_file,
+    coco_keypoints_file,
     hybrik_cache,
+    keypoint_records_path,
     records_path,
 )
+from farm.export.occlusion_stats import JointOcclusion
 from farm.export.options import ExportOptions
 from farm.export.records_cache import copy_range, fragment_ranges
 from farm.export.sources import AnnotationSource
@@ -51,6 +55,7 @@ from farm.storage.roots import OutputRoot, open_root
 INDEX_FORMAT = "blanketgen-export-index"
 _CATEGORIES = b'[{"id":1,"name":"person","supercategory":"person"}]'
 _INFO = b'{"description":"BlanketGen-3DPW: 3DPW with simulated blanket occlusions","version":"1.0"}'
+_KEYPOINT_CATEGORIES = orjson.dumps([CATEGORY])
 
 SkipCategory = Literal["excluded", "failed", "gt_suspect", "too_short", "incomplete", "unreadable"]
 
@@ -139,13 +144,25 @@ class _Index:
 def _write_split(out: Path, split: str, keys: list[str]) -> Path:
     """Splice the cached per-video records into one COCO file: every video's images,
     then every video's annotations, copied from the records files in the kernel."""
-    path = annotation_file(out, split)
+    path = _splice(annotation_file(out, split), [records_path(out, k) for k in keys], _CATEGORIES)
+    hybrik_cache(path).unlink(missing_ok=True)  # HybrIK's parsed cache is now stale
+    return path
+
+
+def _write_keypoints(out: Path, split: str, keys: list[str]) -> Path:
+    """The split's COCO keypoints file (``--coco-keypoints``), spliced the same way."""
+    paths = [keypoint_records_path(out, k) for k in keys]
+    return _splice(coco_keypoints_file(out, split), paths, _KEYPOINT_CATEGORIES)
+
+
+def _splice(path: Path, records: list[Path], categories: bytes) -> Path:
+    """Write ``path`` from the records files ``records`` (:func:`_write_split`)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temporary_name(path)
-    ranges = [(records_path(out, key), *fragment_ranges(records_path(out, key))) for key in keys]
+    ranges = [(r, *fragment_ranges(r)) for r in records]
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     try:
-        os.write(fd, b'{"info":' + _INFO + b',"categories":' + _CATEGORIES + b',"images":[')
+        os.write(fd, b'{"info":' + _INFO + b',"categories":' + categories + b',"images":[')
         for part in (1, 2):
             first = True
             for rec in ranges:
@@ -159,17 +176,34 @@ def _write_split(out: Path, split: str, keys: list[str]) -> Path:
     finally:
         os.close(fd)
     tmp.replace(path)
-    hybrik_cache(path).unlink(missing_ok=True)  # HybrIK's parsed cache is now stale
     return path
 
 
-def _records_intact(out: Path, key: str) -> bool:
-    """The video's cached records are there and whole (else the video is rebuilt)."""
+def _records_intact(out: Path, key: str, options: ExportOptions) -> bool:
+    """The video's cached records (and keypoint records, when asked for) are there and
+    whole (else the video is rebuilt)."""
+    paths = [records_path(out, key)]
+    if options.coco_keypoints:
+        paths.append(keypoint_records_path(out, key))
     try:
-        fragment_ranges(records_path(out, key))
+        for path in paths:
+            fragment_ranges(path)
     except (DataError, OSError):
         return False
     return True
+
+
+def _joint_occlusion(out: Path, key: str, info: dict) -> JointOcclusion:
+    """A kept video's occlusion counts: from the index, else (an index written before
+    it kept them) from its records file, once: the index keeps them from now on."""
+    if "joint_occlusion" not in info:
+        path = records_path(out, key)
+        _, (offset, length) = fragment_ranges(path)
+        with path.open("rb") as fh:
+            fh.seek(offset)
+            annotations = orjson.loads(b"[" + fh.read(length) + b"]")
+        info["joint_occlusion"] = JointOcclusion.from_annotations(annotations).to_info()
+    return JointOcclusion.from_info(info["joint_occlusion"])
 
 
 def _remove_video(out: Path, key: str, info: dict) -> None:
@@ -177,6 +211,7 @@ def _remove_video(out: Path, key: str, info: dict) -> None:
     if folder.is_dir():
         shutil.rmtree(folder)
     records_path(out, key).unlink(missing_ok=True)
+    keypoint_records_path(out, key).unlink(missing_ok=True)
     with contextlib.suppress(OSError):
         folder.parent.rmdir()  # the sequence folder, once empty
 
@@ -352,7 +387,7 @@ def _plan_builds(
             old is not None
             and old.get("digest") == digest
             and (out / rel_dir).is_dir()
-            and _records_intact(out, key)
+            and _records_intact(out, key, options)
         ):
             keep[key] = old
             report.unchanged += 1
@@ -396,6 +431,7 @@ def _build(
         st.exported.add(info["frames"])
         st.annotations += info["annotations"]
         st.occluded_annotations += info["occluded"]
+        st.occlusion.add(_joint_occlusion(out, e.key, info))
         if e.gt_suspect:
             st.gt_suspect_exported.add(info["frames"])
         report.frames_without_annotation += info.get("frames_without_annotation", 0)
@@ -444,11 +480,35 @@ def _sequence_splits(farm_out: Path, keep: dict[str, dict]) -> dict[str, str]:
     return seq_split
 
 
+def _keypoint_files_to_write(
+    out: Path, keep: dict[str, dict], to_write: dict[str, list[str]], options: ExportOptions
+) -> dict[str, list[str]]:
+    """The splits whose COCO keypoints file must be (re)written: with
+    ``coco_keypoints``, those whose annotations are rewritten or whose keypoints file
+    is gone. Without, and for a split without videos, a keypoints file left by an
+    earlier export is removed: it would describe other videos."""
+    files: dict[str, list[str]] = {}
+    for split in SPLITS:
+        path = coco_keypoints_file(out, split)
+        keys = sorted(k for k, v in keep.items() if v["split"] == split)
+        if not options.coco_keypoints or not keys:
+            path.unlink(missing_ok=True)
+        elif split in to_write or not path.is_file():
+            files[split] = keys
+    return files
+
+
 def _write_splits(
-    farm_out: Path, out: Path, keep: dict[str, dict], index: _Index, report: ExportReport
+    farm_out: Path,
+    out: Path,
+    keep: dict[str, dict],
+    index: _Index,
+    report: ExportReport,
+    options: ExportOptions,
 ) -> None:
     """Step 3: remove the videos that left the export, write the per-split JSON that
-    changed and link every exported sequence under ``imageFiles``."""
+    changed (and the COCO keypoints, when asked for) and link every exported sequence
+    under ``imageFiles``."""
     for key, info in index.videos.items():
         if key not in keep:
             _remove_video(out, key, info)
@@ -456,9 +516,12 @@ def _write_splits(
     index.videos = keep
 
     to_write = _splits_to_write(out, keep, index, report)
-    # One thread per split: the work is reading and writing files, which frees the GIL.
-    with ThreadPoolExecutor(max_workers=max(1, len(to_write))) as pool:
-        for done in [pool.submit(_write_split, out, s, k) for s, k in to_write.items()]:
+    keypoints = _keypoint_files_to_write(out, keep, to_write, options)
+    tasks = [(_write_split, s, k) for s, k in to_write.items()]
+    tasks += [(_write_keypoints, s, k) for s, k in keypoints.items()]
+    # One thread per file: the work is reading and writing files, which frees the GIL.
+    with ThreadPoolExecutor(max_workers=max(1, len(tasks))) as pool:
+        for done in [pool.submit(write, out, s, k) for write, s, k in tasks]:
             done.result()
 
     _sync_image_links(out, _sequence_splits(farm_out, keep))
@@ -525,13 +588,14 @@ def export(
 
     exportable = _select(local, entries, unreadable, verdicts, options, report)
     keep = _build(out, exportable, source, options, index, report, progress)
-    _write_splits(local, out, keep, index, report)
+    _write_splits(local, out, keep, index, report, options)
     report.seconds = time.perf_counter() - started
     about = {
         "annotation_source": source.description,
         "exclusions": exclusions.description,
         "min_frames": options.min_frames,
         "exclude_suspects": options.exclude_suspects,
+        "coco_keypoints": options.coco_keypoints,
         "run": options.run,
         "farm_out": str(local) if root.is_local else shown,
     }
