@@ -1,4 +1,5 @@
-"""``farm export`` (BlanketGen-3DPW for HybrIK) and ``farm eval`` (PA-MPJPE table)."""
+"""``farm export`` (BlanketGen-3DPW for HybrIK) and ``farm eval`` (PA-MPJPE table, or
+the 2D keypoint scores)."""
 
 from __future__ import annotations
 
@@ -233,7 +234,11 @@ def export_command(
 @app.command("eval")
 def eval_command(
     predictions: Annotated[
-        list[Path], typer.Argument(help="Predictions files (format: farm.evaluate.predictions).")
+        list[Path],
+        typer.Argument(
+            help="Predictions files: 3D (farm.evaluate.predictions) or 2D COCO keypoint"
+            " results (farm.evaluate.coco_keypoints).",
+        ),
     ],
     gt: Annotated[Path, typer.Option("--gt", help="An export folder (farm export --out).")],
     split: Annotated[EvalSplit, typer.Option("--split", help="Which split to score.")] = "test",
@@ -241,20 +246,53 @@ def eval_command(
         Path | None, typer.Option("--json-out", help="Also write the scores as JSON here.")
     ] = None,
 ) -> None:
-    """PA-MPJPE (mm) per predictions file, as the paper's table, plus per-joint errors."""
-    from farm.evaluate import load_ground_truth, load_predictions, score
-    from farm.evaluate.report import print_report
+    """PA-MPJPE (mm) per predictions file, as the paper's table, plus per-joint errors;
+    or, for 2D predictions in COCO's keypoint results format (a JSON list: chosen by
+    the files' content), OKS AP, PCK@0.05, PCK@0.2 and NME against the export's COCO
+    keypoints (farm export --coco-keypoints), on visible and on occluded keypoints."""
+    from farm.evaluate.coco_keypoints import is_keypoint_results
 
     try:
-        truth = load_ground_truth(gt, split)
-        models = [score(load_predictions(p), truth) for p in predictions]
+        kinds = {p: is_keypoint_results(p) for p in predictions}
+        if len(set(kinds.values())) > 1:
+            two_d = ", ".join(str(p) for p, k in kinds.items() if k)
+            raise SettingsError(
+                f"give 3D predictions (a blanketgen-predictions object) or 2D COCO keypoint"
+                f" results (a JSON list), not both: {two_d} are 2D, the others 3D"
+            )
+        if all(kinds.values()):
+            truth_source, models = _score_2d(predictions, gt, split)
+        else:
+            truth_source, models = _score_3d(predictions, gt, split)
     except FarmError as exc:
         raise _fail(exc) from None
-    print_report(models, split, console)
     if json_out is not None:
         json_out.write_text(
             json.dumps(
-                {"split": split, "gt": str(truth.source), "models": [m.to_dict() for m in models]},
+                {"split": split, "gt": str(truth_source), "models": [m.to_dict() for m in models]},
                 indent=2,
             )
         )
+
+
+def _score_3d(predictions: list[Path], gt: Path, split: str) -> tuple[Path, list]:
+    """PA-MPJPE of 3D predictions, printed as the paper's table."""
+    from farm.evaluate import load_ground_truth, load_predictions, score
+    from farm.evaluate.report import print_report
+
+    truth = load_ground_truth(gt, split)
+    models = [score(load_predictions(p), truth) for p in predictions]
+    print_report(models, split, console)
+    return truth.source, models
+
+
+def _score_2d(predictions: list[Path], gt: Path, split: str) -> tuple[Path, list]:
+    """OKS AP, PCK and NME of 2D COCO keypoint results, printed as one table."""
+    from farm.evaluate.coco_keypoints import load_keypoint_results, load_keypoint_truth
+    from farm.evaluate.keypoint_scores import score_keypoints
+    from farm.evaluate.report import print_keypoint_report
+
+    truth = load_keypoint_truth(gt, split)
+    models = [score_keypoints(load_keypoint_results(p, truth), truth) for p in predictions]
+    print_keypoint_report(models, split, console)
+    return truth.source, models

@@ -13,6 +13,7 @@ from __future__ import annotations
 from rich.console import Console
 from rich.table import Table
 
+from farm.evaluate.keypoint_scores import PCK_THRESHOLDS, SUBSETS, KeypointScores
 from farm.evaluate.scores import ModelScores
 
 _SET_TITLES = {"lsp14": "14 joints", "smpl24": "24 SMPL joints"}
@@ -93,3 +94,42 @@ def print_report(models: list[ModelScores], split: str, console: Console | None 
         table = per_joint_table(models, s)
         if table is not None:
             console.print(table)
+
+
+def _pct(value: float | None) -> str:
+    return "–" if value is None else f"{100.0 * value:.2f}"
+
+
+def keypoint_table(models: list[KeypointScores], split: str) -> Table:
+    """2D scores: one row per model and keypoint subset (all, visible, under the
+    blanket): OKS AP, PCK@0.05, PCK@0.2 (higher is better) and NME (lower), in %."""
+    table = Table(title=f"2D keypoints (COCO's 17) on the {split} split, in %")
+    for col in ("Model", "keypoints", "n", "OKS AP↑", *(f"PCK@{a}↑" for a in PCK_THRESHOLDS),
+                "NME↓"):  # fmt: skip
+        table.add_column(col, justify="left" if col in ("Model", "keypoints") else "right")
+    titles = {"all": "all", "visible": "visible (v=2)", "occluded": "under the blanket (v=1)"}
+    for m in models:
+        for i, subset in enumerate(SUBSETS):
+            table.add_row(
+                m.name if i == 0 else "", titles[subset], str(m.keypoints[subset]),
+                _pct(m.ap[subset]), *(_pct(m.pck[str(a)][subset]) for a in PCK_THRESHOLDS),
+                _pct(m.nme[subset]), end_section=i == len(SUBSETS) - 1,
+            )  # fmt: skip
+    first = models[0] if models else None
+    if first is not None:
+        table.caption = (
+            f"{first.annotations} annotations; PCK within a * max(box w, h); NME: distance /"
+            " sqrt(box w * h); OKS AP: COCOeval"
+            + "".join(
+                f"; {m.name}: {m.unmatched} annotations without a prediction"
+                for m in models
+                if m.unmatched
+            )
+        )
+    return table
+
+
+def print_keypoint_report(
+    models: list[KeypointScores], split: str, console: Console | None = None
+) -> None:
+    (console or Console()).print(keypoint_table(models, split))
