@@ -6,9 +6,11 @@ standing sideways) long enough for 100+ frame videos, runs it through the local 
 (``farm run``: embedded Redis, real Celery workers, real bpy cloth and Cycles) once per
 configuration, and prints one table per configuration (per video: frames, stop
 reason, settle frames and residual speed, mean coverage of the subject's silhouette,
-share of frames with the head covered, the joints covered in most frames) and one
+share of frames with the head covered, the joints covered in most frames), one
 table of totals side by side with the paper's (134,422 frames in 1,275 videos, 66 lost
-to cloth failures).
+to cloth failures) and each joint's share of the subjects' labelled frames where it is
+occluded, with the number of distinct sets of occluded joints, per configuration (the
+export's ``occlusion.per_joint`` and ``occlusion.distinct_sets``).
 
 Configurations: ``paper`` (today's defaults, the paper preset), ``full_body`` (the
 full-body preset) and ``previous`` (the literal-reading defaults: the ray reading of
@@ -40,6 +42,7 @@ from rich.table import Table
 from farm.cli.farm_commands import build_run_settings
 from farm.contract import BlanketPlacement, JobResult, SceneSettings
 from farm.dataset.smpl_layout import JOINT_NAMES
+from farm.export.occlusion_stats import JointOcclusion
 from farm.labels.labels_file import read_labels
 from farm.local.run import run_local
 from farm.sample import write_sample
@@ -93,7 +96,9 @@ class VideoRow:
     joints: str  # joints covered in at least half of the frames
 
 
-def _rows(farm_out: Path, run: str) -> list[VideoRow]:
+def _rows(farm_out: Path, run: str, occlusion: JointOcclusion | None = None) -> list[VideoRow]:
+    """Per-video rows; ``occlusion`` is given every subject's labelled frames (the
+    export's blanket annotations, as its ``stats.json`` counts them)."""
     conn = connect(farm_out=farm_out, holder="bench_fidelity")
     try:
         ledger = conn.ledger
@@ -118,6 +123,8 @@ def _rows(farm_out: Path, run: str) -> list[VideoRow]:
             ok = s.labelled
             cov = float(np.nanmean(s.coverage[ok]))
             occ = s.smpl_occluded[ok]
+            if occlusion is not None:
+                occlusion.add(JointOcclusion.from_bits(occ))
             head = float(occ[:, HEAD].mean())
             joints = ", ".join(JOINT_NAMES[i] for i in np.flatnonzero(occ.mean(0) >= 0.5))
         rows.append(
@@ -178,6 +185,21 @@ def _totals(rows: list[VideoRow]) -> dict[str, str]:
     }
 
 
+def _occlusion_table(occlusion: dict[str, JointOcclusion]) -> Table:
+    """Each joint's share of blanket annotations where it is occluded, per
+    configuration (``stats.json``'s ``occlusion.per_joint``), and the distinct sets."""
+    t = Table(title="occluded joints, share of blanket annotations", title_justify="left")
+    t.add_column("joint")
+    for name in occlusion:
+        t.add_column(name, justify="right")
+    shares = {name: o.shares() for name, o in occlusion.items()}
+    for joint in JOINT_NAMES:
+        t.add_row(joint, *(_fmt(shares[n][joint], ".0%") for n in occlusion))
+    t.add_row("annotations", *(str(o.annotations) for o in occlusion.values()))
+    t.add_row("distinct sets", *(str(len(o.sets)) for o in occlusion.values()))
+    return t
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=120, help="frames per sample sequence")
@@ -203,6 +225,7 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     console = Console(width=200)
     totals: dict[str, dict[str, str]] = {}
+    occlusion: dict[str, JointOcclusion] = {}
     try:
         t0 = time.perf_counter()
         root = work / "sample"
@@ -233,9 +256,11 @@ def main() -> None:
             t0 = time.perf_counter()
             report = run_local(rs, workers=args.workers, console=console, show_progress=False)
             elapsed = time.perf_counter() - t0
-            rows = _rows(out, rs.name)
+            occlusion[name] = JointOcclusion()
+            rows = _rows(out, rs.name, occlusion[name])
             console.print(_video_table(f"{name} ({elapsed:.0f} s)", rows))
             totals[name] = _totals(rows)
+            totals[name]["distinct sets of occluded joints"] = str(len(occlusion[name].sets))
             (work / f"{name}.json").write_text(
                 json.dumps([r.__dict__ for r in rows], indent=1, default=str)
             )
@@ -255,6 +280,7 @@ def main() -> None:
         for key in next(iter(totals.values()), {}):
             t.add_row(key, *(totals[n][key] for n in totals), paper.get(key, "-"))
         console.print(t)
+        console.print(_occlusion_table(occlusion))
         console.print(
             f"contact sheets: {work}/farm-<config>/<split>/<sequence>/<video>/preview.jpg"
         )
