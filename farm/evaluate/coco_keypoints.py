@@ -42,9 +42,6 @@ class KeypointTruth:
     bbox: np.ndarray  # (N, 4) x, y, w, h
     area: np.ndarray  # (N,)
 
-    def __len__(self) -> int:
-        return len(self.ids)
-
 
 @dataclass(frozen=True)
 class KeypointResults:

@@ -59,7 +59,7 @@ def oks(pred_xy: np.ndarray, gt_xy: np.ndarray, v: np.ndarray, area: float) -> f
 
 def match(results: KeypointResults, truth: KeypointTruth) -> np.ndarray:
     """For each annotation, the row of its prediction, -1 where none (module doc)."""
-    matched = np.full(len(truth), -1, dtype=np.int64)
+    matched = np.full(len(truth.ids), -1, dtype=np.int64)
     by_image: dict[int, list[int]] = {}
     for r, img in enumerate(truth.image_ids.tolist()):
         if truth.v[r].any():
@@ -131,7 +131,7 @@ def score_keypoints(results: KeypointResults, truth: KeypointTruth) -> KeypointS
     return KeypointScores(
         name=results.name,
         path=results.path,
-        annotations=len(truth),
+        annotations=len(truth.ids),
         unmatched=int((~ok & truth.v.any(axis=1)).sum()),
         keypoints=counts,
         ap=ap,
