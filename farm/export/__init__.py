@@ -64,13 +64,16 @@ __all__ = [
 
 
 def export_demo(farm_out: Path, out: Path, *, console=None) -> Path:  # noqa: ANN001 - rich Console
-    """The demo's export: annotations computed from the sample, statistics printed."""
+    """The demo's export: annotations computed from the sample, with the COCO keypoints
+    for 2D models beside HybrIK's files, statistics printed."""
     from farm.export.computed_source import ComputedSource
+    from farm.export.options import ExportOptions
     from farm.export.stats import print_export_report
     from farm.export.writer import export
     from farm.labels.ground_truth import GroundTruthInputs
 
-    report = export(farm_out, out, ComputedSource(GroundTruthInputs()))
+    options = ExportOptions(coco_keypoints=True)
+    report = export(farm_out, out, ComputedSource(GroundTruthInputs()), options=options)
     if console is not None:
         print_export_report(report, console)
     return Path(out)
