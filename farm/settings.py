@@ -29,6 +29,18 @@ class FarmSettings(BaseSettings):
     heartbeat_s: float | None = Field(
         None, gt=0, description="Lease renewal interval; default a quarter of the lease."
     )
+    record_patience_s: float = Field(
+        3600.0,
+        gt=0,
+        description=(
+            "How long a worker holding finished work (a render to promote, a completion"
+            " to record) keeps retrying an unreachable ledger before it gives the work up"
+            " (at least a lease). An outage is an infrastructure fault: the render is"
+            " kept and recorded when the ledger is back, if the attempt still owns the"
+            " job; past this, the job's lease expires and it is rendered again, counted as"
+            " lost, never as a content failure."
+        ),
+    )
     attempt_cap: int = Field(
         3, ge=1, description="Content failures (simulation, render, internal) before giving up."
     )

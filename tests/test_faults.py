@@ -285,13 +285,58 @@ def test_a_redis_outage_longer_than_the_lease_cancels_no_render(
     assert "I/O operation on closed file" not in Path(w.log_path).read_text(errors="replace")
 
 
+@pytest.mark.blender
+def test_a_render_finished_during_a_long_outage_is_kept_and_recorded(
+    sample60: SampleInfo, tmp_path: Path
+) -> None:
+    """Redis is down for over a minute (many leases), and the render finishes while it
+    is: the worker keeps the finished video and records it when the ledger is back (one
+    attempt, no content failure, nothing rendered twice). It used to give up after one lease and
+    fail the job as ``internal``, which counts towards the attempt cap."""
+    srv = EmbeddedRedis(tmp_path / "redis").start()
+    led, app = _connect(srv, FAST)
+    run = solo_run("longout", sample60, tmp_path / "out", frame_limit=4)
+    job = solo_job("longout")
+    _submit(led, app, run, FAST)
+    w = start_local_worker(srv.url, "longout-w", FAST, tmp_path / "logs")
+    try:
+        wait_rendering(led, job, 300, w.log_path)
+        blender = [p for p in psutil.Process(w.proc.pid).children(recursive=True)
+                   if "blender_jobs" in p.cmdline()]  # fmt: skip
+        assert blender
+        srv.stop()
+        psutil.wait_procs(blender, timeout=300)  # the render ends while Redis is away
+        # Past the client's own retries (about 35 s: farm.broker.connection) and many
+        # leases (4 s), with the render finished and waiting to be recorded.
+        time.sleep(70.0)
+        srv.start()
+        done = wait_for(
+            lambda: (r := led.job(job)) and r.terminal and r, 300, f"the job (log {w.log_path})"
+        )
+        att = led.attempts(job)
+        alive = w.proc.poll() is None
+    finally:
+        stop_workers(w)
+        srv.close()
+    log = _log(w)
+    assert alive, log
+    assert done.state is JobState.SUCCEEDED, log  # type: ignore[union-attr]
+    assert len(att) == 1 and att[0].outcome == "succeeded", att
+    assert done.content_failures == 0 and done.infra_failures == 0, done  # type: ignore[union-attr]
+    final = tmp_path / "out" / "train" / SOLO / f"{SOLO}_s0_f00000"
+    assert verify_checksums(final) == [] and len(read_manifest(final).frames) == 4
+    assert "finished work waits for it" in log
+
+
 # --- 4. an acknowledgement that fails -------------------------------------------------------
 
 
 @pytest.mark.blender
 @pytest.mark.slow
 def test_a_worker_whose_ack_failed_works_again(sample60: SampleInfo, tmp_path: Path) -> None:
-    settings = FAST.model_copy(update={"consumer_stuck_s": 10.0})
+    # A short patience with the unreachable ledger (a lease; the default waits an
+    # hour), so that the job ends, and its ack fails, while the password is wrong.
+    settings = FAST.model_copy(update={"consumer_stuck_s": 10.0, "record_patience_s": 4.0})
     srv = EmbeddedRedis(tmp_path / "redis", password="old-secret").start()
     led, app = _connect(srv, settings)
     # The job must end, and so its ack fail, while the password is wrong: the outage

@@ -121,19 +121,32 @@ class Heartbeat(threading.Thread):
 
 def patient(settings: FarmSettings, call: Callable[[], T]) -> T:
     """A ledger write that records finished work (ownership before promotion, the
-    completion, the failure), retried while the ledger is unreachable or refuses
-    this worker's credentials for up to a lease: a render that finished during a
-    short outage is recorded instead of thrown away. After that the error goes up;
-    the lease expires and the job is rendered again, or completed from its
-    manifest if it was promoted."""
-    deadline = time.monotonic() + settings.lease_s
-    delay = 0.5
+    completion, the failure), retried while the ledger is unreachable or refuses this
+    worker's credentials, for up to ``record_patience_s`` (at least a lease): a render
+    that finished during an outage is recorded when the ledger is back instead of
+    thrown away. The ownership check after the outage decides: a lease the reaper held
+    for its owner (reap.lua) is renewed, one taken over meanwhile is lost. Past the
+    patience the error goes up, as an infrastructure fault (``procedure``): the lease
+    expires and the job is rendered again, or completed from its manifest if it was
+    promoted."""
+    started = time.monotonic()
+    deadline = started + max(settings.lease_s, settings.record_patience_s)
+    delay, told = 0.5, 0.0
     while True:
         try:
             return call()
-        except (redis.ConnectionError, redis.TimeoutError, redis.AuthenticationError):
-            if time.monotonic() + delay > deadline:
+        except (redis.ConnectionError, redis.TimeoutError, redis.AuthenticationError) as exc:
+            now = time.monotonic()
+            if now + delay > deadline:
                 raise
-            log.warning("the ledger is unreachable; retrying in %.1f s", delay)
+            if now - told >= 30.0 or told == 0.0:  # not a line per retry in a long outage
+                log.warning(
+                    "the ledger is unreachable (%s) for %.0f s; finished work waits for it"
+                    " (up to %.0f s more)",
+                    exc,
+                    now - started,
+                    deadline - now,
+                )
+                told = now
             time.sleep(delay)
             delay = min(delay * 2, 5.0)

@@ -27,6 +27,8 @@ import threading
 import uuid
 from typing import Any
 
+import redis
+
 from farm.broker.queues import serves
 from farm.contract import FailureClass, JobResult, JobStage
 from farm.scheduler.ledger import JobRecord, JobState, Ledger
@@ -190,6 +192,12 @@ class JobProcessor:
         except (StorageError, OSError):
             rmtree(ws.stage)
             raise
+        except redis.RedisError as exc:  # past the patience of lease.patient: infrastructure
+            rmtree(ws.stage)
+            log.error(
+                "job %s: the ledger stayed unreachable: %s; its lease will expire", job.job_id, exc
+            )
+            return JobOutcome(job.job_id, Outcome.LOST, f"ledger unreachable: {exc}")
         except Exception as exc:
             rmtree(ws.stage)
             return self.finish.record_worker_error(job, exc)
