@@ -17,6 +17,7 @@ import numpy as np
 from blender_jobs.scene import to_matrix
 from farm.contract import BlanketPlacement, ClothSettings
 from farm.scene import geometry
+from farm.scene.fabric import cloth_solver
 from farm.scene.scene_plan import PLAIN, FabricPattern
 
 #: The blanket's UV map: (0, 0) to (1, 1) over the flat grid, fixed per vertex, so a
@@ -216,21 +217,31 @@ def add_blanket(
     color: tuple[float, float, float],
     fabric: FabricPattern = PLAIN,
 ) -> Blanket:
-    """The blanket plane at ``matrix`` with the paper's cloth settings."""
+    """The blanket plane at ``matrix`` with the paper's cloth settings, or with those
+    of ``cloth.fabric`` for this blanket's size and grid (:mod:`farm.scene.fabric`)."""
     obj, verts, quads = _blanket_object(collection, placement, cloth, color, fabric)
     obj.matrix_world = to_matrix(matrix)
 
     mod = obj.modifiers.new("Cloth", "CLOTH")
     s = mod.settings
     s.quality = cloth.quality_steps
-    s.mass = cloth.mass_kg
-    s.bending_stiffness = cloth.bending_stiffness
-    s.air_damping = cloth.air_damping
+    solver = cloth_solver(cloth, placement)
+    if solver is None:  # the paper's per-vertex settings
+        s.mass = cloth.mass_kg
+        s.bending_stiffness = cloth.bending_stiffness
+        s.air_damping = cloth.air_damping
+    else:  # a fabric in physical units, spread over this grid
+        s.mass = solver.mass_kg
+        s.bending_stiffness = solver.bending_stiffness
+        s.air_damping = solver.air_damping
+        s.tension_stiffness = solver.tension_stiffness
+        s.compression_stiffness = solver.compression_stiffness
+        s.shear_stiffness = solver.shear_stiffness
     s.effector_weights.gravity = 1.0  # scene gravity, set perpendicular to the bed
     c = mod.collision_settings
     c.use_collision = True
     c.collision_quality = cloth.collision_steps
-    c.distance_min = cloth.collision_distance_m
+    c.distance_min = cloth.collision_distance_m if solver is None else solver.collision_distance_m
     c.use_self_collision = cloth.self_collision
     cache = mod.point_cache
     cache.frame_start = 1

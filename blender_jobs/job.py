@@ -93,7 +93,9 @@ def _run_job(
         assert spec.cloth_track is not None  # the spec's validator makes sure
         track, digest = read_track(spec.cloth_track)
         # Placed as the simulation placed them (None: a version 1 track, planned anew).
-        plan = build_scene_plan(spec, inputs, bed_axes=track.bed_axes)
+        plan = build_scene_plan(
+            spec, inputs, bed_axes=track.bed_axes, blanket_draw=track.blanket_draw
+        )
         tally = JobTally(spec, plan, t_start)
         return render_from_track(spec, inputs, plan, tally, emit, stop, (track, digest), t0)
     plan = build_scene_plan(spec, inputs)
@@ -129,6 +131,8 @@ def render_from_track(
     tally.device = built.device
     tally.timings["scene_s"] = time.perf_counter() - t0
     tally.settle_used, tally.residual = track.settle_frames, track.settle_residual_m_s
+    if track.settle_residual_m_s is not None:
+        tally.at_rest = track.settle_residual_m_s < plan.cloth.rest_speed_m_s
     for k, src in enumerate(int(f) for f in track.frames):
         check_stop(stop, f"before frame {src}")
         t0, c0 = time.perf_counter(), time.process_time()
@@ -285,6 +289,7 @@ def settle_cloth(
         )
         if i >= plan.settle_min and residual < rest_speed:
             break
+    tally.at_rest = tally.residual is not None and tally.residual < rest_speed
     if tally.settle_used < plan.settle_cap:
         retime_bodies(spec.output_dir, plan, tally.settle_used)
     tally.timings["settle_s"] = time.perf_counter() - t0

@@ -79,6 +79,8 @@ class JobTally:
     coverages: list[float] = field(default_factory=list)  # per written frame
     settle_used: int = 0
     residual: float | None = None
+    #: Whether settling ended at rest (None: no settling ran here, a render stage).
+    at_rest: bool | None = None
     #: The blanket's world vertices of each written frame (kept by a simulate job only).
     cloth: list[np.ndarray] = field(default_factory=list)
 
@@ -110,5 +112,7 @@ class JobTally:
             coverage=self.coverages,
             settle_frames=self.settle_used,
             settle_residual_m_s=self.residual,
+            settle_at_rest=self.at_rest,
+            blanket_draw=self.plan.blanket_draw,
             stage=self.spec.stage,
         )

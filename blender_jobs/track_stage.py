@@ -44,6 +44,7 @@ def save_track(
         failure_class=result.failure_class.value if result.failure_class else None,
         timings={k: tally.timings[k] for k in ("scene_s", "settle_s", "simulate_s")},
         bed_axes=plan.axes,
+        blanket_draw=plan.blanket_draw,
         inputs=inputs.head(len(result.frames_written)),
     )
     digest = write_track(spec.cloth_track, track)

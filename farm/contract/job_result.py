@@ -12,6 +12,7 @@ from pydantic import Field
 
 from farm.contract.job_spec import JobSpec, JobStage
 from farm.contract.model import FrozenModel
+from farm.contract.scene import BlanketDraw
 
 
 class StopReason(StrEnum):
@@ -125,6 +126,17 @@ class JobResult(FrozenModel):
     settle_frames: int = Field(0, ge=0, description="Frames simulated before the first output.")
     settle_residual_m_s: float | None = Field(
         None, description="Fastest cloth vertex at the end of settling (m/s)."
+    )
+    settle_at_rest: bool | None = Field(
+        None,
+        description=(
+            "Whether the blanket came to rest (residual below the cloth's rest speed)"
+            " before the settle cap; False: the cap was hit. None: not settled here."
+        ),
+    )
+    blanket_draw: BlanketDraw | None = Field(
+        None,
+        description="What a varied blanket drew for this video (None: a fixed preset).",
     )
     ground_truth: GroundTruthCheck | None = Field(
         None, description="The 2D check of the subject's ground truth (None: not labelled)."

@@ -57,6 +57,11 @@ _STAGE_FIELDS = {"stage": JobStage.ALL, "cloth_track": None, "variant": 0}
 #: left out of it at their defaults in the same way, so that a spec that does not use
 #: them keeps the digest it had before they existed.
 _SCENE_FIELDS = {"look": "colour"}
+#: The same for fields added inside the scene's blanket and cloth tables.
+_NESTED_SCENE_FIELDS = {
+    "blanket": {"rotation_deg": 0.0, "draw": "fixed"},
+    "cloth": {"fabric": "paper"},
+}
 #: The render profile's light-path and sampling fields, left out of the digest at
 #: Cycles' defaults for the same reason.
 _LIGHT_PATH_FIELDS = (
@@ -140,7 +145,14 @@ class JobSpec(FrozenModel):
         exclude: dict[str, Any] = {
             k: True for k, v in _STAGE_FIELDS.items() if getattr(self, k) == v
         }
-        scene = {k for k, v in _SCENE_FIELDS.items() if getattr(self.scene, k) == v}
+        scene: dict[str, Any] = {
+            k: True for k, v in _SCENE_FIELDS.items() if getattr(self.scene, k) == v
+        }
+        for table, fields in _NESTED_SCENE_FIELDS.items():
+            model = getattr(self.scene, table)
+            left_out = {k: True for k, v in fields.items() if getattr(model, k) == v}
+            if left_out:
+                scene[table] = left_out
         if scene:
             exclude["scene"] = scene
         defaults = RenderProfile.model_fields

@@ -27,6 +27,81 @@ FRICTION_DOC = (
 BENDING_DEFAULT = 0.5
 BENDING_DOC = "Bending stiffness of the cloth (Blender's default 0.5; the paper says nothing)."
 
+FabricName = Literal["sheet", "blanket", "duvet"]
+
+
+class Fabric(FrozenModel):
+    """A fabric in physical units; :func:`farm.scene.fabric.solver_settings` turns it
+    into Blender's per-vertex and per-spring numbers for a blanket's size and grid.
+
+    Blender's cloth is a mass-spring system: each vertex weighs ``mass`` and feels an
+    air drag of ``0.01 * air_damping`` N per m/s; a spring's stiffness is its setting
+    divided by the mean spring length (bending: by 20 times it). So the per-area
+    quantities below stay the same on any grid when the mass and drag scale with the
+    area per vertex and the stiffnesses with the spacing.
+    """
+
+    name: str = Field(description="The preset's name (sheet, blanket, duvet).")
+    areal_density_kg_m2: float = Field(
+        gt=0, description="Mass per area (sheet ~0.15, blanket 0.3-0.6, duvet 1-1.5 kg/m2)."
+    )
+    bending_rigidity_n_m: float = Field(
+        ge=0,
+        description=(
+            "Bending rigidity per width (N m): its bending length (B / (rho g))^(1/3) is"
+            " the curl a hanging edge keeps (a sheet ~1.5 cm, a duvet ~8 cm)."
+        ),
+    )
+    stretch_n_m: float = Field(
+        gt=0, description="In-plane stretch modulus (N/m): Blender's tension and compression."
+    )
+    thickness_m: float = Field(
+        gt=0,
+        description=(
+            "How far the fabric's surface rests off what it lies on, on top of the"
+            " colliders' outer thickness: Blender's cloth collision distance."
+        ),
+    )
+    air_drag_n_s_m3: float = Field(
+        ge=0,
+        description=(
+            "Linear air drag per area (N per m/s per m2): the flat fabric falls at"
+            " rho g / drag at most (a sheet ~1.5 m/s, a duvet ~4 m/s)."
+        ),
+    )
+
+
+#: The fabrics a blanket can be made of. Densities from the issue's ranges; bending
+#: rigidities of the order Kawabata's bending tester gives (cotton sheeting ~0.05 gf
+#: cm2/cm, fleece ~0.5; a quilted duvet tens of times more); drag set so the flat fabric
+#: falls at about its quadratic-drag terminal speed (sqrt(2 rho g / (1.2 * 1.2))).
+FABRICS: dict[str, Fabric] = {
+    "sheet": Fabric(
+        name="sheet",
+        areal_density_kg_m2=0.15,
+        bending_rigidity_n_m=5e-6,
+        stretch_n_m=800.0,
+        thickness_m=0.002,
+        air_drag_n_s_m3=1.0,
+    ),
+    "blanket": Fabric(
+        name="blanket",
+        areal_density_kg_m2=0.45,
+        bending_rigidity_n_m=8e-5,
+        stretch_n_m=1500.0,
+        thickness_m=0.01,
+        air_drag_n_s_m3=1.8,
+    ),
+    "duvet": Fabric(
+        name="duvet",
+        areal_density_kg_m2=1.25,
+        bending_rigidity_n_m=5e-3,
+        stretch_n_m=2500.0,
+        thickness_m=0.04,
+        air_drag_n_s_m3=3.0,
+    ),
+}
+
 
 class ClothSettings(FrozenModel):
     """Cloth simulation of the blanket (paper, section Cloth simulation)."""
@@ -87,6 +162,18 @@ class ClothSettings(FrozenModel):
             " blanket rests this far plus ``collision_distance_m`` above them."
         ),
     )
+    fabric: Literal["paper", "sheet", "blanket", "duvet"] = Field(
+        "paper",
+        description=(
+            "``paper``: the per-vertex settings above, as the paper's. A fabric of physical"
+            " units (farm.contract.FABRICS: sheet, blanket, duvet) replaces ``mass_kg``,"
+            " ``bending_stiffness``, ``air_damping``, Blender's tension, compression and"
+            " shear and ``collision_distance_m`` with its own, derived from its areal"
+            " density and the blanket's size and grid (farm.scene.fabric.solver_settings),"
+            " so the drape does not change with the grid. The ``varied`` blanket draws"
+            " one per video where this is ``paper``."
+        ),
+    )
 
 
 class BlanketPlacement(FrozenModel):
@@ -115,6 +202,25 @@ class BlanketPlacement(FrozenModel):
         ),
     )
     center_right: float = Field(0.0, ge=-1.5, le=1.5)
+    rotation_deg: float = Field(
+        0.0,
+        ge=-90,
+        le=90,
+        description=(
+            "Rotation of the blanket in the bed's plane about its centre, counter-clockwise"
+            " seen from the camera (0: its length along the bed's up axis)."
+        ),
+    )
+    draw: Literal["fixed", "varied"] = Field(
+        "fixed",
+        description=(
+            "``fixed``: this size and place for every video. ``varied``: per video, from"
+            " its seed, the size, the upper edge (shins to chest), a rotation in the bed's"
+            " plane, an offset to one side, the drop height and the fabric"
+            " (farm.scene.blanket_draw.draw_blanket; the draw is in meta.json,"
+            " result.blanket_draw); the fields above are then the draw's centre only."
+        ),
+    )
     start_distance_m: float = Field(
         0.05,
         description=(
@@ -129,7 +235,28 @@ BLANKET_PRESETS: dict[str, BlanketPlacement] = {
     # A single bed blanket (1.5 x 2.0 m) from the shoulders to past the feet: the
     # full-body occlusions the paper's discussion asks for, the head left free.
     "full_body": BlanketPlacement(width_m=1.5, length_m=2.0, center_up=-0.25),
+    # Per video, from its seed: size, upper edge, rotation, side offset, drop and fabric.
+    "varied": BlanketPlacement(draw="varied"),
 }
+
+
+class BlanketDraw(FrozenModel):
+    """What a ``varied`` blanket drew for one video (``meta.json``: result.blanket_draw).
+
+    ``placement`` and ``fabric`` are what the scene was built with; the rest are the
+    draws in the units they were drawn in.
+    """
+
+    placement: BlanketPlacement
+    fabric: FabricName
+    upper_edge: float = Field(
+        description="Middle of the blanket's upper edge, as a fraction of the body's"
+        " extent along the bed's up axis from its lower end (feet ~0, head ~1)."
+    )
+    offset_m: float = Field(description="Sideways offset of the centre along the bed's right.")
+    body_extent_m: tuple[float, float] = Field(
+        description="The start pose's extent along the bed's right and up axes."
+    )
 
 
 class SceneSettings(FrozenModel):
@@ -249,7 +376,8 @@ class SceneSettings(FrozenModel):
 
     @classmethod
     def preset(cls, name: str) -> SceneSettings:
-        """The paper's scene, or the full-body variant the paper's discussion asks for."""
+        """The paper's scene, the full-body variant the paper's discussion asks for, or
+        the varied blanket drawn per video."""
         if name not in BLANKET_PRESETS:
             raise ValueError(
                 f"unknown blanket preset {name!r}; expected one of {list(BLANKET_PRESETS)}"

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from farm.contract import BlanketDraw
 from farm.errors import DataError
 from farm.scene.geometry import BedAxes
 from farm.scene.job_inputs import JobInputs
@@ -60,6 +61,8 @@ class ClothTrack:
     timings: dict[str, float] = field(default_factory=dict)
     #: The simulation plan's bed axes.
     bed_axes: BedAxes | None = None
+    #: A varied blanket's draw (None: a fixed preset), for the renders of its variants.
+    blanket_draw: BlanketDraw | None = None
     #: The body cache: the job inputs of the frames the track holds (None: not kept).
     inputs: JobInputs | None = None
 
@@ -76,6 +79,12 @@ class ClothTrack:
                 raise ValueError(f"{name} has {len(getattr(self, name))} entries for {n} frames")
 
     def header(self) -> dict[str, object]:
+        # A fixed preset's header stays what it was before varied blankets existed.
+        drawn = (
+            {}
+            if self.blanket_draw is None
+            else {"blanket_draw": self.blanket_draw.model_dump(mode="json")}
+        )
         return {
             "version": TRACK_VERSION,
             "video": self.video,
@@ -91,6 +100,7 @@ class ClothTrack:
             "failure_class": self.failure_class,
             "timings": self.timings,
             "bed_axes": None if self.bed_axes is None else _axes_json(self.bed_axes),
+            **drawn,
         }
 
 
@@ -200,6 +210,11 @@ def read_track(path: Path) -> tuple[ClothTrack, str]:
             failure_class=header.get("failure_class"),
             timings=dict(header.get("timings") or {}),
             bed_axes=_axes_from_json(header["bed_axes"]) if header.get("bed_axes") else None,
+            blanket_draw=(
+                BlanketDraw.model_validate(header["blanket_draw"])
+                if header.get("blanket_draw")
+                else None
+            ),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise DataError(path, "header", "a complete cloth track header", str(exc)) from None

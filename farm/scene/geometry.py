@@ -293,7 +293,8 @@ def blanket_matrix(vertices: np.ndarray, axes: BedAxes, placement: BlanketPlacem
     Depth: ``start_distance_m`` in front of the body's point nearest the camera along
     the bed's ``away`` axis, so a positive distance never intersects the body. In the
     plane: the centre of the body's extent on the bed axes, offset by
-    ``center_up``/``center_right`` times that extent.
+    ``center_up``/``center_right`` times that extent, and turned ``rotation_deg``
+    about the bed's normal there.
     """
     c = axes.coords(vertices)
     lo, hi = c.min(axis=0), c.max(axis=0)
@@ -302,7 +303,16 @@ def blanket_matrix(vertices: np.ndarray, axes: BedAxes, placement: BlanketPlacem
     u = mid[1] + placement.center_up * ext[1]
     a = lo[2] - placement.start_distance_m
     centre = axes.origin + r * axes.right + u * axes.up + a * axes.away
-    return _matrix(axes.rotation, centre)
+    if placement.rotation_deg == 0.0:
+        return _matrix(axes.rotation, centre)
+    return _matrix(axes.rotation @ _rotation_z(placement.rotation_deg), centre)
+
+
+def _rotation_z(degrees: float) -> np.ndarray:
+    """Counter-clockwise about local +Z (towards the camera): seen from the camera."""
+    t = np.deg2rad(degrees)
+    c, s = np.cos(t), np.sin(t)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def gravity(axes: BedAxes, g_m_s2: float) -> np.ndarray:

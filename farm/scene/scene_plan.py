@@ -24,9 +24,10 @@ from typing import Literal
 
 import numpy as np
 
-from farm.contract import BlanketPlacement, ClothSettings, JobSpec, SceneSettings
+from farm.contract import BlanketDraw, BlanketPlacement, ClothSettings, JobSpec, SceneSettings
 from farm.errors import DataError
 from farm.scene import geometry
+from farm.scene.blanket_draw import body_extent, draw_blanket
 from farm.scene.job_inputs import JobInputs, output_frame_count
 
 
@@ -74,6 +75,9 @@ class ScenePlan:
     fabric: FabricPattern
     #: Factor on the grey world's fill light (1: Blender's default world).
     world_strength: float
+    #: What a ``varied`` blanket drew (``blanket`` and ``cloth.fabric`` are its
+    #: placement and fabric); None for a fixed preset.
+    blanket_draw: BlanketDraw | None = None
 
     @property
     def n_out(self) -> int:
@@ -272,7 +276,11 @@ def check_inputs(spec: JobSpec, inputs: JobInputs, n_out: int, source: Path) -> 
 
 
 def build_scene_plan(
-    spec: JobSpec, inputs: JobInputs, *, bed_axes: geometry.BedAxes | None = None
+    spec: JobSpec,
+    inputs: JobInputs,
+    *,
+    bed_axes: geometry.BedAxes | None = None,
+    blanket_draw: BlanketDraw | None = None,
 ) -> ScenePlan:
     """The paper's positioning step for one job, from the first frame's body and camera.
 
@@ -280,9 +288,12 @@ def build_scene_plan(
     track): the bed, gravity, the blanket and the sun are placed from them exactly as
     the simulation placed them, although the render plans fewer frames (the ones the
     track kept) and ``bed_clearance = "track"`` fits the axes to the planned frames.
+    ``blanket_draw``: a varied blanket's draw fixed already, likewise from the track
+    (a render variant has a seed of its own, but the simulation's blanket).
 
     Deterministic: the same spec and inputs give the same plan (the seed only draws the
-    colour and, with the "varied" look, the fabric and light: :func:`draw_look`). The
+    colour, with the "varied" look the fabric and light (:func:`draw_look`), and with
+    the "varied" blanket its size, place and fabric (:func:`draw_blanket`)). The
     other subjects are held out in every frame, also where 3DPW marks their camera pose
     invalid: their body is then less exact, but a blanket drawn over a nearer person is
     the worse error (it showed on the demo's pair while the near subject's camera poses
@@ -311,6 +322,12 @@ def build_scene_plan(
     )
     n_others = len(inputs.others) if st.other_subjects == "holdout" else 0
     look = draw_look(spec.seed, st, axes)
+    placement, cloth, drawn = st.blanket, cs, blanket_draw
+    if drawn is None and st.blanket.draw == "varied":
+        drawn = draw_blanket(spec.seed, st.blanket, cs, body_extent(first_body, axes))
+    if drawn is not None:
+        placement = drawn.placement
+        cloth = cs.model_copy(update={"fabric": drawn.fabric})
     return ScenePlan(
         frames=tuple(int(f) for f in inputs.frames[:n_out]),
         limit_frame=int(inputs.frames[n_out]) if n_out < inputs.n_frames else None,
@@ -326,13 +343,14 @@ def build_scene_plan(
         sun_strength=look.sun_strength,
         bed_matrix=bed_M,
         bed_size_m=st.bed_size_m,
-        blanket_matrix=geometry.blanket_matrix(first_body, axes, st.blanket),
-        blanket=st.blanket,
-        cloth=cs,
+        blanket_matrix=geometry.blanket_matrix(first_body, axes, placement),
+        blanket=placement,
+        cloth=cloth,
         first_body=first_body,
         faces=inputs.faces,
         body_track=track,
         other_tracks=tuple(inputs.others[i, :n_out] for i in range(n_others)),
         fabric=look.fabric,
         world_strength=look.world_strength,
+        blanket_draw=drawn,
     )
