@@ -33,7 +33,9 @@ def sample_command(
         typer.Option(
             "--scenes",
             help="Which sequences: default (a walking pair, one walker), full (also a calm"
-            " subject square to the camera and one sideways), calm (only those two).",
+            " subject square to the camera and one sideways), calm (only those two),"
+            " bed (a patient lying in a ward bed, seen from high on the wall at its foot),"
+            " full_bed (full and bed).",
         ),
     ] = "default",
     displace_gt: Annotated[

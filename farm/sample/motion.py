@@ -67,7 +67,91 @@ class Stander:
         return np.array([np.sin(h), 0.0, np.cos(h)])
 
 
-Person = Walker | Stander
+@dataclass(frozen=True)
+class Patient:
+    """A person lying on their back in bed, moving as patients do: breathing, small
+    slow movements of the arms and legs (a knee drawn up and let down, a hand moved to
+    the chest), the head turning, and a slow turn of the whole body towards one side
+    and back (a ``turn`` radians roll about the body's long axis, over the middle of
+    the sequence).
+
+    ``start`` is where the pelvis lies on the mattress, ``heading_deg`` where the head
+    points (0 = -z, 90 = -x); the body lies on the mattress top ``bed_height_m`` above
+    the floor (the sample puts its lowest vertex there in every frame).
+    """
+
+    start: tuple[float, float]  # (x, z) of the root over the mattress
+    heading_deg: float = 0.0
+    turn: float = 0.5  # radians of the roll towards the patient's left side
+    turn_start_s: float = 0.25
+    turn_s: float = 0.9  # how long the roll over takes, and the roll back
+    hold_s: float = 0.3
+    bed_height_m: float = 0.55
+    phase: float = 0.0
+
+    @property
+    def direction(self) -> np.ndarray:
+        h = np.radians(self.heading_deg)
+        return np.array([-np.sin(h), 0.0, -np.cos(h)])
+
+
+Person = Walker | Stander | Patient
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def patient_roll(patient: Patient, times: np.ndarray) -> np.ndarray:
+    """The body's roll about its long axis (radians) at ``times``: over on its side and
+    back, eased in and out."""
+    t = np.asarray(times, float)
+    up = _smoothstep((t - patient.turn_start_s) / patient.turn_s)
+    back_start = patient.turn_start_s + patient.turn_s + patient.hold_s
+    down = _smoothstep((t - back_start) / patient.turn_s)
+    return patient.turn * (up - down)
+
+
+def lying_poses(patient: Patient, times: np.ndarray) -> np.ndarray:
+    """SMPL poses (N, 72) of a patient lying on their back (see :class:`Patient`)."""
+    t = np.asarray(times, float)
+    n = len(t)
+    out = np.zeros((n, N_JOINTS, 3))
+    heading = np.radians(patient.heading_deg)
+    ph = patient.phase
+    # Supine: the standing body (head +y, facing +z) tipped back by 90 degrees about x
+    # (head to -z, face up), turned to the heading about the vertical, rolled about its
+    # own long axis (local y) towards its side.
+    out[:, 0] = _rotvec(
+        ("y", np.full(n, heading)),
+        ("x", np.full(n, -np.pi / 2)),
+        ("y", patient_roll(patient, t)),
+        n=n,
+    )
+    slow = np.sin(2 * np.pi * 0.35 * t + ph)
+    breath = np.sin(2 * np.pi * 0.25 * t + 0.7 + ph)
+    # Left knee drawn up a little and let down again; the right leg shifts slightly.
+    lift = np.maximum(0.0, np.sin(2 * np.pi * 0.4 * t + ph - 0.4)) ** 1.5
+    out[:, 1] = _rotvec(("x", -0.55 * lift), ("z", -0.05), n=n)
+    out[:, 4] = _rotvec(("x", 0.05 + 1.05 * lift), n=n)
+    out[:, 7] = _rotvec(("x", 0.25 - 0.2 * lift), n=n)
+    out[:, 2] = _rotvec(("x", -0.06 - 0.06 * slow), ("z", 0.06), n=n)
+    out[:, 5] = _rotvec(("x", 0.1 + 0.08 * slow), n=n)
+    out[:, 8] = _rotvec(("x", 0.3), n=n)
+    # Breathing in the spine; the head turns slowly towards the side the body rolls.
+    out[:, 3] = _rotvec(("x", 0.02 * breath), n=n)
+    out[:, 6] = _rotvec(("x", -0.02 * breath), n=n)
+    out[:, 15] = _rotvec(("y", 0.25 * slow + 0.4 * patient_roll(patient, t)), n=n)
+    # Arms along the body; the right hand moves to the chest and back, the left lies
+    # by the side, its fingers drifting.
+    reach = 0.5 - 0.5 * np.cos(2 * np.pi * 0.3 * t + ph)
+    out[:, 16] = _rotvec(("z", -1.3 + 0.1 * slow), n=n)
+    out[:, 17] = _rotvec(("x", -0.3 * reach), ("z", 1.3 - 0.1 * reach), n=n)
+    out[:, 18] = _rotvec(("y", -0.15), n=n)
+    out[:, 19] = _rotvec(("y", 0.15 + 1.1 * reach), n=n)
+    out[:, 20] = _rotvec(("x", 0.1 * slow), n=n)
+    return out.reshape(n, 3 * N_JOINTS)
 
 
 def standing_poses(stander: Stander, times: np.ndarray) -> np.ndarray:
@@ -103,6 +187,8 @@ def walking_poses(walker: Person, times: np.ndarray) -> np.ndarray:
     gets its calm stance."""
     if isinstance(walker, Stander):
         return standing_poses(walker, times)
+    if isinstance(walker, Patient):
+        return lying_poses(walker, times)
     n = len(times)
     out = np.zeros((n, N_JOINTS, 3))
     heading = np.radians(walker.heading_deg)
@@ -135,7 +221,7 @@ def walking_poses(walker: Person, times: np.ndarray) -> np.ndarray:
 
 def walking_ground_track(walker: Person, times: np.ndarray) -> np.ndarray:
     """Root translation on the ground plane (N, 3), height 0 (set from the feet); a
-    :class:`Stander` stays on its spot."""
+    :class:`Stander` and a :class:`Patient` stay on their spot."""
     base = np.array([walker.start[0], 0.0, walker.start[1]])
     speed = walker.speed_m_s if isinstance(walker, Walker) else 0.0
     return base + np.outer(np.asarray(times, float) * speed, walker.direction)

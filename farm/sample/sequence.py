@@ -106,13 +106,27 @@ def _scenes() -> tuple[_ScenePlan, ...]:
             camera_travel=(-0.5, 0.0, 0.2),
             invalid_subject=None,
         ),
+        _ScenePlan(
+            split="train",
+            name="ward_bed_00",
+            subjects=(
+                _SubjectPlan(motion.Patient((0.0, 0.0), 0.0, phase=0.4), "f", images.PALETTES[2]),
+            ),
+            # A ward or sleep-lab camera: high on the wall at the foot of the bed, a
+            # little to one side, looking down along the bed; fixed, not hand-held.
+            camera_offset=(0.3, 1.3, 1.55),
+            camera_travel=(0.0, 0.0, 0.0),
+            invalid_subject=None,
+        ),
     )
 
 
 #: Which sequences ``write_sample`` writes: ``default`` (a walking pair seen from the
 #: side with a stretch of invalid camera poses, one subject walking towards the camera)
 #: keeps tests cheap; ``full`` adds a calm subject standing square to the camera and one
-#: standing sideways (bench/bench_fidelity.py, ``farm sample --scenes full``).
+#: standing sideways (bench/bench_fidelity.py, ``farm sample --scenes full``); ``bed``
+#: a patient lying in a ward bed, seen from high on the wall at the foot of the bed
+#: (``full_bed``: ``full`` and ``bed``).
 SCENE_SETS: dict[str, tuple[str, ...]] = {
     "default": ("courtyard_pair_00", "outdoors_solo_00"),
     "full": (
@@ -122,6 +136,14 @@ SCENE_SETS: dict[str, tuple[str, ...]] = {
         "courtyard_standing_00",
     ),
     "calm": ("downtown_standing_00", "courtyard_standing_00"),
+    "bed": ("ward_bed_00",),
+    "full_bed": (
+        "courtyard_pair_00",
+        "outdoors_solo_00",
+        "downtown_standing_00",
+        "courtyard_standing_00",
+        "ward_bed_00",
+    ),
 }
 
 
@@ -273,7 +295,7 @@ def _write_scene(
         poses = motion.walking_poses(plan.walker, times)
         trans = motion.walking_ground_track(plan.walker, times)
         body = model.forward(poses, betas, trans)
-        lift = _ground(body)
+        lift = _ground(body) + _bed_height(plan.walker)
         trans[:, 1] = lift
         shift = np.zeros((n, 1, 3), np.float32)
         shift[:, 0, 1] = lift
@@ -293,10 +315,13 @@ def _write_scene(
 
     image_dir = dataset_root / IMAGE_DIR / scene.name
     image_dir.mkdir(parents=True, exist_ok=True)
+    beds = [
+        _bed_mesh(plan.walker) for plan in scene.subjects if isinstance(plan.walker, motion.Patient)
+    ]
     for i in range(n):
         R, t = cam_poses[i, :3, :3], cam_poses[i, :3, 3]
         frame = images.render_background(K, R, t, width, height)
-        draws = [
+        draws = beds + [
             images.MeshDraw(
                 body.vertices[i].astype(np.float64),
                 model.model.f,
@@ -359,6 +384,56 @@ def _write_scene(
         invalid_frames=tuple(invalid_frames),
         displaced=displaced,
     )
+
+
+def _bed_height(person: motion.Person) -> float:
+    """How far above the floor the person's lowest point is: a patient's mattress top."""
+    return person.bed_height_m if isinstance(person, motion.Patient) else 0.0
+
+
+#: The sample's ward bed: mattress width and length (m), and how far past the pelvis
+#: towards the head its middle lies; its colours (BGR): the sheet on top, the sides.
+BED_SIZE_M = (0.95, 2.05)
+BED_HEAD_SHIFT_M = 0.12
+BED_TOP_BGR = (222.0, 226.0, 230.0)
+BED_SIDE_BGR = (150.0, 140.0, 130.0)
+
+
+def _bed_mesh(patient: motion.Patient) -> images.MeshDraw:
+    """The patient's mattress, a box from the floor to ``bed_height_m``, its faces
+    divided into small triangles (the sample's painter sorts by triangle)."""
+    head = patient.direction
+    side = np.cross([0.0, 1.0, 0.0], head)
+    w, length = BED_SIZE_M
+    h = patient.bed_height_m
+    centre = np.array([patient.start[0], 0.0, patient.start[1]]) + BED_HEAD_SHIFT_M * head
+    up = np.array([0.0, 1.0, 0.0])
+    # Each face: a corner and two edges whose cross product points out of the box.
+    lo = centre - 0.5 * w * side - 0.5 * length * head
+    W, L, H = w * side, length * head, h * up
+    faces = [
+        (lo + H, W, L, BED_TOP_BGR),
+        (lo, L, H, BED_SIDE_BGR),
+        (lo + W, H, L, BED_SIDE_BGR),
+        (lo, H, W, BED_SIDE_BGR),
+        (lo + L, W, H, BED_SIDE_BGR),
+    ]
+    verts, tris, cols = [], [], []
+    for corner, a, b, colour in faces:
+        if np.cross(a, b) @ (corner + 0.5 * a + 0.5 * b - centre - 0.5 * H) < 0:
+            a, b = b, a  # make the winding face outwards
+        na = max(2, int(np.ceil(np.linalg.norm(a) / 0.1)))
+        nb = max(2, int(np.ceil(np.linalg.norm(b) / 0.1)))
+        i, j = np.meshgrid(np.arange(na + 1), np.arange(nb + 1), indexing="ij")
+        pts = corner + (i.ravel()[:, None] / na) * a + (j.ravel()[:, None] / nb) * b
+        base = sum(len(v) for v in verts)
+        idx = np.arange((na + 1) * (nb + 1)).reshape(na + 1, nb + 1) + base
+        v00, v10 = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel()
+        v11, v01 = idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+        tris.append(np.concatenate([np.stack([v00, v10, v11], 1), np.stack([v00, v11, v01], 1)]))
+        verts.append(pts)
+        cols.append(np.tile(colour, (len(pts), 1)))
+    return images.MeshDraw(np.concatenate(verts), np.concatenate(tris), np.concatenate(cols))
 
 
 def _poses2d(
