@@ -28,6 +28,15 @@ UV_MAP = "UVMap"
 #: near 0.5), and its octaves.
 HEATHER_CONTRAST = 3.0
 HEATHER_DETAIL = 3.0
+#: Blender's cloth settings a fabric sets, by the field of its SolverCloth.
+SOLVER_SETTINGS = {
+    "mass": "mass_kg",
+    "bending_stiffness": "bending_stiffness",
+    "air_damping": "air_damping",
+    "tension_stiffness": "tension_stiffness",
+    "compression_stiffness": "compression_stiffness",
+    "shear_stiffness": "shear_stiffness",
+}
 
 
 @dataclass
@@ -231,12 +240,8 @@ def add_blanket(
         s.bending_stiffness = cloth.bending_stiffness
         s.air_damping = cloth.air_damping
     else:  # a fabric in physical units, spread over this grid
-        s.mass = solver.mass_kg
-        s.bending_stiffness = solver.bending_stiffness
-        s.air_damping = solver.air_damping
-        s.tension_stiffness = solver.tension_stiffness
-        s.compression_stiffness = solver.compression_stiffness
-        s.shear_stiffness = solver.shear_stiffness
+        for setting, field in SOLVER_SETTINGS.items():
+            setattr(s, setting, getattr(solver, field))
     s.effector_weights.gravity = 1.0  # scene gravity, set perpendicular to the bed
     c = mod.collision_settings
     c.use_collision = True

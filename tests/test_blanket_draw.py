@@ -65,12 +65,12 @@ def test_draws_stay_in_their_ranges_and_fill_them() -> None:
         span = hi - lo  # uniform: the extremes come close to both ends
         assert a.min() < lo + 0.02 * span and a.max() > hi - 0.02 * span
 
-    check([d.placement.width_m for d in draws], *bd.WIDTH_M)
-    check([d.placement.length_m for d in draws], *bd.LENGTH_M)
-    check([d.upper_edge for d in draws], *bd.UPPER_EDGE)
-    check([d.placement.rotation_deg for d in draws], -bd.ROTATION_DEG, bd.ROTATION_DEG)
-    check([d.offset_m for d in draws], -bd.OFFSET_M, bd.OFFSET_M)
-    check([d.placement.start_distance_m for d in draws], *bd.DROP_M)
+    check([d.placement.width_m for d in draws], *bd.RANGES["width_m"])
+    check([d.placement.length_m for d in draws], *bd.RANGES["length_m"])
+    check([d.upper_edge for d in draws], *bd.RANGES["upper_edge"])
+    check([d.placement.rotation_deg for d in draws], *bd.RANGES["rotation_deg"])
+    check([d.offset_m for d in draws], *bd.RANGES["offset_m"])
+    check([d.placement.start_distance_m for d in draws], *bd.RANGES["drop_m"])
     for d in draws:
         assert d.placement.draw == "fixed"
         assert d.body_extent_m == EXTENT

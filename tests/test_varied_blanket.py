@@ -28,9 +28,9 @@ def test_varied_preset_runs_and_records_its_draw(sample_root, tmp_path_factory) 
     again = bd.draw_blanket(spec.seed, spec.scene.blanket, spec.scene.cloth, draw.body_extent_m)
     assert again == draw
     p = draw.placement
-    assert bd.WIDTH_M[0] <= p.width_m <= bd.WIDTH_M[1]
-    assert abs(p.rotation_deg) <= bd.ROTATION_DEG
-    assert bd.DROP_M[0] <= p.start_distance_m <= bd.DROP_M[1]
+    for key, value in (("width_m", p.width_m), ("rotation_deg", p.rotation_deg)):
+        assert bd.RANGES[key][0] <= value <= bd.RANGES[key][1]
+    assert bd.RANGES["drop_m"][0] <= p.start_distance_m <= bd.RANGES["drop_m"][1]
     # Settling is reported: the residual and whether the cap ended it.
     r = meta.result
     assert r.settle_residual_m_s is not None and isinstance(r.settle_at_rest, bool)

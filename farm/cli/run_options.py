@@ -64,7 +64,12 @@ def _profile_help() -> str:
 
 def _blanket_help() -> str:
     """The presets with their sizes, from :data:`BLANKET_PRESETS`."""
-    sizes = "; ".join(f"{n} ({b.width_m:g} x {b.length_m:g} m)" for n, b in BLANKET_PRESETS.items())
+    sizes = "; ".join(
+        f"{n} (drawn per video: size, upper edge, rotation, side offset, drop, fabric)"
+        if b.draw == "varied"
+        else f"{n} ({b.width_m:g} x {b.length_m:g} m)"
+        for n, b in BLANKET_PRESETS.items()
+    )
     return f"Blanket preset: {sizes}."
 
 

@@ -56,18 +56,10 @@ class Fabric(FrozenModel):
         gt=0, description="In-plane stretch modulus (N/m): Blender's tension and compression."
     )
     thickness_m: float = Field(
-        gt=0,
-        description=(
-            "How far the fabric's surface rests off what it lies on, on top of the"
-            " colliders' outer thickness: Blender's cloth collision distance."
-        ),
+        gt=0, description="Gap it rests at over the colliders: Blender's collision distance."
     )
     air_drag_n_s_m3: float = Field(
-        ge=0,
-        description=(
-            "Linear air drag per area (N per m/s per m2): the flat fabric falls at"
-            " rho g / drag at most (a sheet ~1.5 m/s, a duvet ~4 m/s)."
-        ),
+        ge=0, description="Air drag per area (N s/m3): the flat fabric falls at rho g / drag."
     )
 
 
@@ -75,31 +67,15 @@ class Fabric(FrozenModel):
 #: rigidities of the order Kawabata's bending tester gives (cotton sheeting ~0.05 gf
 #: cm2/cm, fleece ~0.5; a quilted duvet tens of times more); drag set so the flat fabric
 #: falls at about its quadratic-drag terminal speed (sqrt(2 rho g / (1.2 * 1.2))).
+#: name, kg/m2, bending rigidity (N m), stretch (N/m), thickness (m), drag (N s/m3).
+_FABRIC_TABLE = (
+    ("sheet", 0.15, 5e-6, 800.0, 0.002, 1.0),
+    ("blanket", 0.45, 8e-5, 1500.0, 0.01, 1.8),
+    ("duvet", 1.25, 5e-3, 2500.0, 0.04, 3.0),
+)
 FABRICS: dict[str, Fabric] = {
-    "sheet": Fabric(
-        name="sheet",
-        areal_density_kg_m2=0.15,
-        bending_rigidity_n_m=5e-6,
-        stretch_n_m=800.0,
-        thickness_m=0.002,
-        air_drag_n_s_m3=1.0,
-    ),
-    "blanket": Fabric(
-        name="blanket",
-        areal_density_kg_m2=0.45,
-        bending_rigidity_n_m=8e-5,
-        stretch_n_m=1500.0,
-        thickness_m=0.01,
-        air_drag_n_s_m3=1.8,
-    ),
-    "duvet": Fabric(
-        name="duvet",
-        areal_density_kg_m2=1.25,
-        bending_rigidity_n_m=5e-3,
-        stretch_n_m=2500.0,
-        thickness_m=0.04,
-        air_drag_n_s_m3=3.0,
-    ),
+    row[0]: Fabric.model_validate(dict(zip(Fabric.model_fields, row, strict=True)))
+    for row in _FABRIC_TABLE
 }
 
 

@@ -1,8 +1,8 @@
 """The ``varied`` blanket: per video, from its seed, a blanket of its own.
 
-:func:`draw_blanket` draws, each from its own range (the module's constants):
+:func:`draw_blanket` draws, each uniform in its range (:data:`RANGES`):
 
-- the size (width across the bed, length along it), from a throw to a double blanket;
+- the size (width across the bed, length along it), from a throw to a double duvet;
 - the upper edge, from the shins to the chest: where the blanket's upper edge crosses
   the body's middle line, as a fraction of the start pose's extent along the bed's up
   axis from its lower end (the feet of a person standing or lying with the feet down);
@@ -26,19 +26,21 @@ import numpy as np
 from farm.contract import BlanketDraw, BlanketPlacement, ClothSettings, FabricName
 from farm.scene import geometry
 
-#: Width (across the bed) and length (along it), metres: a throw (1.2 x 1.5) to a
-#: double duvet (2.2 x 2.2).
-WIDTH_M = (1.2, 2.2)
-LENGTH_M = (1.0, 2.2)
-#: The upper edge's height on the body's middle line, a fraction of the body's extent
-#: from its lower end: ~0.2 is mid-shin, 0.28 the knees, 0.5 the hips, 0.72 the chest.
-UPPER_EDGE = (0.2, 0.72)
-#: Rotation in the bed's plane, degrees either way.
-ROTATION_DEG = 30.0
-#: Offset of the blanket's centre to either side of the body's middle, metres.
-OFFSET_M = 0.35
-#: Drop height: the gap between the blanket and the body's nearest point, metres.
-DROP_M = (0.03, 0.25)
+#: The range each draw is uniform in. Width (across the bed) and length (along it),
+#: metres: a throw (1.2 x 1.5) to a double duvet (2.2 x 2.2). The upper edge's height
+#: on the body's middle line, a fraction of the body's extent from its lower end: ~0.2
+#: is mid-shin, 0.28 the knees, 0.5 the hips, 0.72 the chest. The rotation in the bed's
+#: plane, degrees; the offset of the blanket's centre to either side of the body's
+#: middle, metres; the drop height: the gap between the blanket and the body's nearest
+#: point, metres.
+RANGES: dict[str, tuple[float, float]] = {
+    "width_m": (1.2, 2.2),
+    "length_m": (1.0, 2.2),
+    "upper_edge": (0.2, 0.72),
+    "rotation_deg": (-30.0, 30.0),
+    "offset_m": (-0.35, 0.35),
+    "drop_m": (0.03, 0.25),
+}
 #: The fabrics, each as likely.
 FABRIC_CHOICES: tuple[FabricName, ...] = ("sheet", "blanket", "duvet")
 #: The draw's own random stream, keyed by the seed ("BLNK").
@@ -82,12 +84,9 @@ def draw_blanket(
     of the placement is drawn. ``cloth.fabric``, unless ``paper``, is kept (the draw still takes
     its number, so the other draws of a seed do not depend on it)."""
     rng = np.random.default_rng([seed, _DRAW_STREAM])
-    width = float(rng.uniform(*WIDTH_M))
-    length = float(rng.uniform(*LENGTH_M))
-    upper_edge = float(rng.uniform(*UPPER_EDGE))
-    rotation = float(rng.uniform(-ROTATION_DEG, ROTATION_DEG))
-    offset = float(rng.uniform(-OFFSET_M, OFFSET_M))
-    drop = float(rng.uniform(*DROP_M))
+    width, length, upper_edge, rotation, offset, drop = (
+        float(rng.uniform(*RANGES[key])) for key in RANGES
+    )
     drawn_fabric = FABRIC_CHOICES[int(rng.integers(len(FABRIC_CHOICES)))]
     fabric = drawn_fabric if cloth.fabric == "paper" else cloth.fabric
     ext_right, ext_up = (max(e, 1e-6) for e in extent_m)
