@@ -32,6 +32,7 @@ from farm.scheduler.ledger import JobState, Ledger, WorkerCommand, WorkerControl
 from farm.scheduler.maintenance import Maintenance
 from farm.settings import FarmSettings, WorkerSettings
 from farm.util.child_process import child_preexec
+from farm.worker.crash_budget import CrashBudget
 from farm.worker.device_probe import DeviceProbeFailed, ProbeResult, probe_device
 
 log = logging.getLogger("farm.worker")
@@ -251,6 +252,8 @@ class _Supervisor:
         self.escalated = 0  # 0: warm shutdown asked; 1: cold shutdown; 2: killed
         self.watch = ConsumerWatch(settings.consumer_stuck_s)
         self.restarts = 0
+        self.crashes = CrashBudget()
+        self.celery_tree: list[psutil.Process] = []  # the pool, should its parent die
         started = ledger.worker_fields(worker.name).get("started_at", "")
         self.started_ms = int(started) if started.isdigit() else int(time.time() * 1000)
         self.resumed_ms = 0  # the last operator's resume acted on (its ``at``)
@@ -268,15 +271,68 @@ class _Supervisor:
         _signal_tree(self.proc.pid, signal.SIGTERM)
 
     def run(self) -> None:
-        """Until Celery's main process exits."""
-        while self.proc.poll() is None:
-            since = self.stopping_since
-            if since is None:
-                self._housekeeping()
-            else:
-                self._escalate(time.monotonic() - since)
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                self.proc.wait(timeout=1.0)
+        """Until Celery's main process exits when told to (or too often on its own:
+        :meth:`_after_death`)."""
+        while True:
+            while self.proc.poll() is None:
+                since = self.stopping_since
+                if since is None:
+                    self._housekeeping()
+                else:
+                    self._escalate(time.monotonic() - since)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    self.proc.wait(timeout=1.0)
+            if self.stopping_since is not None or not self._after_death():
+                return
+
+    def _after_death(self) -> bool:
+        """Celery's main process exited although nobody asked it to: stop what is left
+        of its pool (a task there hands its job back on SIGTERM), wait the back-off and
+        start a new one. False: deaths came too fast (:class:`CrashBudget`), or a stop
+        was asked meanwhile; the worker exits with Celery's status."""
+        rc = self.proc.returncode
+        self._stop_orphans()
+        delay = self.crashes.death()
+        if delay is None:
+            log.error(
+                "%s: Celery's main process died (status %s) %d times within %.0f s: giving up",
+                self.worker.name, rc, self.crashes.max_deaths + 1, self.crashes.window_s,
+            )  # fmt: skip
+            return False
+        log.error(
+            "%s: Celery's main process died (status %s); starting a new one in %.0f s"
+            " (death %d)",
+            self.worker.name, rc, delay, self.crashes.total,
+        )  # fmt: skip
+        deadline = time.monotonic() + delay
+        while time.monotonic() < deadline:
+            if self.stopping_since is not None:
+                return False
+            time.sleep(0.2)
+        self.proc = self.start()
+        self.watch.reset()
+        with contextlib.suppress(redis.RedisError):
+            self.ledger.set_worker_fields(
+                self.worker.name, celery_deaths=self.crashes.total, celery_pid=self.proc.pid
+            )
+        return True
+
+    def _remember_celery_tree(self) -> None:
+        with contextlib.suppress(psutil.Error):
+            self.celery_tree = psutil.Process(self.proc.pid).children(recursive=True)
+
+    def _stop_orphans(self) -> None:
+        """The pool processes of a Celery that died: SIGTERM (a running task hands its
+        job back and kills its Blender), then SIGKILL after the grace period."""
+        alive = [p for p in self.celery_tree if p.is_running()]
+        for p in alive:
+            with contextlib.suppress(psutil.Error):
+                p.terminate()
+        _, stuck = psutil.wait_procs(alive, timeout=min(self.settings.shutdown_grace_s, 30.0))
+        for p in stuck:
+            with contextlib.suppress(psutil.Error):
+                p.kill()
+        self.celery_tree = []
 
     def _housekeeping(self) -> None:
         """Reaping and reconciliation, and the registry's heartbeat; a Redis that is away
@@ -293,6 +349,7 @@ class _Supervisor:
                     self._restart_consumer()
                     return  # healthy again only once the new consumer takes work
                 self.ledger.worker_heartbeat(self.worker.name, celery_pid=self.proc.pid)
+                self._remember_celery_tree()
                 self._obey_operator()
                 self.redis_lost_since = None
                 self._write_health(HEALTH_OK, "ledger heartbeat written")
