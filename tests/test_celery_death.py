@@ -27,7 +27,7 @@ from farm_testing import submit as submit_run_on
 from farm.broker.connection import parse_redis_url
 from farm.sample import SampleInfo
 from farm.scheduler.ledger import JobState, Ledger
-from farm.worker.crash_budget import CrashBudget
+from farm.util.crash_budget import CrashBudget
 
 pytestmark = [pytest.mark.redis]
 

@@ -321,15 +321,22 @@ def process_alive(pid: object) -> bool:
         return psutil.pid_exists(pid)
 
 
-def read_live_info(path: Path) -> dict[str, object] | None:
-    """What :meth:`EmbeddedRedis.write_info` recorded in ``path``, or None when the file
-    is missing or unreadable, its owner process is no longer alive (a server whose owner
-    died is not one to connect to) or the server it names has exited."""
+def read_info(path: Path) -> dict[str, object] | None:
+    """What :meth:`EmbeddedRedis.write_info` recorded in ``path``, alive or not; None
+    when the file is missing or unreadable."""
     try:
         info = json.loads(Path(path).read_text())
     except (OSError, ValueError):
         return None
-    if not isinstance(info, dict) or not process_alive(info.get("owner_pid")):
+    return info if isinstance(info, dict) else None
+
+
+def read_live_info(path: Path) -> dict[str, object] | None:
+    """What :meth:`EmbeddedRedis.write_info` recorded in ``path``, or None when the file
+    is missing or unreadable, its owner process is no longer alive (a server whose owner
+    died is not one to connect to) or the server it names has exited."""
+    info = read_info(path)
+    if info is None or not process_alive(info.get("owner_pid")):
         return None
     server = info.get("pid")
     if server is not None and not process_alive(server):

@@ -17,6 +17,7 @@ the dashboard); it is removed when the run ends.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import signal
 import subprocess
@@ -27,12 +28,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import redis
 from rich.console import Console
 from rich.text import Text
 
-from farm.broker.embedded_redis import EmbeddedRedis, read_live_info
+from farm.broker.embedded_redis import EmbeddedRedis, EmbeddedRedisError, read_live_info
 from farm.errors import FarmError, SettingsError
-from farm.scheduler.connection import LedgerConnection, serve_local_run
+from farm.scheduler.connection import LedgerConnection, restart_local_server, serve_local_run
 from farm.scheduler.ledger import JobRecord, JobState, Ledger, RunSummary
 from farm.scheduler.maintenance import Maintenance
 from farm.scheduler.plan import Plan, RunSettings, is_simulation, plan_run
@@ -41,7 +43,10 @@ from farm.settings import FarmSettings
 from farm.storage.paths import farm_dir, local_workers_log_dir, redis_info_path
 from farm.storage.roots import LocalRoot
 from farm.util.child_process import child_preexec
+from farm.util.crash_budget import CrashBudget
 from farm.util.tables import Col, FitTable
+
+log = logging.getLogger("farm.local")
 
 
 def read_redis_info(output_root: Path) -> dict[str, object] | None:
@@ -235,7 +240,7 @@ def run_local(
             f"{taken} was serving this run's ledger: its server is stopped and this run"
             " serves it now (on the same socket, so it goes on reading it)"
         )
-    farm = _LocalFarm(server, redis_info_path(out))
+    farm = _LocalFarm(server, redis_info_path(out), out, run.name)
     started = time.monotonic()
     try:
         conn = LedgerConnection.for_service(server.url, settings, str(farm.info_path))
@@ -249,7 +254,7 @@ def run_local(
             on_started(ledger, farm.workers)
         if progress is None and show_progress:
             progress = _line_printer(console)
-        interrupted = _wait_for_end(ledger, run.name, farm.workers, console, progress, poll_s)
+        interrupted = _wait_for_end(ledger, run.name, farm, console, progress, poll_s)
         if interrupted:  # the report counts the jobs after the workers handed them back
             farm.stop_workers()
         return _report(ledger, run, result, started, interrupted)
@@ -285,7 +290,10 @@ class _LocalFarm:
 
     server: EmbeddedRedis
     info_path: Path  # how to reach the live server; removed at the end
+    out: Path
+    run: str
     workers: list[LocalWorker] = field(default_factory=list)
+    server_deaths: CrashBudget = field(default_factory=CrashBudget)
     stop: threading.Event = field(default_factory=threading.Event)
     maint_thread: threading.Thread | None = None
 
@@ -323,6 +331,34 @@ class _LocalFarm:
                     threads=threads,
                 )
             )
+
+    def keep_server_up(self, console: Console) -> None:
+        """The run's embedded Redis died on its own (killed, out of memory): start it
+        again on its data (append-only file: the ledger as it was) and the same socket,
+        after a back-off; its workers ride the outage out and reconnect. Too many deaths
+        in a row end the run with the server's log (:class:`CrashBudget`)."""
+        if self.server.running:
+            return
+        proc = self.server.proc
+        rc = proc.returncode if proc is not None else None
+        delay = self.server_deaths.death()
+        log_tail = self.server.log_tail()
+        if delay is None:
+            raise FarmError(
+                f"the run's Redis exited (status {rc}) {self.server_deaths.total} times within"
+                f" {self.server_deaths.window_s:.0f} s; giving up. Its log"
+                f" ({self.server.data_dir / 'redis.log'}) ends with:\n{log_tail}"
+            )
+        console.print(
+            f"[yellow]the run's Redis exited (status {rc}); restarting it on its data in"
+            f" {delay:.0f} s (the workers wait for it)"
+        )
+        time.sleep(delay)
+        try:
+            restart_local_server(self.out, self.server, self.run)
+        except EmbeddedRedisError as exc:
+            raise FarmError(f"the run's Redis could not be restarted: {exc}") from None
+        console.print("the run's Redis is back; the run goes on")
 
     def stop_workers(self) -> None:
         """Every worker is signalled before any is waited for, so they hand their jobs
@@ -380,23 +416,30 @@ def _submit(
 def _wait_for_end(
     ledger: Ledger,
     run: str,
-    workers: list[LocalWorker],
+    farm: _LocalFarm,
     console: Console,
     progress: ProgressHook | None,
     poll_s: float,
 ) -> bool:
-    """Wait until every job of the run is terminal, telling ``progress`` at each poll;
-    True when Ctrl-C cut it short (the workers then hand their jobs back as they are
-    stopped)."""
+    """Wait until every job of the run is terminal, telling ``progress`` at each poll,
+    and keep the run's Redis up (:meth:`_LocalFarm.keep_server_up`); True when Ctrl-C
+    cut it short (the workers then hand their jobs back as they are stopped)."""
     try:
         while True:
-            s = ledger.summary(run)
-            if progress is not None:
-                running = ledger.jobs(ledger.list_jobs(run, JobState.RUNNING, limit=RUNNING_SHOWN))
-                progress(s, running)
+            farm.keep_server_up(console)
+            try:
+                s = ledger.summary(run)
+                if progress is not None:
+                    listed = ledger.list_jobs(run, JobState.RUNNING, limit=RUNNING_SHOWN)
+                    progress(s, ledger.jobs(listed))
+            except redis.RedisError as exc:
+                if farm.server.running:  # up, but not answering (loading its data)
+                    log.warning("the run's Redis does not answer (%s); waiting", exc)
+                time.sleep(poll_s)
+                continue
             if s.done:
                 return False
-            _check_workers(workers)
+            _check_workers(farm.workers)
             time.sleep(poll_s)
     except KeyboardInterrupt:
         console.print(

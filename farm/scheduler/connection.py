@@ -25,7 +25,7 @@ from redis.backoff import ExponentialBackoff, NoBackoff
 from redis.retry import Retry
 
 from farm.broker.connection import RedisTarget, parse_redis_url
-from farm.broker.embedded_redis import EmbeddedRedis, process_alive, read_live_info
+from farm.broker.embedded_redis import EmbeddedRedis, process_alive, read_info, read_live_info
 from farm.errors import SettingsError
 from farm.scheduler.ledger import Ledger
 from farm.settings import FarmSettings
@@ -235,6 +235,31 @@ def _farm_lock(farm_out: Path) -> Iterator[None]:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
+def _refuse_while_restarting(info_path: Path, farm_out: Path) -> None:
+    """A ``farm run`` that is alive while its Redis is not is restarting it
+    (:func:`restart_local_server`): the run is live, and its data is not to be served
+    by anyone else (that server would take the live run for an ended one)."""
+    info = read_info(info_path)
+    if info is None or not process_alive(info.get("owner_pid")):
+        return
+    if info.get("held_by") is None and not process_alive(info.get("pid")):
+        raise SettingsError(
+            f"the local run {info.get('run')!r} under {farm_out} is live (farm run, pid"
+            f" {info.get('owner_pid')}) but its Redis (pid {info.get('pid')}) is down: the run"
+            " is restarting it; try again in a moment"
+        )
+
+
+def restart_local_server(farm_out: Path, server: EmbeddedRedis, run: str) -> None:
+    """Start a ``farm run``'s embedded server again on its data after it died, on the
+    same socket, and record it (its new pid) in ``redis.json``, under the output root's
+    lock; its workers and open dashboards reconnect by themselves."""
+    farm_out = Path(farm_out)
+    with _farm_lock(farm_out):
+        server.start()
+        server.write_info(redis_info_path(farm_out), owner_pid=os.getpid(), run=run)
+
+
 def _local_run(farm_out: Path, settings: FarmSettings, holder: str) -> LedgerConnection:
     """The ledger of the local run under ``farm_out``: its live server, or one we start
     on its data when the run has ended."""
@@ -242,6 +267,7 @@ def _local_run(farm_out: Path, settings: FarmSettings, holder: str) -> LedgerCon
     info_path = redis_info_path(farm_out)
     data = redis_data_dir(farm_out)
     with _farm_lock(farm_out):
+        _refuse_while_restarting(info_path, farm_out)
         info = read_live_info(info_path)  # None unless its owner process is alive
         if info is not None:
             url = info.get("url")
@@ -319,6 +345,7 @@ def serve_local_run(
     farm_out = Path(farm_out)
     info_path = redis_info_path(farm_out)
     with _farm_lock(farm_out):
+        _refuse_while_restarting(info_path, farm_out)
         live = read_live_info(info_path)
         taken: str | None = None
         if live is not None:

@@ -32,7 +32,7 @@ from farm.scheduler.ledger import JobState, Ledger, WorkerCommand, WorkerControl
 from farm.scheduler.maintenance import Maintenance
 from farm.settings import FarmSettings, WorkerSettings
 from farm.util.child_process import child_preexec
-from farm.worker.crash_budget import CrashBudget
+from farm.util.crash_budget import CrashBudget
 from farm.worker.device_probe import DeviceProbeFailed, ProbeResult, probe_device
 
 log = logging.getLogger("farm.worker")

@@ -1,12 +1,11 @@
-"""How often Celery's main process may die on its own before ``farm worker`` gives up.
+"""How often a process the farm depends on may die on its own before it gives up.
 
-Celery's main process consumes the queue; if it dies (a crash, an OOM kill of it
-alone, a bug in a transport), the worker used to exit with it and nothing restarted it
-outside Kubernetes or systemd. The supervisor now starts a new one after a back-off
-that doubles with each death, as a service manager would, and gives up (exits
-non-zero, for the service manager to act on) only when deaths come too fast: more
-than ``max_deaths`` within ``window_s``. A policy of plain numbers, so that it is
-tested without processes.
+Celery's main process under ``farm worker`` and the embedded Redis under ``farm run``
+are restarted when they die (a crash, an OOM kill of it alone), after a back-off that
+doubles with each death, as a service manager would; the farm gives up (exits
+non-zero, for the service manager or the user to act on) only when deaths come too
+fast: more than ``max_deaths`` within ``window_s``. A policy of plain numbers, so that
+it is tested without processes.
 """
 
 from __future__ import annotations
