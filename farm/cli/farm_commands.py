@@ -146,6 +146,14 @@ def submit_command(
         ),
     ] = None,
     by: ByOpt = None,
+    take_over: Annotated[
+        bool,
+        typer.Option(
+            "--take-over-output-root",
+            help="Use an output root marked by another ledger, one gone for good (wiped,"
+            " restarted empty): its videos are kept and complete their jobs.",
+        ),
+    ] = False,
     *,
     opts: RunOptions,
 ) -> None:
@@ -155,6 +163,7 @@ def submit_command(
     from farm.scheduler.maintenance import Maintenance
     from farm.scheduler.plan import plan_run
     from farm.scheduler.submit import submit_run
+    from farm.storage.ledger_mark import claim_output_root
 
     try:
         settings = FarmSettings()
@@ -163,6 +172,9 @@ def submit_command(
         root.check()
         plan = plan_run(rs)  # its inputs checked before the ledger hears of it
         with connect(redis_url, settings=settings) as conn:
+            claim_output_root(
+                root, conn.ledger.ledger_id(), conn.target.display, take_over=take_over
+            )
             result = submit_run(
                 conn.ledger,
                 rs,

@@ -386,7 +386,10 @@ def pick_run(ledger: Ledger, run: str | None) -> str:
         return run
     if not runs:
         raise LookupError(
-            "the ledger has no runs yet (submit one with `farm run` or `farm submit`)"
+            "the ledger has no runs yet (submit one with `farm run` or `farm submit`). If it"
+            " had runs and was wiped or restarted empty, their videos are still in their"
+            " output roots: submitting a run again reuses them"
+            " (`farm submit ... --take-over-output-root`)"
         )
     if len(runs) > 1:
         raise LookupError(several_runs(runs))

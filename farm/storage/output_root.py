@@ -127,7 +127,6 @@ class OutputRoot(ABC):
 
     is_local: bool = False
 
-
     # -- identity ---------------------------------------------------------------------
 
     @property

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import uuid
 from importlib import resources
 from typing import Any
 
@@ -106,6 +107,13 @@ class LedgerBase:
         judged with it, never with a host's own clock, which may be minutes off."""
         s, us = self.r.time()
         return s + us / 1e6
+
+    def ledger_id(self) -> str:
+        """This ledger's id, made on first use: what an output root is marked with
+        (farm.storage.ledger_mark). A Redis restarted empty is another ledger."""
+        key = f"{self.p}:ledger_id"
+        self.r.set(key, uuid.uuid4().hex, nx=True)
+        return str(self.r.get(key))
 
     def now_ms(self) -> int:
         """:meth:`server_time` in whole milliseconds, the unit the ledger stores."""
