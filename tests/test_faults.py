@@ -326,6 +326,9 @@ def test_a_render_finished_during_a_long_outage_is_kept_and_recorded(
     final = tmp_path / "out" / "train" / SOLO / f"{SOLO}_s0_f00000"
     assert verify_checksums(final) == [] and len(read_manifest(final).frames) == 4
     assert "finished work waits for it" in log
+    # The heartbeat that was waiting out the outage when the job ended does not report
+    # the finished job's lease as lost.
+    assert "lost: cancelling the job" not in log, log
 
 
 # --- 4. an acknowledgement that fails -------------------------------------------------------

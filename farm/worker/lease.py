@@ -102,6 +102,11 @@ class Heartbeat(threading.Thread):
         except Exception as exc:  # Redis away: keep rendering, try again next beat
             log.warning("heartbeat of %s failed: %s", self.job_id, exc)
             return True
+        if not ok and self.stopped.is_set():
+            # A beat that was in flight when the attempt ended (one waiting out a Redis
+            # outage outlives stop()'s join): the job completed or was handed back
+            # meanwhile, so the refusal is no loss and cancels nothing.
+            return False
         if not ok:
             log.warning("lease of %s lost: cancelling the job", self.job_id)
             self.lost.set()
