@@ -6,7 +6,9 @@ cloth track a render reads (fetched into place and checked against its simulatio
 from __future__ import annotations
 
 import logging
+import os
 import shutil
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -212,4 +214,26 @@ def remove_stale_staging(keep: Path, video: str) -> None:
         return
     for p in parent.glob(attempt_staging_glob(video)):
         if p != keep and p.is_dir():
-            rmtree(p)
+            remove_by_rename(p)
+    for p in parent.glob(f"{_REMOVING}*"):  # what a clean-up killed half-way left
+        rmtree(p)
+
+
+_REMOVING = ".removing."
+
+
+def remove_by_rename(folder: Path) -> None:
+    """Remove ``folder`` after renaming it out of the way, never in place.
+
+    Its owner may be alive after all (frozen past its lease, then resumed) and promote
+    it by renaming it into the video's place at the same moment. A tree deleted in
+    place would then go on being deleted through its open directory handles *after*
+    the rename, inside the now visible video. Renamed first, only one of the two
+    renames wins: the promotion (nothing is removed) or the clean-up (the late owner's
+    rename finds nothing, and its ledger write is refused anyway)."""
+    tomb = folder.with_name(f"{_REMOVING}{folder.name}.{uuid.uuid4().hex[:8]}")
+    try:
+        os.rename(folder, tomb)
+    except FileNotFoundError:
+        return  # promoted (or removed) meanwhile
+    rmtree(tomb)
