@@ -151,6 +151,9 @@ class _Ledger:
     def set_worker_fields(self, name: str, **fields: Any) -> None:
         self.states.append((fields["state"], fields["state_reason"]))
 
+    def now_ms(self) -> int:  # the ledger's clock (Redis TIME)
+        return 1_800_000_000_000
+
     def note(self, run: str, job_id: str, event: str, **fields: Any) -> None:
         self.notes.append({"event": event, **fields})
 
