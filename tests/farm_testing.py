@@ -102,6 +102,35 @@ def start_worker(
     )
 
 
+@contextlib.contextmanager
+def redis_and_worker(
+    tmp: Path,
+    name: str,
+    settings: FarmSettings = FAST,
+    *,
+    before_worker: Callable[[EmbeddedRedis, Any], None] | None = None,
+) -> Iterator[tuple[EmbeddedRedis, Any, LocalWorker]]:
+    """A real Redis and one real ``farm worker`` beside it, registered (its first
+    heartbeat is in); ``before_worker(server, ledger)`` runs before the worker starts
+    (a test that plants something first). Both are stopped at the end."""
+    from farm.broker.connection import parse_redis_url
+    from farm.scheduler.ledger import Ledger
+
+    srv = start_redis(tmp / "redis")
+    w = None
+    try:
+        led = Ledger(parse_redis_url(srv.url).client(), settings)
+        if before_worker is not None:
+            before_worker(srv, led)
+        w = start_worker(srv.url, name, settings, tmp / "logs")
+        wait_for(lambda: led.worker_fields(name).get("celery_pid"), 120,
+                 f"the worker's first heartbeat (log {w.log_path})")  # fmt: skip
+        yield srv, led, w
+    finally:
+        stop_workers(w)
+        srv.close()
+
+
 def kill_worker(w: LocalWorker) -> None:
     """SIGKILL of the worker's whole process group, as a lost machine; waits for it."""
     os.killpg(w.pgid, signal.SIGKILL)

@@ -9,7 +9,7 @@ import json
 from pathlib import Path
 
 import pytest
-from farm_testing import FAST, solo_job, solo_run, start_redis, start_worker, stop_workers, wait_for
+from farm_testing import FAST, redis_and_worker, solo_job, solo_run, start_redis, wait_for
 from farm_testing import submit as submit_run_on
 from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.parser import text_string_to_metric_families
@@ -98,18 +98,13 @@ def test_a_consumer_drops_corrupt_entries_and_gets_the_next_message(tmp_path: Pa
 def test_a_worker_drops_corrupt_queue_entries_and_runs_the_next_job(
     sample60: SampleInfo, tmp_path: Path
 ) -> None:
-    srv = start_redis(tmp_path / "redis")
-    w = None
-    try:
-        led = Ledger(parse_redis_url(srv.url).client(), FAST)
+    def metric_starts_at_zero(srv: object, led: Ledger) -> None:
         assert _dropped_metric(led) == {"not-json": 0.0, "not-an-envelope": 0.0,
                                         "bad-body-encoding": 0.0}  # fmt: skip
-        w = start_worker(srv.url, "poison-w", FAST, tmp_path / "logs")
-        wait_for(
-            lambda: led.worker_fields("poison-w").get("celery_pid"),
-            120,
-            f"the worker's first heartbeat (log {w.log_path})",
-        )
+
+    with redis_and_worker(tmp_path, "poison-w", before_worker=metric_starts_at_zero) as (
+        srv, led, w,
+    ):  # fmt: skip
         celery_pid = led.worker_fields("poison-w")["celery_pid"]
         _poison(srv.client(), FAST.queue)
         wait_for(
@@ -128,9 +123,6 @@ def test_a_worker_drops_corrupt_queue_entries_and_runs_the_next_job(
         fields = led.worker_fields("poison-w")
         metric = _dropped_metric(led)
         alive = w.proc.poll() is None
-    finally:
-        stop_workers(w)
-        srv.close()
     log = Path(w.log_path).read_text(errors="replace")
     assert alive, log[-3000:]
     assert done.state is JobState.SUCCEEDED, log[-3000:]  # type: ignore[attr-defined]

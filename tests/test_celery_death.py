@@ -12,21 +12,11 @@ from pathlib import Path
 
 import psutil
 import pytest
-from farm_testing import (
-    FAST,
-    solo_job,
-    solo_run,
-    start_redis,
-    start_worker,
-    stop_workers,
-    wait_for,
-    wait_rendering,
-)
+from farm_testing import redis_and_worker, solo_job, solo_run, wait_for, wait_rendering
 from farm_testing import submit as submit_run_on
 
-from farm.broker.connection import parse_redis_url
 from farm.sample import SampleInfo
-from farm.scheduler.ledger import JobState, Ledger
+from farm.scheduler.ledger import JobState
 from farm.util.crash_budget import CrashBudget
 
 pytestmark = [pytest.mark.redis]
@@ -46,13 +36,7 @@ def test_the_budget_backs_off_and_gives_up_when_deaths_come_too_fast() -> None:
 def test_a_killed_celery_main_process_is_replaced_and_its_job_completes(
     sample60: SampleInfo, tmp_path: Path
 ) -> None:
-    srv = start_redis(tmp_path / "redis")
-    w = None
-    try:
-        led = Ledger(parse_redis_url(srv.url).client(), FAST)
-        w = start_worker(srv.url, "phoenix-w", FAST, tmp_path / "logs")
-        wait_for(lambda: led.worker_fields("phoenix-w").get("celery_pid"), 120,
-                 f"the worker's first heartbeat (log {w.log_path})")  # fmt: skip
+    with redis_and_worker(tmp_path, "phoenix-w") as (srv, led, w):
         submit_run_on(srv.url, solo_run("phoenix", sample60, tmp_path / "out", frame_limit=12))
         job = solo_job("phoenix")
         wait_rendering(led, job, 300, w.log_path)
@@ -72,9 +56,6 @@ def test_a_killed_celery_main_process_is_replaced_and_its_job_completes(
         att = led.attempts(job)
         alive = w.proc.poll() is None
         orphans = [p for p in pool if p.is_running()]
-    finally:
-        stop_workers(w)
-        srv.close()
     log = Path(w.log_path).read_text(errors="replace")
     assert alive, log[-3000:]
     assert "Celery's main process died" in log

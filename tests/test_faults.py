@@ -24,6 +24,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import psutil
@@ -44,7 +45,7 @@ from farm.broker.celery_app import make_celery, publish_jobs
 from farm.broker.connection import parse_redis_url
 from farm.broker.embedded_redis import EmbeddedRedis
 from farm.errors import StorageError
-from farm.local.run import start_local_worker
+from farm.local.run import LocalWorker, start_local_worker
 from farm.sample import SampleInfo
 from farm.scheduler.ledger import JobState, Ledger, LedgerError
 from farm.scheduler.plan import RunSettings
@@ -247,24 +248,43 @@ def test_a_full_disk_pauses_the_worker_and_the_job_is_retried_once_space_is_back
 # --- 3. a Redis outage longer than the lease -------------------------------------------------
 
 
+@dataclass
+class _Rendering:
+    """A solo job rendering on a real worker beside its own Redis, for the outages."""
+
+    srv: EmbeddedRedis
+    led: Ledger
+    job: str
+    worker: LocalWorker
+    blender: list[psutil.Process]  # this worker's Blender (not another test's, under xdist)
+
+
+@contextlib.contextmanager
+def _rendering(sample: SampleInfo, tmp_path: Path, name: str, frames: int) -> Iterator[_Rendering]:
+    srv = EmbeddedRedis(tmp_path / "redis").start()
+    led, app = _connect(srv, FAST)
+    _submit(led, app, solo_run(name, sample, tmp_path / "out", frame_limit=frames), FAST)
+    job = solo_job(name)
+    w = start_local_worker(srv.url, f"{name}-w", FAST, tmp_path / "logs")
+    try:
+        wait_rendering(led, job, 300, w.log_path)
+        blender = [p for p in psutil.Process(w.proc.pid).children(recursive=True)
+                   if "blender_jobs" in p.cmdline()]  # fmt: skip
+        yield _Rendering(srv, led, job, w, blender)
+    finally:
+        stop_workers(w)
+        srv.close()
+
+
 @pytest.mark.blender
 def test_a_redis_outage_longer_than_the_lease_cancels_no_render(
     sample60: SampleInfo, tmp_path: Path
 ) -> None:
-    srv = EmbeddedRedis(tmp_path / "redis").start()
-    led, app = _connect(srv, FAST)
-    run = solo_run("outage", sample60, tmp_path / "out", frame_limit=24)
-    job = solo_job("outage")
-    _submit(led, app, run, FAST)
-    w = start_local_worker(srv.url, "outage-w", FAST, tmp_path / "logs")
-    try:
-        wait_rendering(led, job, 300, w.log_path)
-        # This worker's Blender (not another test's, running beside it under xdist).
-        blender = [p for p in psutil.Process(w.proc.pid).children(recursive=True)
-                   if "blender_jobs" in p.cmdline()]  # fmt: skip
-        srv.stop()
+    with _rendering(sample60, tmp_path, "outage", 24) as it:
+        led, job, w, blender = it.led, it.job, it.worker, it.blender
+        it.srv.stop()
         time.sleep(FAST.lease_s * 2.5)  # well past every lease
-        srv.start()
+        it.srv.start()
         # Another worker's reaper gets to the ledger first, before this worker's
         # heartbeat has reconnected: the lease has run out, but the owner is alive.
         reaped, _ = led.reap()
@@ -273,9 +293,6 @@ def test_a_redis_outage_longer_than_the_lease_cancels_no_render(
             lambda: (r := led.job(job)) and r.terminal and r, 300, f"the job (log {w.log_path})"
         )
         att = led.attempts(job)
-    finally:
-        stop_workers(w)
-        srv.close()
     log = _log(w)
     assert reaped == [] and held is not None, (reaped, held)
     assert done.state is JobState.SUCCEEDED, log  # type: ignore[union-attr]
@@ -291,33 +308,22 @@ def test_a_render_finished_during_a_long_outage_is_kept_and_recorded(
 ) -> None:
     """Redis is down for over a minute (many leases), and the render finishes while it
     is: the worker keeps the finished video and records it when the ledger is back (one
-    attempt, no content failure, nothing rendered twice). It used to give up after one lease and
-    fail the job as ``internal``, which counts towards the attempt cap."""
-    srv = EmbeddedRedis(tmp_path / "redis").start()
-    led, app = _connect(srv, FAST)
-    run = solo_run("longout", sample60, tmp_path / "out", frame_limit=4)
-    job = solo_job("longout")
-    _submit(led, app, run, FAST)
-    w = start_local_worker(srv.url, "longout-w", FAST, tmp_path / "logs")
-    try:
-        wait_rendering(led, job, 300, w.log_path)
-        blender = [p for p in psutil.Process(w.proc.pid).children(recursive=True)
-                   if "blender_jobs" in p.cmdline()]  # fmt: skip
-        assert blender
-        srv.stop()
-        psutil.wait_procs(blender, timeout=300)  # the render ends while Redis is away
+    attempt, no content failure, nothing rendered twice). It used to give up after one
+    lease and fail the job as ``internal``, which counts towards the attempt cap."""
+    with _rendering(sample60, tmp_path, "longout", 4) as it:
+        led, job, w = it.led, it.job, it.worker
+        assert it.blender
+        it.srv.stop()
+        psutil.wait_procs(it.blender, timeout=300)  # the render ends while Redis is away
         # Past the client's own retries (about 35 s: farm.broker.connection) and many
         # leases (4 s), with the render finished and waiting to be recorded.
         time.sleep(70.0)
-        srv.start()
+        it.srv.start()
         done = wait_for(
             lambda: (r := led.job(job)) and r.terminal and r, 300, f"the job (log {w.log_path})"
         )
         att = led.attempts(job)
         alive = w.proc.poll() is None
-    finally:
-        stop_workers(w)
-        srv.close()
     log = _log(w)
     assert alive, log
     assert done.state is JobState.SUCCEEDED, log  # type: ignore[union-attr]

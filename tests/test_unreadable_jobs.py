@@ -13,12 +13,13 @@ import json
 from pathlib import Path
 
 import pytest
-from farm_testing import FAST, SOLO, start_redis, start_worker, stop_workers, tiny_run, wait_for
+from farm_testing import SOLO, redis_and_worker, tiny_run, wait_for
 from farm_testing import submit as submit_run_on
 
+from farm.broker.embedded_redis import EmbeddedRedis
 from farm.contract import FailureClass
 from farm.sample import SampleInfo
-from farm.scheduler.ledger import JobState
+from farm.scheduler.ledger import JobState, Ledger
 
 pytestmark = [pytest.mark.redis, pytest.mark.blender]
 
@@ -36,25 +37,30 @@ def _runs(sample: SampleInfo, out: Path) -> tuple[object, object]:
 def test_unreadable_records_fail_once_and_the_run_completes(
     sample60: SampleInfo, tmp_path: Path
 ) -> None:
-    srv = start_redis(tmp_path / "redis")
-    w = None
-    try:
-        good, bad = _runs(sample60, tmp_path / "out")
-        led = submit_run_on(srv.url, good)  # type: ignore[arg-type]
+    good, bad = _runs(sample60, tmp_path / "out")
+    broken: dict[str, list[str]] = {}
+
+    def break_records(srv: EmbeddedRedis, led: Ledger) -> None:
+        """Submitted, then broken, before any worker can take them."""
+        submit_run_on(srv.url, good)  # type: ignore[arg-type]
         submit_run_on(srv.url, bad)  # type: ignore[arg-type]
         ids = sorted(i for i, _ in led.state_members("mixed", JobState.QUEUED))
         assert len(ids) >= 3, ids
-        truncated, newer = ids[0], ids[1]
         r = srv.client()
-        spec = r.hget(led._job_key(truncated), "spec")
-        r.hset(led._job_key(truncated), "spec", spec[: len(spec) // 2])
-        doc = json.loads(r.hget(led._job_key(newer), "spec"))
+        spec = r.hget(led._job_key(ids[0]), "spec")
+        r.hset(led._job_key(ids[0]), "spec", spec[: len(spec) // 2])
+        doc = json.loads(r.hget(led._job_key(ids[1]), "spec"))
         doc["scene"]["cloth"]["fabric_weave"] = "twill"  # a field of a newer version
-        r.hset(led._job_key(newer), "spec", json.dumps(doc))
+        r.hset(led._job_key(ids[1]), "spec", json.dumps(doc))
         r.hset(led._run_key("badrun"), "settings", '{"name": "badrun", "profile": {"max_sampl')
-        bad_ids = [i for i, _ in led.state_members("badrun", JobState.QUEUED)]
+        broken.update(ids=ids, bad=[i for i, _ in led.state_members("badrun", JobState.QUEUED)])
+
+    with redis_and_worker(tmp_path, "unreadable-w", before_worker=break_records) as (
+        srv, led, w,
+    ):  # fmt: skip
+        ids, bad_ids = broken["ids"], broken["bad"]
         assert bad_ids
-        w = start_worker(srv.url, "unreadable-w", FAST, tmp_path / "logs")
+        truncated, newer = ids[0], ids[1]
         all_ids = [*ids, *bad_ids]
         wait_for(
             lambda: all((rec := led.job(i)) is not None and rec.terminal for i in all_ids),
@@ -64,9 +70,6 @@ def test_unreadable_records_fail_once_and_the_run_completes(
         records = {i: led.job(i) for i in all_ids}
         attempts = {i: len(led.attempts(i)) for i in (truncated, newer, *bad_ids)}
         alive = w.proc.poll() is None
-    finally:
-        stop_workers(w)
-        srv.close()
     log = Path(w.log_path).read_text(errors="replace")
     assert alive, log[-3000:]
     for i, rec in records.items():
