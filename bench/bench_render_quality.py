@@ -66,6 +66,7 @@ from farm_jobs import (
     farm_cmd,
     job_args,
     psnr,
+    reference_profile,
     run_logged,
     ssim,
     toml_table,
@@ -119,22 +120,6 @@ class Case:
         if not self.result or not self.result.timings.render_cpu_s:
             return math.nan
         return self.result.timings.render_cpu_s / max(1, self.frames)
-
-
-def reference_profile(samples: int, adaptive: float) -> RenderProfile:
-    return RenderProfile.named("paper").model_copy(
-        update={
-            "name": "reference",
-            "max_samples": samples,
-            "time_limit_s": 0.0,
-            "adaptive_threshold": adaptive,
-            "denoise": False,
-            # Exact, and cheaper: nothing of the blanket lies outside its projected box
-            # (the body and bed are holdouts, there is no shadow catcher), so the border
-            # render keeps every pixel the score looks at.
-            "crop_to_blanket": True,
-        }
-    )
 
 
 def extra_case(spec: str, taken: set[str]) -> Case:

@@ -14,7 +14,8 @@ import it as a sibling (``python bench/NAME.py`` puts ``bench/`` on ``sys.path``
   (``.work/<job>/result.json``), :func:`video_result` (the first, else the second);
 - frames: :func:`ssim` (Wang et al. 2004: Gaussian window, sigma 1.5, over the
   channels; scikit-image's when installed, else the same formula with OpenCV, see
-  :data:`SSIM_IMPL`), :func:`psnr`, :func:`blanket_box`;
+  :data:`SSIM_IMPL`), :func:`psnr`, :func:`blanket_box`, :func:`reference_profile` (the
+  converged render they are scored against);
 - :func:`work_folder` (a temporary work folder, or ``--out`` kept), :func:`finite` and
   :func:`write_figures` (the ``--json`` file).
 """
@@ -38,7 +39,7 @@ import cv2
 import numpy as np
 from rich.console import Console
 
-from farm.contract import RENDER_PROFILES, JobResult
+from farm.contract import RENDER_PROFILES, JobResult, RenderProfile
 from farm.storage.layout import read_manifest
 
 #: The sample's sequence and split the benches' job runs on (``farm sample`` writes it).
@@ -120,6 +121,25 @@ def blanket_box(mask: np.ndarray, margin: int) -> tuple[int, int, int, int] | No
     while x1 - x0 < 11 and (x0 > 0 or x1 < w):
         x0, x1 = max(0, x0 - 1), min(w, x1 + 1)
     return int(y0), int(y1), int(x0), int(x1)
+
+
+def reference_profile(samples: int, adaptive: float) -> RenderProfile:
+    """The converged reference the benches score a profile against: the ``paper``
+    profile's settings with ``samples`` samples per pixel, no time limit, no denoising,
+    the adaptive threshold ``adaptive`` (0: every pixel gets every sample)."""
+    return RenderProfile.named("paper").model_copy(
+        update={
+            "name": "reference",
+            "max_samples": samples,
+            "time_limit_s": 0.0,
+            "adaptive_threshold": adaptive,
+            "denoise": False,
+            # Exact, and cheaper: nothing of the blanket lies outside its projected box
+            # (the body and bed are holdouts, there is no shadow catcher), so the border
+            # render keeps every pixel the score looks at.
+            "crop_to_blanket": True,
+        }
+    )
 
 
 # -- farm sample, farm job -----------------------------------------------------------------

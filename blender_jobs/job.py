@@ -88,7 +88,7 @@ def _run_job(
     t_start = time.perf_counter()
     check_inputs(spec, inputs, output_frame_count(spec, inputs), inputs_source)
     # --- the scene (paper: Data loading, Positioning) --------------------------------
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     if spec.stage is JobStage.RENDER:
         assert spec.cloth_track is not None  # the spec's validator makes sure
         track, digest = read_track(spec.cloth_track)
@@ -97,12 +97,15 @@ def _run_job(
             spec, inputs, bed_axes=track.bed_axes, blanket_draw=track.blanket_draw
         )
         tally = JobTally(spec, plan, t_start)
-        return render_from_track(spec, inputs, plan, tally, emit, stop, (track, digest), t0)
+        return render_from_track(
+            spec, inputs, plan, tally, emit, stop, (track, digest), (t0, c0)
+        )
     plan = build_scene_plan(spec, inputs)
     tally = JobTally(spec, plan, t_start)
     built = build_scene(spec, plan)
     tally.device = built.device
     tally.timings["scene_s"] = time.perf_counter() - t0
+    tally.timings["scene_cpu_s"] = time.process_time() - c0
     failed = settle_cloth(spec, plan, built, tally, emit, stop)
     if failed is None:
         failed = render_frames(spec, inputs, plan, built, tally, emit, stop)
@@ -119,17 +122,20 @@ def render_from_track(
     emit: Emit,
     stop: StopRequested,
     read: tuple[ClothTrack, str],
-    t0: float,
+    started: tuple[float, float],
 ) -> JobResult:
     """Render the video a simulate job's cloth track (``read``: the track and its
     digest) describes: the same scene, with a blanket posed from the track at every
     frame (no cloth modifier, so no solver runs) and the track's stop reason, settle and
-    per-frame checks as the result's. ``t0``: when the scene's step began."""
+    per-frame checks as the result's. ``started``: when the scene's step began
+    (``time.perf_counter()``, ``time.process_time()``)."""
     track, digest = read
+    t0, c0 = started
     check_track(spec, plan, track)
     built = build_scene(spec, plan, track=track)
     tally.device = built.device
     tally.timings["scene_s"] = time.perf_counter() - t0
+    tally.timings["scene_cpu_s"] = time.process_time() - c0
     tally.settle_used, tally.residual = track.settle_frames, track.settle_residual_m_s
     if track.settle_residual_m_s is not None:
         tally.at_rest = track.settle_residual_m_s < plan.cloth.rest_speed_m_s
@@ -257,7 +263,7 @@ def settle_cloth(
     so their motion starts right after them. Returns the result of a blow-up while
     settling, else None.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     scene, blanket = built.scene, built.blanket
     rest_speed = plan.cloth.rest_speed_m_s
     scene.frame_set(1)
@@ -270,6 +276,7 @@ def settle_cloth(
         verdict = check_blanket(spec.scene, blanket, plan.first_body, current)
         if verdict.verdict == "unstable":
             tally.timings["settle_s"] = time.perf_counter() - t0
+            tally.timings["settle_cpu_s"] = time.process_time() - c0
             return tally.result(
                 StopReason.SIMULATION_UNSTABLE,
                 plan.frames[0],
@@ -293,6 +300,7 @@ def settle_cloth(
     if tally.settle_used < plan.settle_cap:
         retime_bodies(spec.output_dir, plan, tally.settle_used)
     tally.timings["settle_s"] = time.perf_counter() - t0
+    tally.timings["settle_cpu_s"] = time.process_time() - c0
     return None
 
 
@@ -372,11 +380,12 @@ def simulate_frame(
 ) -> tuple[np.ndarray, geometry.ClothCheck]:
     """Step the simulation to output frame ``k``: the cloth's world vertices and the
     checks against that frame's body (timed as simulation)."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     built.scene.frame_set(plan.scene_frame(k, tally.settle_used))
     cloth = cloth_mod.cloth_world_vertices(built.blanket)
     verdict = check_blanket(spec.scene, built.blanket, inputs.vertices[k], cloth)
     tally.timings["simulate_s"] += time.perf_counter() - t0
+    tally.timings["simulate_cpu_s"] += time.process_time() - c0
     return cloth, verdict
 
 

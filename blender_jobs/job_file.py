@@ -161,11 +161,13 @@ def _load_inputs(spec: JobSpec) -> tuple[JobInputs, Path]:
     return inputs, spec.dataset_root / "sequenceFiles" / spec.split / f"{spec.sequence}.pkl"
 
 
-def run_job_file(job_file: Path, started: float) -> int:
+def run_job_file(job_file: Path, started: float, cpu_started: float = 0.0) -> int:
     """One job, from its spec file to ``result.json`` (or the result line) and the exit
     status: the whole job of a fresh process and of each job of a session, so the two
     modes cannot drift apart. ``started``: when the job was handed over (failures are
-    timed from there). SIGTERM must already be routed to :func:`on_sigterm`."""
+    timed from there); ``cpu_started``: the process's ``time.process_time()`` then (0
+    for a fresh process, whose start and imports count as the job's). SIGTERM must
+    already be routed to :func:`on_sigterm`."""
     job_path = job_file.resolve()
     out_dir = job_path.parent
     spec: JobSpec | None = None
@@ -173,9 +175,9 @@ def run_job_file(job_file: Path, started: float) -> int:
         spec = _load_spec(job_path)
         out_dir = spec.output_dir
         out_dir.mkdir(parents=True, exist_ok=True)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         inputs, source = _load_inputs(spec)  # before bpy: a bad input fails fast
-        prepare_s = time.perf_counter() - t0
+        prepare_s, prepare_cpu_s = time.perf_counter() - t0, time.process_time() - c0
         from blender_jobs.threads import import_bpy
 
         import_bpy()  # first, under the worker's thread cap
@@ -186,8 +188,11 @@ def run_job_file(job_file: Path, started: float) -> int:
         try:
             emit_progress({"stage": "prepared", "frames": int(inputs.n_frames)})
             result = run_job(spec, inputs, inputs_source=source, emit=emit_progress, stop=STOP.get)
+            # process_time() here: the whole process so far (its start and imports too).
+            timings = {"prepare_s": prepare_s, "prepare_cpu_s": prepare_cpu_s}
+            timings["process_cpu_s"] = time.process_time() - cpu_started
             result = result.model_copy(
-                update={"timings": result.timings.model_copy(update={"prepare_s": prepare_s})}
+                update={"timings": result.timings.model_copy(update=timings)}
             )
             result = check_renders(spec, result, started)
         except DeviceUnavailable as exc:

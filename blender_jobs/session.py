@@ -66,7 +66,7 @@ def serve(lines: TextIO) -> int:
         path = line.strip()
         if not path:
             continue
-        started = time.perf_counter()
+        started, cpu_started = time.perf_counter(), time.process_time()
         n += 1
         STOP.clear()
         signal.signal(signal.SIGTERM, on_sigterm)
@@ -91,7 +91,7 @@ def serve(lines: TextIO) -> int:
         _session_line(
             JOB_START_PREFIX, job=n, pid=os.getpid(), path=path, reset_s=reset_s, data=data
         )
-        rc = run_job_file(Path(path), started)
+        rc = run_job_file(Path(path), started, cpu_started)
         _flush_output()
         _session_line(JOB_END_PREFIX, job=n, path=path, rc=rc)
         if STOP:

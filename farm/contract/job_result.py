@@ -63,6 +63,21 @@ class StageTimings(FrozenModel):
     #: machine, where wall seconds depend on what else runs (the benches read it).
     render_cpu_s: float = 0.0
     composite_s: float = 0.0
+    #: The video's ``labels.npz`` (ground truth, occlusion) on the worker, after the
+    #: compositing; in ``meta.json`` like it.
+    labels_s: float = 0.0
+    #: CPU seconds of the stages (``time.process_time``: every thread of the process
+    #: that ran them, Blender's for prepare to simulate, the worker's for composite and
+    #: labels): what ``bench/bench_throughput.py`` splits a run's CPU by.
+    prepare_cpu_s: float = 0.0
+    scene_cpu_s: float = 0.0
+    settle_cpu_s: float = 0.0
+    simulate_cpu_s: float = 0.0
+    composite_cpu_s: float = 0.0
+    labels_cpu_s: float = 0.0
+    #: The Blender process's CPU seconds from its start to its result: the stages above
+    #: plus its start, its imports (numpy, torch, bpy) and whatever runs between stages.
+    process_cpu_s: float = 0.0
     #: Promotion into the output root (a rename, or the object store's upload): measured
     #: by the worker after the manifest is written, so it is in the ledger's copy of the
     #: result (and the metrics), not in ``meta.json``.

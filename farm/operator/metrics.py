@@ -42,8 +42,8 @@ SCAN_CHUNK = 2000
 STAGE_BUCKETS: tuple[float, ...] = (
     0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300, 600, 1200, 1800, 3600, 7200,
 )  # fmt: skip
-#: Timings that are not a stage: the render's CPU seconds measure the render stage.
-NOT_STAGES = frozenset({"render_cpu_s"})
+#: Timings that are not a stage: the CPU seconds (``*_cpu_s``) measure their stages.
+NOT_STAGES = frozenset(n for n in StageTimings.model_fields if n.endswith("_cpu_s"))
 #: Stages always exposed (zero observations included), from the worker's StageTimings.
 STAGES: tuple[str, ...] = tuple(
     n.removesuffix("_s") for n in StageTimings.model_fields if n not in NOT_STAGES

@@ -35,7 +35,7 @@ def finish_video(spec: JobSpec, result: JobResult, staging: Path, t_start: float
     and write its manifest; the result with those timings and the check, or an error
     result (``bad_input`` for the inputs, ``storage`` for a disk) when a step failed.
     ``t_start``: when the job began (its ``total_s`` counts from there)."""
-    t0 = time.monotonic()
+    t0, c0 = time.monotonic(), time.process_time()
     try:
         staging.mkdir(parents=True, exist_ok=True)
         frames = composite_result(spec, result, staging)
@@ -43,14 +43,19 @@ def finish_video(spec: JobSpec, result: JobResult, staging: Path, t_start: float
         return failed(result, FailureClass.BAD_INPUT, f"compositing failed: {exc}")
     except (OSError, StorageError) as exc:
         return failed(result, FailureClass.STORAGE, f"compositing failed: {exc}")
+    composite_s, composite_cpu_s = time.monotonic() - t0, time.process_time() - c0
+    t0, c0 = time.monotonic(), time.process_time()
+    labels = write_frame_labels(spec, staging, frames)
     timings = result.timings.model_copy(
         update={
-            "composite_s": time.monotonic() - t0,
+            "composite_s": composite_s,
+            "composite_cpu_s": composite_cpu_s,
+            "labels_s": time.monotonic() - t0,
+            "labels_cpu_s": time.process_time() - c0,
             "total_s": time.monotonic() - t_start,
         }
     )
     result = result.model_copy(update={"timings": timings})
-    labels = write_frame_labels(spec, staging, frames)
     # The 2D check of the subject's ground truth goes into the result before the
     # manifest is written, so meta.json and the ledger (complete's gt_suspect) carry it.
     result = result.model_copy(update={"ground_truth": check_labels(labels, spec.subject)})
