@@ -25,7 +25,8 @@ job, compositing, labels and promotion, once per render profile (``--profiles``)
 
     nice -n 10 .venv/bin/python bench/bench_throughput.py [--size full|sample]
         [--profiles paper,balanced,fast] [--frames 8] [--limit 1] [--ssim-frames 2]
-        [--samples-ref 1024] [--sequence NAME ...] [--out DIR] [--json PATH]
+        [--samples-ref 1024] [--sequence NAME ...] [--sample ROOT]
+        [--reference-dir DIR] [--out DIR] [--json PATH]
 
 Run it niced on a shared machine: CPU seconds do not depend on the priority.
 """
@@ -33,11 +34,13 @@ Run it niced on a shared machine: CPU seconds do not depend on the priority.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import pickle
 import platform
 import shlex
+import shutil
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -106,9 +109,16 @@ def reference_video(
     """The first ``frames`` frames of a run's video again, from its own spec (seed,
     scene, cloth), rendered with the reference profile; the video's folder."""
     video_dir = out / manifest.video
-    if (video_dir / MANIFEST).is_file():
-        return video_dir
     data = manifest.spec.model_dump()
+    # What the reference depends on: the job less its profile (the cloth, scene and
+    # seed), the frames and samples; a kept reference of the same is reused.
+    key = {k: v for k, v in manifest.spec.model_dump(mode="json").items() if k != "profile"}
+    key.update(frame_limit=frames, samples=samples, size=str(root))
+    key_file = out / f"{manifest.video}.key.json"
+    kept = (video_dir / MANIFEST).is_file() and key_file.is_file()
+    if kept and json.loads(key_file.read_text()) == key:
+        return video_dir
+    shutil.rmtree(video_dir, ignore_errors=True)
     data.update(
         dataset_root=root / "3DPW",
         smpl_dir=root / "smpl",
@@ -121,6 +131,7 @@ def reference_video(
     result = execute_job(spec, video_dir, BlenderCall(log_path=out / f"{manifest.video}.log"))
     if not result.ok:
         raise SystemExit(f"reference of {manifest.video} failed: {result.message}")
+    key_file.write_text(json.dumps(key))
     return video_dir
 
 
@@ -157,6 +168,11 @@ def main() -> None:
     ap.add_argument("--ssim-frames", type=int, default=2, help="frames per video scored")
     ap.add_argument("--samples-ref", type=int, default=1024, help="reference samples per pixel")
     ap.add_argument("--sample", type=Path, help="an existing sample root (default: write one)")
+    ap.add_argument(
+        "--reference-dir",
+        type=Path,
+        help="keep the references here and reuse those of the same job, frames and samples",
+    )
     ap.add_argument("--out", type=Path, help="work in this folder and keep it")
     ap.add_argument("--json", type=Path, help="write the figures to this file")
     args = ap.parse_args()
@@ -216,8 +232,8 @@ def main() -> None:
             )
 
         # -- the reference and the scores ---------------------------------------------------
-        ref_out = work / "reference"
-        ref_out.mkdir(exist_ok=True)
+        ref_out = args.reference_dir or work / "reference"
+        ref_out.mkdir(parents=True, exist_ok=True)
         first = runs[profiles[0]]["videos"]
         ref_dirs = {}
         for _, m in first:

@@ -157,3 +157,42 @@ def test_read_manifest_errors_name_the_file(tmp_path: Path) -> None:
     (tmp_path / "meta.json").write_text('{"video": 3}')
     with pytest.raises(DataError, match="meta.json"):
         read_manifest(tmp_path)
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_box_compositing_is_byte_identical_to_the_whole_frame(tmp_path: Path, dtype) -> None:
+    """Blending only the blanket's box gives the bytes of blending the whole frame: a
+    pixel of alpha 0 keeps the photo's value exactly, for every value 0..255."""
+    rng = np.random.default_rng(3)
+    h, w = 64, 48
+    top = 255 if dtype is np.uint8 else 65535
+    photo = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    photo[0, :, 0] = np.arange(w) * 5  # many values outside the box
+    photo.reshape(-1, 3)[:256, 1] = np.arange(256)
+    render = np.zeros((h, w, 4), dtype=dtype)
+    render[20:41, 10:30] = rng.integers(0, top + 1, (21, 20, 4)).astype(dtype)
+    render[25, 12, 3] = top  # fully opaque
+    render[30, 15, 3] = 0  # a transparent hole inside the box
+    png = tmp_path / "render.png"
+    assert cv2.imwrite(str(png), render)
+    whole = alpha_over.alpha_over(alpha_over.read_render(png), photo)
+    box = alpha_over.alpha_over_box(png, photo)
+    assert np.array_equal(whole[0], box[0])
+    assert np.array_equal(whole[1], box[1])
+    assert float(whole[1].mean()) == float(box[1].mean())  # the coverage, to the bit
+    assert np.array_equal(box[0][:20], photo[:20])
+
+
+def test_box_compositing_of_an_empty_or_scaled_render(tmp_path: Path) -> None:
+    photo = np.full((32, 24, 3), 77, dtype=np.uint8)
+    empty = tmp_path / "empty.png"
+    assert cv2.imwrite(str(empty), np.zeros((32, 24, 4), dtype=np.uint8))
+    comp, alpha = alpha_over.alpha_over_box(empty, photo)
+    assert np.array_equal(comp, photo) and not alpha.any()
+    half = tmp_path / "half.png"
+    small = np.zeros((16, 12, 4), dtype=np.uint8)
+    small[4:10, 3:9] = 200
+    assert cv2.imwrite(str(half), small)
+    whole = alpha_over.alpha_over(alpha_over.read_render(half), photo)
+    comp, alpha = alpha_over.alpha_over_box(half, photo)
+    assert np.array_equal(whole[0], comp) and np.array_equal(whole[1], alpha)

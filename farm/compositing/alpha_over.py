@@ -74,9 +74,39 @@ def _write(path: Path, image: np.ndarray, params: Sequence[int] = ()) -> None:
         raise StorageError(f"could not write {path}")
 
 
+def _alpha_box(alpha: np.ndarray) -> tuple[int, int, int, int] | None:
+    """(y0, y1, x0, x1) of a render's pixels with any alpha, None for an empty render."""
+    rows = np.flatnonzero(alpha.any(axis=1))
+    if len(rows) == 0:
+        return None
+    cols = np.flatnonzero(alpha.any(axis=0))
+    return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+
+
+def alpha_over_box(render_png: Path, frame_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`alpha_over` of the render at ``render_png`` onto the photo, blending only
+    the box of the pixels the blanket touches (a border render leaves the rest of the
+    frame transparent): the same bytes as blending the whole frame, where a pixel of
+    alpha 0 keeps the photo's value exactly, at the cost of the box. A render of another
+    size than the frame (``resolution_scale < 1``) is blended whole, resized."""
+    raw = cv2.imread(str(render_png), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.ndim != 3 or raw.shape[2] != 4 or raw.shape[:2] != frame_bgr.shape[:2]:
+        return alpha_over(read_render(render_png), frame_bgr)
+    comp = frame_bgr.copy()
+    alpha = np.zeros(frame_bgr.shape[:2], dtype=np.float32)
+    box = _alpha_box(raw[..., 3])
+    if box is None:
+        return comp, alpha
+    y0, y1, x0, x1 = box
+    scale = 65535.0 if raw.dtype == np.uint16 else 255.0
+    sub = raw[y0:y1, x0:x1].astype(np.float32) / scale
+    comp[y0:y1, x0:x1], alpha[y0:y1, x0:x1] = alpha_over(sub, frame_bgr[y0:y1, x0:x1])
+    return comp, alpha
+
+
 def composite_frame(render_png: Path, source: Path, frame: int, out_dir: Path) -> CompositedFrame:
     """Write ``image_<frame>.jpg`` and ``masks/image_<frame>.png`` into ``out_dir``."""
-    comp, alpha = alpha_over(read_render(render_png), read_frame(source))
+    comp, alpha = alpha_over_box(render_png, read_frame(source))
     image = FRAME_NAME.format(frame=frame)
     mask = f"{MASK_DIR}/{MASK_NAME.format(frame=frame)}"
     _write(out_dir / image, comp, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
