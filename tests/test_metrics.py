@@ -108,11 +108,14 @@ def served(redis_server: EmbeddedRedis) -> Iterator[tuple[Dashboard, TestClient]
 
 RUN = "metrics"
 T_SOLO = {"prepare_s": 0.3, "scene_s": 0.7, "settle_s": 1.5, "simulate_s": 3.0,
-          "render_s": 12.0, "composite_s": 0.2, "upload_s": 0.05, "total_s": 17.7}  # fmt: skip
+          "render_s": 12.0, "composite_s": 0.2, "labels_s": 0.3, "upload_s": 0.05,
+          "total_s": 17.7}  # fmt: skip
 T_PAIR = {"prepare_s": 0.2, "scene_s": 0.6, "settle_s": 4.0, "simulate_s": 40.0,
-          "render_s": 700.0, "composite_s": 0.4, "upload_s": 0.6, "total_s": 745.2}  # fmt: skip
+          "render_s": 700.0, "composite_s": 0.4, "labels_s": 0.5, "upload_s": 0.6,
+          "total_s": 745.2}  # fmt: skip
 T_LATE = {"prepare_s": 0.1, "scene_s": 0.5, "settle_s": 0.4, "simulate_s": 2.0,
-          "render_s": 8.0, "composite_s": 0.1, "upload_s": 0.02, "total_s": 11.1}  # fmt: skip
+          "render_s": 8.0, "composite_s": 0.1, "labels_s": 0.2, "upload_s": 0.02,
+          "total_s": 11.1}  # fmt: skip
 
 
 @dataclass
