@@ -97,9 +97,7 @@ def _run_job(
             spec, inputs, bed_axes=track.bed_axes, blanket_draw=track.blanket_draw
         )
         tally = JobTally(spec, plan, t_start)
-        return render_from_track(
-            spec, inputs, plan, tally, emit, stop, (track, digest), (t0, c0)
-        )
+        return render_from_track(spec, inputs, plan, tally, emit, stop, (track, digest), (t0, c0))
     plan = build_scene_plan(spec, inputs)
     tally = JobTally(spec, plan, t_start)
     built = build_scene(spec, plan)

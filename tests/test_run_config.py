@@ -27,6 +27,7 @@ from farm.cli import app
 from farm.cli.run_options import JOB_OPTIONS, RunOptions, with_run_options
 from farm.contract import (
     BLANKET_PRESETS,
+    DEFAULT_PROFILE,
     BlanketPlacement,
     ClothSettings,
     RenderProfile,
@@ -232,7 +233,7 @@ def test_the_file_overrides_the_defaults(tmp_path: Path) -> None:
     only = _write(tmp_path, "[cloth]\ngrid = 30\n", "only.toml")
     rs = RunOptions(config=only).run_settings(*_dirs(tmp_path))
     assert rs.scene == SceneSettings(cloth=ClothSettings(grid=30))
-    assert rs.profile == RenderProfile()
+    assert rs.profile == RenderProfile.named(DEFAULT_PROFILE)  # no --profile: the default
 
 
 def _capture(options=None) -> tuple[typer.Typer, list[RunOptions]]:
@@ -306,9 +307,11 @@ def test_farm_jobs_blanket_counts_as_given(tmp_path: Path) -> None:
 def test_options_built_in_code_count_their_non_default_values(tmp_path: Path) -> None:
     """The demo and tests build RunOptions without a command line."""
     cfg = _write(tmp_path, TINY)
-    rs = RunOptions(config=cfg, profile="paper", grid=12).run_settings(*_dirs(tmp_path))
-    assert rs.profile.name == "fast"  # "paper" is the default: the file's [render] stays
+    rs = RunOptions(config=cfg, profile=DEFAULT_PROFILE, grid=12).run_settings(*_dirs(tmp_path))
+    assert rs.profile.name == "fast"  # the default profile: the file's [render] stays
     assert rs.scene.cloth.grid == 12
+    rs = RunOptions(config=cfg, profile="paper").run_settings(*_dirs(tmp_path))
+    assert rs.profile == RenderProfile.named("paper")  # not the default: it replaces the file's
     rs = RunOptions(config=cfg, blanket="full_body").run_settings(*_dirs(tmp_path))
     assert rs.scene.blanket == BLANKET_PRESETS["full_body"]
 

@@ -20,6 +20,7 @@ import typer
 
 from farm.contract import (
     BLANKET_PRESETS,
+    DEFAULT_PROFILE,
     RENDER_PROFILES,
     SPLITS,
     RenderDevice,
@@ -183,7 +184,7 @@ class RunOptions:
     """
 
     config: Config = None
-    profile: Profile = "paper"
+    profile: Profile = DEFAULT_PROFILE
     blanket: Blanket = "paper"
     look: Look = None
     frames: Frames = None

@@ -43,6 +43,7 @@ from farm.contract.pipe import (
     SERVE_FLAG,
 )
 from farm.contract.rendering import (
+    DEFAULT_PROFILE,
     POOL_THREAD_VARS,
     RENDER_PROFILES,
     THREADS_ENV,
@@ -106,6 +107,7 @@ __all__ = [
     "PROBE_PREFIX",
     "PROGRESS_PREFIX",
     "RENDER_PATTERN",
+    "DEFAULT_PROFILE",
     "RENDER_PROFILES",
     "RESULT_FILE",
     "RESULT_LINE_PREFIX",

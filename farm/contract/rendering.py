@@ -100,7 +100,36 @@ RENDER_PROFILES: dict[str, RenderProfile] = {
         transparent_bounces=2,
         light_tree=False,
     ),
+    # The CPU farm's production profile and farm run's default (DEFAULT_PROFILE). In
+    # bench/bench_throughput.py at 1080 x 1920 against a 1024-sample reference: SSIM
+    # 0.987 in the blanket's box at 1.04 render CPU-s per frame (fast: 0.991 at 2.93;
+    # 24 samples: 0.989 at 1.65). The balanced profile's light paths (no light tree),
+    # half the fast profile's samples, and OpenImageDenoise's fast prefilter (a plain
+    # cloth's albedo and normal guides are nearly noise-free: denoising them as well is
+    # two more passes over the box).
+    "lean": RenderProfile(
+        name="lean",
+        max_samples=16,
+        time_limit_s=0.0,
+        adaptive_threshold=0.05,
+        denoise=True,
+        denoise_quality="BALANCED",
+        denoise_prefilter="FAST",
+        crop_to_blanket=True,
+        max_bounces=4,
+        diffuse_bounces=2,
+        glossy_bounces=1,
+        transmission_bounces=0,
+        transparent_bounces=2,
+        light_tree=False,
+    ),
 }
+
+
+#: ``farm run``'s (and ``farm submit``'s, ``farm job``'s) profile when none is given:
+#: the cheapest with a mean SSIM >= 0.98 in the blanket's box at 1080 x 1920 on CPU
+#: (``bench/bench_throughput.py``); ``--profile paper`` for the paper's.
+DEFAULT_PROFILE = "lean"
 
 
 #: A worker's ``--threads`` for its Blender job processes: ``blender_jobs.threads``
