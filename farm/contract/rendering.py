@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field
 
@@ -69,6 +69,17 @@ class RenderProfile(FrozenModel):
         return RENDER_PROFILES[name]
 
 
+#: The light paths of a diffuse cloth under one sun and a grey world (balanced, lean):
+#: past two diffuse bounces and one glossy they carry little light and much noise.
+_SHORT_PATHS: dict[str, Any] = {
+    "max_bounces": 4,
+    "diffuse_bounces": 2,
+    "glossy_bounces": 1,
+    "transmission_bounces": 0,
+    "transparent_bounces": 2,
+    "light_tree": False,
+}
+
 RENDER_PROFILES: dict[str, RenderProfile] = {
     "paper": RenderProfile(),
     "fast": RenderProfile(
@@ -93,37 +104,26 @@ RENDER_PROFILES: dict[str, RenderProfile] = {
         denoise=True,
         denoise_quality="HIGH",
         crop_to_blanket=True,
-        max_bounces=4,
-        diffuse_bounces=2,
-        glossy_bounces=1,
-        transmission_bounces=0,
-        transparent_bounces=2,
-        light_tree=False,
-    ),
-    # The CPU farm's production profile and farm run's default (DEFAULT_PROFILE). In
-    # bench/bench_throughput.py at 1080 x 1920 against a 1024-sample reference: SSIM
-    # 0.987 in the blanket's box at 1.04 render CPU-s per frame (fast: 0.991 at 2.93;
-    # 24 samples: 0.989 at 1.65). The balanced profile's light paths (no light tree),
-    # half the fast profile's samples, and OpenImageDenoise's fast prefilter (a plain
-    # cloth's albedo and normal guides are nearly noise-free: denoising them as well is
-    # two more passes over the box).
-    "lean": RenderProfile(
-        name="lean",
-        max_samples=16,
-        time_limit_s=0.0,
-        adaptive_threshold=0.05,
-        denoise=True,
-        denoise_quality="BALANCED",
-        denoise_prefilter="FAST",
-        crop_to_blanket=True,
-        max_bounces=4,
-        diffuse_bounces=2,
-        glossy_bounces=1,
-        transmission_bounces=0,
-        transparent_bounces=2,
-        light_tree=False,
+        **_SHORT_PATHS,
     ),
 }
+
+# The CPU farm's production profile and farm run's default (DEFAULT_PROFILE). In
+# bench/bench_throughput.py at 1080 x 1920 against a 1024-sample reference: SSIM
+# 0.987 in the blanket's box at 1.04 render CPU-s per frame (fast: 0.991 at 2.93;
+# 24 samples: 0.989 at 1.65). The balanced profile's light paths (no light tree),
+# the fast profile with half its samples, and OpenImageDenoise's fast prefilter (a plain
+# cloth's albedo and normal guides are nearly noise-free: denoising them as well is
+# two more passes over the box).
+RENDER_PROFILES["lean"] = RenderProfile.model_validate(
+    {
+        **RENDER_PROFILES["fast"].model_dump(),
+        "name": "lean",
+        "max_samples": 16,
+        "denoise_prefilter": "FAST",
+        **_SHORT_PATHS,
+    }
+)
 
 
 #: ``farm run``'s (and ``farm submit``'s, ``farm job``'s) profile when none is given:
