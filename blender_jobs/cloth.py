@@ -36,6 +36,10 @@ SOLVER_SETTINGS = {
     "tension_stiffness": "tension_stiffness",
     "compression_stiffness": "compression_stiffness",
     "shear_stiffness": "shear_stiffness",
+    "tension_damping": "tension_damping",
+    "compression_damping": "compression_damping",
+    "shear_damping": "shear_damping",
+    "bending_damping": "bending_damping",
 }
 
 

@@ -22,6 +22,9 @@ from farm.scene import blanket_draw as bd
 from farm.scene import geometry
 from farm.scene.cloth_track import ClothTrack, read_track, write_track
 from farm.scene.fabric import (
+    BENDING_DAMPING_PER_KG,
+    SOLVER_TIME_S,
+    STRETCH_DAMPING_TIME,
     bending_length_m,
     cloth_solver,
     grid_spacing,
@@ -181,7 +184,7 @@ def test_fabric_densities_are_the_issue_s() -> None:
     assert FABRICS["sheet"].areal_density_kg_m2 == pytest.approx(0.15)
     assert 0.3 <= FABRICS["blanket"].areal_density_kg_m2 <= 0.6
     assert 1.0 <= FABRICS["duvet"].areal_density_kg_m2 <= 1.5
-    # Heavier fabrics are stiffer, thicker and fall faster.
+    # Heavier fabrics are stiffer and thicker; all fall at 1-2 m/s in the linear drag.
     order = [FABRICS[n] for n in ("sheet", "blanket", "duvet")]
     for key in ("bending_rigidity_n_m", "thickness_m"):
         values = [getattr(f, key) for f in order]
@@ -189,7 +192,7 @@ def test_fabric_densities_are_the_issue_s() -> None:
     lengths = [bending_length_m(f) for f in order]
     assert 0.01 < lengths[0] < 0.025 and 0.05 < lengths[2] < 0.12
     speeds = [terminal_speed_m_s(f) for f in order]
-    assert speeds == sorted(speeds) and 1.0 < speeds[0] < 2.0
+    assert all(1.0 < s < 2.0 for s in speeds), speeds
 
 
 @pytest.mark.parametrize("name", list(FABRICS))
@@ -206,8 +209,10 @@ def test_vertex_mass_is_areal_density_times_area_over_the_vertices(name: str) ->
 
 @pytest.mark.parametrize("name", list(FABRICS))
 def test_per_area_quantities_do_not_change_with_the_grid(name: str) -> None:
-    """Per area: mass and drag over the area per vertex, stretch and bending over the
-    spacing (Blender divides a spring's setting by the mean spring length)."""
+    """Per area: mass and drag over the area per vertex, stretch over the spacing
+    (Blender divides a spring's setting by the mean spring length), bending times the
+    spacing squared (an angular hinge), all in the solver's time unit (sqrt(0.001) s);
+    the springs' damping over their stiffness is a time, the hinges' over the mass."""
     f = FABRICS[name]
     per_area = []
     for grid in (20, 50, 75, 120, 300):
@@ -218,12 +223,21 @@ def test_per_area_quantities_do_not_change_with_the_grid(name: str) -> None:
         per_area.append(
             (
                 s.mass_kg / a_v,
-                0.01 * s.air_damping / a_v,
-                s.tension_stiffness / h,
-                s.bending_stiffness / (20 * h),
+                0.01 * s.air_damping / a_v / SOLVER_TIME_S,
+                s.tension_stiffness / h / SOLVER_TIME_S**2,
+                s.bending_stiffness * h**2 / (20 * SOLVER_TIME_S**2),
+                s.tension_damping * h / s.tension_stiffness,
+                s.bending_damping / s.mass_kg,
             )
         )
-    expected = (f.areal_density_kg_m2, f.air_drag_n_s_m3, f.stretch_n_m, f.bending_rigidity_n_m)
+    expected = (
+        f.areal_density_kg_m2,
+        f.air_drag_n_s_m3,
+        f.stretch_n_m,
+        f.bending_rigidity_n_m,
+        STRETCH_DAMPING_TIME,
+        BENDING_DAMPING_PER_KG,
+    )
     for row in per_area:
         assert row == pytest.approx(expected)
 

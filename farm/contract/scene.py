@@ -65,13 +65,16 @@ class Fabric(FrozenModel):
 
 #: The fabrics a blanket can be made of. Densities from the issue's ranges; bending
 #: rigidities of the order Kawabata's bending tester gives (cotton sheeting ~0.05 gf
-#: cm2/cm, fleece ~0.5; a quilted duvet tens of times more); drag set so the flat fabric
-#: falls at about its quadratic-drag terminal speed (sqrt(2 rho g / (1.2 * 1.2))).
+#: cm2/cm, fleece ~0.5; a quilted duvet tens of times more); drag set so the flat sheet
+#: falls at about its quadratic-drag terminal speed (sqrt(2 rho g / (1.2 * 1.2))), the
+#: blanket and the duvet at 1.5-1.8 m/s: with less, a duvet's corner hanging off a
+#: walker's legs swung at 0.15-0.4 m/s for the whole settle cap (measured, grid 30; the
+#: drag damps a swing at drag / density per second).
 #: name, kg/m2, bending rigidity (N m), stretch (N/m), thickness (m), drag (N s/m3).
 _FABRIC_TABLE = (
     ("sheet", 0.15, 5e-6, 800.0, 0.002, 1.0),
-    ("blanket", 0.45, 8e-5, 1500.0, 0.01, 1.8),
-    ("duvet", 1.25, 5e-3, 2500.0, 0.04, 3.0),
+    ("blanket", 0.45, 8e-5, 1500.0, 0.01, 2.5),
+    ("duvet", 1.25, 5e-3, 2500.0, 0.04, 8.0),
 )
 FABRICS: dict[str, Fabric] = {
     row[0]: Fabric.model_validate(dict(zip(Fabric.model_fields, row, strict=True)))
