@@ -21,7 +21,13 @@ uses the fast profile at ``--scale`` (the paper's Cycles budget does not change 
 cloth). All configurations share one sample and run one after the other.
 
     .venv/bin/python bench/bench_fidelity.py [--frames 120] [--limit 0] [--workers 2]
-        [--configs paper,previous,full_body] [--grid 75] [--keep DIR]
+        [--configs paper,previous,full_body,varied] [--scenes full|full_bed] [--grid 75]
+        [--keep DIR]
+
+``varied`` is the varied preset (a blanket and a fabric drawn per video); ``--scenes
+full_bed`` adds the in-bed patient (``farm sample --scenes full_bed``). A table per
+configuration and fabric gives how often the settle cap was hit and the residual speed
+at the first frame.
 """
 
 from __future__ import annotations
@@ -79,8 +85,11 @@ def previous_defaults() -> SceneSettings:
 CONFIGS = {
     "paper": lambda: SceneSettings.preset("paper"),
     "full_body": lambda: SceneSettings.preset("full_body"),
+    "varied": lambda: SceneSettings.preset("varied"),
     "previous": previous_defaults,
 }
+#: ``farm sample --scenes`` choices the bench can run on.
+SCENES = ("full", "full_bed")
 
 
 @dataclass
@@ -94,6 +103,8 @@ class VideoRow:
     coverage: float | None  # mean silhouette coverage of the subject
     head: float | None  # share of frames with the head joint covered
     joints: str  # joints covered in at least half of the frames
+    fabric: str = "paper"  # the cloth's fabric (varied: the one drawn)
+    at_rest: bool | None = None  # settled before the cap
 
 
 def _rows(farm_out: Path, run: str, occlusion: JointOcclusion | None = None) -> list[VideoRow]:
@@ -138,6 +149,8 @@ def _rows(farm_out: Path, run: str, occlusion: JointOcclusion | None = None) -> 
                 coverage=cov,
                 head=head,
                 joints=joints,
+                fabric=r.blanket_draw.fabric if r.blanket_draw else "paper",
+                at_rest=r.settle_at_rest,
             )
         )
     return rows
@@ -185,6 +198,28 @@ def _totals(rows: list[VideoRow]) -> dict[str, str]:
     }
 
 
+def _settle_table(rows: dict[str, list[VideoRow]]) -> Table:
+    """Per configuration and fabric: how often the settle cap ended settling, and the
+    residual speed (the fastest cloth vertex) at the first output frame."""
+    t = Table(title="settling per fabric", title_justify="left")
+    for col in ("config", "fabric", "videos", "cap hit", "settle frames (median)",
+                "residual m/s (median)", "residual m/s (max)"):  # fmt: skip
+        t.add_column(col, justify="left" if col in ("config", "fabric") else "right")
+    for name, config_rows in rows.items():
+        for fabric in sorted({r.fabric for r in config_rows}):
+            rs = [r for r in config_rows if r.fabric == fabric and r.residual is not None]
+            if not rs:
+                continue
+            capped = sum(1 for r in rs if r.at_rest is False)
+            res = [r.residual for r in rs if r.residual is not None]
+            t.add_row(
+                name, fabric, str(len(rs)), f"{capped} ({capped / len(rs):.0%})",
+                f"{statistics.median(r.settle for r in rs):.0f}",
+                f"{statistics.median(res):.3f}", f"{max(res):.3f}",
+            )  # fmt: skip
+    return t
+
+
 def _occlusion_table(occlusion: dict[str, JointOcclusion]) -> Table:
     """Each joint's share of blanket annotations where it is occluded, per
     configuration (``stats.json``'s ``occlusion.per_joint``), and the distinct sets."""
@@ -210,6 +245,12 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=16, help="Cycles samples per pixel")
     ap.add_argument("--configs", default="paper,previous,full_body")
     ap.add_argument(
+        "--scenes",
+        default="full",
+        choices=SCENES,
+        help="the sample's scenes (farm sample --scenes): full_bed adds the in-bed patient",
+    )
+    ap.add_argument(
         "--keep",
         type=Path,
         help="work in this folder and keep it (a second run reuses its sample and resumes"
@@ -226,11 +267,12 @@ def main() -> None:
     console = Console(width=200)
     totals: dict[str, dict[str, str]] = {}
     occlusion: dict[str, JointOcclusion] = {}
+    all_rows: dict[str, list[VideoRow]] = {}
     try:
         t0 = time.perf_counter()
         root = work / "sample"
         if not (root / "3DPW" / "sequenceFiles").is_dir():  # --keep DIR reuses its sample
-            write_sample(root, n_frames=args.frames, scenes="full")
+            write_sample(root, n_frames=args.frames, scenes=args.scenes)
         dataset_root, smpl_dir = root / "3DPW", root / "smpl"
         console.print(f"sample: {root}, {time.perf_counter() - t0:.0f} s")
         for name in names:
@@ -258,6 +300,7 @@ def main() -> None:
             elapsed = time.perf_counter() - t0
             occlusion[name] = JointOcclusion()
             rows = _rows(out, rs.name, occlusion[name])
+            all_rows[name] = rows
             console.print(_video_table(f"{name} ({elapsed:.0f} s)", rows))
             totals[name] = _totals(rows)
             totals[name]["distinct sets of occluded joints"] = str(len(occlusion[name].sets))
@@ -280,6 +323,7 @@ def main() -> None:
         for key in next(iter(totals.values()), {}):
             t.add_row(key, *(totals[n][key] for n in totals), paper.get(key, "-"))
         console.print(t)
+        console.print(_settle_table(all_rows))
         console.print(_occlusion_table(occlusion))
         console.print(
             f"contact sheets: {work}/farm-<config>/<split>/<sequence>/<video>/preview.jpg"
