@@ -3,7 +3,7 @@
 :func:`draw_blanket` draws, each uniform in its range (:data:`RANGES`):
 
 - the size (width across the bed, length along it), from a throw to a double duvet;
-- the upper edge, from the shins to the chest: where the blanket's upper edge crosses
+- the upper edge, from the knees to below the shoulders: where the blanket's upper edge crosses
   the body's middle line, as a fraction of the start pose's extent along the bed's up
   axis from its lower end (the feet of a person standing or lying with the feet down);
 - a rotation in the bed's plane about the blanket's centre (a diagonal blanket);
@@ -29,14 +29,19 @@ from farm.scene import geometry
 #: The range each draw is uniform in. Width (across the bed) and length (along it),
 #: metres: a throw (1.2 x 1.5) to a double duvet (2.2 x 2.2). The upper edge's height
 #: on the body's middle line, a fraction of the body's extent from its lower end: ~0.2
-#: is mid-shin, 0.28 the knees, 0.5 the hips, 0.72 the chest. The rotation in the bed's
+#: is mid-shin, 0.28 the knees, 0.5 the hips, 0.72 the chest. (Drawn from 0.2-0.72 at
+#: first, the edge sat at or below the hip joints in most videos, and the drape pulls
+#: it lower still: on the full sample plus the bed, hips, pelvis and wrists were hidden
+#: in 0 % of the annotations, fewer distinct sets than paper's; so from the knees to
+#: below the shoulders, where a 30-degree rotation still keeps one corner off the
+#: head.) The rotation in the bed's
 #: plane, degrees; the offset of the blanket's centre to either side of the body's
 #: middle, metres; the drop height: the gap between the blanket and the body's nearest
 #: point, metres.
 RANGES: dict[str, tuple[float, float]] = {
     "width_m": (1.2, 2.2),
     "length_m": (1.0, 2.2),
-    "upper_edge": (0.2, 0.72),
+    "upper_edge": (0.25, 0.8),
     "rotation_deg": (-30.0, 30.0),
     "offset_m": (-0.35, 0.35),
     "drop_m": (0.03, 0.25),
