@@ -194,7 +194,7 @@ class BlanketPlacement(FrozenModel):
         "fixed",
         description=(
             "``fixed``: this size and place for every video. ``varied``: per video, from"
-            " its seed, the size, the upper edge (shins to chest), a rotation in the bed's"
+            " its seed, the size, the upper edge (thighs to chest), a rotation in the bed's"
             " plane, an offset to one side, the drop height and the fabric"
             " (farm.scene.blanket_draw.draw_blanket; the draw is in meta.json,"
             " result.blanket_draw); the fields above are then the draw's centre only."

@@ -27,23 +27,23 @@ from farm.contract import BlanketDraw, BlanketPlacement, ClothSettings, FabricNa
 from farm.scene import geometry
 
 #: The range each draw is uniform in. Width (across the bed) and length (along it),
-#: metres: a throw (1.2 x 1.5) to a double duvet (2.2 x 2.2). The upper edge's height
+#: metres: a towel (1.2 x 0.7) to a double duvet (2.2 x 2.2). The upper edge's height
 #: on the body's middle line, a fraction of the body's extent from its lower end: ~0.2
-#: is mid-shin, 0.28 the knees, 0.5 the hips, 0.72 the chest. (Drawn from 0.2-0.72 at
-#: first, the edge sat at or below the hip joints in most videos, and the drape pulls
-#: it lower still: on the full sample plus the bed, hips, pelvis and wrists were hidden
-#: in 0 % of the annotations, fewer distinct sets than paper's; so from the knees to
-#: below the shoulders, where a 30-degree rotation still keeps one corner off the
-#: head.) The rotation in the bed's
+#: is mid-shin, 0.28 the knees, 0.5 the hips, 0.72 the chest. The rotation in the bed's
 #: plane, degrees; the offset of the blanket's centre to either side of the body's
 #: middle, metres; the drop height: the gap between the blanket and the body's nearest
-#: point, metres.
+#: point, metres. Tuned on the full sample plus the bed (bench/bench_fidelity.py
+#: --configs paper,varied --scenes full_bed, 12 videos): with the edge at 0.2-0.72 it
+#: sat at or below the hips in most videos (the drape pulls it lower still), and hips,
+#: pelvis and wrists were hidden in 0 % of the annotations; at 0.25-0.8, pelvis 5 %,
+#: wrists 8 %; at 0.4-0.82 with lengths from 0.7 m and offsets to 0.45 m, pelvis 43 %,
+#: hips 59-62 %, wrists 33-47 %, knees 85-96 %, ankles 86-90 %, the head 0 %.
 RANGES: dict[str, tuple[float, float]] = {
     "width_m": (1.2, 2.2),
-    "length_m": (1.0, 2.2),
-    "upper_edge": (0.25, 0.8),
+    "length_m": (0.7, 2.2),
+    "upper_edge": (0.4, 0.82),
     "rotation_deg": (-30.0, 30.0),
-    "offset_m": (-0.35, 0.35),
+    "offset_m": (-0.45, 0.45),
     "drop_m": (0.03, 0.25),
 }
 #: The fabrics, each as likely.
