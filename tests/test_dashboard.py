@@ -193,8 +193,9 @@ def test_overview_shows_the_ledgers_counts(page, served: Served) -> None:  # noq
     assert page.locator("[data-count=frames-done]").inner_text() == str(frames)
     assert page.locator("[data-count=eta]").inner_text() == "done"
     assert "expected a pickle" in page.locator(".failures").inner_text()
-    # The numbers are live: the fragment is polled and replaces itself.
-    with page.expect_response(lambda r: "/partial/overview" in r.url and r.status == 200):
+    # The numbers are live: the fragment is polled (its first answer, 200, may come
+    # before this line; later ones are 304 while nothing changes) and replaces itself.
+    with page.expect_response(lambda r: "/partial/overview" in r.url and r.status in (200, 304)):
         pass
     _shot(page, "overview")
 

@@ -30,11 +30,22 @@
   }
   const who = () => (reviewer ? reviewer.value.trim() : "");
 
+  // Every action bumps `actionSeq` when it starts and when its answer is in; a poll
+  // that was under way meanwhile read the ledger before the action and would undo what
+  // the action's answer just showed (or drop the item from a filtered view before its
+  // new state is shown), so its answer is thrown away and the next poll reads afresh.
+  let actionSeq = 0;
+  let actionsInFlight = 0;
   async function post(path, payload) {
     if (!token) {
       toast("read-only: open the login link that `farm dashboard` printed", true);
       return null;
     }
+    actionSeq += 1;
+    actionsInFlight += 1;
+    try { return await postNow(path, payload); } finally { actionsInFlight -= 1; actionSeq += 1; }
+  }
+  async function postNow(path, payload) {
     let res;
     try {
       res = await fetch(path, {
@@ -131,16 +142,19 @@
     let etag = null;
     let busy = false;
     const tick = async () => {
-      if (busy || document.visibilityState !== "visible" || $("dialog[open]")) return;
+      if (busy || actionsInFlight || document.visibilityState !== "visible" || $("dialog[open]")) return;
       const typing = document.activeElement;
       if (typing && el.contains(typing) && ["INPUT", "TEXTAREA", "SELECT"].includes(typing.tagName)
           && typing.type !== "checkbox") return;
       busy = true;
+      const seq = actionSeq;
+      const overtaken = () => seq !== actionSeq || actionsInFlight > 0;
       try {
         const r = await fetch(url, {
           credentials: "same-origin",
           headers: etag ? { "If-None-Match": etag } : {},
         });
+        if (overtaken()) { etag = null; return; } // an action answered meanwhile: read again
         if (r.status === 304) { pollOk(el); return; }
         if (!r.ok) {
           let detail = "";
@@ -149,9 +163,11 @@
           else pollFailed(el, `The dashboard answers ${r.status}${detail ? ` (${detail})` : ""}`);
           return;
         }
+        const html = await r.text();
+        if (overtaken()) { etag = null; return; }
         etag = r.headers.get("ETag");
         pollOk(el);
-        swapRegion(el, await r.text());
+        swapRegion(el, html);
         if ($("[data-terminal]", el)) clearInterval(timer); // the job is over
       } catch (_) {
         pollFailed(el, "The dashboard does not answer"); // try again next time
