@@ -211,6 +211,14 @@ def test_usage_errors_and_farm_errors_print_in_one_style(tmp_path: Path) -> None
     usage = _invoke("status", "--no-such-option", columns=80)
     bad_value = _invoke("status", "--interval", "0", columns=80)
     farm = _invoke("status", "--farm-out", str(tmp_path / "nothing"), columns=80)
+    # The run commands' own errors too (a dataset root that is not there).
+    missing = str(tmp_path / "no-3dpw")
+    run = _invoke("run", missing, "--smpl", missing, "--out", str(tmp_path / "o1"), columns=80)
+    submit = _invoke("submit", missing, "--smpl", missing, "--out", str(tmp_path / "o2"),
+                     "--redis", "redis://127.0.0.1:1/0", columns=80)  # fmt: skip
+    for res in (run, submit):
+        assert res.exit_code == ExitCode.USAGE, res.output
+        assert res.stderr.startswith("error: DATASET_ROOT") and not res.stdout, res.output
     for res in (usage, bad_value, farm):
         assert res.exit_code == ExitCode.USAGE, res.output
         assert res.stderr.startswith("error: "), res.stderr

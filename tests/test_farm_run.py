@@ -189,7 +189,7 @@ def test_submitting_the_same_run_twice_plans_nothing_new(local_run: tuple) -> No
     other = [*cmd]
     other[other.index("--frames") + 1] = "3"
     proc = subprocess.run(other, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 3 and "already exists with other settings" in proc.stdout
+    assert proc.returncode == 3 and "already exists with other settings" in proc.stderr
 
 
 # -- workers dying and duplicates --------------------------------------------------------

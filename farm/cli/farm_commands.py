@@ -11,11 +11,11 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.markup import escape
 
 from farm.cli.app import app
 from farm.cli.console import stderr_console, stdout_console
-from farm.cli.exit_codes import ExitCode, exit_code_for
+from farm.cli.exit_codes import ExitCode
+from farm.cli.operator_common import fail
 from farm.cli.options import ByOpt, RequiredRedisOpt
 from farm.cli.run_options import (
     Device,
@@ -58,8 +58,8 @@ def build_run_settings(
 
 
 def _fail(exc: Exception) -> typer.Exit:
-    console.print(f"[red]error:[/red] {escape(str(exc))}", highlight=False, soft_wrap=True)
-    return typer.Exit(exit_code_for(exc))
+    """One line on stderr, as every command's errors (:func:`operator_common.fail`)."""
+    return fail(exc)
 
 
 def _run_exit(interrupted: bool, ok: bool) -> None:
