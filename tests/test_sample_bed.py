@@ -124,3 +124,32 @@ def test_the_job_s_input_checks_pass_and_the_bed_lies_under_the_person(bed) -> N
     assert plan.axes.away[1] < -0.95
     assert plan.gravity[1] < -9.0
     assert plan.blanket_draw is not None
+
+
+def test_the_ward_camera_sees_a_room_around_the_bed_not_a_sky(bed) -> None:
+    """The frames' background is a ward room (floor, walls, ceiling): the top rows of
+    the image, above the bed, show its walls, not the outdoor scenes' sky and ground."""
+    from farm.sample import images
+    from farm.sample.sequence import _scenes, _ward_room
+
+    info, seq, data, _ = bed
+    cam = np.asarray(data.cam_poses, dtype=np.float64)
+    K = np.asarray(data.K)
+    (plan,) = [s for s in _scenes() if s.name == BED]
+    room = _ward_room(plan, cam)
+    w, h = info.width, info.height
+    frame = images.render_room(K, cam[0, :3, :3], cam[0, :3, 3], w, h, room)
+    sky = images.render_background(K, cam[0, :3, :3], cam[0, :3, 3], w, h)
+    top = frame[: h // 5].reshape(-1, 3).astype(float)
+    # The walls' pale green-grey, not the sky's blue (BGR: blue well above red).
+    assert np.abs(top.mean(axis=0) - [196, 214, 206]).max() < 40, top.mean(axis=0)
+    assert np.abs(sky[: h // 5].astype(float) - frame[: h // 5]).mean() > 20  # not outdoors
+    # The written JPEG is that room wherever no body or bed is drawn over it.
+    import cv2
+
+    jpg = cv2.imread(str(info.dataset_root / "imageFiles" / BED / "image_00000.jpg"))
+    assert np.abs(jpg[: h // 8].astype(float) - frame[: h // 8]).mean() < 8
+    # A camera outside the room is refused, not drawn from outside.
+    away = cam[0, :3, 3] + cam[0, :3, :3] @ np.array([0.0, 0.0, 50.0])
+    with pytest.raises(ValueError, match="outside the room"):
+        images.render_room(K, cam[0, :3, :3], away, w, h, room)

@@ -3,7 +3,8 @@
 The frames must show the people where 3DPW's poses and cameras put them, so a viewer
 (or a test) can tell whether a rendered blanket lies on the person. Each frame is
 drawn through the sequence's own K and world-to-camera pose (OpenCV axes): a sky
-gradient and a checkered ground plane (world y = 0) computed per pixel, then the
+gradient and a checkered ground plane (world y = 0) computed per pixel outdoors, the
+walls, floor and ceiling of a ward room (:func:`render_room`) around a bed, then the
 bodies' triangles with OpenCV, far to near (painter's algorithm), Lambert-shaded,
 coloured per subject and per body part. Pixel centres sit at integer coordinates
 (OpenCV's convention), so a point projects to pixel ``round(K @ x)``.
@@ -90,6 +91,71 @@ def render_background(
     ground_col = base * (1 - fade) + sky_low * fade
     img[ground] = ground_col[ground]
     return np.clip(img, 0, 255).astype(np.uint8)
+
+
+@dataclass(frozen=True)
+class Room:
+    """A ward room, an axis-aligned box in world coordinates (metres): the floor at
+    ``y = 0``, the ceiling at ``height_m``, the walls at ``x0..x1`` and ``z0..z1``."""
+
+    x0: float
+    x1: float
+    z0: float
+    z1: float
+    height_m: float = 2.8
+
+
+#: The room's colours (BGR): pale linoleum tiles, painted walls with a darker skirting
+#: and a handrail's stripe, a white ceiling.
+_FLOOR_BGR = (np.array([176.0, 186.0, 190.0]), np.array([160.0, 172.0, 178.0]))
+_WALL_BGR = np.array([196.0, 214.0, 206.0])
+_SKIRT_BGR = np.array([110.0, 118.0, 122.0])
+_RAIL_BGR = np.array([150.0, 160.0, 150.0])
+_CEILING_BGR = np.array([238.0, 240.0, 242.0])
+_TILE_M = 0.4
+
+
+def render_room(
+    K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, height: int, room: Room
+) -> np.ndarray:
+    """The inside of ``room`` as the camera (inside it) sees it: each pixel's ray ends
+    on the nearest of the box's six faces, shaded by which face it is and where."""
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    m = R.T @ np.linalg.inv(K)
+    rays = [m[i, 0] * u + m[i, 1] * v + m[i, 2] for i in range(3)]
+    c = -R.T @ t
+    lo = (room.x0, 0.0, room.z0)
+    hi = (room.x1, room.height_m, room.z1)
+    if not all(lo[i] < c[i] < hi[i] for i in range(3)):
+        raise ValueError(f"the camera at {np.round(c, 3).tolist()} is outside the room {room}")
+    big = np.full_like(u, np.inf)
+    dist = []
+    for i in range(3):  # the distance along the ray to the face it leaves through
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d = np.where(rays[i] > 0, (hi[i] - c[i]) / rays[i], (lo[i] - c[i]) / rays[i])
+        dist.append(np.where(np.isfinite(d) & (d > 0), d, big))
+    axis = np.argmin(np.stack(dist), axis=0)
+    d = np.min(np.stack(dist), axis=0)
+    hit = [c[i] + rays[i] * d for i in range(3)]
+    img = np.empty((height, width, 3), np.float64)
+    floor = (axis == 1) & (rays[1] < 0)
+    ceiling = (axis == 1) & (rays[1] > 0)
+    wall = axis != 1
+    tiles = ((np.floor(hit[0] / _TILE_M) + np.floor(hit[2] / _TILE_M)) % 2).astype(bool)
+    img[floor & tiles] = _FLOOR_BGR[0]
+    img[floor & ~tiles] = _FLOOR_BGR[1]
+    img[ceiling] = _CEILING_BGR
+    y = hit[1]
+    img[wall] = _WALL_BGR
+    img[wall & (y < 0.12)] = _SKIRT_BGR
+    img[wall & (np.abs(y - 0.9) < 0.03)] = _RAIL_BGR
+    # A little light falling off with distance, and the walls across the x axis darker:
+    # the faces read as faces, not as one flat colour.
+    img[wall & (axis == 0)] *= 0.88
+    shade = np.clip(
+        1.06 - 0.035 * d * np.sqrt(rays[0] ** 2 + rays[1] ** 2 + rays[2] ** 2), 0.75, 1.0
+    )
+    return np.clip(img * shade[..., None], 0, 255).astype(np.uint8)
 
 
 def draw_meshes(

@@ -318,9 +318,13 @@ def _write_scene(
     beds = [
         _bed_mesh(plan.walker) for plan in scene.subjects if isinstance(plan.walker, motion.Patient)
     ]
+    room = _ward_room(scene, cam_poses) if beds else None
     for i in range(n):
         R, t = cam_poses[i, :3, :3], cam_poses[i, :3, 3]
-        frame = images.render_background(K, R, t, width, height)
+        if room is None:
+            frame = images.render_background(K, R, t, width, height)
+        else:
+            frame = images.render_room(K, R, t, width, height, room)
         draws = beds + [
             images.MeshDraw(
                 body.vertices[i].astype(np.float64),
@@ -384,6 +388,36 @@ def _write_scene(
         invalid_frames=tuple(invalid_frames),
         displaced=displaced,
     )
+
+
+#: The ward room around a bed: how far its walls stand from the mattress's sides and
+#: its head end, and behind the camera (metres).
+ROOM_SIDE_M = 1.6
+ROOM_HEAD_M = 0.35
+ROOM_BEHIND_CAMERA_M = 0.4
+
+
+def _ward_room(scene: _ScenePlan, cam_poses: np.ndarray) -> images.Room:
+    """The room of a scene with a bed: the wall behind the head of the (first) bed, the
+    others around the beds and the camera's whole path."""
+    patients = [p.walker for p in scene.subjects if isinstance(p.walker, motion.Patient)]
+    corners = []
+    for patient in patients:
+        head = patient.direction
+        side = np.cross([0.0, 1.0, 0.0], head)
+        centre = np.array([patient.start[0], 0.0, patient.start[1]]) + BED_HEAD_SHIFT_M * head
+        w, length = BED_SIZE_M
+        for a in (-0.5, 0.5):
+            for b in (-0.5, 0.5):
+                corners.append(centre + a * w * side + b * length * head)
+    pts = np.asarray(corners)
+    centres = -np.einsum("nji,nj->ni", cam_poses[:, :3, :3], cam_poses[:, :3, 3])  # -R^T t
+    x0 = min(pts[:, 0].min() - ROOM_SIDE_M, centres[:, 0].min() - ROOM_BEHIND_CAMERA_M)
+    x1 = max(pts[:, 0].max() + ROOM_SIDE_M, centres[:, 0].max() + ROOM_BEHIND_CAMERA_M)
+    z0 = min(pts[:, 2].min() - ROOM_HEAD_M, centres[:, 2].min() - ROOM_BEHIND_CAMERA_M)
+    z1 = max(pts[:, 2].max() + ROOM_HEAD_M, centres[:, 2].max() + ROOM_BEHIND_CAMERA_M)
+    top = max(2.8, centres[:, 1].max() + 0.4)
+    return images.Room(float(x0), float(x1), float(z0), float(z1), float(top))
 
 
 def _bed_height(person: motion.Person) -> float:
