@@ -34,6 +34,7 @@ Run it niced on a shared machine: CPU seconds do not depend on the priority.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -65,6 +66,7 @@ from throughput_figures import (
     DATASET_FRAMES,
     PAPER_FRAMES_PER_VIDEO,
     PROJECTION_CORES,
+    RENDER_PHASES,
     STAGES,
     RunSplit,
     first_videos,
@@ -74,8 +76,9 @@ from throughput_figures import (
 )
 
 from farm.compositing import FRAME_NAME, MASK_DIR, MASK_NAME
-from farm.contract import RENDER_PROFILES, JobSpec
+from farm.contract import RENDER_PROFILES, JobSpec, JobStage
 from farm.sample.defaults import DEFAULT_HEIGHT, DEFAULT_WIDTH
+from farm.scene.cloth_track import read_track, write_track
 from farm.storage.layout import MANIFEST, VideoManifest
 from farm.worker.blender_call import BlenderCall
 from farm.worker.execute import execute_job
@@ -107,28 +110,51 @@ def reference_video(
     manifest: VideoManifest, root: Path, out: Path, frames: int, samples: int
 ) -> Path:
     """The first ``frames`` frames of a run's video again, from its own spec (seed,
-    scene, cloth), rendered with the reference profile; the video's folder."""
+    scene, cloth), rendered with the reference profile; the video's folder.
+
+    The video's whole job is simulated again (the cloth only: the simulate stage, with
+    the video's own frame limit), its cloth track cut to the first ``frames`` frames,
+    and those rendered from it (the render stage). A shorter job would not do: the bed
+    is fitted to the planned frames (``bed_clearance = "track"``), so a reference job of
+    ``frames`` frames lays a different bed, and a different blanket, than the video's.
+    """
     video_dir = out / manifest.video
     data = manifest.spec.model_dump()
     # What the reference depends on: the job less its profile (the cloth, scene and
     # seed), the frames and samples; a kept reference of the same is reused.
     key = {k: v for k, v in manifest.spec.model_dump(mode="json").items() if k != "profile"}
-    key.update(frame_limit=frames, samples=samples, size=str(root))
+    key.update(reference_frames=frames, samples=samples, size=str(root))
     key_file = out / f"{manifest.video}.key.json"
     kept = (video_dir / MANIFEST).is_file() and key_file.is_file()
     if kept and json.loads(key_file.read_text()) == key:
         return video_dir
     shutil.rmtree(video_dir, ignore_errors=True)
-    data.update(
-        dataset_root=root / "3DPW",
-        smpl_dir=root / "smpl",
-        output_dir=out / f"{manifest.video}.job",
-        frame_limit=frames,
-        profile=reference_profile(samples, 0.0),
+    job_dir = out / f"{manifest.video}.job"
+    data.update(dataset_root=root / "3DPW", smpl_dir=root / "smpl", output_dir=job_dir)
+    whole = JobSpec.model_validate(data)
+    job_dir.mkdir(parents=True, exist_ok=True)
+    full_track = job_dir / "whole.track.npz"
+    sim = whole.for_stage(JobStage.SIMULATE, full_track)
+    result = execute_job(sim, video_dir, BlenderCall(log_path=out / f"{manifest.video}.sim.log"))
+    if not result.ok:
+        raise SystemExit(f"reference simulation of {manifest.video} failed: {result.message}")
+    track, _ = read_track(full_track)
+    n = min(frames, len(track.frames))
+    cut = dataclasses.replace(
+        track,
+        frames=track.frames[:n],
+        vertices=track.vertices[:n],
+        min_body_distance_m=track.min_body_distance_m[:n],
+        coverage=track.coverage[:n],
+        inputs=None if track.inputs is None else track.inputs.head(n),
     )
-    spec = JobSpec.model_validate(data)
-    spec.output_dir.mkdir(parents=True, exist_ok=True)
-    result = execute_job(spec, video_dir, BlenderCall(log_path=out / f"{manifest.video}.log"))
+    head_track = job_dir / "head.track.npz"
+    write_track(head_track, cut)
+    render = JobSpec.model_validate(
+        {**whole.for_stage(JobStage.RENDER, head_track).model_dump(),
+         "profile": reference_profile(samples, 0.0)}
+    )  # fmt: skip
+    result = execute_job(render, video_dir, BlenderCall(log_path=out / f"{manifest.video}.log"))
     if not result.ok:
         raise SystemExit(f"reference of {manifest.video} failed: {result.message}")
     key_file.write_text(json.dumps(key))
@@ -262,6 +288,11 @@ def main() -> None:
         def stage(s: str) -> Callable[[str], str]:
             return lambda n: f"{_f(sp(n).stage_per_frame(s))} ({_f(100 * sp(n).share(s), '.0f')}%)"
 
+        def phase(ph: str) -> Callable[[str], str]:
+            return lambda n: (
+                f"{_f(sp(n).phase_per_frame(ph))} ({_f(100 * sp(n).phase_share(ph), '.0f')}%)"
+            )
+
         def ssim_mean(name: str) -> str:
             return _f(float(np.mean(scores[name])), ".4f") if scores[name] else "-"
 
@@ -278,6 +309,7 @@ def main() -> None:
             ("run wall s", lambda n: _f(runs[n]["tree"].wall_s, ".0f")),
             ("CPU-s / output frame", lambda n: _f(sp(n).per_frame)),
             *[(f"  {s} CPU-s / frame (share)", stage(s)) for s in STAGES],
+            *[(f"    render: {ph} CPU-s / frame (of render)", phase(ph)) for ph in RENDER_PHASES],
             (f"CPU-s / frame at {at} frames per video", lambda n: _f(sp(n).per_frame_at(at))),
             (f"SSIM in the box, mean (vs {args.samples_ref} spp)", ssim_mean),
             ("SSIM in the box, min (frames)", ssim_min),
@@ -314,6 +346,7 @@ def main() -> None:
                             "frames": sp(n).frames,
                             "cpu_s_per_frame": sp(n).per_frame,
                             "stages_cpu_s": sp(n).stages,
+                            "render_phases_cpu_s": sp(n).render_phases,
                             "ssim": scores[n],
                             "command": runs[n]["cmd"],
                             "timings": {

@@ -20,7 +20,7 @@ import resource
 import subprocess
 import time
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 #: BlanketGen-3DPW's frames (the paper's dataset).
@@ -43,6 +43,9 @@ STAGES = (
     "blender_start",
     "farm_overhead",
 )
+#: Cycles' phases of the render stage (``blender_jobs/render_phases.py``), each a
+#: ``render_<phase>_cpu_s`` entry of a video's timings.
+RENDER_PHASES = ("sync", "bvh", "path_trace", "denoise", "write")
 #: Stages paid once per video whatever its length (the rest grow with its frames).
 PER_VIDEO_STAGES = frozenset({"prepare", "scene", "settle", "blender_start"})
 
@@ -132,6 +135,8 @@ class RunSplit:
     frames: int
     total_cpu_s: float
     stages: dict[str, float]  # CPU seconds of the run by stage (farm_overhead the rest)
+    #: The render stage's CPU seconds by Cycles' phase (:data:`RENDER_PHASES`).
+    render_phases: dict[str, float] = field(default_factory=dict)
 
     @property
     def per_frame(self) -> float:
@@ -139,6 +144,15 @@ class RunSplit:
 
     def stage_per_frame(self, stage: str) -> float:
         return self.stages[stage] / self.frames if self.frames else float("nan")
+
+    def phase_per_frame(self, phase: str) -> float:
+        cpu = self.render_phases.get(phase, float("nan"))
+        return cpu / self.frames if self.frames else float("nan")
+
+    def phase_share(self, phase: str) -> float:
+        """The phase's share of the render stage."""
+        render = self.stages["render"]
+        return self.render_phases.get(phase, float("nan")) / render if render else float("nan")
 
     def share(self, stage: str) -> float:
         return self.stages[stage] / self.total_cpu_s if self.total_cpu_s else float("nan")
@@ -159,14 +173,17 @@ def split_run(total_cpu_s: float, videos: Iterable[tuple[int, Mapping[str, float
     """A run's CPU by stage: each video's (frames, timings) summed, the farm's overhead
     the measured total less them (negative would mean the total missed a process)."""
     stages = dict.fromkeys(STAGES, 0.0)
+    phases = dict.fromkeys(RENDER_PHASES, 0.0)
     n_videos = n_frames = 0
     for frames, timings in videos:
         n_videos += 1
         n_frames += frames
         for k, v in stage_cpu(timings).items():
             stages[k] += v
+        for phase in RENDER_PHASES:
+            phases[phase] += float(timings.get(f"render_{phase}_cpu_s") or 0.0)
     stages["farm_overhead"] = total_cpu_s - sum(stages.values())
-    return RunSplit(n_videos, n_frames, total_cpu_s, stages)
+    return RunSplit(n_videos, n_frames, total_cpu_s, stages, phases)
 
 
 def projected_hours(

@@ -18,6 +18,7 @@ from blender_jobs import body as body_mod
 from blender_jobs import cloth as cloth_mod
 from blender_jobs import render as render_mod
 from blender_jobs import scene as scene_mod
+from blender_jobs.render_phases import recorded_phases
 from blender_jobs.tally import Emit, JobTally, StopRequested, check_stop
 from blender_jobs.track_stage import check_track, save_track
 from farm.contract import (
@@ -144,7 +145,8 @@ def render_from_track(
         cloth_mod.set_blanket_vertices(built.blanket, track.vertices[k])
         R, t = inputs.cam_R[k], inputs.cam_t[k]
         scene_mod.set_camera_pose(built.camera, R, t)
-        render_frame(spec, built.scene, built.blanket, plan.camera, R, t, src)
+        with recorded_phases(tally.timings):
+            render_frame(spec, built.scene, built.blanket, plan.camera, R, t, src)
         tally.timings["render_s"] += time.perf_counter() - t0
         tally.timings["render_cpu_s"] += time.process_time() - c0
         check_stop(stop, f"while rendering frame {src}")
@@ -350,7 +352,8 @@ def render_frames(
             t0, c0 = time.perf_counter(), time.process_time()
             R, t = inputs.cam_R[k], inputs.cam_t[k]
             scene_mod.set_camera_pose(built.camera, R, t)
-            render_frame(spec, built.scene, built.blanket, plan.camera, R, t, src)
+            with recorded_phases(timings):
+                render_frame(spec, built.scene, built.blanket, plan.camera, R, t, src)
             timings["render_s"] += time.perf_counter() - t0
             timings["render_cpu_s"] += time.process_time() - c0
             check_stop(stop, f"while rendering frame {src}")  # Cycles may have been cut short

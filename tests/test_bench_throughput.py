@@ -83,3 +83,14 @@ def test_run_tree_cpu_counts_a_grandchild_that_outlives_its_parent(tmp_path: Pat
     assert run.rc == 0
     assert run.orphans >= 1
     assert run.cpu_s >= 0.4
+
+
+def test_the_run_split_sums_each_videos_render_phases() -> None:
+    a = _timings(render=10.0) | {"render_sync_cpu_s": 1.0, "render_path_trace_cpu_s": 7.0}
+    b = _timings(render=6.0) | {"render_sync_cpu_s": 2.0, "render_denoise_cpu_s": 3.0}
+    split = tf.split_run(20.0, [(4, a), (2, b)])
+    assert split.render_phases == {
+        "sync": 3.0, "bvh": 0.0, "path_trace": 7.0, "denoise": 3.0, "write": 0.0,
+    }  # fmt: skip
+    assert split.phase_per_frame("sync") == pytest.approx(0.5)  # 3 s over 6 frames
+    assert split.phase_share("path_trace") == pytest.approx(7.0 / 16.0)

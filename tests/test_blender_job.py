@@ -185,6 +185,15 @@ def test_normal_job_completes_and_is_promoted(main_run: Run) -> None:
     assert len(r.min_body_distance_m) == 4
     assert all(0 <= d < main_run.spec.scene.falloff_threshold_m for d in r.min_body_distance_m)
     assert r.timings.settle_s > 0 and r.timings.render_s > 0 and r.timings.composite_s > 0
+    # The render's CPU split by Cycles' phases, from its own status lines: every phase
+    # a render goes through seen, and together inside the render's CPU (which also
+    # holds the camera's pose, set before the render call).
+    t = r.timings
+    phases = [t.render_sync_cpu_s, t.render_bvh_cpu_s, t.render_path_trace_cpu_s,
+              t.render_write_cpu_s]  # fmt: skip
+    assert all(p > 0 for p in phases), t
+    in_phases = sum(phases) + t.render_denoise_cpu_s
+    assert 0.8 * t.render_cpu_s <= in_phases <= t.render_cpu_s + 1e-6, t
     assert r.versions["blender"].startswith("5.") and r.versions["render_device"] == "CPU"
     frames = [e for e in main_run.events if e.get("stage") == "frame"]
     assert [e["frame"] for e in frames] == [0, 1, 2, 3]

@@ -62,6 +62,14 @@ class StageTimings(FrozenModel):
     #: CPU seconds of the render (all of Blender's threads): Cycles' cost on a shared
     #: machine, where wall seconds depend on what else runs (the benches read it).
     render_cpu_s: float = 0.0
+    #: ``render_cpu_s`` split by Cycles' phases (``blender_jobs/render_phases.py``):
+    #: scene sync, BVH build, path tracing, denoising, and the PNG's write with the
+    #: Python around the render calls.
+    render_sync_cpu_s: float = 0.0
+    render_bvh_cpu_s: float = 0.0
+    render_path_trace_cpu_s: float = 0.0
+    render_denoise_cpu_s: float = 0.0
+    render_write_cpu_s: float = 0.0
     composite_s: float = 0.0
     #: The video's ``labels.npz`` (ground truth, occlusion) on the worker, after the
     #: compositing; in ``meta.json`` like it.
