@@ -50,9 +50,12 @@ def test_the_same_seed_draws_the_same_blanket() -> None:
 
 def test_different_seeds_vary_every_draw() -> None:
     draws = [_draw(s) for s in range(300)]
-    for key in ("width_m", "length_m", "center_up", "center_right", "rotation_deg"):
+    for key in ("width_m", "center_up", "center_right", "rotation_deg"):
         values = {getattr(d.placement, key) for d in draws}
         assert len(values) == len(draws), key
+    # The length follows the edges; those within a towel's and a duvet's vary too.
+    free = [d.placement.length_m for d in draws if d.placement.length_m > bd.LENGTH_RANGE_M[0]]
+    assert len(set(free)) == len(free) > len(draws) // 2
     assert len({d.placement.start_distance_m for d in draws}) == len(draws)
     fabrics = [d.fabric for d in draws]
     for name in bd.FABRIC_CHOICES:  # each about a third
@@ -69,12 +72,18 @@ def test_draws_stay_in_their_ranges_and_fill_them() -> None:
         assert a.min() < lo + 0.02 * span and a.max() > hi - 0.02 * span
 
     check([d.placement.width_m for d in draws], *bd.RANGES["width_m"])
-    check([d.placement.length_m for d in draws], *bd.RANGES["length_m"])
+    lengths = np.asarray([d.placement.length_m for d in draws])
+    assert lengths.min() == bd.LENGTH_RANGE_M[0] and lengths.max() <= bd.LENGTH_RANGE_M[1]
     check([d.upper_edge for d in draws], *bd.RANGES["upper_edge"])
+    check([d.lower_edge for d in draws], *bd.RANGES["lower_edge"])
     check([d.placement.rotation_deg for d in draws], *bd.RANGES["rotation_deg"])
     check([d.offset_m for d in draws], *bd.RANGES["offset_m"])
     check([d.placement.start_distance_m for d in draws], *bd.RANGES["drop_m"])
     for d in draws:
+        # The length is the edges' span along the middle line, unless a towel's or a
+        # duvet's length bounds it.
+        span = bd.length_for_edges(d.upper_edge, d.lower_edge, d.placement.rotation_deg, EXTENT[1])
+        assert d.placement.length_m == pytest.approx(span)
         assert d.placement.draw == "fixed"
         assert d.body_extent_m == EXTENT
         assert d.placement.center_right * EXTENT[0] == pytest.approx(d.offset_m)
@@ -87,16 +96,20 @@ def test_a_fabric_the_cloth_names_is_kept_and_the_rest_drawn_alike() -> None:
         assert fixed.placement == free.placement
 
 
-def _top_edge_on_middle_line(plan, body: np.ndarray) -> float:
-    """Where the planned blanket's upper edge crosses the body's middle line, as a
-    fraction of the body's extent along up from its lower end."""
+def _top_edge_on_middle_line(plan, body: np.ndarray, side: float = 1.0) -> float:
+    """Where the planned blanket's upper edge (``side`` -1: its lower edge) crosses the
+    body's middle line, as a fraction of the body's extent along up from its lower end."""
     M, b = plan.blanket_matrix, plan.blanket
     c = plan.axes.coords(body)
     lo, hi = c.min(axis=0), c.max(axis=0)
     mid = (lo + hi) / 2
     # The upper edge, in world coordinates, sampled densely; its point nearest the middle.
-    s = np.linspace(-b.width_m / 2, b.width_m / 2, 20001)
-    local = np.column_stack([s, np.full_like(s, b.length_m / 2), np.zeros_like(s), np.ones_like(s)])
+    # The lower edge of a short diagonal blanket off to one side may end before the
+    # middle line: its line is followed past the corner.
+    reach = b.width_m / 2 + (0.0 if side > 0 else 2.0)
+    s = np.linspace(-reach, reach, 20001 if side > 0 else 60001)
+    y = np.full_like(s, side * b.length_m / 2)
+    local = np.column_stack([s, y, np.zeros_like(s), np.ones_like(s)])
     edge = plan.axes.coords((local @ M.T)[:, :3])
     k = int(np.argmin(np.abs(edge[:, 0] - mid[0])))
     assert abs(edge[k, 0] - mid[0]) < 1e-3  # it does cross the middle line
@@ -114,6 +127,12 @@ def test_the_planned_blanket_has_the_drawn_upper_edge_rotation_and_drop(tmp_path
         assert d is not None and plan.blanket == d.placement and plan.cloth.fabric == d.fabric
         assert d.body_extent_m == pytest.approx(bd.body_extent(body, plan.axes))
         assert _top_edge_on_middle_line(plan, body) == pytest.approx(d.upper_edge, abs=2e-3)
+        lower = _top_edge_on_middle_line(plan, body, side=-1.0)
+        if bd.LENGTH_RANGE_M[0] < d.placement.length_m < bd.LENGTH_RANGE_M[1]:
+            assert lower == pytest.approx(d.lower_edge, abs=2e-3)
+        else:  # a length at its bound moves the lower edge, never the upper one
+            # (a towel's length: longer than the edges' span, so its lower edge lower)
+            assert (lower < d.lower_edge) == (d.placement.length_m == bd.LENGTH_RANGE_M[0])
         # Rotated in the bed's plane: the blanket's normal is still the bed's.
         R = plan.blanket_matrix[:3, :3]
         np.testing.assert_allclose(R[:, 2], -plan.axes.away, atol=1e-12)

@@ -232,6 +232,11 @@ class BlanketDraw(FrozenModel):
         description="Middle of the blanket's upper edge, as a fraction of the body's"
         " extent along the bed's up axis from its lower end (feet ~0, head ~1)."
     )
+    lower_edge: float | None = Field(
+        None,
+        description="Middle of the lower edge, in the same units (below 0: past the feet);"
+        " with the upper edge it gives the length. None: a draw from before it was drawn.",
+    )
     offset_m: float = Field(description="Sideways offset of the centre along the bed's right.")
     body_extent_m: tuple[float, float] = Field(
         description="The start pose's extent along the bed's right and up axes."

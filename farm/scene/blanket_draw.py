@@ -2,10 +2,13 @@
 
 :func:`draw_blanket` draws, each uniform in its range (:data:`RANGES`):
 
-- the size (width across the bed, length along it), from a throw to a double duvet;
+- the width across the bed, from a throw to a double duvet;
 - the upper edge, from the knees to below the shoulders: where the blanket's upper edge crosses
   the body's middle line, as a fraction of the start pose's extent along the bed's up
   axis from its lower end (the feet of a person standing or lying with the feet down);
+- the lower edge, from past the feet to above the knees, in the same units: the
+  length follows from the two edges (:func:`length_for_edges`), so a blanket pulled
+  up to the chest may leave the feet or the lower legs out;
 - a rotation in the bed's plane about the blanket's centre (a diagonal blanket);
 - an offset of the centre to one side (a foot or a hand left out);
 - the drop height (the gap to the body's nearest point, towards the camera);
@@ -26,26 +29,33 @@ import numpy as np
 from farm.contract import BlanketDraw, BlanketPlacement, ClothSettings, FabricName
 from farm.scene import geometry
 
-#: The range each draw is uniform in. Width (across the bed) and length (along it),
-#: metres: a towel (1.2 x 0.7) to a double duvet (2.2 x 2.2). The upper edge's height
-#: on the body's middle line, a fraction of the body's extent from its lower end: ~0.2
-#: is mid-shin, 0.28 the knees, 0.5 the hips, 0.72 the chest. The rotation in the bed's
-#: plane, degrees; the offset of the blanket's centre to either side of the body's
-#: middle, metres; the drop height: the gap between the blanket and the body's nearest
-#: point, metres. Tuned on the full sample plus the bed (bench/bench_fidelity.py
-#: --configs paper,varied --scenes full_bed, 12 videos): with the edge at 0.2-0.72 it
-#: sat at or below the hips in most videos (the drape pulls it lower still), and hips,
-#: pelvis and wrists were hidden in 0 % of the annotations; at 0.25-0.8, pelvis 5 %,
-#: wrists 8 %; at 0.4-0.82 with lengths from 0.7 m and offsets to 0.45 m, pelvis 43 %,
-#: hips 59-62 %, wrists 33-47 %, knees 85-96 %, ankles 86-90 %, the head 0 %.
+#: The range each draw is uniform in. Width (across the bed), metres: a throw's 1.2 to
+#: a double duvet's 2.2. The two edges' heights on the body's middle line, fractions
+#: of the body's extent from its lower end: ~0.05 is the ankles, 0.2 mid-shin, 0.28 the
+#: knees, 0.5 the hips, 0.72 the chest; below 0 the lower edge lies past the feet (they
+#: are covered), above the ankles it leaves the feet out, above 0.3 the lower legs. The
+#: rotation in the bed's plane, degrees; the offset of the blanket's centre to either
+#: side of the body's middle, metres; the drop height: the gap between the blanket and
+#: the body's nearest point, metres. Tuned on the full sample plus the bed
+#: (bench/bench_fidelity.py --configs paper,varied --scenes full_bed, 12 videos): with
+#: the upper edge at 0.2-0.72 it sat at or below the hips in most videos (the drape
+#: pulls it lower still), and hips, pelvis and wrists were hidden in 0 % of the
+#: annotations; at 0.4-0.82, pelvis 43 %, hips 59-62 %, wrists 33-47 %, but with the
+#: length drawn (0.7-2.2 m) rather than the lower edge, the legs were covered in
+#: nearly every frame (knees 85-96 %, ankles 86-90 %) and 22 distinct sets of occluded
+#: joints against the paper preset's 19; with the lower edge drawn, see the note of
+#: RANGES' last change in the project's notes.
 RANGES: dict[str, tuple[float, float]] = {
     "width_m": (1.2, 2.2),
-    "length_m": (0.7, 2.2),
     "upper_edge": (0.4, 0.82),
+    "lower_edge": (-0.35, 0.45),
     "rotation_deg": (-30.0, 30.0),
     "offset_m": (-0.45, 0.45),
     "drop_m": (0.03, 0.25),
 }
+#: The blanket's length follows from its two edges (:func:`length_for_edges`), kept
+#: within a towel's (0.7 m) and a double duvet's (2.2 m).
+LENGTH_RANGE_M = (0.6, 2.2)
 #: The fabrics, each as likely.
 FABRIC_CHOICES: tuple[FabricName, ...] = ("sheet", "blanket", "duvet")
 #: The draw's own random stream, keyed by the seed ("BLNK").
@@ -78,6 +88,20 @@ def centre_for_edge(
     return float(edge_up - half * np.cos(t) - np.tan(t) * (half * np.sin(t) - offset_m))
 
 
+def length_for_edges(
+    upper_edge: float, lower_edge: float, rotation_deg: float, extent_up: float
+) -> float:
+    """The length (metres) of a blanket rotated by ``rotation_deg`` whose edges cross
+    the body's middle line at ``upper_edge`` and ``lower_edge`` (fractions of
+    ``extent_up``), within :data:`LENGTH_RANGE_M`.
+
+    Two parallel edges ``L`` apart, at an angle ``t`` to the bed's right axis, cross a
+    line along ``up`` ``L / cos t`` apart (:func:`centre_for_edge`'s crossings).
+    """
+    span = (upper_edge - lower_edge) * extent_up * np.cos(np.deg2rad(rotation_deg))
+    return float(np.clip(span, *LENGTH_RANGE_M))
+
+
 def draw_blanket(
     seed: int,
     base: BlanketPlacement,
@@ -89,12 +113,13 @@ def draw_blanket(
     of the placement is drawn. ``cloth.fabric``, unless ``paper``, is kept (the draw still takes
     its number, so the other draws of a seed do not depend on it)."""
     rng = np.random.default_rng([seed, _DRAW_STREAM])
-    width, length, upper_edge, rotation, offset, drop = (
+    width, upper_edge, lower_edge, rotation, offset, drop = (
         float(rng.uniform(*RANGES[key])) for key in RANGES
     )
     drawn_fabric = FABRIC_CHOICES[int(rng.integers(len(FABRIC_CHOICES)))]
     fabric = drawn_fabric if cloth.fabric == "paper" else cloth.fabric
     ext_right, ext_up = (max(e, 1e-6) for e in extent_m)
+    length = length_for_edges(upper_edge, lower_edge, rotation, ext_up)
     centre_up = centre_for_edge(upper_edge, length, rotation, offset, ext_up)
     placement = base.model_copy(
         update={
@@ -111,6 +136,7 @@ def draw_blanket(
         placement=BlanketPlacement.model_validate(placement.model_dump()),
         fabric=fabric,
         upper_edge=upper_edge,
+        lower_edge=lower_edge,
         offset_m=offset,
         body_extent_m=(float(extent_m[0]), float(extent_m[1])),
     )
