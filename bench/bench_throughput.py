@@ -24,7 +24,7 @@ job, compositing, labels and promotion, once per render profile (``--profiles``)
   frames per video.
 
     nice -n 10 .venv/bin/python bench/bench_throughput.py [--size full|sample]
-        [--profiles paper,balanced,fast] [--frames 8] [--limit 1] [--ssim-frames 2]
+        [--profiles paper,lean] (default: every profile) [--frames 8] [--limit 1] [--ssim-frames 2]
         [--samples-ref 1024] [--sequence NAME ...] [--sample ROOT]
         [--reference-dir DIR] [--out DIR] [--json PATH]
 
@@ -171,9 +171,11 @@ def box_ssim(ref_dir: Path, video_dir: Path, frames: list[int], margin: int) -> 
         if box is None or not theirs.is_file():
             continue
         y0, y1, x0, x1 = box
-        a = cv2.imread(str(ref_dir / FRAME_NAME.format(frame=f)))[y0:y1, x0:x1]
-        b = cv2.imread(str(theirs))[y0:y1, x0:x1]
-        scores.append(ssim(a, b))
+        a = cv2.imread(str(ref_dir / FRAME_NAME.format(frame=f)))
+        b = cv2.imread(str(theirs))
+        if a is None or b is None:  # an unreadable frame is not scored
+            continue
+        scores.append(ssim(a[y0:y1, x0:x1], b[y0:y1, x0:x1]))
     return scores
 
 

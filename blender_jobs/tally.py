@@ -79,7 +79,8 @@ class JobTally:
     coverages: list[float] = field(default_factory=list)  # per written frame
     settle_used: int = 0
     residual: float | None = None
-    #: Whether settling ended at rest (None: no settling ran here, a render stage).
+    #: Whether settling ended at rest (a render stage reads it from its track; None: a
+    #: track that does not say).
     at_rest: bool | None = None
     #: The blanket's world vertices of each written frame (kept by a simulate job only).
     cloth: list[np.ndarray] = field(default_factory=list)

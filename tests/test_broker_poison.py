@@ -52,6 +52,8 @@ def _poison(r: object, queue: str) -> None:
     r.lpush(queue_key(queue, 0), b"not json {\xff")  # type: ignore[attr-defined]
     r.lpush(queue_key(queue, 9), json.dumps([1, 2, 3]))  # type: ignore[attr-defined]
     r.lpush(queue_key(render, 0), _bad_base64(render))  # type: ignore[attr-defined]
+    tagged = json.dumps({"__type__": "no-such-type", "__value__": 1})  # kombu refuses it
+    r.lpush(queue_key(queue, 3), tagged)  # type: ignore[attr-defined]
 
 
 def _dropped_metric(led: Ledger) -> dict[str, float]:
@@ -78,6 +80,12 @@ def test_a_consumer_drops_corrupt_entries_and_gets_the_next_message(tmp_path: Pa
         r.lpush(FAST.queue, b"\x00\x01 not json")
         r.lpush(FAST.queue, json.dumps("a string"))
         r.lpush(FAST.queue, _bad_base64(FAST.queue))
+        # JSON that kombu's own decoder refuses: an unknown type tag, a tagged datetime
+        # that is no date, a tagged decimal that is no number, nesting past the stack.
+        r.lpush(FAST.queue, json.dumps({"__type__": "no-such-type", "__value__": 1}))
+        r.lpush(FAST.queue, json.dumps({"__type__": "datetime", "__value__": 5}))
+        r.lpush(FAST.queue, json.dumps({"__type__": "decimal", "__value__": "x"}))
+        r.lpush(FAST.queue, "[" * 100_000 + "]" * 100_000)
         assert publish_jobs(app, ["poison/train/seq_s0_f00000"], FAST.queue) == 1
         with app.connection_for_read() as conn:
             queue = conn.SimpleQueue(FAST.queue, no_ack=True)
@@ -86,10 +94,10 @@ def test_a_consumer_drops_corrupt_entries_and_gets_the_next_message(tmp_path: Pa
         assert msg.headers["id"].startswith("poison/train/seq_s0_f00000#"), msg.headers
         assert r.llen(FAST.queue) == 0
         assert led.broker_dropped() == {"not-json": 1, "not-an-envelope": 1,
-                                        "bad-body-encoding": 1}  # fmt: skip
+                                        "bad-body-encoding": 1, "undecodable": 4}  # fmt: skip
         assert r.hgetall(dropped_key(FAST.key_prefix))
         assert _dropped_metric(led) == {"not-json": 1.0, "not-an-envelope": 1.0,
-                                        "bad-body-encoding": 1.0}  # fmt: skip
+                                        "bad-body-encoding": 1.0, "undecodable": 4.0}  # fmt: skip
     finally:
         srv.close()
 
@@ -100,7 +108,7 @@ def test_a_worker_drops_corrupt_queue_entries_and_runs_the_next_job(
 ) -> None:
     def metric_starts_at_zero(srv: object, led: Ledger) -> None:
         assert _dropped_metric(led) == {"not-json": 0.0, "not-an-envelope": 0.0,
-                                        "bad-body-encoding": 0.0}  # fmt: skip
+                                        "bad-body-encoding": 0.0, "undecodable": 0.0}  # fmt: skip
 
     with redis_and_worker(tmp_path, "poison-w", before_worker=metric_starts_at_zero) as (
         srv, led, w,
@@ -108,9 +116,9 @@ def test_a_worker_drops_corrupt_queue_entries_and_runs_the_next_job(
         celery_pid = led.worker_fields("poison-w")["celery_pid"]
         _poison(srv.client(), FAST.queue)
         wait_for(
-            lambda: sum(led.broker_dropped().values()) == 3,
+            lambda: sum(led.broker_dropped().values()) == 4,
             60,
-            f"the three corrupt entries to be dropped (log {w.log_path})",
+            f"the four corrupt entries to be dropped (log {w.log_path})",
         )
         assert w.proc.poll() is None, Path(w.log_path).read_text(errors="replace")[-3000:]
         submit_run_on(srv.url, solo_run("poison", sample60, tmp_path / "out", frame_limit=2))
@@ -128,8 +136,9 @@ def test_a_worker_drops_corrupt_queue_entries_and_runs_the_next_job(
     assert done.state is JobState.SUCCEEDED, log[-3000:]  # type: ignore[attr-defined]
     assert fields["celery_pid"] == celery_pid, "Celery's main process was replaced"
     assert fields.get("consumer_restarts", "0") == "0", fields
-    assert metric == {"not-json": 1.0, "not-an-envelope": 1.0, "bad-body-encoding": 1.0}
-    for reason in ("not-json", "not-an-envelope", "bad-body-encoding"):
+    assert metric == {"not-json": 1.0, "not-an-envelope": 1.0, "bad-body-encoding": 1.0,
+                      "undecodable": 1.0}  # fmt: skip
+    for reason in ("not-json", "not-an-envelope", "bad-body-encoding", "undecodable"):
         assert "dropped a corrupt broker entry from queue blanketgen" in log
         assert f"({reason})" in log, reason
     assert "Unrecoverable error" not in log, log[-3000:]

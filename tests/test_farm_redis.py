@@ -221,3 +221,12 @@ def test_tls_redis(tmp_path: Path) -> None:
         _worker_round_trip(url, tmp_path, FarmSettings(lease_s=10))
     finally:
         srv.close()
+
+
+def test_celerys_hard_limit_leaves_a_finished_render_its_wait_for_the_ledger() -> None:
+    """Celery's hard time limit counts from the task's start: it must not kill a task
+    that rendered for the whole job timeout and then waits out a ledger outage and its
+    upload (record_patience_s, s3_upload_timeout_s), or the finished render is lost."""
+    settings = FarmSettings(job_timeout_s=1800, record_patience_s=3600, s3_upload_timeout_s=900)
+    app = make_celery(parse_redis_url("redis://127.0.0.1:1/0"), settings)
+    assert app.conf.task_time_limit > 1800 + 3600 + 900

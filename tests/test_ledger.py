@@ -267,6 +267,23 @@ def test_exclusion_stops_the_owner_and_requeue_brings_it_back(r: redis.Redis) ->
         led.exclude("t1/train/nope", "x")
 
 
+def test_a_corrupt_exclusion_record_still_excludes_and_reads(r: redis.Redis) -> None:
+    """An exclusion whose stored JSON does not parse (a hand edit, a truncated write)
+    neither fails the job nor the reads that list it: the video stays excluded, as
+    ``unreadable`` with the stored text as its note."""
+    led = _ledger(r)
+    led.create_run(RUN)
+    jobs = _jobs(2)
+    led.add_jobs(jobs, enqueue=True)
+    led.exclude(jobs[0].job_id, "duplicate", who="ana")
+    key = led._exclusions_key(jobs[0].job_id.split("/", 1)[0])
+    r.hset(key, jobs[0].job_id, '{"reason": "dupl')  # cut short
+    r.hset(key, jobs[1].job_id, "[1, 2]")  # JSON, not an object
+    recs = led.jobs([j.job_id for j in jobs])
+    assert [x.exclude_reason for x in recs] == ["unreadable", "unreadable"]
+    assert recs[0].exclude_note == '{"reason": "dupl' and recs[0].excluded
+
+
 def test_concurrent_claims_give_exactly_one_owner(server: object, r: redis.Redis) -> None:
     led = _ledger(r)
     led.create_run(RUN)

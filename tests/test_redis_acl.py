@@ -161,6 +161,23 @@ def test_no_farm_user_can_configure_persist_or_flush_redis(acl_redis: AclRedis) 
 
 
 @pytest.mark.redis
+def test_the_broker_drop_counter_is_written_by_workers_and_read_by_the_dashboard(
+    acl_redis: AclRedis,
+) -> None:
+    """A worker's transport counts the corrupt entries it drops in the ledger's
+    ``broker:dropped`` hash; the operator's dashboard reads it for ``/metrics``. Both
+    under their own ACL users, without a denial (the key was once outside them: the
+    count was refused and every scrape failed)."""
+    from farm.broker.queues import dropped_key
+
+    worker = acl_redis.client("farm-worker")
+    assert worker.hincrby(dropped_key("bg"), "not_json", 1) == 1
+    operator = Ledger(acl_redis.client("farm-operator"), FAST)
+    assert operator.broker_dropped() == {"not_json": 1}
+    assert acl_redis.denials() == []
+
+
+@pytest.mark.redis
 def test_a_worker_password_cannot_pause_a_run(acl_redis: AclRedis) -> None:
     """The pause flag lives in the operator-only control keys: the worker reads them
     (its claim checks the flag) but cannot write them; the operator can."""

@@ -159,7 +159,7 @@ data:
     # category the farm is given; the ledger reads the server's clock.
     commands="-@all +@read +@write +@scripting +@transaction +@connection -@admin -@dangerous +info +time"
     # The ledger's key namespaces but the control keys (farm/scheduler/ledger.py, lua/).
-    ledger="~$prefix:job:* ~$prefix:run:* ~$prefix:runs ~$prefix:leases ~$prefix:retries ~$prefix:reap_hold_until ~$prefix:reaper_seen_at ~$prefix:ledger_id ~$prefix:lock:* ~$prefix:worker:* ~$prefix:workers"
+    ledger="~$prefix:job:* ~$prefix:run:* ~$prefix:runs ~$prefix:leases ~$prefix:retries ~$prefix:reap_hold_until ~$prefix:reaper_seen_at ~$prefix:ledger_id ~$prefix:broker:* ~$prefix:lock:* ~$prefix:worker:* ~$prefix:workers"
     control="~$prefix:ctl:*"
     priority="~$prefix:ctl:priority:*"
     # kombu's keys for the farm's queues: the queue lists (<queue>, <queue>.simulate,

@@ -59,6 +59,22 @@ TASK_NAME = "farm.run_job"
 TASK_ID_SEP = "#"
 
 
+#: Seconds past the job's own limits before Celery's hard time limit kills the task.
+TIME_LIMIT_MARGIN_S = 600.0
+
+
+def task_time_limit_s(settings: FarmSettings) -> float:
+    """Celery's hard limit on one task: the longest a task may rightly take (Blender's
+    timeout, then the wait for an unreachable ledger with a finished render, then the
+    upload) and a margin."""
+    return (
+        settings.job_timeout_s
+        + settings.record_patience_s
+        + settings.s3_upload_timeout_s
+        + TIME_LIMIT_MARGIN_S
+    )
+
+
 def make_celery(target: RedisTarget, settings: FarmSettings) -> Celery:
     broker = farm_broker_url(target.broker_url)
     app = Celery("blanketgen", broker=broker, include=["farm.worker.tasks"])
@@ -89,8 +105,10 @@ def make_celery(target: RedisTarget, settings: FarmSettings) -> Celery:
         task_reject_on_worker_lost=True,
         worker_prefetch_multiplier=1,
         task_default_queue=settings.queue,
-        # A backstop only: the job's own timeout kills Blender well before this.
-        task_time_limit=int(settings.job_timeout_s + 600),
+        # A backstop only: the job's own timeout kills Blender well before this, and a
+        # finished render may then wait out a ledger outage (record_patience_s) and its
+        # upload (upload_timeout_s) before the task returns: neither is to be cut short.
+        task_time_limit=int(task_time_limit_s(settings)),
         worker_max_tasks_per_child=200,
         worker_send_task_events=False,
         # No remote control (pidbox): the farm never uses it (cancel and pause go through

@@ -40,7 +40,10 @@ log = logging.getLogger("farm.broker")
 NOT_JSON = "not-json"
 NOT_AN_ENVELOPE = "not-an-envelope"
 BAD_BODY = "bad-body-encoding"
-DROP_REASONS = (NOT_JSON, NOT_AN_ENVELOPE, BAD_BODY)
+#: JSON that kombu's decoder refuses: its type tags (``{"__type__": ...}``) naming an
+#: unknown type or holding a value that type cannot take, or nesting too deep.
+UNDECODABLE = "undecodable"
+DROP_REASONS = (NOT_JSON, NOT_AN_ENVELOPE, BAD_BODY, UNDECODABLE)
 
 #: How much of a dropped entry the log shows.
 _SHOWN = 200
@@ -48,6 +51,10 @@ _SHOWN = 200
 
 #: What kombu's parse of a popped entry raises when the entry is not JSON text.
 _NOT_JSON = (json.JSONDecodeError, UnicodeDecodeError)
+#: What else its parse raises: its object hook's ValueError (an unknown ``__type__``),
+#: TypeError or decimal's InvalidOperation (an ArithmeticError) for a tagged value of
+#: the wrong kind, RecursionError for JSON nested too deep.
+_UNDECODABLE = (ValueError, TypeError, ArithmeticError, RecursionError)
 
 
 class PoisonedEntry(Exception):
@@ -59,10 +66,12 @@ class PoisonedEntry(Exception):
         self.reason, self.detail, self.raw = reason, detail, raw
 
 
-def _not_json(exc: ValueError) -> PoisonedEntry:
-    """The entry kombu could not parse, as a poisoned one (its text or bytes kept)."""
+def _not_json(exc: BaseException) -> PoisonedEntry:
+    """The entry kombu could not parse, as a poisoned one (its text or bytes kept where
+    the error holds them)."""
     raw = getattr(exc, "doc", None) or getattr(exc, "object", None)
-    return PoisonedEntry(NOT_JSON, f"{type(exc).__name__}: {exc}", raw)
+    reason = NOT_JSON if isinstance(exc, _NOT_JSON) else UNDECODABLE
+    return PoisonedEntry(reason, f"{type(exc).__name__}: {exc}", raw)
 
 
 def _shown(raw: object) -> str:
@@ -113,20 +122,27 @@ class Channel(kombu_redis.Channel):  # type: ignore[misc]
             log.warning("could not count the dropped entry: %s", err)
 
     def _brpop_read(self, **options: Any) -> bool:
-        """kombu's, with an entry that is not JSON dropped (it has left the list; kombu
-        does not say which of the queues it came from)."""
+        """kombu's, with an entry it cannot parse dropped (it has left the list; kombu
+        does not say which of the queues it came from).
+
+        kombu parses the entry and hands it to the delivery in one expression, so an
+        error of the delivery's own (Celery's handling of a real message) is told from
+        the parse's by the transport's count of deliveries: it is raised as it is."""
+        delivered = getattr(self.connection, "deliveries", 0)
         try:
             return bool(super()._brpop_read(**options))
-        except _NOT_JSON as exc:
+        except _UNDECODABLE as exc:
+            if getattr(self.connection, "deliveries", 0) != delivered:
+                raise  # the message was parsed: not the entry's fault
             self.drop(_not_json(exc), None)
             return True
 
     def _get(self, queue: str) -> Any:
-        """kombu's polling get, skipping the entries that are not JSON."""
+        """kombu's polling get, skipping the entries it cannot parse."""
         while True:
             try:
                 return super()._get(queue)
-            except _NOT_JSON as exc:
+            except _UNDECODABLE as exc:
                 self.drop(_not_json(exc), queue)
 
 
@@ -134,8 +150,11 @@ class Transport(kombu_redis.Transport):  # type: ignore[misc]
     """kombu's Redis transport (``redis://`` and ``rediss://`` alike) with :class:`Channel`."""
 
     Channel = Channel
+    #: Entries parsed and handed to delivery (:meth:`Channel._brpop_read` reads it).
+    deliveries = 0
 
     def _deliver(self, message: Any, queue: str) -> None:
+        self.deliveries += 1
         try:
             super()._deliver(message, queue)
         except PoisonedEntry as exc:

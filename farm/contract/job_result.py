@@ -154,7 +154,8 @@ class JobResult(FrozenModel):
         None,
         description=(
             "Whether the blanket came to rest (residual below the cloth's rest speed)"
-            " before the settle cap; False: the cap was hit. None: not settled here."
+            " before the settle cap; False: the cap was hit (a render stage: as its"
+            " simulation's track says). None: not known (an older track)."
         ),
     )
     blanket_draw: BlanketDraw | None = Field(

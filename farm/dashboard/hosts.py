@@ -20,8 +20,6 @@ from collections.abc import Iterable
 from starlette.responses import PlainTextResponse
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-#: Environment variable with more names to serve (space-separated), as ``--allowed-host``.
-ALLOWED_HOSTS_ENV = "FARM_DASHBOARD_ALLOWED_HOSTS"
 _LOOPBACK_NAMES = ("localhost",)
 _WILDCARDS = ("0.0.0.0", "::", "")
 
@@ -69,7 +67,8 @@ def host_allowed(header: str | None, allowed: frozenset[str]) -> bool:
 
 
 class HostGuard:
-    """ASGI middleware: 421 for an HTTP request whose ``Host`` is not served."""
+    """ASGI middleware: 421 for an HTTP request whose ``Host`` is not served (a
+    WebSocket is closed with 1008, policy violation, before it is accepted)."""
 
     def __init__(self, app: ASGIApp, allowed: frozenset[str]) -> None:
         self.app = app
@@ -80,6 +79,9 @@ class HostGuard:
             headers = dict(scope.get("headers") or [])
             host = headers.get(b"host", b"").decode("latin-1")
             if not host_allowed(host, self.allowed):
+                if scope["type"] == "websocket":  # refused before it is accepted
+                    await send({"type": "websocket.close", "code": 1008})
+                    return
                 response = PlainTextResponse(
                     f"this dashboard does not serve the host {host_name(host)!r}"
                     f" (start it with --allowed-host {host_name(host) or 'NAME'} to serve it)",

@@ -33,8 +33,6 @@ class DiskFault(enum.Enum):
 FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
 #: errno values that mean "this disk refuses writes" (a read-only remount, permissions).
 UNWRITABLE_ERRNOS = frozenset({errno.EROFS, errno.EACCES, errno.EPERM})
-#: errno values that mean "this disk cannot take writes now", not "this job is bad".
-DISK_ERRNOS = FULL_ERRNOS | UNWRITABLE_ERRNOS
 
 
 def errno_fault(code: int | None) -> DiskFault | None:
@@ -56,11 +54,6 @@ def disk_fault(exc: BaseException) -> DiskFault | None:
                 return fault
         seen = seen.__cause__ or seen.__context__
     return None
-
-
-def is_disk_error(exc: BaseException) -> bool:
-    """An OSError (or one in its cause chain) that says a disk is full or unwritable."""
-    return disk_fault(exc) is not None
 
 
 def _existing(path: Path) -> Path:
@@ -86,11 +79,6 @@ def message_fault(message: str | None) -> DiskFault | None:
     if any(w in message for w in _UNWRITABLE_WORDS):
         return DiskFault.UNWRITABLE
     return None
-
-
-def says_disk_full(message: str | None) -> bool:
-    """Does a failure's message say that a disk was full or read-only?"""
-    return message_fault(message) is not None
 
 
 def probe_write(where: Path) -> None:

@@ -105,7 +105,7 @@ def fail_unreadable(led: Ledger, bad: UnreadableRecord, owner: str) -> JobOutcom
 
 
 def _short(exc: BaseException) -> str:
-    if isinstance(exc, KeyError):
+    if isinstance(exc, KeyError) and exc.args:
         return f"field {exc.args[0]!r} is missing"
     text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
     return text[:300]

@@ -124,6 +124,13 @@ class Heartbeat(threading.Thread):
             self.join(timeout=10)
 
 
+#: The ledger errors :func:`patient` waits out: the ledger cannot be reached, or it
+#: refuses this worker's credentials (a password rotation under way). Any other Redis
+#: error (an ACL denial, out of memory, a read-only replica) is no outage: it is the
+#: worker's error, recorded as such at once.
+LEDGER_UNREACHABLE = (redis.ConnectionError, redis.TimeoutError, redis.AuthenticationError)
+
+
 def patient(settings: FarmSettings, call: Callable[[], T]) -> T:
     """A ledger write that records finished work (ownership before promotion, the
     completion, the failure), retried while the ledger is unreachable or refuses this
@@ -140,7 +147,7 @@ def patient(settings: FarmSettings, call: Callable[[], T]) -> T:
     while True:
         try:
             return call()
-        except (redis.ConnectionError, redis.TimeoutError, redis.AuthenticationError) as exc:
+        except LEDGER_UNREACHABLE as exc:
             now = time.monotonic()
             if now + delay > deadline:
                 raise

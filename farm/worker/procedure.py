@@ -27,8 +27,6 @@ import threading
 import uuid
 from typing import Any
 
-import redis
-
 from farm.broker.queues import serves
 from farm.contract import FailureClass, JobResult, JobStage
 from farm.scheduler.ledger import JobRecord, JobState, Ledger
@@ -41,7 +39,7 @@ from farm.worker.gate import ClaimGate
 from farm.worker.identity import WorkerIdentity
 from farm.worker.job_outcome import JobOutcome, Outcome
 from farm.worker.job_record import UnreadableRecord, fail_unreadable, read_record
-from farm.worker.lease import Heartbeat, OwnedJob, Shutdown
+from farm.worker.lease import LEDGER_UNREACHABLE, Heartbeat, OwnedJob, Shutdown
 from farm.worker.same_video import already_promoted, canonical_digest
 from farm.worker.workspace import RunPlaces, Workspace, remove_work_dir, rmtree
 
@@ -192,7 +190,7 @@ class JobProcessor:
         except (StorageError, OSError):
             rmtree(ws.stage)
             raise
-        except redis.RedisError as exc:  # past the patience of lease.patient: infrastructure
+        except LEDGER_UNREACHABLE as exc:  # past lease.patient's patience: infrastructure
             rmtree(ws.stage)
             log.error(
                 "job %s: the ledger stayed unreachable: %s; its lease will expire", job.job_id, exc

@@ -255,7 +255,9 @@ class _Supervisor:
         self.crashes = CrashBudget()
         self.celery_tree: list[psutil.Process] = []  # the pool, should its parent die
         started = ledger.worker_fields(worker.name).get("started_at", "")
-        self.started_ms = int(started) if started.isdigit() else int(time.time() * 1000)
+        # Compared with the operator's requests, stamped with Redis TIME: never this
+        # host's clock (where the registry has no start time, the ledger's time now).
+        self.started_ms = int(started) if started.isdigit() else ledger.now_ms()
         self.resumed_ms = 0  # the last operator's resume acted on (its ``at``)
 
     def on_signal(self, signum: int, frame: FrameType | None) -> None:

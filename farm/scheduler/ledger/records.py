@@ -89,7 +89,15 @@ class Exclusion:
 
     @classmethod
     def from_json(cls, job_id: str, raw: str) -> Exclusion:
-        d = json.loads(raw)
+        """The stored exclusion; one that does not parse still excludes the video (an
+        operator excluded it), as ``unreadable`` with the stored text as its note, so
+        that neither the job nor a page listing it fails on it."""
+        try:
+            d = json.loads(raw)
+        except ValueError:
+            d = None
+        if not isinstance(d, dict):
+            return cls(job=job_id, split="", video="", reason="unreadable", note=str(raw)[:200])
         at = d.get("at")
         return cls(
             job=job_id,
