@@ -75,7 +75,13 @@ def test_draws_stay_in_their_ranges_and_fill_them() -> None:
     lengths = np.asarray([d.placement.length_m for d in draws])
     assert lengths.min() == bd.LENGTH_RANGE_M[0] and lengths.max() <= bd.LENGTH_RANGE_M[1]
     check([d.upper_edge for d in draws], *bd.RANGES["upper_edge"])
-    check([d.lower_edge for d in draws], *bd.RANGES["lower_edge"])
+    # The lower edge is the drawn one where the length is not bounded, so its range is
+    # filled; a bounded length moves it (a towel's length down, a duvet's up).
+    lo, hi = bd.RANGES["lower_edge"]
+    free = [d.lower_edge for d in draws if bd.LENGTH_RANGE_M[0] < d.placement.length_m
+            < bd.LENGTH_RANGE_M[1]]  # fmt: skip
+    assert lo <= min(free) < lo + 0.02 * (hi - lo) and hi - 0.1 < max(free) <= hi
+    assert all(d.lower_edge < d.upper_edge for d in draws)
     check([d.placement.rotation_deg for d in draws], *bd.RANGES["rotation_deg"])
     check([d.offset_m for d in draws], *bd.RANGES["offset_m"])
     check([d.placement.start_distance_m for d in draws], *bd.RANGES["drop_m"])
@@ -127,12 +133,10 @@ def test_the_planned_blanket_has_the_drawn_upper_edge_rotation_and_drop(tmp_path
         assert d is not None and plan.blanket == d.placement and plan.cloth.fabric == d.fabric
         assert d.body_extent_m == pytest.approx(bd.body_extent(body, plan.axes))
         assert _top_edge_on_middle_line(plan, body) == pytest.approx(d.upper_edge, abs=2e-3)
-        lower = _top_edge_on_middle_line(plan, body, side=-1.0)
-        if bd.LENGTH_RANGE_M[0] < d.placement.length_m < bd.LENGTH_RANGE_M[1]:
-            assert lower == pytest.approx(d.lower_edge, abs=2e-3)
-        else:  # a length at its bound moves the lower edge, never the upper one
-            # (a towel's length: longer than the edges' span, so its lower edge lower)
-            assert (lower < d.lower_edge) == (d.placement.length_m == bd.LENGTH_RANGE_M[0])
+        # The recorded lower edge is the blanket's, bounded length or not.
+        assert _top_edge_on_middle_line(plan, body, side=-1.0) == pytest.approx(
+            d.lower_edge, abs=2e-3
+        )
         # Rotated in the bed's plane: the blanket's normal is still the bed's.
         R = plan.blanket_matrix[:3, :3]
         np.testing.assert_allclose(R[:, 2], -plan.axes.away, atol=1e-12)

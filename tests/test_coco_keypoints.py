@@ -281,6 +281,28 @@ def test_farm_eval_names_bad_2d_input(coco_export, tmp_path) -> None:
     ok.write_text(json.dumps(good))
     res = CliRunner().invoke(app, ["eval", str(ok), "--gt", str(no_file)], env={"COLUMNS": "400"})
     assert res.exit_code != 0 and "--coco-keypoints" in res.output
+    # A predictions path that is a folder: named, no traceback.
+    res = CliRunner().invoke(app, ["eval", str(tmp_path), "--gt", str(coco_export)],
+                             env={"COLUMNS": "400"})  # fmt: skip
+    assert res.exit_code != 0 and str(tmp_path) in res.output, res.output
+    assert res.exception is None or isinstance(res.exception, SystemExit), res.exception
+    # Ground truth whose annotation lacks its id, or whose box is empty (PCK and NME
+    # divide by it): the file and the field are named.
+    truth = _load(coco_keypoints_file(coco_export, "test"))
+    for name, change, pattern in (
+        ("no id", lambda a: a.pop("id"), r"annotations\[0\]\.id.*an integer"),
+        ("empty box", lambda a: a.update(bbox=[1, 2, 0, 30]), r"\.bbox.*positive width"),
+    ):
+        broken = tmp_path / name.replace(" ", "_")
+        doc = json.loads(json.dumps(truth))
+        change(doc["annotations"][0])
+        path = coco_keypoints_file(broken, "test")
+        path.parent.mkdir(parents=True)
+        path.write_text(json.dumps(doc))
+        res = CliRunner().invoke(app, ["eval", str(ok), "--gt", str(broken)],
+                                 env={"COLUMNS": "400"})  # fmt: skip
+        assert res.exit_code != 0, name
+        assert str(path) in res.output and re.search(pattern, res.output), res.output
 
 
 # --- occlusion diversity in stats.json -----------------------------------------------------------

@@ -234,8 +234,9 @@ class BlanketDraw(FrozenModel):
     )
     lower_edge: float | None = Field(
         None,
-        description="Middle of the lower edge, in the same units (below 0: past the feet);"
-        " with the upper edge it gives the length. None: a draw from before it was drawn.",
+        description="Middle of the lower edge, in the same units (below 0: past the feet),"
+        " where the blanket has it (the drawn edge, moved where the length is bounded)."
+        " None: a draw from before it was drawn.",
     )
     offset_m: float = Field(description="Sideways offset of the centre along the bed's right.")
     body_extent_m: tuple[float, float] = Field(

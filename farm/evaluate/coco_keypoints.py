@@ -69,6 +69,8 @@ def _read_json(path: Path, what: str) -> object:
         return json.loads(Path(path).read_text())
     except FileNotFoundError:
         raise DataError(path, None, what, "no such file") from None
+    except OSError as exc:  # a folder, no permission
+        raise DataError(path, None, what, exc.strerror or str(exc)) from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DataError(path, None, "valid JSON", str(exc)) from None
 
@@ -81,6 +83,9 @@ def is_keypoint_results(path: Path) -> bool:
             head = fh.read(4096).lstrip()
     except FileNotFoundError:
         raise DataError(path, None, "an existing predictions file", "no such file") from None
+    except OSError as exc:  # a folder, no permission
+        why = exc.strerror or str(exc)
+        raise DataError(path, None, "a readable predictions file", why) from None
     return head.startswith(b"[")
 
 
@@ -91,17 +96,30 @@ def load_keypoint_truth(export_dir: Path, split: str) -> KeypointTruth:
     doc = _read_json(path, what)
     if not isinstance(doc, dict) or not isinstance(doc.get("annotations"), list):
         raise DataError(path, "annotations", "a COCO keypoints file with annotations[]")
-    anns = sorted(doc["annotations"], key=lambda a: a.get("id", -1))
+    anns = doc["annotations"]
     if not anns:
         raise DataError(path, "annotations", "at least one annotation", "none (nothing exported?)")
+    for i, a in enumerate(anns):
+        if not isinstance(a, dict):
+            raise DataError(path, f"annotations[{i}]", "an object")
+        for key in ("id", "image_id"):
+            if not isinstance(a.get(key), int) or isinstance(a.get(key), bool):
+                raise DataError(path, f"annotations[{i}].{key}", "an integer", repr(a.get(key)))
+    anns = sorted(anns, key=lambda a: a["id"])
     for a in anns:
         kps = a.get("keypoints")
         if not isinstance(kps, list) or len(kps) != 3 * N_KEYPOINTS:
             raise DataError(
                 path, f"annotations[id={a.get('id')}].keypoints", f"{3 * N_KEYPOINTS} numbers"
             )
-        if not isinstance(a.get("bbox"), list) or len(a["bbox"]) != 4:
+        box = a.get("bbox")
+        if not isinstance(box, list) or len(box) != 4 or not all(_number(x) for x in box):
             raise DataError(path, f"annotations[id={a.get('id')}].bbox", "[x, y, w, h]")
+        if not (box[2] > 0 and box[3] > 0):  # PCK and NME are normalised by it
+            raise DataError(
+                path, f"annotations[id={a['id']}].bbox", "a box of positive width and height",
+                f"{box[2]} x {box[3]}",
+            )  # fmt: skip
     kps = np.array([a["keypoints"] for a in anns], dtype=np.float64).reshape(-1, N_KEYPOINTS, 3)
     return KeypointTruth(
         source=path,

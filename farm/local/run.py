@@ -340,25 +340,28 @@ class _LocalFarm:
         if self.server.running:
             return
         proc = self.server.proc
-        rc = proc.returncode if proc is not None else None
-        delay = self.server_deaths.death()
-        log_tail = self.server.log_tail()
-        if delay is None:
-            raise FarmError(
-                f"the run's Redis exited (status {rc}) {self.server_deaths.total} times within"
-                f" {self.server_deaths.window_s:.0f} s; giving up. Its log"
-                f" ({self.server.data_dir / 'redis.log'}) ends with:\n{log_tail}"
+        why = f"exited (status {proc.returncode if proc is not None else None})"
+        while True:  # a restart that fails counts as one more death
+            delay = self.server_deaths.death()
+            if delay is None:
+                raise FarmError(
+                    f"the run's Redis {why}, {self.server_deaths.total} times within"
+                    f" {self.server_deaths.window_s:.0f} s; giving up. Its log"
+                    f" ({self.server.data_dir / 'redis.log'}) ends with:\n"
+                    f"{self.server.log_tail()}"
+                )
+            console.print(
+                f"[yellow]the run's Redis {why}; restarting it on its data in"
+                f" {delay:.0f} s (the workers wait for it)"
             )
-        console.print(
-            f"[yellow]the run's Redis exited (status {rc}); restarting it on its data in"
-            f" {delay:.0f} s (the workers wait for it)"
-        )
-        time.sleep(delay)
-        try:
-            restart_local_server(self.out, self.server, self.run)
-        except EmbeddedRedisError as exc:
-            raise FarmError(f"the run's Redis could not be restarted: {exc}") from None
-        console.print("the run's Redis is back; the run goes on")
+            time.sleep(delay)
+            try:
+                restart_local_server(self.out, self.server, self.run)
+            except (EmbeddedRedisError, OSError) as exc:  # OSError: its config or redis.json
+                why = f"could not be restarted ({exc})"
+                continue
+            console.print("the run's Redis is back; the run goes on")
+            return
 
     def stop_workers(self) -> None:
         """Every worker is signalled before any is waited for, so they hand their jobs
@@ -435,6 +438,7 @@ def _wait_for_end(
             except redis.RedisError as exc:
                 if farm.server.running:  # up, but not answering (loading its data)
                     log.warning("the run's Redis does not answer (%s); waiting", exc)
+                _check_workers(farm.workers)  # workers ride an outage out: all gone is final
                 time.sleep(poll_s)
                 continue
             if s.done:

@@ -43,8 +43,12 @@ from farm.scene import geometry
 #: annotations; at 0.4-0.82, pelvis 43 %, hips 59-62 %, wrists 33-47 %, but with the
 #: length drawn (0.7-2.2 m) rather than the lower edge, the legs were covered in
 #: nearly every frame (knees 85-96 %, ankles 86-90 %) and 22 distinct sets of occluded
-#: joints against the paper preset's 19; with the lower edge drawn, see the note of
-#: RANGES' last change in the project's notes.
+#: joints against the paper preset's 19. With the lower edge drawn (-0.35 to 0.45) and
+#: lengths from 0.6 m: pelvis 41 %, hips 64-67 %, wrists 36-42 %, knees 90-96 %,
+#: ankles 68-70 %, feet out in over half the videos, the head 0 %, 33 distinct sets
+#: against 19; on the same sample's 7 whole videos (714 annotations each), pelvis 36 %,
+#: hips 56-68 %, wrists 40-51 %, knees 91-93 %, ankles 48-50 %, 69 sets against 58
+#: (over a hundred frames, the paper preset's walkers' legs alone make many).
 RANGES: dict[str, tuple[float, float]] = {
     "width_m": (1.2, 2.2),
     "upper_edge": (0.4, 0.82),
@@ -120,6 +124,10 @@ def draw_blanket(
     fabric = drawn_fabric if cloth.fabric == "paper" else cloth.fabric
     ext_right, ext_up = (max(e, 1e-6) for e in extent_m)
     length = length_for_edges(upper_edge, lower_edge, rotation, ext_up)
+    # The lower edge the blanket has: the drawn one unless the length was bounded (a
+    # towel's is longer than a short span, a duvet's shorter than a long one, and an
+    # edge drawn above the upper one gets a towel's length below it).
+    lower_edge = upper_edge - length / (np.cos(np.deg2rad(rotation)) * ext_up)
     centre_up = centre_for_edge(upper_edge, length, rotation, offset, ext_up)
     placement = base.model_copy(
         update={

@@ -320,8 +320,12 @@ class _Supervisor:
         return True
 
     def _remember_celery_tree(self) -> None:
+        """Note Celery's process tree; a list read after Celery died (its pool already
+        handed to init: none) does not replace the one read while it lived."""
         with contextlib.suppress(psutil.Error):
-            self.celery_tree = psutil.Process(self.proc.pid).children(recursive=True)
+            tree = psutil.Process(self.proc.pid).children(recursive=True)
+            if self.proc.poll() is None:
+                self.celery_tree = tree
 
     def _stop_orphans(self) -> None:
         """The pool processes of a Celery that died: SIGTERM (a running task hands its
@@ -338,7 +342,10 @@ class _Supervisor:
 
     def _housekeeping(self) -> None:
         """Reaping and reconciliation, and the registry's heartbeat; a Redis that is away
-        is waited out (the worker keeps running, and its health file says so)."""
+        is waited out (the worker keeps running, and its health file says so). Celery's
+        process tree is noted on every pass, Redis or not: should Celery die during an
+        outage, its pool (children recycled since included) is still known and stopped."""
+        self._remember_celery_tree()
         try:
             self.maint.tick()
             now = time.monotonic()
@@ -351,7 +358,6 @@ class _Supervisor:
                     self._restart_consumer()
                     return  # healthy again only once the new consumer takes work
                 self.ledger.worker_heartbeat(self.worker.name, celery_pid=self.proc.pid)
-                self._remember_celery_tree()
                 self._obey_operator()
                 self.redis_lost_since = None
                 self._write_health(HEALTH_OK, "ledger heartbeat written")
