@@ -10,8 +10,11 @@ it, so ``render_cpu_s`` splits into
 - ``sync``: Blender's scene to Cycles' (objects, meshes, shaders, lights, images) and
   the kernels' set-up;
 - ``bvh``: building the ray-tracing acceleration structure;
-- ``path_trace``: the samples;
-- ``denoise``: the denoiser;
+- ``path_trace``: the samples, and the denoiser: Cycles 5.0 reports no line of its
+  own for OpenImageDenoise, which runs within the last sample's update (measured: a
+  640 x 640 frame at 16 samples, 1.4 CPU-s without denoising, 5.3 with, all of it
+  between ``Sample`` lines and ``Finished``);
+- ``denoise``: what Cycles does report as denoising (loading its kernels);
 - ``write``: from the ``Finished`` line to the next render (the PNG written, the
   layer's result freed) and the Python around the render calls (the crop box, the
   camera pose).

@@ -63,8 +63,9 @@ class StageTimings(FrozenModel):
     #: machine, where wall seconds depend on what else runs (the benches read it).
     render_cpu_s: float = 0.0
     #: ``render_cpu_s`` split by Cycles' phases (``blender_jobs/render_phases.py``):
-    #: scene sync, BVH build, path tracing, denoising, and the PNG's write with the
-    #: Python around the render calls.
+    #: scene sync, BVH build, path tracing (with the denoiser, which Cycles 5.0 does
+    #: not report apart), the denoiser's set-up, and the PNG's write with the Python
+    #: around the render calls.
     render_sync_cpu_s: float = 0.0
     render_bvh_cpu_s: float = 0.0
     render_path_trace_cpu_s: float = 0.0
