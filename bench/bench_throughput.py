@@ -216,7 +216,7 @@ def main() -> None:
     with work_folder(args.out, "bench_throughput_", console) as work:
         n_sample = max(40, args.frames)
         root = args.sample or work / f"sample-{width}x{height}-{n_sample}"
-        if args.sample is None and not (root / "3DPW" / "sequenceFiles").is_dir():
+        if not (root / "3DPW" / "sequenceFiles").is_dir():  # written once, then reused
             log = work / "logs" / "sample.log"
             cmd = [*farm, "sample", str(root), "--frames", str(n_sample), "--scenes", "full"]
             cmd += ["--width", str(width), "--height", str(height)]
