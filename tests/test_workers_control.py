@@ -190,8 +190,17 @@ def test_drain_stops_claiming_after_the_current_job_and_resume_claims_again(
             120,
             f"w1 to claim again (log {w1.log_path})",
         )
-        w = next(x for x in _workers_json(url)["workers"] if x["name"] == "w1")
-        assert w["state"] != "draining" and (w["control"], w["control_by"]) == ("resume", "frank")
+        # Its claim gate reads the resume at once; the registry shows it by the worker's
+        # next beat (a few seconds): the listing is waited for, not read in the same instant.
+        w = wait_for(
+            lambda: next(
+                (x for x in _workers_json(url)["workers"]
+                 if x["name"] == "w1" and x["state"] != "draining"), None,
+            ),  # fmt: skip
+            30,
+            f"w1's listing to leave draining (log {w1.log_path})",
+        )
+        assert (w["control"], w["control_by"]) == ("resume", "frank")
         hist = [(h["command"], h["by"]) for h in _workers_json(url)["history"]]
         assert hist[:2] == [("resume", "frank"), ("drain", "erin")]
     finally:
