@@ -53,9 +53,9 @@ from farm_jobs import (
     FULL_W,
     SSIM_IMPL,
     blanket_box,
+    ensure_sample,
     farm_cmd,
     reference_profile,
-    run_logged,
     ssim,
     work_folder,
     write_figures,
@@ -216,11 +216,7 @@ def main() -> None:
     with work_folder(args.out, "bench_throughput_", console) as work:
         n_sample = max(40, args.frames)
         root = args.sample or work / f"sample-{width}x{height}-{n_sample}"
-        if not (root / "3DPW" / "sequenceFiles").is_dir():  # written once, then reused
-            log = work / "logs" / "sample.log"
-            cmd = [*farm, "sample", str(root), "--frames", str(n_sample), "--scenes", "full"]
-            cmd += ["--width", str(width), "--height", str(height)]
-            run_logged(cmd, log, "farm sample")
+        ensure_sample(farm, root, n_sample, work / "logs" / "sample.log", (width, height), "full")
         src = cv2.imread(str(next((root / "3DPW" / "imageFiles").glob("*/*.jpg"))))
         height, width = src.shape[:2]
         margin = max(4, round(0.03 * width))

@@ -182,16 +182,23 @@ def run_logged(cmd: list[str], log: Path, what: str) -> float:
 
 
 def ensure_sample(
-    farm: list[str], root: Path, frames: int, log: Path, size: tuple[int, int] | None = None
+    farm: list[str],
+    root: Path,
+    frames: int,
+    log: Path,
+    size: tuple[int, int] | None = None,
+    scenes: str | None = None,
 ) -> float:
     """Write the generated sample (``farm sample``, ``frames`` frames, ``size`` = (width,
-    height) or its default) at ``root`` unless one is there; the seconds it took (0 if
-    there)."""
+    height) or its default, ``scenes`` a scene set or the default one) at ``root``
+    unless one is there; the seconds it took (0 if there)."""
     if (root / "3DPW" / "sequenceFiles").is_dir():
         return 0.0
     cmd = [*farm, "sample", str(root), "--frames", str(frames)]
     if size is not None:
         cmd += ["--width", str(size[0]), "--height", str(size[1])]
+    if scenes is not None:
+        cmd += ["--scenes", scenes]
     return run_logged(cmd, log, "farm sample")
 
 

@@ -401,12 +401,10 @@ def _ward_room(scene: _ScenePlan, cam_poses: np.ndarray) -> images.Room:
     """The room of a scene with a bed: the wall behind the head of the (first) bed, the
     others around the beds and the camera's whole path."""
     patients = [p.walker for p in scene.subjects if isinstance(p.walker, motion.Patient)]
+    w, length = BED_SIZE_M
     corners = []
     for patient in patients:
-        head = patient.direction
-        side = np.cross([0.0, 1.0, 0.0], head)
-        centre = np.array([patient.start[0], 0.0, patient.start[1]]) + BED_HEAD_SHIFT_M * head
-        w, length = BED_SIZE_M
+        centre, head, side = _bed_frame(patient)
         for a in (-0.5, 0.5):
             for b in (-0.5, 0.5):
                 corners.append(centre + a * w * side + b * length * head)
@@ -433,14 +431,21 @@ BED_TOP_BGR = (222.0, 226.0, 230.0)
 BED_SIDE_BGR = (150.0, 140.0, 130.0)
 
 
+def _bed_frame(patient: motion.Patient) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The patient's mattress on the floor: the middle of its footprint, and the unit
+    vectors towards its head and across it."""
+    head = patient.direction
+    side = np.cross([0.0, 1.0, 0.0], head)
+    centre = np.array([patient.start[0], 0.0, patient.start[1]]) + BED_HEAD_SHIFT_M * head
+    return centre, head, side
+
+
 def _bed_mesh(patient: motion.Patient) -> images.MeshDraw:
     """The patient's mattress, a box from the floor to ``bed_height_m``, its faces
     divided into small triangles (the sample's painter sorts by triangle)."""
-    head = patient.direction
-    side = np.cross([0.0, 1.0, 0.0], head)
+    centre, head, side = _bed_frame(patient)
     w, length = BED_SIZE_M
     h = patient.bed_height_m
-    centre = np.array([patient.start[0], 0.0, patient.start[1]]) + BED_HEAD_SHIFT_M * head
     up = np.array([0.0, 1.0, 0.0])
     # Each face: a corner and two edges whose cross product points out of the box.
     lo = centre - 0.5 * w * side - 0.5 * length * head
