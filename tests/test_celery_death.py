@@ -22,6 +22,13 @@ from farm.util.crash_budget import CrashBudget
 pytestmark = [pytest.mark.redis]
 
 
+def _zombie(p: psutil.Process) -> bool:
+    try:
+        return p.status() == psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return True
+
+
 def test_the_budget_backs_off_and_gives_up_when_deaths_come_too_fast() -> None:
     now = [0.0]
     budget = CrashBudget(max_deaths=3, window_s=100.0, first_delay_s=1.0, max_delay_s=3.0,
@@ -55,7 +62,8 @@ def test_a_killed_celery_main_process_is_replaced_and_its_job_completes(
         fields = led.worker_fields("phoenix-w")
         att = led.attempts(job)
         alive = w.proc.poll() is None
-        orphans = [p for p in pool if p.is_running()]
+        # A zombie has exited (its new parent, init here, reaps it when it will).
+        orphans = [p for p in pool if p.is_running() and not _zombie(p)]
     log = Path(w.log_path).read_text(errors="replace")
     assert alive, log[-3000:]
     assert "Celery's main process died" in log

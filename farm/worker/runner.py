@@ -330,7 +330,7 @@ class _Supervisor:
     def _stop_orphans(self) -> None:
         """The pool processes of a Celery that died: SIGTERM (a running task hands its
         job back and kills its Blender), then SIGKILL after the grace period."""
-        alive = [p for p in self.celery_tree if p.is_running()]
+        alive = [p for p in self.celery_tree if _still_running(p)]
         for p in alive:
             with contextlib.suppress(psutil.Error):
                 p.terminate()
@@ -541,3 +541,12 @@ class ConsumerWatch:
         if self.since is None:
             self.since = self.clock()
         return self.clock() - self.since >= self.stuck_after_s
+
+
+def _still_running(p: psutil.Process) -> bool:
+    """Running and not a zombie: a zombie has exited, and waiting for it (not our child:
+    its new parent reaps it) would only wait out the grace period."""
+    try:
+        return p.is_running() and p.status() != psutil.STATUS_ZOMBIE
+    except psutil.Error:
+        return False
