@@ -22,6 +22,8 @@ from blender_jobs.scene import to_matrix
 
 PC2_MAGIC = b"POINTCACHE2\0"
 PC2_FILE = "body.pc2"
+#: The point cache of the colliders of limbs on top of the blanket (see :func:`add_collider`).
+LIMBS_PC2_FILE = "limbs.pc2"
 #: Point caches of the other subjects' held-out bodies (see :func:`add_other_body`).
 OTHER_PC2_FILE = "other_{index}.pc2"
 
@@ -96,8 +98,11 @@ def add_body(
     faces: np.ndarray,
     work_dir: Path,
     driver: str = "mesh_cache",
+    *,
+    collision: bool = True,
 ) -> bpy.types.Object:
-    """The body mesh at the origin, animated per scene frame, with a collision modifier.
+    """The body mesh at the origin, animated per scene frame, with a collision modifier
+    (unless ``collision`` is False: :func:`add_collider`'s meshes collide instead).
 
     ``timeline`` holds one row of vertices per scene frame starting at frame 1.
     """
@@ -106,6 +111,31 @@ def add_body(
     obj = bpy.data.objects.new("Body", me)
     collection.objects.link(obj)
     _animate(obj, timeline, work_dir / PC2_FILE, driver)
+    if collision:
+        obj.modifiers.new("Collision", "COLLISION")
+    return obj
+
+
+def add_collider(
+    collection: bpy.types.Collection,
+    name: str,
+    timeline: np.ndarray,
+    faces: np.ndarray,
+    pc2: Path,
+    driver: str = "mesh_cache",
+    *,
+    write: bool = True,
+) -> bpy.types.Object:
+    """A collision-only part of the body (farm.scene.body_parts.LimbsOnTop): some of the
+    body's triangles on all of its vertices, animated by ``timeline`` through ``pc2``
+    (the body's own file with ``write=False``). Invisible to every ray, so it renders
+    nowhere, and the body it is part of renders and is held out as ever; the flags are
+    set before the cloth exists, so they mark no point cache outdated."""
+    obj = bpy.data.objects.new(name, _mesh(name, timeline[0], faces))
+    collection.objects.link(obj)
+    for flag in ("camera", "diffuse", "glossy", "transmission", "volume_scatter", "shadow"):
+        setattr(obj, f"visible_{flag}", False)
+    _animate(obj, timeline, pc2, driver, write=write)
     obj.modifiers.new("Collision", "COLLISION")
     return obj
 
@@ -129,10 +159,14 @@ def add_other_body(
     return obj
 
 
-def _animate(obj: bpy.types.Object, timeline: np.ndarray, path: Path, driver: str) -> None:
-    """Make ``obj`` follow ``timeline`` (one row per scene frame from frame 1)."""
+def _animate(
+    obj: bpy.types.Object, timeline: np.ndarray, path: Path, driver: str, *, write: bool = True
+) -> None:
+    """Make ``obj`` follow ``timeline`` (one row per scene frame from frame 1); with
+    ``write=False`` the point cache at ``path`` holds it already (another object's)."""
     if driver == "mesh_cache":
-        write_pc2(path, timeline)
+        if write:
+            write_pc2(path, timeline)
         mod = obj.modifiers.new("GroundTruth", "MESH_CACHE")
         mod.cache_format = "PC2"
         mod.filepath = str(path)

@@ -74,6 +74,7 @@ def run_job(
         return _run_job(spec, inputs, inputs_source=inputs_source, emit=emit, stop=stop)
     finally:
         (spec.output_dir / body_mod.PC2_FILE).unlink(missing_ok=True)
+        (spec.output_dir / body_mod.LIMBS_PC2_FILE).unlink(missing_ok=True)
         for i in range(len(inputs.others)):
             (spec.output_dir / body_mod.other_pc2_file(i)).unlink(missing_ok=True)
 
@@ -200,7 +201,20 @@ def build_scene(spec: JobSpec, plan: ScenePlan, track: ClothTrack | None = None)
     out, driver = spec.output_dir, spec.scene.body_driver
     hold = plan.settle_cap if track is None else track.settle_frames
     timeline = body_mod.body_timeline(plan.body_track, hold)
-    body_mod.add_body(cols[scene_mod.BODY], timeline, plan.faces, out, driver=driver)
+    # Limbs on top of the blanket: the body collides in two parts, the limbs' held up
+    # while the blanket drapes (a render from a track simulates nothing).
+    limbs = plan.limbs if track is None else None
+    body_col = cols[scene_mod.BODY]
+    body_mod.add_body(body_col, timeline, plan.faces, out, driver=driver, collision=limbs is None)
+    if limbs is not None:
+        body_mod.add_collider(
+            body_col, "Torso", timeline, limbs.torso_faces, out / body_mod.PC2_FILE, driver,
+            write=False,
+        )  # fmt: skip
+        body_mod.add_collider(
+            body_col, "Limbs", limbs.timeline(timeline), limbs.limb_faces,
+            out / body_mod.LIMBS_PC2_FILE, driver,
+        )  # fmt: skip
     # The other subjects: held out (a nearer person hides the blanket), never colliders.
     for i, other in enumerate(plan.other_tracks):
         body_mod.add_other_body(
@@ -308,6 +322,9 @@ def retime_bodies(work_dir: Path, plan: ScenePlan, settle_frames: int) -> None:
     """Start every body's motion right after ``settle_frames`` instead of the cap the
     scene was built for (their point caches are rewritten in place)."""
     body_mod.retime_body(work_dir, plan.body_track, settle_frames)
+    if plan.limbs is not None:
+        timeline = plan.limbs.timeline(body_mod.body_timeline(plan.body_track, settle_frames))
+        body_mod.write_pc2(work_dir / body_mod.LIMBS_PC2_FILE, timeline)
     for i, track in enumerate(plan.other_tracks):
         pc2 = body_mod.other_pc2_file(i)
         body_mod.retime_body(work_dir, track, settle_frames, pc2_name=pc2)

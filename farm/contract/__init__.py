@@ -64,6 +64,7 @@ from farm.contract.scene import (
     ClothSettings,
     Fabric,
     FabricName,
+    LimbName,
     SceneSettings,
 )
 from farm.contract.work_files import (
@@ -93,6 +94,7 @@ __all__ = [
     "FRICTION_DOC",
     "Fabric",
     "FabricName",
+    "LimbName",
     "FailureClass",
     "GroundTruthCheck",
     "INFRASTRUCTURE_FAILURES",

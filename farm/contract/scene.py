@@ -28,6 +28,9 @@ BENDING_DEFAULT = 0.5
 BENDING_DOC = "Bending stiffness of the cloth (Blender's default 0.5; the paper says nothing)."
 
 FabricName = Literal["sheet", "blanket", "duvet"]
+#: A limb a ``varied`` blanket may leave lying on top of it (farm.scene.body_parts;
+#: arms only: farm.scene.blanket_draw.ARM_ON_TOP_CHANCE says why).
+LimbName = Literal["left_arm", "right_arm"]
 
 
 class Fabric(FrozenModel):
@@ -239,6 +242,12 @@ class BlanketDraw(FrozenModel):
         " None: a draw from before it was drawn.",
     )
     offset_m: float = Field(description="Sideways offset of the centre along the bed's right.")
+    limbs_over: tuple[LimbName, ...] = Field(
+        (),
+        description="The limbs lying on top of the blanket: the cloth does not collide with"
+        " them (it falls through to the body and the bed below), and they are held out"
+        " like the rest of the body, so they show in front of it (farm.scene.body_parts).",
+    )
     body_extent_m: tuple[float, float] = Field(
         description="The start pose's extent along the bed's right and up axes."
     )

@@ -12,7 +12,9 @@
 - a rotation in the bed's plane about the blanket's centre (a diagonal blanket);
 - an offset of the centre to one side (a foot or a hand left out);
 - the drop height (the gap to the body's nearest point, towards the camera);
-- a fabric of :data:`farm.contract.FABRICS` (unless the cloth settings name one).
+- a fabric of :data:`farm.contract.FABRICS` (unless the cloth settings name one);
+- the arms lying on top of the blanket rather than under it (:data:`ARM_ON_TOP_CHANCE`
+  each), as patients lie (:mod:`farm.scene.body_parts`).
 
 Pure numpy, and a function of the seed and the start pose only: the same video draws
 the same blanket on every attempt, and a render stage reads the simulation's draw from
@@ -26,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from farm.contract import BlanketDraw, BlanketPlacement, ClothSettings, FabricName
+from farm.contract import BlanketDraw, BlanketPlacement, ClothSettings, FabricName, LimbName
 from farm.scene import geometry
 
 #: The range each draw is uniform in. Width (across the bed), metres: a throw's 1.2 to
@@ -62,6 +64,12 @@ RANGES: dict[str, tuple[float, float]] = {
 LENGTH_RANGE_M = (0.6, 2.2)
 #: The fabrics, each as likely.
 FABRIC_CHOICES: tuple[FabricName, ...] = ("sheet", "blanket", "duvet")
+#: How likely each arm is to lie on top of the blanket. Only arms: a leg laid on top
+#: (tried: the same held-up collider for the hip, knee, ankle and foot) pinches the
+#: cloth between the thighs, and on the bed scene none of three such blankets came to
+#: rest (the 100-frame cap hit at 0.6-1.5 m/s, the cloth crumpled). The limbs are
+#: drawn after every other field, so those keep the values they had before.
+ARM_ON_TOP_CHANCE = 0.35
 #: The draw's own random stream, keyed by the seed ("BLNK").
 _DRAW_STREAM = 0x424C4E4B
 #: BlanketPlacement's bounds on the centre's fractions.
@@ -106,22 +114,37 @@ def length_for_edges(
     return float(np.clip(span, *LENGTH_RANGE_M))
 
 
+def draw_limbs(rng: np.random.Generator) -> tuple[LimbName, ...]:
+    """The arms on top of the blanket, each with :data:`ARM_ON_TOP_CHANCE`."""
+    on_top = rng.uniform(size=2) < ARM_ON_TOP_CHANCE
+    return tuple(
+        limb
+        for limb, out in zip(("left_arm", "right_arm"), on_top, strict=True)
+        if out  # type: ignore[misc]
+    )
+
+
 def draw_blanket(
     seed: int,
     base: BlanketPlacement,
     cloth: ClothSettings,
     extent_m: tuple[float, float],
+    *,
+    limbs: bool = True,
 ) -> BlanketDraw:
     """The blanket of the video of ``seed`` on a body of ``extent_m`` (right, up; see
     :func:`body_extent`). ``base`` gives the start distance's units only: every field
     of the placement is drawn. ``cloth.fabric``, unless ``paper``, is kept (the draw still takes
-    its number, so the other draws of a seed do not depend on it)."""
+    its number, so the other draws of a seed do not depend on it). ``limbs=False``: no
+    limb lies on top (a body whose limbs are not known; the numbers are still taken)."""
     rng = np.random.default_rng([seed, _DRAW_STREAM])
     width, upper_edge, lower_edge, rotation, offset, drop = (
         float(rng.uniform(*RANGES[key])) for key in RANGES
     )
     drawn_fabric = FABRIC_CHOICES[int(rng.integers(len(FABRIC_CHOICES)))]
     fabric = drawn_fabric if cloth.fabric == "paper" else cloth.fabric
+    drawn_limbs = draw_limbs(rng)
+    limbs_over = drawn_limbs if limbs else ()
     ext_right, ext_up = (max(e, 1e-6) for e in extent_m)
     length = length_for_edges(upper_edge, lower_edge, rotation, ext_up)
     # The lower edge the blanket has: the drawn one unless the length was bounded (a
@@ -146,5 +169,6 @@ def draw_blanket(
         upper_edge=upper_edge,
         lower_edge=lower_edge,
         offset_m=offset,
+        limbs_over=limbs_over,
         body_extent_m=(float(extent_m[0]), float(extent_m[1])),
     )

@@ -42,6 +42,10 @@ class JobInputs:
     others_valid: np.ndarray | None = None
     #: (S,) int64: the other subjects' indices in the sequence.
     other_subjects: np.ndarray | None = None
+    #: (V,) int8: each body vertex's joint of largest skinning weight (the body model's
+    #: ``weights``), which tells a limb's vertices (farm.scene.body_parts); None in a
+    #: file from before it was kept: no limb can then lie on top of the blanket.
+    vertex_joint: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.frames)
@@ -75,6 +79,10 @@ class JobInputs:
         object.__setattr__(self, "others", others)
         object.__setattr__(self, "others_valid", np.asarray(valid, bool))
         object.__setattr__(self, "other_subjects", np.asarray(ids, np.int64))
+        if self.vertex_joint is not None and np.shape(self.vertex_joint) != (v,):
+            raise ValueError(
+                f"JobInputs.vertex_joint has shape {np.shape(self.vertex_joint)}, expected ({v},)"
+            )
 
     @property
     def n_frames(self) -> int:
@@ -100,6 +108,7 @@ class JobInputs:
             others=self.others[:, :n],
             others_valid=self.others_valid[:, :n],
             other_subjects=self.other_subjects,
+            vertex_joint=self.vertex_joint,
         )
 
     def to_bytes(self) -> bytes:
@@ -126,8 +135,10 @@ class JobInputs:
         tmp.replace(path)
 
     def _write(self, tmp: Path | BinaryIO) -> None:
+        optional = {} if self.vertex_joint is None else {"vertex_joint": self.vertex_joint}
         np.savez(
             tmp,
+            **optional,
             frames=self.frames,
             valid=self.valid,
             vertices=self.vertices,
@@ -146,9 +157,11 @@ class JobInputs:
 
     @classmethod
     def load(cls, path: Path | BinaryIO) -> JobInputs:
-        """Read :meth:`save`'s file; one written before ``others`` existed has none."""
+        """Read :meth:`save`'s file; one written before ``others`` or ``vertex_joint``
+        existed has none."""
+        optional = ("others", "others_valid", "other_subjects", "vertex_joint")
         with np.load(path, allow_pickle=False) as z:
-            extra = {k: z[k] for k in ("others", "others_valid", "other_subjects") if k in z.files}
+            extra = {k: z[k] for k in optional if k in z.files}
             return cls(
                 frames=z["frames"],
                 valid=z["valid"],
@@ -226,6 +239,7 @@ def prepare_job_inputs(
     from farm.dataset.body import BodyModel
     from farm.dataset.threedpw import load_sequence, sequence_path
     from farm.errors import DataError
+    from farm.scene.body_parts import vertex_joints
 
     path = sequence_path(spec.dataset_root, spec.split, spec.sequence)
     if not path.is_file():
@@ -285,6 +299,7 @@ def prepare_job_inputs(
         others=others,
         others_valid=others_valid,
         other_subjects=np.array(ids, dtype=np.int64),
+        vertex_joint=vertex_joints(base.model.weights),
     )
     if check_images:
         check_source_images(inputs, output_frame_count(spec, inputs))

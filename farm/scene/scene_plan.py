@@ -26,8 +26,9 @@ import numpy as np
 
 from farm.contract import BlanketDraw, BlanketPlacement, ClothSettings, JobSpec, SceneSettings
 from farm.errors import DataError
-from farm.scene import geometry
+from farm.scene import body_parts, geometry
 from farm.scene.blanket_draw import body_extent, draw_blanket
+from farm.scene.body_parts import LimbsOnTop, limbs_on_top
 from farm.scene.job_inputs import JobInputs, output_frame_count
 
 
@@ -78,6 +79,9 @@ class ScenePlan:
     #: What a ``varied`` blanket drew (``blanket`` and ``cloth.fabric`` are its
     #: placement and fabric); None for a fixed preset.
     blanket_draw: BlanketDraw | None = None
+    #: The colliders of a body with limbs on top of the blanket (the draw's
+    #: ``limbs_over``), held up while it drapes; None: the body is the collider.
+    limbs: LimbsOnTop | None = None
 
     @property
     def n_out(self) -> int:
@@ -324,14 +328,40 @@ def build_scene_plan(
     look = draw_look(spec.seed, st, axes)
     placement, cloth, drawn = st.blanket, cs, blanket_draw
     if drawn is None and st.blanket.draw == "varied":
-        drawn = draw_blanket(spec.seed, st.blanket, cs, body_extent(first_body, axes))
+        drawn = draw_blanket(
+            spec.seed,
+            st.blanket,
+            cs,
+            body_extent(first_body, axes),
+            limbs=inputs.vertex_joint is not None,
+        )
+    limbs = None
+    settle_min = cs.settle_frames
     if drawn is not None:
         placement = drawn.placement
         cloth = cs.model_copy(update={"fabric": drawn.fabric})
+        if drawn.limbs_over:
+            if inputs.vertex_joint is None:
+                raise ValueError(
+                    f"the blanket's draw puts {', '.join(drawn.limbs_over)} on top, but"
+                    " the job's inputs do not tell the limbs' vertices (vertex_joint)"
+                )
+            limbs = limbs_on_top(
+                inputs.faces,
+                inputs.vertex_joint,
+                drawn.limbs_over,
+                first_body,
+                axes,
+                placement.start_distance_m,
+            )
+            # The blanket settles from when the limbs are down, with the room it has
+            # without them.
+            settle_min = max(settle_min, body_parts.DOWN_BY_FRAME + body_parts.SETTLE_AFTER_DOWN)
+            settle_cap = settle_min + settle_cap - cs.settle_frames
     return ScenePlan(
         frames=tuple(int(f) for f in inputs.frames[:n_out]),
         limit_frame=int(inputs.frames[n_out]) if n_out < inputs.n_frames else None,
-        settle_min=cs.settle_frames,
+        settle_min=settle_min,
         settle_cap=settle_cap,
         color=blanket_color(spec.seed),
         camera=geometry.blender_camera(
@@ -353,4 +383,5 @@ def build_scene_plan(
         fabric=look.fabric,
         world_strength=look.world_strength,
         blanket_draw=drawn,
+        limbs=limbs,
     )
