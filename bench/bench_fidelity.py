@@ -105,6 +105,7 @@ class VideoRow:
     joints: str  # joints covered in at least half of the frames
     fabric: str = "paper"  # the cloth's fabric (varied: the one drawn)
     at_rest: bool | None = None  # settled before the cap
+    arms_on_top: int = 0  # varied: arms lying on top of the blanket (0-2)
 
 
 def _rows(farm_out: Path, run: str, occlusion: JointOcclusion | None = None) -> list[VideoRow]:
@@ -151,6 +152,7 @@ def _rows(farm_out: Path, run: str, occlusion: JointOcclusion | None = None) -> 
                 joints=joints,
                 fabric=r.blanket_draw.fabric if r.blanket_draw else "paper",
                 at_rest=r.settle_at_rest,
+                arms_on_top=len(r.blanket_draw.limbs_over) if r.blanket_draw else 0,
             )
         )
     return rows
@@ -200,10 +202,12 @@ def _totals(rows: list[VideoRow]) -> dict[str, str]:
 
 def _settle_table(rows: dict[str, list[VideoRow]]) -> Table:
     """Per configuration and fabric: how often the settle cap ended settling, and the
-    residual speed (the fastest cloth vertex) at the first output frame."""
+    residual speed (the fastest cloth vertex) at the first output frame; and of the
+    videos with an arm laid on top of the blanket, how many and how many capped."""
     t = Table(title="settling per fabric", title_justify="left")
     for col in ("config", "fabric", "videos", "cap hit", "settle frames (median)",
-                "residual m/s (median)", "residual m/s (max)"):  # fmt: skip
+                "residual m/s (median)", "residual m/s (max)",
+                "arm on top: videos (cap hit)"):  # fmt: skip
         t.add_column(col, justify="left" if col in ("config", "fabric") else "right")
     for name, config_rows in rows.items():
         for fabric in sorted({r.fabric for r in config_rows}):
@@ -212,10 +216,12 @@ def _settle_table(rows: dict[str, list[VideoRow]]) -> Table:
                 continue
             capped = sum(1 for r in rs if r.at_rest is False)
             res = [r.residual for r in rs if r.residual is not None]
+            arms = [r for r in rs if r.arms_on_top]
             t.add_row(
                 name, fabric, str(len(rs)), f"{capped} ({capped / len(rs):.0%})",
                 f"{statistics.median(r.settle for r in rs):.0f}",
                 f"{statistics.median(res):.3f}", f"{max(res):.3f}",
+                f"{len(arms)} ({sum(1 for r in arms if r.at_rest is False)})",
             )  # fmt: skip
     return t
 

@@ -194,8 +194,12 @@ def test_drain_stops_claiming_after_the_current_job_and_resume_claims_again(
         # next beat (a few seconds): the listing is waited for, not read in the same instant.
         w = wait_for(
             lambda: next(
-                (x for x in _workers_json(url)["workers"]
-                 if x["name"] == "w1" and x["state"] != "draining"), None,
+                (
+                    x
+                    for x in _workers_json(url)["workers"]
+                    if x["name"] == "w1" and x["state"] != "draining"
+                ),
+                None,
             ),  # fmt: skip
             30,
             f"w1's listing to leave draining (log {w1.log_path})",
