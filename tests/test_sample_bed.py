@@ -1,4 +1,4 @@
-"""The sample's in-bed scene (``farm sample --scenes bed``): a patient lying on a ward
+"""The sample's in-bed scenes (``farm sample --scenes bed``): patients lying on a ward
 bed in 3DPW's exact format, seen from high on the wall at the foot of the bed, moving
 as patients do; it passes the readers' and the job's input checks, and the scene plan
 lays the bed under the person with gravity the world's own down."""
@@ -24,12 +24,21 @@ N = 40
 BED_HEIGHT = motion.Patient((0.0, 0.0)).bed_height_m
 
 
+#: The bed scenes and their splits.
+BEDS = {BED: "train", "ward_bed_01": "validation"}
+
+
 @pytest.fixture(scope="module")
-def bed(tmp_path_factory):
-    info = write_sample(
+def bed_sample(tmp_path_factory):
+    return write_sample(
         tmp_path_factory.mktemp("bed"), n_frames=N, width=90, height=160, scenes="bed"
     )
-    seq = info.sequence(BED)
+
+
+@pytest.fixture(scope="module", params=list(BEDS))
+def bed(request, bed_sample):
+    info = bed_sample
+    seq = info.sequence(request.param)
     data = load_sequence(seq.path)  # the validating 3DPW reader
     s = data.subjects[0]
     body = BodyModel.from_dir(info.smpl_dir, s.gender).forward(s.poses, s.betas, s.trans)
@@ -37,15 +46,15 @@ def bed(tmp_path_factory):
 
 
 def test_bed_is_its_own_scene_set_and_in_full_bed() -> None:
-    assert SCENE_SETS["bed"] == (BED,)
-    assert set(SCENE_SETS["full_bed"]) == {*SCENE_SETS["full"], BED}
+    assert SCENE_SETS["bed"] == (BED, "ward_bed_01")
+    assert set(SCENE_SETS["full_bed"]) == {*SCENE_SETS["full"], *SCENE_SETS["bed"]}
 
 
 def test_the_bed_scene_has_every_3dpw_key_and_shape(bed) -> None:
     info, seq, _, _ = bed
     with seq.path.open("rb") as fh:
         raw = pickle.load(fh, encoding="latin1")
-    assert raw["sequence"] == BED and seq.split == "train"
+    assert raw["sequence"] == seq.name and seq.split == BEDS[seq.name]
     assert raw["cam_poses"].shape == (N, 4, 4) and raw["cam_intrinsics"].shape == (3, 3)
     for key in PER_SUBJECT_KEYS:
         assert isinstance(raw[key], list) and len(raw[key]) == 1, key
@@ -53,7 +62,7 @@ def test_the_bed_scene_has_every_3dpw_key_and_shape(bed) -> None:
     for key, shape in shapes.items():
         assert raw[key][0].shape == shape, key
     assert raw["campose_valid"][0].all()
-    images = sorted((info.dataset_root / "imageFiles" / BED).glob("image_*.jpg"))
+    images = sorted((info.dataset_root / "imageFiles" / seq.name).glob("image_*.jpg"))
     assert len(images) == N
 
 
@@ -108,7 +117,7 @@ def test_the_job_s_input_checks_pass_and_the_bed_lies_under_the_person(bed) -> N
         dataset_root=info.dataset_root,
         smpl_dir=info.smpl_dir,
         split=seq.split,
-        sequence=BED,
+        sequence=seq.name,
         subject=0,
         start_frame=0,
         seed=7,
@@ -135,7 +144,7 @@ def test_the_ward_camera_sees_a_room_around_the_bed_not_a_sky(bed) -> None:
     info, seq, data, _ = bed
     cam = np.asarray(data.cam_poses, dtype=np.float64)
     K = np.asarray(data.K)
-    (plan,) = [s for s in _scenes() if s.name == BED]
+    (plan,) = [s for s in _scenes() if s.name == seq.name]
     room = _ward_room(plan, cam)
     w, h = info.width, info.height
     frame = images.render_room(K, cam[0, :3, :3], cam[0, :3, 3], w, h, room)
@@ -147,7 +156,7 @@ def test_the_ward_camera_sees_a_room_around_the_bed_not_a_sky(bed) -> None:
     # The written JPEG is that room wherever no body or bed is drawn over it.
     import cv2
 
-    jpg = cv2.imread(str(info.dataset_root / "imageFiles" / BED / "image_00000.jpg"))
+    jpg = cv2.imread(str(info.dataset_root / "imageFiles" / seq.name / "image_00000.jpg"))
     assert np.abs(jpg[: h // 8].astype(float) - frame[: h // 8]).mean() < 8
     # A camera outside the room is refused, not drawn from outside.
     away = cam[0, :3, 3] + cam[0, :3, :3] @ np.array([0.0, 0.0, 50.0])

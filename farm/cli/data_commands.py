@@ -34,7 +34,7 @@ def sample_command(
             "--scenes",
             help="Which sequences: default (a walking pair, one walker), full (also a calm"
             " subject square to the camera and one sideways), calm (only those two),"
-            " bed (a patient lying in a ward bed, seen from high on the wall at its foot),"
+            " bed (two patients lying in bed, each seen from high at the foot of the bed),"
             " full_bed (full and bed).",
         ),
     ] = "default",

@@ -118,6 +118,24 @@ def _scenes() -> tuple[_ScenePlan, ...]:
             camera_travel=(0.0, 0.0, 0.0),
             invalid_subject=None,
         ),
+        _ScenePlan(
+            split="validation",
+            name="ward_bed_01",
+            subjects=(
+                _SubjectPlan(
+                    motion.Patient((0.0, 0.0), -10.0, turn=-0.55, turn_start_s=0.6, phase=2.1),
+                    "m",
+                    images.PALETTES[0],
+                ),
+            ),
+            # A monitoring camera high in the corner at the foot of the bed, on the
+            # other side and steeper than the ward's (the paper's positioning reads the
+            # bed from the camera: a camera looking across the bed would tilt it), on a
+            # patient who rolls towards their right.
+            camera_offset=(-0.5, 1.8, 1.3),
+            camera_travel=(0.0, 0.0, 0.0),
+            invalid_subject=None,
+        ),
     )
 
 
@@ -125,8 +143,8 @@ def _scenes() -> tuple[_ScenePlan, ...]:
 #: side with a stretch of invalid camera poses, one subject walking towards the camera)
 #: keeps tests cheap; ``full`` adds a calm subject standing square to the camera and one
 #: standing sideways (bench/bench_fidelity.py, ``farm sample --scenes full``); ``bed``
-#: a patient lying in a ward bed, seen from high on the wall at the foot of the bed
-#: (``full_bed``: ``full`` and ``bed``).
+#: two patients lying in bed, each seen from high at the foot of the bed, from either
+#: side (``full_bed``: ``full`` and ``bed``).
 SCENE_SETS: dict[str, tuple[str, ...]] = {
     "default": ("courtyard_pair_00", "outdoors_solo_00"),
     "full": (
@@ -136,13 +154,14 @@ SCENE_SETS: dict[str, tuple[str, ...]] = {
         "courtyard_standing_00",
     ),
     "calm": ("downtown_standing_00", "courtyard_standing_00"),
-    "bed": ("ward_bed_00",),
+    "bed": ("ward_bed_00", "ward_bed_01"),
     "full_bed": (
         "courtyard_pair_00",
         "outdoors_solo_00",
         "downtown_standing_00",
         "courtyard_standing_00",
         "ward_bed_00",
+        "ward_bed_01",
     ),
 }
 
