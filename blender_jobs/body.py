@@ -19,10 +19,11 @@ import bpy
 import numpy as np
 
 from blender_jobs.scene import to_matrix
+from farm.scene.body_parts import LimbsOnTop
 
 PC2_MAGIC = b"POINTCACHE2\0"
 PC2_FILE = "body.pc2"
-#: The point cache of the colliders of limbs on top of the blanket (see :func:`add_collider`).
+#: The point cache of the collider of limbs on top of the blanket (see :func:`add_body`).
 LIMBS_PC2_FILE = "limbs.pc2"
 #: Point caches of the other subjects' held-out bodies (see :func:`add_other_body`).
 OTHER_PC2_FILE = "other_{index}.pc2"
@@ -99,44 +100,36 @@ def add_body(
     work_dir: Path,
     driver: str = "mesh_cache",
     *,
-    collision: bool = True,
+    limbs: LimbsOnTop | None = None,
 ) -> bpy.types.Object:
-    """The body mesh at the origin, animated per scene frame, with a collision modifier
-    (unless ``collision`` is False: :func:`add_collider`'s meshes collide instead).
+    """The body mesh at the origin, animated per scene frame, with a collision modifier.
 
-    ``timeline`` holds one row of vertices per scene frame starting at frame 1.
+    ``timeline`` holds one row of vertices per scene frame starting at frame 1. With
+    ``limbs`` (limbs on top of the blanket) the body itself does not collide: two
+    collision-only meshes do, the torso on the body's own point cache and the limbs on
+    theirs (:data:`LIMBS_PC2_FILE`), held up while the blanket drapes.
     """
     me = _mesh("Body", timeline[0], faces)
     me.materials.append(_emission_material("BodySilhouette"))
     obj = bpy.data.objects.new("Body", me)
     collection.objects.link(obj)
     _animate(obj, timeline, work_dir / PC2_FILE, driver)
-    if collision:
+    if limbs is None:
         obj.modifiers.new("Collision", "COLLISION")
-    return obj
-
-
-def add_collider(
-    collection: bpy.types.Collection,
-    name: str,
-    timeline: np.ndarray,
-    faces: np.ndarray,
-    pc2: Path,
-    driver: str = "mesh_cache",
-    *,
-    write: bool = True,
-) -> bpy.types.Object:
-    """A collision-only part of the body (farm.scene.body_parts.LimbsOnTop): some of the
-    body's triangles on all of its vertices, animated by ``timeline`` through ``pc2``
-    (the body's own file with ``write=False``). Invisible to every ray, so it renders
-    nowhere, and the body it is part of renders and is held out as ever; the flags are
-    set before the cloth exists, so they mark no point cache outdated."""
-    obj = bpy.data.objects.new(name, _mesh(name, timeline[0], faces))
-    collection.objects.link(obj)
-    for flag in ("camera", "diffuse", "glossy", "transmission", "volume_scatter", "shadow"):
-        setattr(obj, f"visible_{flag}", False)
-    _animate(obj, timeline, pc2, driver, write=write)
-    obj.modifiers.new("Collision", "COLLISION")
+        return obj
+    for name, part_timeline, part_faces, pc2 in (
+        ("Torso", timeline, limbs.torso_faces, None),
+        ("Limbs", limbs.timeline(timeline), limbs.limb_faces, work_dir / LIMBS_PC2_FILE),
+    ):
+        part = bpy.data.objects.new(name, _mesh(name, part_timeline[0], part_faces))
+        collection.objects.link(part)
+        # Invisible to every ray: the body renders and is held out as ever. Set before
+        # the cloth exists, so the flags mark no point cache outdated.
+        for ray in ("camera", "diffuse", "glossy", "transmission", "volume_scatter", "shadow"):
+            setattr(part, f"visible_{ray}", False)
+        shared = pc2 is None  # the torso reads the body's own file, written above
+        _animate(part, part_timeline, pc2 or work_dir / PC2_FILE, driver, write=not shared)
+        part.modifiers.new("Collision", "COLLISION")
     return obj
 
 

@@ -204,17 +204,7 @@ def build_scene(spec: JobSpec, plan: ScenePlan, track: ClothTrack | None = None)
     # Limbs on top of the blanket: the body collides in two parts, the limbs' held up
     # while the blanket drapes (a render from a track simulates nothing).
     limbs = plan.limbs if track is None else None
-    body_col = cols[scene_mod.BODY]
-    body_mod.add_body(body_col, timeline, plan.faces, out, driver=driver, collision=limbs is None)
-    if limbs is not None:
-        body_mod.add_collider(
-            body_col, "Torso", timeline, limbs.torso_faces, out / body_mod.PC2_FILE, driver,
-            write=False,
-        )  # fmt: skip
-        body_mod.add_collider(
-            body_col, "Limbs", limbs.timeline(timeline), limbs.limb_faces,
-            out / body_mod.LIMBS_PC2_FILE, driver,
-        )  # fmt: skip
+    body_mod.add_body(cols[scene_mod.BODY], timeline, plan.faces, out, driver=driver, limbs=limbs)
     # The other subjects: held out (a nearer person hides the blanket), never colliders.
     for i, other in enumerate(plan.other_tracks):
         body_mod.add_other_body(

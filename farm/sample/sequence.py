@@ -106,36 +106,42 @@ def _scenes() -> tuple[_ScenePlan, ...]:
             camera_travel=(-0.5, 0.0, 0.2),
             invalid_subject=None,
         ),
-        _ScenePlan(
-            split="train",
-            name="ward_bed_00",
-            subjects=(
-                _SubjectPlan(motion.Patient((0.0, 0.0), 0.0, phase=0.4), "f", images.PALETTES[2]),
-            ),
-            # A ward or sleep-lab camera: high on the wall at the foot of the bed, a
-            # little to one side, looking down along the bed; fixed, not hand-held.
+        # A ward or sleep-lab camera: high on the wall at the foot of the bed, a little
+        # to one side, looking down along the bed; fixed, not hand-held.
+        _bed_scene(
+            "train",
+            "ward_bed_00",
+            _SubjectPlan(motion.Patient((0.0, 0.0), 0.0, phase=0.4), "f", images.PALETTES[2]),
             camera_offset=(0.3, 1.3, 1.55),
-            camera_travel=(0.0, 0.0, 0.0),
-            invalid_subject=None,
         ),
-        _ScenePlan(
-            split="validation",
-            name="ward_bed_01",
-            subjects=(
-                _SubjectPlan(
-                    motion.Patient((0.0, 0.0), -10.0, turn=-0.55, turn_start_s=0.6, phase=2.1),
-                    "m",
-                    images.PALETTES[0],
-                ),
+        # A monitoring camera high in the corner at the foot of the bed, on the other
+        # side and steeper than the ward's (the paper's positioning reads the bed from
+        # the camera: a camera looking across the bed would tilt it), on a patient who
+        # rolls towards their right.
+        _bed_scene(
+            "validation",
+            "ward_bed_01",
+            _SubjectPlan(
+                motion.Patient((0.0, 0.0), -10.0, turn=-0.55, turn_start_s=0.6, phase=2.1),
+                "m",
+                images.PALETTES[0],
             ),
-            # A monitoring camera high in the corner at the foot of the bed, on the
-            # other side and steeper than the ward's (the paper's positioning reads the
-            # bed from the camera: a camera looking across the bed would tilt it), on a
-            # patient who rolls towards their right.
             camera_offset=(-0.5, 1.8, 1.3),
-            camera_travel=(0.0, 0.0, 0.0),
-            invalid_subject=None,
         ),
+    )
+
+
+def _bed_scene(
+    split: str, name: str, patient: _SubjectPlan, camera_offset: tuple[float, float, float]
+) -> _ScenePlan:
+    """A patient alone in bed, seen by a fixed camera."""
+    return _ScenePlan(
+        split=split,
+        name=name,
+        subjects=(patient,),
+        camera_offset=camera_offset,
+        camera_travel=(0.0, 0.0, 0.0),
+        invalid_subject=None,
     )
 
 
