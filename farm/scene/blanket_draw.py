@@ -50,10 +50,17 @@ from farm.scene import geometry
 #: ankles 68-70 %, feet out in over half the videos, the head 0 %, 33 distinct sets
 #: against 19; on the same sample's 7 whole videos (714 annotations each), pelvis 36 %,
 #: hips 56-68 %, wrists 40-51 %, knees 91-93 %, ankles 48-50 %, 69 sets against 58
-#: (over a hundred frames, the paper preset's walkers' legs alone make many).
+#: (over a hundred frames, the paper preset's walkers' legs alone make many). With the
+#: arms on top too (:data:`ARM_ON_TOP_CHANCE`), on the full sample plus both bed
+#: scenes (22 videos of 12 frames, 258 annotations each): the upper edge at 0.4-0.82 left
+#: the left knee hidden in 97 %; at 0.25-0.82 (from the shins, as the issue asks) knees
+#: 81-84 % but the right wrist 14 % and 35 distinct sets; at 0.3-0.86 (the shins to the
+#: shoulders), pelvis 34 %, hips 39-40 %, wrists 21-24 %, knees 81-89 %, ankles 63-76 %,
+#: the head 5 % (a blanket pulled up to the chin, seen from the foot of the bed), 37 sets
+#: against the paper preset's 26.
 RANGES: dict[str, tuple[float, float]] = {
     "width_m": (1.2, 2.2),
-    "upper_edge": (0.4, 0.82),
+    "upper_edge": (0.3, 0.86),
     "lower_edge": (-0.35, 0.45),
     "rotation_deg": (-30.0, 30.0),
     "offset_m": (-0.45, 0.45),
