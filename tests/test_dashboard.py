@@ -376,19 +376,27 @@ def test_exclude_from_the_review_page_changes_the_ledger_and_the_export(
     page.keyboard.type("pose flips at frame 1")
     _shot(page, "review_exclude_dialog")
     page.keyboard.press("Enter")
-    # Read in the same moment it changes: the live region drops the card from the "to
-    # review" view at its next poll.
-    excl = _when_state(page, ".vcard", target, "excluded", ".excl")
-    assert "gt_error" in excl
-    rec = served.ledger.job(target)
-    assert rec and rec.state is JobState.EXCLUDED
+    # The action's answer marks the card excluded, and the live region's next poll
+    # drops it from the "to review" view: under load both can come between two checks
+    # of the page (CI saw it once), so the ledger is read, then the excluded view.
+    rec = wait_for(
+        lambda: (r := served.ledger.job(target)) and r.state is JobState.EXCLUDED and r,
+        30, f"{target} excluded in the ledger",
+    )  # fmt: skip
     assert (rec.exclude_reason, rec.exclude_note, rec.excluded_by) == (
         "gt_error", "pose flips at frame 1", "rita",
     )  # fmt: skip
     assert rec.excluded_at and abs(rec.excluded_at - served.ledger.server_time()) < 120
-    # The review moved on to the next video.
-    assert page.locator(".vcard.cur").get_attribute("data-job") != target or len(ids) == 1
+    # The review moved on to the next video (or none is left to review).
+    page.wait_for_function(
+        "job => { const c = document.querySelector('.vcard.cur');"
+        " return !c || c.dataset.job !== job; }",
+        arg=target,
+    )  # fmt: skip
     _shot(page, "review")
+    page.goto(f"{served.url}/runs/{RUN}/review?show=excluded")
+    excl = page.locator(f'.vcard[data-job="{target}"] .excl').text_content() or ""
+    assert "gt_error" in excl and "pose flips at frame 1" in excl and "rita" in excl, excl
 
     # The export (reading the same ledger through the dashboard's server) skips it.
     export = tmp_path / "export"
@@ -416,10 +424,18 @@ def test_include_from_the_review_page(page, served: Served) -> None:  # noqa: AN
     page.locator("body").click(position={"x": 5, "y": 300})
     assert page.locator(".vcard.cur").get_attribute("data-job") == target
     page.keyboard.press("i")
-    _when_state(page, ".vcard", target, "succeeded")
-    rec = served.ledger.job(target)
-    assert rec and rec.state is JobState.SUCCEEDED and not rec.excluded
-    assert rec.raw.get("included_by") == "ivan"
+    # As for the exclusion: the card may leave the "excluded" view before a check of
+    # the page sees its new state, so the ledger is read, then the "to review" view.
+    rec = wait_for(
+        lambda: (r := served.ledger.job(target)) and r.state is JobState.SUCCEEDED and r,
+        30, f"{target} included again in the ledger",
+    )  # fmt: skip
+    assert not rec.excluded and rec.raw.get("included_by") == "ivan"
+    page.goto(f"{served.url}/runs/{RUN}/review")
+    card = page.locator(f'.vcard[data-job="{target}"]')
+    assert (
+        card.get_attribute("data-state") == "succeeded" and not card.locator(".excl").text_content()
+    )
 
 
 def test_requeue_a_failed_job_from_the_page(page, served: Served) -> None:  # noqa: ANN001
