@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from farm.contract import BlanketPlacement, ClothSettings, SceneSettings
+from farm.errors import DataError
 from farm.sample.body_model import generate_smpl_model
 from farm.scene import blanket_draw as bd
 from farm.scene import body_parts as bp
@@ -110,13 +111,17 @@ def _with_arms(inputs: JobInputs) -> JobInputs:
     return dataclasses.replace(inputs, vertex_joint=vj)
 
 
-def test_the_plan_of_a_draw_with_an_arm_on_top_settles_after_it_is_down(tmp_path: Path) -> None:
-    inputs = _with_arms(_inputs(tmp_path))
-    scene = SceneSettings.preset("varied")
-    seed = next(
+def _seed_with_left_arm_on_top(tmp_path: Path, inputs: JobInputs, scene: SceneSettings) -> int:
+    return next(
         s for s in range(500) if "left_arm" in build_scene_plan(
             _spec(tmp_path, seed=s, scene=scene), inputs).blanket_draw.limbs_over
     )  # fmt: skip
+
+
+def test_the_plan_of_a_draw_with_an_arm_on_top_settles_after_it_is_down(tmp_path: Path) -> None:
+    inputs = _with_arms(_inputs(tmp_path))
+    scene = SceneSettings.preset("varied")
+    seed = _seed_with_left_arm_on_top(tmp_path, inputs, scene)
     plan = build_scene_plan(_spec(tmp_path, seed=seed, scene=scene), inputs)
     assert plan.limbs is not None and plan.limbs.vertices.sum() == (inputs.vertex_joint == 20).sum()
     cs = scene.cloth
@@ -129,6 +134,18 @@ def test_the_plan_of_a_draw_with_an_arm_on_top_settles_after_it_is_down(tmp_path
     # A fixed preset never has one.
     paper = build_scene_plan(_spec(tmp_path, seed=seed), inputs)
     assert paper.limbs is None and paper.blanket_draw is None
+
+
+def test_a_body_model_with_no_vertex_on_the_arm_fails_as_bad_input(tmp_path: Path) -> None:
+    """A broken SMPL file whose weights skin nothing to the arms: the job's plan names
+    the model folder and the field, rather than failing in Blender."""
+    inputs = _with_arms(_inputs(tmp_path))
+    scene = SceneSettings.preset("varied")
+    seed = _seed_with_left_arm_on_top(tmp_path, inputs, scene)
+    armless = dataclasses.replace(inputs, vertex_joint=np.zeros_like(inputs.vertex_joint))
+    with pytest.raises(DataError, match="key 'weights'.*left_arm") as err:
+        build_scene_plan(_spec(tmp_path, seed=seed, scene=scene), armless)
+    assert err.value.file == str(tmp_path)
 
 
 def test_job_inputs_keep_the_vertices_joints_and_read_files_without_them(tmp_path: Path) -> None:

@@ -346,14 +346,23 @@ def build_scene_plan(
                     f"the blanket's draw puts {', '.join(drawn.limbs_over)} on top, but"
                     " the job's inputs do not tell the limbs' vertices (vertex_joint)"
                 )
-            limbs = limbs_on_top(
-                inputs.faces,
-                inputs.vertex_joint,
-                drawn.limbs_over,
-                first_body,
-                axes,
-                placement.start_distance_m,
-            )
+            try:
+                limbs = limbs_on_top(
+                    inputs.faces,
+                    inputs.vertex_joint,
+                    drawn.limbs_over,
+                    first_body,
+                    axes,
+                    placement.start_distance_m,
+                )
+            except ValueError as exc:  # the body model's weights skin no vertex to an arm
+                raise DataError(
+                    spec.smpl_dir,
+                    "weights",
+                    f"skinning weights of the {inputs.gender} SMPL model with vertices on"
+                    f" the joints of {', '.join(drawn.limbs_over)}",
+                    str(exc),
+                ) from exc
             # The blanket settles from when the limbs are down, with the room it has
             # without them.
             settle_min = max(settle_min, body_parts.DOWN_BY_FRAME + body_parts.SETTLE_AFTER_DOWN)
