@@ -209,9 +209,13 @@ def _fcurves(anim: bpy.types.AnimData) -> list:
 
 
 def add_bed(
-    collection: bpy.types.Collection, matrix: np.ndarray, size: tuple[float, float, float]
+    collection: bpy.types.Collection,
+    matrix: np.ndarray,
+    size: tuple[float, float, float],
+    name: str = "Bed",
 ) -> bpy.types.Object:
-    """A cuboid bed (right x up x thickness) with a collision modifier.
+    """A cuboid bed (right x up x thickness) with a collision modifier (also the floor
+    under a drawn bed, ``name="Floor"``).
 
     The faces are cut into cells of at most :data:`BED_CELL_M` (a Simple subdivision
     before the collision modifier). Blender's cloth collision misses faces metres wide
@@ -224,10 +228,10 @@ def add_bed(
         [[x, y, z] for z in (-sz, sz) for y in (-sy, sy) for x in (-sx, sx)], dtype=np.float64
     )
     faces = [(0, 2, 3, 1), (4, 5, 7, 6), (0, 1, 5, 4), (2, 6, 7, 3), (0, 4, 6, 2), (1, 3, 7, 5)]
-    me = bpy.data.meshes.new("Bed")
+    me = bpy.data.meshes.new(name)
     me.from_pydata(verts.tolist(), [], faces)
     me.update()
-    obj = bpy.data.objects.new("Bed", me)
+    obj = bpy.data.objects.new(name, me)
     collection.objects.link(obj)
     obj.matrix_world = to_matrix(matrix)
     cells = obj.modifiers.new("Cells", "SUBSURF")

@@ -216,6 +216,8 @@ def build_scene(spec: JobSpec, plan: ScenePlan, track: ClothTrack | None = None)
             driver=driver,
         )
     body_mod.add_bed(cols[scene_mod.BED], plan.bed_matrix, plan.bed_size_m)
+    if plan.floor_matrix is not None and plan.floor_size_m is not None:
+        body_mod.add_bed(cols[scene_mod.BED], plan.floor_matrix, plan.floor_size_m, "Floor")
     if track is not None:
         blanket = cloth_mod.add_posed_blanket(
             cols[scene_mod.BLANKET], plan.blanket, plan.cloth, plan.color, plan.fabric

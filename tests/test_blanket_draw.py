@@ -20,6 +20,7 @@ from farm.contract import (
 )
 from farm.scene import blanket_draw as bd
 from farm.scene import geometry
+from farm.scene import scene_plan as sp
 from farm.scene.cloth_track import ClothTrack, read_track, write_track
 from farm.scene.fabric import (
     BENDING_DAMPING_PER_KG,
@@ -171,6 +172,78 @@ def test_a_given_draw_replaces_the_seed_s(tmp_path: Path) -> None:
     )
     assert render.blanket_draw == sim.blanket_draw
     np.testing.assert_array_equal(render.blanket_matrix, sim.blanket_matrix)
+
+
+def test_the_bed_is_drawn_in_its_ranges_after_every_other_field() -> None:
+    draws = [_draw(s) for s in range(400)]
+    for d in draws:
+        assert d.bed_size_m is not None and d.body_reach_m == (EXTENT[0] / 2, EXTENT[1] / 2)
+        for size, extent, (lo, hi) in zip(
+            d.bed_size_m, EXTENT, bd.BED_RANGES.values(), strict=True
+        ):
+            # The drawn size, or the size the body needs where it is larger.
+            needed = extent + 2 * bd.BED_MARGIN_M
+            assert max(lo, needed) <= size + 1e-12 and size <= max(hi, needed)
+    widths = [d.bed_size_m[0] for d in draws if d.bed_size_m]
+    assert min(widths) < 0.92 and max(widths) > 1.03 and len(set(widths)) == len(widths)
+    # Narrower than every blanket (1.2 m at least): each hangs over the bed's sides.
+    assert all(d.placement.width_m > d.bed_size_m[0] for d in draws if d.bed_size_m)
+
+
+def test_the_bed_covers_where_the_body_reaches_over_the_video() -> None:
+    still = _draw(5)
+    walker = bd.draw_blanket(5, VARIED, PAPER_CLOTH, EXTENT, reach_m=(1.6, 1.05))
+    assert walker.bed_size_m == pytest.approx(
+        (2 * (1.6 + bd.BED_MARGIN_M), 2 * (1.05 + bd.BED_MARGIN_M))
+    )
+    # The reach only sizes the bed: every other draw is the seed's.
+    assert (
+        walker.model_copy(
+            update={"bed_size_m": still.bed_size_m, "body_reach_m": still.body_reach_m}
+        )
+        == still
+    )
+    axes = geometry.BedAxes(
+        origin=np.zeros(3), away=np.array([0.0, 0.0, 1.0]), up=np.array([0.0, 1.0, 0.0]),
+        right=np.array([1.0, 0.0, 0.0]),
+    )  # fmt: skip
+    body = np.array([[-0.3, 0.0, 0.0], [0.3, 1.7, 0.1]])
+    track = np.stack([body, body + [1.5, 0.0, 0.0]])  # steps 1.5 m to the right
+    assert bd.body_reach(body, track, axes) == pytest.approx((1.8, 0.85))
+    assert bd.body_reach(body, track, axes, centred_on_body=False) == pytest.approx((1.8, 1.7))
+
+
+def test_the_varied_plan_builds_the_drawn_bed_and_a_fixed_preset_the_scene_s(
+    tmp_path: Path,
+) -> None:
+    inputs = _inputs(tmp_path)
+    plan = build_scene_plan(_spec(tmp_path, seed=2, scene=SceneSettings.preset("varied")), inputs)
+    d = plan.blanket_draw
+    assert d is not None and d.bed_size_m is not None
+    assert d.bed_height_m is not None
+    assert bd.BED_HEIGHT_RANGE_M[0] <= d.bed_height_m <= bd.BED_HEIGHT_RANGE_M[1]
+    assert plan.bed_size_m == (*d.bed_size_m, d.bed_height_m)
+    # The floor: under the bed's bottom face, parallel to it, larger on every side.
+    assert plan.floor_matrix is not None and plan.floor_size_m is not None
+    np.testing.assert_array_equal(plan.floor_matrix[:3, :3], plan.bed_matrix[:3, :3])
+    bed_bottom = plan.axes.away @ plan.bed_matrix[:3, 3] + d.bed_height_m / 2
+    floor_top = plan.axes.away @ plan.floor_matrix[:3, 3] - plan.floor_size_m[2] / 2
+    assert floor_top == pytest.approx(bed_bottom)
+    in_plane = plan.floor_matrix[:3, 3] - plan.bed_matrix[:3, 3]
+    assert abs(in_plane @ plan.axes.right) < 1e-9 and abs(in_plane @ plan.axes.up) < 1e-9
+    for k in (0, 1):
+        assert plan.floor_size_m[k] == pytest.approx(d.bed_size_m[k] + 2 * sp.FLOOR_MARGIN_M)
+    body = inputs.vertices[0].astype(np.float64)
+    assert d.body_reach_m == pytest.approx(bd.body_reach(body, inputs.vertices, plan.axes))
+    paper = build_scene_plan(_spec(tmp_path, seed=2, scene=SceneSettings.preset("paper")), inputs)
+    assert paper.bed_size_m == SceneSettings().bed_size_m == (3.0, 3.0, 0.3)
+    assert paper.floor_matrix is None and paper.floor_size_m is None
+    # A draw recorded before beds were drawn builds the scene's bed.
+    old = d.model_copy(update={"bed_size_m": None, "body_reach_m": None, "bed_height_m": None})
+    render = build_scene_plan(
+        _spec(tmp_path, seed=2, scene=SceneSettings.preset("varied")), inputs, blanket_draw=old
+    )
+    assert render.bed_size_m == SceneSettings().bed_size_m and render.floor_matrix is None
 
 
 def test_the_cloth_track_keeps_the_draw(tmp_path: Path) -> None:

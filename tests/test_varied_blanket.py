@@ -25,7 +25,13 @@ def test_varied_preset_runs_and_records_its_draw(sample_root, tmp_path_factory) 
     assert draw is not None and draw.fabric in FABRICS
     # The draw is the seed's: the pure function gives it again from the recorded extent.
     spec = meta.spec
-    again = bd.draw_blanket(spec.seed, spec.scene.blanket, spec.scene.cloth, draw.body_extent_m)
+    again = bd.draw_blanket(
+        spec.seed,
+        spec.scene.blanket,
+        spec.scene.cloth,
+        draw.body_extent_m,
+        reach_m=draw.body_reach_m,
+    )
     assert again == draw
     p = draw.placement
     for key, value in (("width_m", p.width_m), ("rotation_deg", p.rotation_deg)):

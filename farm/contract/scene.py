@@ -251,6 +251,25 @@ class BlanketDraw(FrozenModel):
     body_extent_m: tuple[float, float] = Field(
         description="The start pose's extent along the bed's right and up axes."
     )
+    bed_size_m: tuple[float, float] | None = Field(
+        None,
+        description="The bed's size across and along the body (metres): drawn from a"
+        " hospital bed's to a double bed's, and made larger where the body reaches further"
+        " over the video (``body_reach_m``), so a blanket wider or longer than the bed"
+        " hangs over its edges. None: a draw from before beds were drawn (the scene's"
+        " ``bed_size_m``).",
+    )
+    bed_height_m: float | None = Field(
+        None,
+        description="How high the mattress's top is above the floor (metres): the bed is a"
+        " box this deep on a floor that reaches past any blanket hanging over its edges."
+        " None: no floor (a draw from before beds were drawn).",
+    )
+    body_reach_m: tuple[float, float] | None = Field(
+        None,
+        description="How far the body reaches from the middle of its start pose over the"
+        " video, along the bed's right and up axes (the bed covers that).",
+    )
 
 
 class SceneSettings(FrozenModel):

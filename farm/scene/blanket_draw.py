@@ -14,7 +14,10 @@
 - the drop height (the gap to the body's nearest point, towards the camera);
 - a fabric of :data:`farm.contract.FABRICS` (unless the cloth settings name one);
 - the arms lying on top of the blanket rather than under it (:data:`ARM_ON_TOP_CHANCE`
-  each), as patients lie (:mod:`farm.scene.body_parts`).
+  each), as patients lie (:mod:`farm.scene.body_parts`);
+- the bed's width and length (:data:`BED_RANGES`), at least what the body covers over
+  the video, and its height above the floor (:data:`BED_HEIGHT_RANGE_M`): a blanket
+  larger than its bed hangs over the edges, down to the floor.
 
 Pure numpy, and a function of the seed and the start pose only: the same video draws
 the same blanket on every attempt, and a render stage reads the simulation's draw from
@@ -77,6 +80,24 @@ FABRIC_CHOICES: tuple[FabricName, ...] = ("sheet", "blanket", "duvet")
 #: rest (the 100-frame cap hit at 0.6-1.5 m/s, the cloth crumpled). The limbs are
 #: drawn after every other field, so those keep the values they had before.
 ARM_ON_TOP_CHANCE = 0.35
+#: The bed the blanket lies on, each uniform in its range (metres): its width, from a
+#: hospital bed's 0.9 m to a wide single's 1.05 m (the beds of the epilepsy monitoring
+#: units and sleep labs the paper is for), and its length, from 1.95 m to 2.2 m. A
+#: blanket wider or longer than its bed hangs over the bed's edges, as on a real bed:
+#: on the 3 m bed of the fixed presets, a 2 m blanket lay flat on air past the sample's
+#: 0.95 m mattress, and so it did on a drawn double bed (up to 1.6 m, tried). Drawn
+#: after the arms, so every other field keeps its value.
+BED_RANGES: dict[str, tuple[float, float]] = {
+    "bed_width_m": (0.9, 1.05),
+    "bed_length_m": (1.95, 2.2),
+}
+#: How high the mattress's top is above the floor, metres (a divan's to a hospital
+#: bed's at its working height): a blanket hanging over the edge lies on the floor
+#: past that, where on a bed without one it hung on through it.
+BED_HEIGHT_RANGE_M = (0.45, 0.65)
+#: The bed reaches this far past the farthest the body reaches over the video, on
+#: every side: a walker or a patient who rolls keeps the bed under them.
+BED_MARGIN_M = 0.1
 #: The draw's own random stream, keyed by the seed ("BLNK").
 _DRAW_STREAM = 0x424C4E4B
 #: BlanketPlacement's bounds on the centre's fractions.
@@ -88,6 +109,23 @@ def body_extent(vertices: np.ndarray, axes: geometry.BedAxes) -> tuple[float, fl
     c = axes.coords(vertices)
     ext = c.max(axis=0) - c.min(axis=0)
     return float(ext[0]), float(ext[1])
+
+
+def body_reach(
+    first_body: np.ndarray,
+    track: np.ndarray,
+    axes: geometry.BedAxes,
+    *,
+    centred_on_body: bool = True,
+) -> tuple[float, float]:
+    """How far (metres) the start pose and every body of ``track`` (F, V, 3) reach from
+    the bed's centre along its right and up axes: the middle of the start pose's extent
+    (``SceneSettings.bed_centre = "body"``), else the farthest vertex (the axes' origin)."""
+    c0 = axes.coords(first_body)
+    mid = (c0.min(axis=0) + c0.max(axis=0)) / 2.0 if centred_on_body else np.zeros(3)
+    pts = np.concatenate([c0, axes.coords(np.asarray(track, dtype=np.float64).reshape(-1, 3))])
+    reach = np.abs(pts - mid).max(axis=0)
+    return float(reach[0]), float(reach[1])
 
 
 def centre_for_edge(
@@ -138,12 +176,16 @@ def draw_blanket(
     extent_m: tuple[float, float],
     *,
     limbs: bool = True,
+    reach_m: tuple[float, float] | None = None,
 ) -> BlanketDraw:
     """The blanket of the video of ``seed`` on a body of ``extent_m`` (right, up; see
     :func:`body_extent`). ``base`` gives the start distance's units only: every field
     of the placement is drawn. ``cloth.fabric``, unless ``paper``, is kept (the draw still takes
     its number, so the other draws of a seed do not depend on it). ``limbs=False``: no
-    limb lies on top (a body whose limbs are not known; the numbers are still taken)."""
+    limb lies on top (a body whose limbs are not known; the numbers are still taken).
+    ``reach_m``: how far the body reaches from its start pose's middle over the video
+    (:func:`body_reach`); the bed covers it with :data:`BED_MARGIN_M` to spare (None:
+    the start pose's half extent)."""
     rng = np.random.default_rng([seed, _DRAW_STREAM])
     width, upper_edge, lower_edge, rotation, offset, drop = (
         float(rng.uniform(*RANGES[key])) for key in RANGES
@@ -152,6 +194,12 @@ def draw_blanket(
     fabric = drawn_fabric if cloth.fabric == "paper" else cloth.fabric
     drawn_limbs = draw_limbs(rng)
     limbs_over = drawn_limbs if limbs else ()
+    drawn_bed = [float(rng.uniform(*BED_RANGES[key])) for key in BED_RANGES]
+    bed_height = float(rng.uniform(*BED_HEIGHT_RANGE_M))
+    reach = reach_m if reach_m is not None else (extent_m[0] / 2.0, extent_m[1] / 2.0)
+    bed_size = tuple(
+        max(size, 2.0 * (r + BED_MARGIN_M)) for size, r in zip(drawn_bed, reach, strict=True)
+    )
     ext_right, ext_up = (max(e, 1e-6) for e in extent_m)
     length = length_for_edges(upper_edge, lower_edge, rotation, ext_up)
     # The lower edge the blanket has: the drawn one unless the length was bounded (a
@@ -178,4 +226,7 @@ def draw_blanket(
         offset_m=offset,
         limbs_over=limbs_over,
         body_extent_m=(float(extent_m[0]), float(extent_m[1])),
+        bed_size_m=(float(bed_size[0]), float(bed_size[1])),
+        bed_height_m=bed_height,
+        body_reach_m=(float(reach[0]), float(reach[1])),
     )

@@ -27,7 +27,7 @@ import numpy as np
 from farm.contract import BlanketDraw, BlanketPlacement, ClothSettings, JobSpec, SceneSettings
 from farm.errors import DataError
 from farm.scene import body_parts, geometry
-from farm.scene.blanket_draw import body_extent, draw_blanket
+from farm.scene.blanket_draw import body_extent, body_reach, draw_blanket
 from farm.scene.body_parts import LimbsOnTop, limbs_on_top
 from farm.scene.job_inputs import JobInputs, output_frame_count
 
@@ -79,6 +79,10 @@ class ScenePlan:
     #: What a ``varied`` blanket drew (``blanket`` and ``cloth.fabric`` are its
     #: placement and fabric); None for a fixed preset.
     blanket_draw: BlanketDraw | None = None
+    #: (4, 4) world matrix and size of the unit-centred floor cuboid under the bed (a
+    #: varied blanket's drawn bed), None: no floor (the fixed presets' bed).
+    floor_matrix: np.ndarray | None = None
+    floor_size_m: tuple[float, float, float] | None = None
     #: The colliders of a body with limbs on top of the blanket (the draw's
     #: ``limbs_over``), held up while it drapes; None: the body is the collider.
     limbs: LimbsOnTop | None = None
@@ -318,12 +322,6 @@ def build_scene_plan(
         joints=inputs.joints[0],
         track=track if st.bed_clearance == "track" else None,
     )
-    bed_M = geometry.bed_matrix(
-        axes,
-        st.bed_distance_m,
-        st.bed_size_m[2],
-        first_body if st.bed_centre == "body" else None,
-    )
     n_others = len(inputs.others) if st.other_subjects == "holdout" else 0
     look = draw_look(spec.seed, st, axes)
     placement, cloth, drawn = st.blanket, cs, blanket_draw
@@ -334,11 +332,16 @@ def build_scene_plan(
             cs,
             body_extent(first_body, axes),
             limbs=inputs.vertex_joint is not None,
+            reach_m=body_reach(first_body, track, axes, centred_on_body=st.bed_centre == "body"),
         )
     limbs = None
     settle_min = cs.settle_frames
+    bed_size = st.bed_size_m
+    floor_M, floor_size = None, None
     if drawn is not None:
         placement = drawn.placement
+        if drawn.bed_size_m is not None:
+            bed_size = (*drawn.bed_size_m, drawn.bed_height_m or st.bed_size_m[2])
         cloth = cs.model_copy(update={"fabric": drawn.fabric})
         if drawn.limbs_over:
             if inputs.vertex_joint is None:
@@ -367,6 +370,14 @@ def build_scene_plan(
             # without them.
             settle_min = max(settle_min, body_parts.DOWN_BY_FRAME + body_parts.SETTLE_AFTER_DOWN)
             settle_cap = settle_min + settle_cap - cs.settle_frames
+    bed_M = geometry.bed_matrix(
+        axes,
+        st.bed_distance_m,
+        bed_size[2],
+        first_body if st.bed_centre == "body" else None,
+    )
+    if drawn is not None and drawn.bed_size_m is not None and drawn.bed_height_m is not None:
+        floor_M, floor_size = floor_under(bed_M, axes, bed_size)
     return ScenePlan(
         frames=tuple(int(f) for f in inputs.frames[:n_out]),
         limit_frame=int(inputs.frames[n_out]) if n_out < inputs.n_frames else None,
@@ -381,7 +392,7 @@ def build_scene_plan(
         sun_direction=look.sun_direction,
         sun_strength=look.sun_strength,
         bed_matrix=bed_M,
-        bed_size_m=st.bed_size_m,
+        bed_size_m=bed_size,
         blanket_matrix=geometry.blanket_matrix(first_body, axes, placement),
         blanket=placement,
         cloth=cloth,
@@ -392,5 +403,28 @@ def build_scene_plan(
         fabric=look.fabric,
         world_strength=look.world_strength,
         blanket_draw=drawn,
+        floor_matrix=floor_M,
+        floor_size_m=floor_size,
         limbs=limbs,
     )
+
+
+#: The floor reaches this far past the bed on every side (a 2.2 m blanket 0.45 m off
+#: the middle of a 0.9 m bed hangs 1.1 m past its edge), and is this thick.
+FLOOR_MARGIN_M = 1.5
+FLOOR_THICKNESS_M = 0.05
+
+
+def floor_under(
+    bed_matrix: np.ndarray, axes: geometry.BedAxes, bed_size: tuple[float, float, float]
+) -> tuple[np.ndarray, tuple[float, float, float]]:
+    """The floor cuboid the bed stands on: under its bottom face along ``away``, in
+    the bed's plane centred as it is and :data:`FLOOR_MARGIN_M` larger on every side."""
+    M = np.array(bed_matrix, dtype=np.float64)
+    M[:3, 3] = M[:3, 3] + axes.away * (bed_size[2] + FLOOR_THICKNESS_M) / 2.0
+    size = (
+        bed_size[0] + 2.0 * FLOOR_MARGIN_M,
+        bed_size[1] + 2.0 * FLOOR_MARGIN_M,
+        FLOOR_THICKNESS_M,
+    )
+    return M, size
