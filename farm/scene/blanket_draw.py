@@ -60,7 +60,8 @@ from farm.scene import geometry
 #: 81-84 % but the right wrist 14 % and 35 distinct sets; at 0.3-0.86 (the shins to the
 #: shoulders), pelvis 34 %, hips 39-40 %, wrists 21-24 %, knees 81-89 %, ankles 63-76 %,
 #: the head 5 % (a blanket pulled up to the chin, seen from the foot of the bed), 37 sets
-#: against the paper preset's 26.
+#: against the paper preset's 26; on the drawn bed with its floor (:data:`BED_RANGES`),
+#: the same shares within 2 points, the head 3 %, 40 sets.
 RANGES: dict[str, tuple[float, float]] = {
     "width_m": (1.2, 2.2),
     "upper_edge": (0.3, 0.86),
