@@ -87,6 +87,16 @@ def sample60(tmp_path_factory: pytest.TempPathFactory):
 
 
 @pytest.fixture(scope="session")
+def bed_sample(tmp_path_factory: pytest.TempPathFactory):
+    """The sample's two patients in bed, 8 frames at 180 x 320. Read-only."""
+    from farm.sample import write_sample
+
+    return write_sample(
+        tmp_path_factory.mktemp("bed-sample"), n_frames=8, width=180, height=320, scenes="bed"
+    )
+
+
+@pytest.fixture(scope="session")
 def smpl_dir(sample_root) -> Path:
     """The sample's generated SMPL models (SMPL_{NEUTRAL,MALE,FEMALE}.pkl, H36M regressor)."""
     return sample_root.smpl_dir

@@ -7,8 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from farm.contract import JobSpec, JobStage, SceneSettings
-from farm.sample import write_sample
+from farm.contract import JobStage
 from farm.scene import blanket_draw as bd
 from farm.scene.cloth_track import read_track
 from farm.scene.job_inputs import prepare_job_inputs
@@ -16,11 +15,10 @@ from farm.scene.scene_plan import build_scene_plan
 from farm.storage.layout import staging_dir
 from farm.worker.blender_call import BlenderCall
 from farm.worker.execute import execute_job
-from tests.test_blender_job import TEST_CLOTH, TEST_PROFILE
+from tests.bed_jobs import BED_CLOTH, varied_bed_spec
 
 pytestmark = pytest.mark.blender
 
-BED = "ward_bed_00"
 #: A seed whose draw is a 2.17 m blanket 0.36 m off the middle of a 1.04 m bed
 #: 0.53 m high, hardly rotated, no arm on top: it overhangs one side by about 0.9 m
 #: (checked below from the pure draw, before Blender runs).
@@ -33,29 +31,15 @@ RIM_M = 0.15
 
 
 def test_a_blanket_wider_than_its_bed_hangs_over_the_side_onto_the_floor(
-    tmp_path_factory,
+    bed_sample, tmp_path_factory
 ) -> None:
     root = tmp_path_factory.mktemp("drape")
-    info = write_sample(root / "sample", n_frames=8, width=180, height=320, scenes="bed")
-    cloth = TEST_CLOTH.model_copy(update={"grid": 24, "settle_frames": 40, "settle_max_frames": 72})
-    scene = SceneSettings(blanket=SceneSettings.preset("varied").blanket, cloth=cloth)
-    planned = bd.draw_blanket(SEED, scene.blanket, cloth, (0.67, 1.74))
+    cloth = BED_CLOTH.model_copy(update={"settle_frames": 40})
+    spec = varied_bed_spec(bed_sample, SEED, root / "work", cloth=cloth, frame_limit=1)
+    planned = bd.draw_blanket(SEED, spec.scene.blanket, cloth, (0.67, 1.74))
     assert planned.bed_size_m is not None and planned.bed_height_m is not None
     overhang = planned.placement.width_m / 2 + abs(planned.offset_m) - planned.bed_size_m[0] / 2
     assert overhang > planned.bed_height_m + 0.2 and not planned.limbs_over
-    spec = JobSpec(
-        dataset_root=info.dataset_root,
-        smpl_dir=info.smpl_dir,
-        split=info.sequence(BED).split,
-        sequence=BED,
-        subject=0,
-        start_frame=0,
-        frame_limit=1,
-        seed=SEED,
-        profile=TEST_PROFILE,
-        scene=scene,
-        output_dir=root / "work",
-    )
     sim = spec.for_stage(JobStage.SIMULATE, root / "track.npz")
     result = execute_job(sim, staging_dir(root, spec.video_name, "t"), BlenderCall())
     assert result.ok, result.message

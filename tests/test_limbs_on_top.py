@@ -9,44 +9,35 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from farm.contract import Diagnostics, JobSpec, SceneSettings
+from farm.contract import Diagnostics
 from farm.labels.labels_file import read_labels
-from farm.sample import write_sample
 from farm.scene import blanket_draw as bd
 from farm.scene.body_parts import DOWN_BY_FRAME, SETTLE_AFTER_DOWN
 from farm.storage.layout import read_manifest
-from tests.test_blender_job import TEST_CLOTH, TEST_PROFILE, run_job
+from tests.bed_jobs import varied_bed_spec
+from tests.test_blender_job import run_job
 
 pytestmark = pytest.mark.blender
 
-BED = "ward_bed_00"
 #: A seed whose draw is a wide blanket up to the chest, hardly rotated or offset, with
 #: the left arm on top (checked below from the pure draw, before Blender runs).
 SEED = 760
 ARMS = {"left": (16, 18, 20, 22), "right": (17, 19, 21, 23)}  # shoulder .. hand
 
 
-def test_an_arm_on_top_of_the_blanket_shows_and_is_labelled_visible(tmp_path_factory) -> None:
+def test_an_arm_on_top_of_the_blanket_shows_and_is_labelled_visible(
+    bed_sample, tmp_path_factory
+) -> None:
     root = tmp_path_factory.mktemp("limbs")
-    info = write_sample(root / "sample", n_frames=8, width=180, height=320, scenes="bed")
-    cloth = TEST_CLOTH.model_copy(update={"grid": 24, "settle_frames": 24, "settle_max_frames": 72})
-    scene = SceneSettings(blanket=SceneSettings.preset("varied").blanket, cloth=cloth)
-    planned = bd.draw_blanket(SEED, scene.blanket, cloth, (0.67, 1.74))
-    assert planned.limbs_over == ("left_arm",) and planned.upper_edge > 0.75
-    spec = JobSpec(
-        dataset_root=info.dataset_root,
-        smpl_dir=info.smpl_dir,
-        split=info.sequence(BED).split,
-        sequence=BED,
-        subject=0,
-        start_frame=0,
+    spec = varied_bed_spec(
+        bed_sample,
+        SEED,
+        root / "work",
         frame_limit=3,
-        seed=SEED,
-        profile=TEST_PROFILE,
-        scene=scene,
         diagnostics=Diagnostics(body_silhouette=True),
-        output_dir=root / "work",
     )
+    planned = bd.draw_blanket(SEED, spec.scene.blanket, spec.scene.cloth, (0.67, 1.74))
+    assert planned.limbs_over == ("left_arm",) and planned.upper_edge > 0.75
     run = run_job(spec, root)
     assert run.result.ok, run.result.message
     assert run.video is not None
