@@ -20,7 +20,6 @@ from farm.contract import (
 )
 from farm.scene import blanket_draw as bd
 from farm.scene import geometry
-from farm.scene import scene_plan as sp
 from farm.scene.cloth_track import ClothTrack, read_track, write_track
 from farm.scene.fabric import (
     BENDING_DAMPING_PER_KG,
@@ -232,7 +231,7 @@ def test_the_varied_plan_builds_the_drawn_bed_and_a_fixed_preset_the_scene_s(
     in_plane = plan.floor_matrix[:3, 3] - plan.bed_matrix[:3, 3]
     assert abs(in_plane @ plan.axes.right) < 1e-9 and abs(in_plane @ plan.axes.up) < 1e-9
     for k in (0, 1):
-        assert plan.floor_size_m[k] == pytest.approx(d.bed_size_m[k] + 2 * sp.FLOOR_MARGIN_M)
+        assert plan.floor_size_m[k] == pytest.approx(d.bed_size_m[k] + 2 * geometry.FLOOR_MARGIN_M)
     body = inputs.vertices[0].astype(np.float64)
     assert d.body_reach_m == pytest.approx(bd.body_reach(body, inputs.vertices, plan.axes))
     paper = build_scene_plan(_spec(tmp_path, seed=2, scene=SceneSettings.preset("paper")), inputs)

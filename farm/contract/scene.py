@@ -254,7 +254,7 @@ class BlanketDraw(FrozenModel):
     bed_size_m: tuple[float, float] | None = Field(
         None,
         description="The bed's size across and along the body (metres): drawn from a"
-        " hospital bed's to a double bed's, and made larger where the body reaches further"
+        " hospital bed's to a wide single's, and made larger where the body reaches further"
         " over the video (``body_reach_m``), so a blanket wider or longer than the bed"
         " hangs over its edges. None: a draw from before beds were drawn (the scene's"
         " ``bed_size_m``).",

@@ -287,6 +287,27 @@ def bed_matrix(
     return _matrix(axes.rotation, centre)
 
 
+#: The floor reaches this far past the bed on every side (a 2.2 m blanket 0.45 m off
+#: the middle of a 0.9 m bed hangs 1.1 m past its edge), and is this thick.
+FLOOR_MARGIN_M = 1.5
+FLOOR_THICKNESS_M = 0.05
+
+
+def floor_under(
+    bed_matrix: np.ndarray, axes: BedAxes, bed_size: tuple[float, float, float]
+) -> tuple[np.ndarray, tuple[float, float, float]]:
+    """The floor cuboid the bed stands on: under its bottom face along ``away``, in
+    the bed's plane centred as it is and :data:`FLOOR_MARGIN_M` larger on every side."""
+    M = np.array(bed_matrix, dtype=np.float64)
+    M[:3, 3] = M[:3, 3] + axes.away * (bed_size[2] + FLOOR_THICKNESS_M) / 2.0
+    size = (
+        bed_size[0] + 2.0 * FLOOR_MARGIN_M,
+        bed_size[1] + 2.0 * FLOOR_MARGIN_M,
+        FLOOR_THICKNESS_M,
+    )
+    return M, size
+
+
 def blanket_matrix(vertices: np.ndarray, axes: BedAxes, placement: BlanketPlacement) -> np.ndarray:
     """World matrix of the blanket plane (local XY = bed right/up, +Z to the camera).
 

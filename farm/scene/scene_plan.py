@@ -377,7 +377,7 @@ def build_scene_plan(
         first_body if st.bed_centre == "body" else None,
     )
     if drawn is not None and drawn.bed_size_m is not None and drawn.bed_height_m is not None:
-        floor_M, floor_size = floor_under(bed_M, axes, bed_size)
+        floor_M, floor_size = geometry.floor_under(bed_M, axes, bed_size)
     return ScenePlan(
         frames=tuple(int(f) for f in inputs.frames[:n_out]),
         limit_frame=int(inputs.frames[n_out]) if n_out < inputs.n_frames else None,
@@ -407,24 +407,3 @@ def build_scene_plan(
         floor_size_m=floor_size,
         limbs=limbs,
     )
-
-
-#: The floor reaches this far past the bed on every side (a 2.2 m blanket 0.45 m off
-#: the middle of a 0.9 m bed hangs 1.1 m past its edge), and is this thick.
-FLOOR_MARGIN_M = 1.5
-FLOOR_THICKNESS_M = 0.05
-
-
-def floor_under(
-    bed_matrix: np.ndarray, axes: geometry.BedAxes, bed_size: tuple[float, float, float]
-) -> tuple[np.ndarray, tuple[float, float, float]]:
-    """The floor cuboid the bed stands on: under its bottom face along ``away``, in
-    the bed's plane centred as it is and :data:`FLOOR_MARGIN_M` larger on every side."""
-    M = np.array(bed_matrix, dtype=np.float64)
-    M[:3, 3] = M[:3, 3] + axes.away * (bed_size[2] + FLOOR_THICKNESS_M) / 2.0
-    size = (
-        bed_size[0] + 2.0 * FLOOR_MARGIN_M,
-        bed_size[1] + 2.0 * FLOOR_MARGIN_M,
-        FLOOR_THICKNESS_M,
-    )
-    return M, size
