@@ -159,3 +159,35 @@ def test_job_inputs_keep_the_vertices_joints_and_read_files_without_them(tmp_pat
     assert JobInputs.load(tmp_path / "b.npz").vertex_joint is None
     with pytest.raises(ValueError, match="vertex_joint has shape"):
         dataclasses.replace(inputs, vertex_joint=inputs.vertex_joint[:-1])
+
+
+def test_an_arm_the_body_hides_from_the_camera_stays_under_the_blanket(model) -> None:
+    vj = bp.vertex_joints(model["weights"])
+    standing = np.asarray(model["v_template"], np.float64)  # SMPL: y up, facing +z
+    # Seen from the front (the camera on +z looking down -z) both arms are in view.
+    front = geometry.BedAxes(
+        origin=np.zeros(3),
+        away=np.array([0.0, 0.0, -1.0]),
+        up=np.array([0.0, 1.0, 0.0]),
+        right=np.cross([0.0, 0.0, -1.0], [0.0, 1.0, 0.0]),
+    )
+    assert bp.limbs_behind_body(vj, standing, front) == ()
+    # Seen from the left side (the camera on +x), the right arm is behind the torso.
+    side = geometry.BedAxes(
+        origin=np.zeros(3),
+        away=np.array([-1.0, 0.0, 0.0]),
+        up=np.array([0.0, 1.0, 0.0]),
+        right=np.cross([-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]),
+    )
+    assert bp.limbs_behind_body(vj, standing, side) == ("right_arm",)
+    # A draw that puts it on top leaves it under the blanket and says so; the rest of
+    # the draw is the seed's.
+    base, cloth = BlanketPlacement(draw="varied"), ClothSettings()
+    seed = next(
+        s for s in range(200) if bd.draw_blanket(s, base, cloth, (0.6, 1.7)).limbs_over == (
+            "left_arm", "right_arm")
+    )  # fmt: skip
+    free = bd.draw_blanket(seed, base, cloth, (0.6, 1.7))
+    kept = bd.draw_blanket(seed, base, cloth, (0.6, 1.7), behind=("right_arm",))
+    assert kept.limbs_over == ("left_arm",) and kept.limbs_behind == ("right_arm",)
+    assert kept.model_copy(update={"limbs_over": free.limbs_over, "limbs_behind": ()}) == free

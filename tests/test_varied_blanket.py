@@ -30,6 +30,7 @@ def test_varied_preset_runs_and_records_its_draw(sample_root, tmp_path_factory) 
         spec.scene.blanket,
         spec.scene.cloth,
         draw.body_extent_m,
+        behind=draw.limbs_behind,
         reach_m=draw.body_reach_m,
     )
     assert again == draw

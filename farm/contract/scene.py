@@ -248,6 +248,12 @@ class BlanketDraw(FrozenModel):
         " them (it falls through to the body and the bed below), and they are held out"
         " like the rest of the body, so they show in front of it (farm.scene.body_parts).",
     )
+    limbs_behind: tuple[LimbName, ...] = Field(
+        (),
+        description="Limbs the draw would have put on top that the rest of the body hides"
+        " from the camera in the start pose (the far arm of a person seen from the side):"
+        " they stay under the blanket (farm.scene.body_parts.limbs_behind_body).",
+    )
     body_extent_m: tuple[float, float] = Field(
         description="The start pose's extent along the bed's right and up axes."
     )

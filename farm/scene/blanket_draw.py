@@ -177,6 +177,7 @@ def draw_blanket(
     extent_m: tuple[float, float],
     *,
     limbs: bool = True,
+    behind: tuple[LimbName, ...] = (),
     reach_m: tuple[float, float] | None = None,
 ) -> BlanketDraw:
     """The blanket of the video of ``seed`` on a body of ``extent_m`` (right, up; see
@@ -184,6 +185,9 @@ def draw_blanket(
     of the placement is drawn. ``cloth.fabric``, unless ``paper``, is kept (the draw still takes
     its number, so the other draws of a seed do not depend on it). ``limbs=False``: no
     limb lies on top (a body whose limbs are not known; the numbers are still taken).
+    ``behind``: limbs the rest of the body hides from the camera
+    (:func:`farm.scene.body_parts.limbs_behind_body`), left under the blanket where drawn
+    on top (``limbs_behind``).
     ``reach_m``: how far the body reaches from its start pose's middle over the video
     (:func:`body_reach`); the bed covers it with :data:`BED_MARGIN_M` to spare (None:
     the start pose's half extent)."""
@@ -193,8 +197,11 @@ def draw_blanket(
     )
     drawn_fabric = FABRIC_CHOICES[int(rng.integers(len(FABRIC_CHOICES)))]
     fabric = drawn_fabric if cloth.fabric == "paper" else cloth.fabric
-    drawn_limbs = draw_limbs(rng)
-    limbs_over = drawn_limbs if limbs else ()
+    drawn_limbs = draw_limbs(rng)  # the numbers are taken either way
+    if not limbs:
+        drawn_limbs = ()
+    limbs_over = tuple(limb for limb in drawn_limbs if limb not in behind)
+    limbs_behind = tuple(limb for limb in drawn_limbs if limb in behind)
     drawn_bed = [float(rng.uniform(*BED_RANGES[key])) for key in BED_RANGES]
     bed_height = float(rng.uniform(*BED_HEIGHT_RANGE_M))
     reach = reach_m if reach_m is not None else (extent_m[0] / 2.0, extent_m[1] / 2.0)
@@ -226,6 +233,7 @@ def draw_blanket(
         lower_edge=lower_edge,
         offset_m=offset,
         limbs_over=limbs_over,
+        limbs_behind=limbs_behind,
         body_extent_m=(float(extent_m[0]), float(extent_m[1])),
         bed_size_m=(float(bed_size[0]), float(bed_size[1])),
         bed_height_m=bed_height,

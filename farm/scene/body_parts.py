@@ -41,6 +41,15 @@ DOWN_BY_FRAME = 44
 SETTLE_AFTER_DOWN = 8
 #: How far above the blanket's start plane a held-up limb's lowest point is, metres.
 CLEARANCE_M = 0.05
+#: A limb is behind the rest of the body, seen from the camera, where at least this
+#: share of its vertices has another body vertex in front of it (in the same cell of
+#: :data:`HIDDEN_CELL_M` across the bed's plane, :data:`HIDDEN_DEPTH_M` nearer the
+#: camera): the far arm of a person seen from the side. Such an arm cannot lie on top
+#: of a blanket on the body's front, and laying it down from in front of the blanket
+#: would sweep it back through the blanket and the torso.
+HIDDEN_SHARE = 0.5
+HIDDEN_CELL_M = 0.04
+HIDDEN_DEPTH_M = 0.03
 
 
 def vertex_joints(weights: np.ndarray) -> np.ndarray:
@@ -55,6 +64,29 @@ def limb_vertices(vertex_joint: np.ndarray, limbs: tuple[LimbName, ...]) -> np.n
     """(V,) bool: the vertices of ``limbs``."""
     joints = [j for limb in limbs for j in LIMB_JOINTS[limb]]
     return np.isin(np.asarray(vertex_joint), joints)
+
+
+def limbs_behind_body(
+    vertex_joint: np.ndarray, first_body: np.ndarray, axes: BedAxes
+) -> tuple[LimbName, ...]:
+    """The limbs of :data:`LIMB_JOINTS` that the rest of the body hides from the camera
+    in the start pose (:data:`HIDDEN_SHARE`): every other vertex is binned into cells
+    across the bed's plane, each keeping its nearest depth along ``away``."""
+    c = axes.coords(first_body)
+    cells = np.floor(c[:, :2] / HIDDEN_CELL_M).astype(np.int64)
+    out: list[LimbName] = []
+    for limb in LIMB_JOINTS:
+        mine = limb_vertices(vertex_joint, (limb,))
+        if not mine.any():
+            continue
+        keys, inverse = np.unique(cells, axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        nearest = np.full(len(keys), np.inf)
+        np.minimum.at(nearest, inverse[~mine], c[~mine, 2])
+        behind = nearest[inverse[mine]] < c[mine, 2] - HIDDEN_DEPTH_M
+        if behind.mean() >= HIDDEN_SHARE:
+            out.append(limb)
+    return tuple(out)
 
 
 def lift_factor(scene_frame: int | np.ndarray) -> np.ndarray:

@@ -332,6 +332,11 @@ def build_scene_plan(
             cs,
             body_extent(first_body, axes),
             limbs=inputs.vertex_joint is not None,
+            behind=(
+                ()
+                if inputs.vertex_joint is None
+                else body_parts.limbs_behind_body(inputs.vertex_joint, first_body, axes)
+            ),
             reach_m=body_reach(first_body, track, axes, centred_on_body=st.bed_centre == "body"),
         )
     limbs = None
