@@ -65,6 +65,7 @@ from farm.scheduler.plan import RunSettings, is_simulation, make_job
 from farm.scheduler.submit import submit_run
 from farm.settings import FarmSettings
 from farm.storage.layout import MANIFEST, ManifestFrame, VideoKey, write_manifest
+from farm.storage.ledger_mark import LEDGER_MARK_REL, claim_output_root, read_ledger_mark
 from farm.storage.paths import cloth_track_rel
 from farm.storage.roots import (
     LocalRoot,
@@ -914,6 +915,19 @@ def test_both_kinds_of_root_keep_a_track_under_the_same_key(s3: S3Server, tmp_pa
         got = root.fetch_track(rel, tmp_path / "got" / f"{type(root).__name__}.npz")
         assert read_track(got)[1] == digest
     assert not list((tmp_path / "got").glob(".*.fetch")), "a partial download stayed"
+
+
+def test_the_ledger_mark_is_created_only_where_none_is(s3: S3Server, tmp_path: Path) -> None:
+    """The object store's create: a second ledger's mark neither replaces the first
+    nor passes as its own (``farm submit`` then refuses, naming the first ledger)."""
+    store = _root(s3, f"marks/{tmp_path.name}")
+    claim_output_root(store, "ledger-a", "redis://a:6379/0")
+    assert not store.create_bytes(LEDGER_MARK_REL, b'{"ledger_id": "ledger-b"}')
+    with pytest.raises(SettingsError, match="another ledger \\(id ledger-a"):
+        claim_output_root(store, "ledger-b", "redis://b:6379/0")
+    mark = read_ledger_mark(store)
+    assert mark is not None and mark.ledger_id == "ledger-a"
+    assert store.create_bytes("other/new.json", b"x") and store.read_bytes("other/new.json") == b"x"
 
 
 @pytest.mark.blender

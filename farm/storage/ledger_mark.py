@@ -62,5 +62,11 @@ def claim_output_root(
     now = datetime.now(UTC).isoformat(timespec="seconds")
     new = LedgerMark(ledger_id=ledger_id, redis=redis, claimed_at=now,
                      replaces=mark.ledger_id if mark else None)  # fmt: skip
-    root.write_bytes(LEDGER_MARK_REL, (new.model_dump_json(indent=2) + "\n").encode())
+    data = (new.model_dump_json(indent=2) + "\n").encode()
+    if mark is not None:  # taking over: the operator said the other ledger is gone
+        root.write_bytes(LEDGER_MARK_REL, data)
+    elif not root.create_bytes(LEDGER_MARK_REL, data):
+        # Another ledger marked the root between the read and this write: decide
+        # again against its mark (refused unless it is this ledger's, or taken over).
+        return claim_output_root(root, ledger_id, redis, take_over=False)
     return new

@@ -68,6 +68,19 @@ class LocalRoot(OutputRoot):
         tmp.write_bytes(data)
         tmp.replace(target)
 
+    def create_bytes(self, rel: str, data: bytes) -> bool:
+        target = self.path / check_rel(rel)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+        tmp.write_bytes(data)
+        try:  # a hard link is made whole, and only where no file is: exclusive, also on NFS
+            os.link(tmp, target)
+        except FileExistsError:
+            return False
+        finally:
+            tmp.unlink(missing_ok=True)
+        return True
+
     def local_track_path(self, work: Path, rel: str) -> Path:
         # In place: Blender's write (beside, then renamed) makes it whole or absent, and
         # every render worker mounts the root.

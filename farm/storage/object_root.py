@@ -165,6 +165,23 @@ class ObjectRoot(OutputRoot):
         except self._errors as exc:
             raise self._fail(f"could not write {rel}", exc) from exc
 
+    def create_bytes(self, rel: str, data: bytes) -> bool:
+        key = self._key(rel)
+        try:
+            if self.fs.exists(key):
+                return False
+            # An exclusive PUT (If-None-Match) where the server supports it; then read
+            # back, so a writer whose object was overwritten by a racing one knows it lost.
+            self.fs.pipe_file(key, data, mode="create")
+        except self._errors as exc:
+            if self.exists(rel):
+                return False
+            raise self._fail(f"could not create {rel}", exc) from exc
+        try:
+            return bool(self.fs.cat_file(key) == data)
+        except self._errors as exc:
+            raise self._fail(f"could not read back {rel}", exc) from exc
+
     def local_track_path(self, work: Path, rel: str) -> Path:
         # In the attempt's work folder, so it goes with it (a killed attempt's too: the
         # next attempt of the job removes the work folders of earlier ones).

@@ -161,6 +161,12 @@ class OutputRoot(ABC):
         """Write a small file at ``rel`` under the root, whole or not at all."""
 
     @abstractmethod
+    def create_bytes(self, rel: str, data: bytes) -> bool:
+        """Write a small file at ``rel`` only if none is there, whole or not at all:
+        True if this call created it, False if a file was there or another writer's
+        create won the race."""
+
+    @abstractmethod
     def local_track_path(self, work: Path, rel: str) -> Path:
         """Where this attempt's Blender writes (a simulation) or reads (a render) the
         cloth track that lives at ``rel`` under the root; ``work`` is the attempt's
