@@ -46,6 +46,7 @@ from farm.contract import (
     StageTimings,
     StopReason,
 )
+from farm.scene.job_inputs import INPUTS_FILE, prepare_job_inputs
 from farm.worker.blender_call import BlenderCall, ProgressCallback
 from farm.worker.cgroup_oom import OomCounter, cgroup_oom_counter, signal_death_class
 from farm.worker.job_output import JobLog, JobOutput
@@ -430,15 +431,21 @@ def _fill_at(disk: SmallDisk, stage: str) -> ProgressCallback:
 def test_blender_writing_into_a_full_disk_is_storage(
     sample_root, work_disk: SmallDisk, tmp_path: Path
 ) -> None:
-    """Real Blender: the work dir fills up once the inputs are written, so the scene's
-    body caches cannot be: storage (was ``internal``: an OSError is no bug), and the
-    result, which cannot be written either, still reaches the worker."""
+    """Real Blender: the work dir is full once the inputs are there, so the scene's
+    body caches cannot be written: storage (was ``internal``: an OSError is no bug), and
+    the result, which cannot be written either, still reaches the worker.
+
+    The inputs are prepared before the job (Blender then loads them), and so is the
+    spec file, which the worker rewrites in place with the same bytes; then the disk
+    is filled. Filling it from the progress event "prepared" raced the body caches'
+    writes, and CI once saw them written first."""
     spec = make_spec(sample_root, work_disk.path / "work")
+    spec.output_dir.mkdir(parents=True)
+    prepare_job_inputs(spec).save(spec.output_dir / INPUTS_FILE)
+    (spec.output_dir / SPEC_FILE).write_text(spec.model_dump_json(indent=2))
+    work_disk.fill()
     log_path = tmp_path / "job.log"
-    r = run_blender(
-        spec,
-        BlenderCall(on_progress=_fill_at(work_disk, "prepared"), log_path=log_path, timeout_s=240),
-    )
+    r = run_blender(spec, BlenderCall(log_path=log_path, timeout_s=240))
     assert r.failure_class is FailureClass.STORAGE, r.message
     assert r.message == (
         f"disk error: {spec.output_dir} (the job's work dir): [ENOSPC] No space left on device"
