@@ -74,13 +74,13 @@ def limbs_behind_body(
     across the bed's plane, each keeping its nearest depth along ``away``."""
     c = axes.coords(first_body)
     cells = np.floor(c[:, :2] / HIDDEN_CELL_M).astype(np.int64)
+    keys, inverse = np.unique(cells, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
     out: list[LimbName] = []
     for limb in LIMB_JOINTS:
         mine = limb_vertices(vertex_joint, (limb,))
         if not mine.any():
             continue
-        keys, inverse = np.unique(cells, axis=0, return_inverse=True)
-        inverse = inverse.reshape(-1)
         nearest = np.full(len(keys), np.inf)
         np.minimum.at(nearest, inverse[~mine], c[~mine, 2])
         behind = nearest[inverse[mine]] < c[mine, 2] - HIDDEN_DEPTH_M

@@ -61,18 +61,20 @@ class LocalRoot(OutputRoot):
             shutil.copyfile(local, target)
         return str(target)
 
-    def write_bytes(self, rel: str, data: bytes) -> None:
+    def _written_beside(self, rel: str, data: bytes) -> tuple[Path, Path]:
+        """``data`` in a temporary file beside ``rel``'s target: (target, temporary)."""
         target = self.path / check_rel(rel)
         target.parent.mkdir(parents=True, exist_ok=True)
         tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
         tmp.write_bytes(data)
+        return target, tmp
+
+    def write_bytes(self, rel: str, data: bytes) -> None:
+        target, tmp = self._written_beside(rel, data)
         tmp.replace(target)
 
     def create_bytes(self, rel: str, data: bytes) -> bool:
-        target = self.path / check_rel(rel)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-        tmp.write_bytes(data)
+        target, tmp = self._written_beside(rel, data)
         try:  # a hard link is made whole, and only where no file is: exclusive, also on NFS
             os.link(tmp, target)
         except FileExistsError:
